@@ -1,0 +1,10 @@
+"""sb3_repmt: RepMT-SAC, representation-based multi-task SAC, for Stable-Baselines3.
+
+Importing the package registers ``MultiTaskQuad-v0`` with gymnasium.
+"""
+
+import multitask_quad  # noqa: F401  (registers MultiTaskQuad-v0)
+
+__version__ = "0.1.0"
+
+__all__ = ["__version__"]
