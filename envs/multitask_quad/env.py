@@ -1,0 +1,357 @@
+"""``MultiTaskQuad-v0``: quadrotor trajectory following with Legendre-polynomial tasks.
+
+Observation, a ``spaces.Dict`` (all float32, each part divided by a fixed constant of
+:class:`~multitask_quad.config.ObservationScale`):
+
+- ``"state"`` (13): the task-invariant state [p, v, q, omega] of the paper.
+  p: position in the world frame (z up), relative to the start of the reference
+  (0, 0, start height), / 2.5 m; v: velocity in the world frame, / 2 m/s; q: orientation
+  quaternion (x, y, z, w), body to world, sign chosen so that w >= 0; omega: body rates in the
+  body frame, / 10 rad/s.
+- ``"task"`` (7): the Legendre coefficients c_0..c_6, unscaled.
+- ``"reference"`` (6 N, N = ``window``): the next N reference waypoints, at the control steps
+  k+1, k+1+s, ..., k+1+(N-1) s (s = ``window_spacing_steps``, 5 steps = 0.1 s by default, so a
+  1 s look-ahead), first as offsets p_ref - p in the world frame / 0.5 m (3 N values, x y z per
+  waypoint), then as reference velocities in the world frame / 2 m/s (3 N values). The first
+  waypoint is the one the next reward compares the position with.
+
+Action, ``Box(-1, 1, (4,))``; out-of-range values are clipped, a wrong shape or NaN raises:
+
+- a[0], collective thrust: 0 is hover thrust; +1 is the maximum (thrust-to-weight 2.25),
+  -1 is zero thrust (piecewise linear).
+- ``action_mode="thrust_rates"`` (default): a[1:] are desired body rates, times
+  ``max_rate_rad_s`` (8, 8, 3 rad/s), tracked by a proportional rate loop at physics rate.
+- ``action_mode="thrust_torque"``: a[1:] are body torques, times ``max_torque_n_m``.
+
+Reward: exp(-c) with c the paper's cost (see :class:`~multitask_quad.config.RewardWeights`);
+every surviving step earns something in (0, 1]. A crash (position error > 1 m, body up-vector
+below the horizon, body-rate norm > 28 rad/s, non-finite state) sets ``terminated``; the end of
+the episode (500 steps = 10 s) sets ``truncated``. At the last step ``info`` holds
+``is_success`` (no crash and RMS position error < 0.15 m), ``rms_error``, ``max_error``,
+``task``, ``crashed`` and ``crash_reason``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from multitask_quad.config import QuadConfig
+from multitask_quad.dynamics import QuadrotorSim
+from multitask_quad.trajectories import (
+    NUM_COEFFS,
+    Reference,
+    reference_trajectory,
+    sample_task,
+    validate_task,
+    validate_task_set,
+)
+
+ACTION_MODES = ("thrust_rates", "thrust_torque")
+TASK_SAMPLING = ("random", "cycle")
+_UNBOUNDED = np.float32(np.inf)
+
+
+class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
+    """A quadrotor that follows the Legendre reference of its task (see the module docstring).
+
+    :param task_set: ``"source"`` (default), ``"id"`` or ``"ood"``: the family a task is drawn
+        from at every reset. Not allowed together with ``tasks``.
+    :param tasks: user tasks, a sequence of 7-coefficient vectors, used instead of a task set.
+    :param task_sampling: ``"random"`` draws a task of ``tasks`` (or of the set) at every reset;
+        ``"cycle"`` walks through ``tasks`` in order (for fixed evaluation suites).
+    :param action_mode: ``"thrust_rates"`` or ``"thrust_torque"``.
+    :param render_mode: ``None``, ``"rgb_array"`` (camera image, headless) or ``"human"``
+        (PyBullet GUI).
+    :param config: the simulation, reward and scaling constants.
+    :param config_overrides: top-level :class:`QuadConfig` fields to replace, e.g.
+        ``episode_s=4.0`` or ``speed_m_s=0.3``.
+
+    ``reset(options={"task": c})`` runs one episode on the task ``c`` whatever the task source.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        task_set: str | None = None,
+        tasks: Sequence[Sequence[float]] | np.ndarray | None = None,
+        task_sampling: str = "random",
+        action_mode: str = "thrust_rates",
+        render_mode: str | None = None,
+        config: QuadConfig | None = None,
+        **config_overrides: Any,
+    ) -> None:
+        if action_mode not in ACTION_MODES:
+            raise ValueError(f"unknown action_mode {action_mode!r}; accepted: {list(ACTION_MODES)}")
+        if task_sampling not in TASK_SAMPLING:
+            raise ValueError(
+                f"unknown task_sampling {task_sampling!r}; accepted: {list(TASK_SAMPLING)}"
+            )
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"unknown render_mode {render_mode!r}; accepted: None, "
+                f"{self.metadata['render_modes']}"
+            )
+        if tasks is not None and task_set is not None:
+            raise ValueError("give either task_set or tasks, not both")
+        self.task_set = None if tasks is not None else validate_task_set(task_set or "source")
+        if tasks is not None:
+            task_list = [validate_task(t) for t in tasks]
+            if not task_list:
+                raise ValueError("tasks must hold at least one 7-coefficient vector")
+            self.tasks: np.ndarray | None = np.stack(task_list)
+        else:
+            self.tasks = None
+        self.task_sampling = task_sampling
+        self.action_mode = action_mode
+        self.render_mode = render_mode
+        self.config = (config or QuadConfig()).with_overrides(**config_overrides)
+        self.config.validate(action_mode)
+
+        cfg = self.config
+        self._substeps = cfg.physics_rate(action_mode) // cfg.control_hz
+        self._n_steps = cfg.episode_steps
+        offsets = np.arange(cfg.window) * cfg.window_spacing_steps
+        self._window_offsets = offsets
+        self._n_ref = self._n_steps + 2 + int(offsets[-1])
+        self._origin = np.array([0.0, 0.0, cfg.start_height_m])
+        quad = cfg.quad
+        self._hover_thrust = quad.weight_n
+        self._max_thrust = quad.max_thrust_n
+        self._max_torque = np.asarray(quad.max_torque_n_m)
+        self._max_rate = np.asarray(cfg.rate_controller.max_rate_rad_s)
+        self._rate_gain = np.asarray(quad.inertia_kg_m2) * cfg.rate_controller.gain_1_s
+
+        window = cfg.window
+        self.observation_space = spaces.Dict(
+            {
+                "state": spaces.Box(-_UNBOUNDED, _UNBOUNDED, (13,), np.float32),
+                "task": spaces.Box(-_UNBOUNDED, _UNBOUNDED, (NUM_COEFFS,), np.float32),
+                "reference": spaces.Box(-_UNBOUNDED, _UNBOUNDED, (6 * window,), np.float32),
+            }
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
+
+        self.sim = QuadrotorSim(quad, cfg.physics_rate(action_mode), gui=render_mode == "human")
+        self._markers: list[int] = []
+        self._cycle_index = 0
+        self.task = np.zeros(NUM_COEFFS)
+        self.reference: Reference | None = None
+        self._step = 0
+        self._prev_action = np.zeros(4)
+        self._sq_error_sum = 0.0
+        self._max_error = 0.0
+        self._position = np.zeros(3)
+
+    # ----------------------------------------------------------------- tasks
+    def _next_task(self, options: dict[str, Any] | None) -> np.ndarray:
+        if options and options.get("task") is not None:
+            return validate_task(options["task"])
+        if self.tasks is None:
+            assert self.task_set is not None
+            return sample_task(self.task_set, self.np_random)
+        if self.task_sampling == "cycle":
+            task = self.tasks[self._cycle_index % len(self.tasks)]
+            self._cycle_index += 1
+            return task.copy()
+        return self.tasks[self.np_random.integers(len(self.tasks))].copy()
+
+    # ------------------------------------------------------------- gym API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode on a new task; the simulation is reused, only the body is reset."""
+        super().reset(seed=seed)
+        cfg = self.config
+        self.task = self._next_task(options)
+        self.reference = reference_trajectory(
+            self.task,
+            speed_m_s=cfg.speed_m_s,
+            duration_s=cfg.episode_s,
+            height_m=cfg.start_height_m,
+            dt_s=cfg.control_dt,
+            n_samples=self._n_ref,
+        )
+        rng = self.np_random
+        position = self.reference.position_m[0] + rng.uniform(
+            -cfg.init_position_noise_m, cfg.init_position_noise_m, 3
+        )
+        velocity = rng.uniform(-cfg.init_velocity_noise_m_s, cfg.init_velocity_noise_m_s, 3)
+        self.sim.reset(position, velocity)
+        self._step = 0
+        self._prev_action = np.zeros(4)
+        self._sq_error_sum = 0.0
+        self._max_error = 0.0
+        if self.render_mode is not None:
+            self._place_markers()
+        state = self.sim.state()
+        self._position = state.position
+        return self._observation(state), {"task": self.task.copy()}
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Apply one action for one control period (``physics_hz / control_hz`` substeps)."""
+        if self.reference is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (4,):
+            raise ValueError(
+                f"action must have shape (4,) [thrust, 3 x torque or body rate], got {a.shape}"
+            )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        a = np.clip(a, -1.0, 1.0)
+        thrust = self._thrust(a[0])
+        sim = self.sim
+        if self.action_mode == "thrust_torque":
+            torque = a[1:] * self._max_torque
+            for _ in range(self._substeps):
+                sim.step(thrust, torque)
+        else:
+            desired_rates = a[1:] * self._max_rate
+            for _ in range(self._substeps):
+                torque = self._rate_gain * (desired_rates - sim.body_rates())
+                sim.step(thrust, np.clip(torque, -self._max_torque, self._max_torque))
+
+        self._step += 1
+        state = sim.state()
+        self._position = state.position
+        ref = self.reference
+        pos_error = state.position - ref.position_m[self._step]
+        vel_error = state.velocity - ref.velocity_m_s[self._step]
+        w = self.config.reward
+        distance = float(math.sqrt(pos_error @ pos_error))
+        costs = {
+            "cost_position": w.position * distance**2,
+            "cost_velocity": w.velocity * float(vel_error @ vel_error),
+            "cost_rate": w.rate * float(state.body_rates @ state.body_rates),
+            "cost_action_change": w.action_change * float(np.sum((a - self._prev_action) ** 2)),
+        }
+        self._prev_action = a
+        reward = math.exp(-sum(costs.values()))
+        self._sq_error_sum += distance**2
+        self._max_error = max(self._max_error, distance)
+
+        crash_reason = self._crash_reason(state.as_vector(), state.rotation, distance)
+        terminated = crash_reason is not None
+        truncated = not terminated and self._step >= self._n_steps
+        info: dict[str, Any] = {"position_error": distance, **costs}
+        if terminated or truncated:
+            rms = math.sqrt(self._sq_error_sum / self._step)
+            info.update(
+                is_success=bool(truncated and rms < self.config.success_rms_m),
+                rms_error=rms,
+                max_error=self._max_error,
+                task=self.task.copy(),
+                crashed=terminated,
+                crash_reason=crash_reason,
+                episode_steps=self._step,
+            )
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(state), reward, terminated, truncated, info
+
+    # ------------------------------------------------------------- helpers
+    def _thrust(self, a0: float) -> float:
+        """Collective thrust in N: a0 = 0 hovers, +1 is the maximum, -1 is zero thrust."""
+        if a0 >= 0.0:
+            return self._hover_thrust + a0 * (self._max_thrust - self._hover_thrust)
+        return self._hover_thrust * (1.0 + a0)
+
+    def _crash_reason(self, x: np.ndarray, rotation: np.ndarray, distance: float) -> str | None:
+        if not np.all(np.isfinite(x)):
+            return "non-finite state"
+        if distance > self.config.crash_distance_m:
+            return "position error"
+        if rotation[2, 2] < 0.0:
+            return "upside down"
+        if float(np.sqrt(x[10:13] @ x[10:13])) > self.config.max_rate_rad_s:
+            return "body rate"
+        return None
+
+    def _observation(self, state: Any) -> dict[str, np.ndarray]:
+        scale = self.config.obs_scale
+        q = state.quaternion if state.quaternion[3] >= 0.0 else -state.quaternion
+        idx = self._step + 1 + self._window_offsets
+        assert self.reference is not None
+        offsets = (self.reference.position_m[idx] - state.position) / scale.waypoint_offset_m
+        velocities = self.reference.velocity_m_s[idx] / scale.reference_velocity_m_s
+        return {
+            "state": np.concatenate(
+                [
+                    (state.position - self._origin) / scale.position_m,
+                    state.velocity / scale.velocity_m_s,
+                    q,
+                    state.body_rates / scale.rate_rad_s,
+                ]
+            ).astype(np.float32),
+            "task": self.task.astype(np.float32),
+            "reference": np.concatenate([offsets.ravel(), velocities.ravel()]).astype(np.float32),
+        }
+
+    # ------------------------------------------------------------ rendering
+    def _place_markers(self, n_markers: int = 40) -> None:
+        """Small spheres along the reference, visible in camera images."""
+        import pybullet as pb
+
+        cid = self.sim.client
+        if not self._markers:
+            ground = pb.createVisualShape(
+                pb.GEOM_BOX,
+                halfExtents=[20.0, 20.0, 0.001],
+                rgbaColor=[0.85, 0.87, 0.85, 1.0],
+                physicsClientId=cid,
+            )
+            pb.createMultiBody(baseMass=0.0, baseVisualShapeIndex=ground, physicsClientId=cid)
+            shape = pb.createVisualShape(
+                pb.GEOM_SPHERE, radius=0.015, rgbaColor=[0.9, 0.2, 0.1, 1.0], physicsClientId=cid
+            )
+            self._markers = [
+                pb.createMultiBody(baseMass=0.0, baseVisualShapeIndex=shape, physicsClientId=cid)
+                for _ in range(n_markers)
+            ]
+        assert self.reference is not None
+        idx = np.linspace(0, self._n_steps, len(self._markers)).astype(int)
+        for body, point in zip(self._markers, self.reference.position_m[idx], strict=True):
+            pb.resetBasePositionAndOrientation(body, list(point), [0, 0, 0, 1], physicsClientId=cid)
+
+    def render(self) -> np.ndarray | None:
+        """``"rgb_array"``: a 320x240 chase-camera image of the vehicle and the reference."""
+        if self.render_mode != "rgb_array":
+            return None
+        import pybullet as pb
+
+        cid = self.sim.client
+        width, height = 320, 240
+        view = pb.computeViewMatrixFromYawPitchRoll(
+            cameraTargetPosition=list(self._position),
+            distance=1.2,
+            yaw=-60.0,
+            pitch=-35.0,
+            roll=0.0,
+            upAxisIndex=2,
+            physicsClientId=cid,
+        )
+        proj = pb.computeProjectionMatrixFOV(
+            fov=60.0, aspect=width / height, nearVal=0.05, farVal=20.0, physicsClientId=cid
+        )
+        _, _, rgba, _, _ = pb.getCameraImage(
+            width,
+            height,
+            viewMatrix=view,
+            projectionMatrix=proj,
+            renderer=pb.ER_TINY_RENDERER,
+            physicsClientId=cid,
+        )
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+
+    def close(self) -> None:
+        """Disconnect the physics client."""
+        self.sim.close()

@@ -1,0 +1,246 @@
+"""The MultiTaskQuad-v0 gymnasium environment."""
+
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from multitask_quad.config import QuadConfig
+from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv
+from multitask_quad.trajectories import one_hot
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+from stable_baselines3.common.env_util import make_vec_env
+
+import sb3_repmt  # noqa: F401
+
+QUIET = {"init_position_noise_m": 0.0, "init_velocity_noise_m_s": 0.0}
+
+
+@pytest.fixture
+def make():
+    envs = []
+
+    def _make(**kwargs):
+        env = MultiTaskQuadEnv(**kwargs)
+        envs.append(env)
+        return env
+
+    yield _make
+    for env in envs:
+        env.close()
+
+
+def test_registration_does_not_import_pybullet():
+    code = (
+        "import sys, sb3_repmt, gymnasium as g; g.spec('MultiTaskQuad-v0'); "
+        "print('pybullet' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_make_by_id_and_by_module_path_and_vec_env():
+    for env_id in ("MultiTaskQuad-v0", "multitask_quad:MultiTaskQuad-v0"):
+        env = gym.make(env_id, task_set="id")
+        assert isinstance(env.unwrapped, MultiTaskQuadEnv)
+        env.close()
+    vec = make_vec_env("MultiTaskQuad-v0", n_envs=2, env_kwargs={"action_mode": "thrust_torque"})
+    obs = vec.reset()
+    assert obs["state"].shape == (2, 13)
+    vec.close()
+
+
+@pytest.mark.parametrize("action_mode", ACTION_MODES)
+def test_checkers_pass(make, action_mode):
+    gym_check_env(make(action_mode=action_mode), skip_render_check=True)
+    sb3_check_env(make(action_mode=action_mode), warn=True)
+
+
+def test_observation_layout(make):
+    env = make(tasks=[one_hot(2)], **QUIET)
+    obs, _ = env.reset(seed=0)
+    assert {k: v.shape for k, v in obs.items()} == {
+        "state": (13,),
+        "task": (7,),
+        "reference": (60,),
+    }
+    assert all(v.dtype == np.float32 for v in obs.values())
+    np.testing.assert_array_equal(obs["task"], one_hot(2))
+    np.testing.assert_allclose(obs["state"][:6], 0.0, atol=1e-7)  # at the start, at rest
+    np.testing.assert_allclose(obs["state"][6:10], [0, 0, 0, 1])
+    ref = env.reference
+    scale = env.config.obs_scale
+    idx = 1 + np.arange(10) * 5
+    offsets = obs["reference"][:30].reshape(10, 3) * scale.waypoint_offset_m
+    np.testing.assert_allclose(offsets, ref.position_m[idx] - ref.position_m[0], atol=1e-6)
+    velocities = obs["reference"][30:].reshape(10, 3) * scale.reference_velocity_m_s
+    np.testing.assert_allclose(velocities, ref.velocity_m_s[idx], atol=1e-6)
+
+
+def test_hover_action_holds_altitude(make):
+    env = make(action_mode="thrust_torque", speed_m_s=0.01, **QUIET)
+    env.reset(seed=0)
+    for _ in range(50):
+        obs, *_ = env.step(np.zeros(4, np.float32))
+    np.testing.assert_allclose(obs["state"][:6], 0.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("action_mode", ACTION_MODES)
+def test_rate_action_tracks_body_rate(make, action_mode):
+    env = make(action_mode=action_mode, speed_m_s=0.01, **QUIET)
+    env.reset(seed=0)
+    obs, *_ = env.step(np.array([0.0, 0.0, 0.0, 0.5], np.float32))  # yaw only
+    rates = obs["state"][10:13] * env.config.obs_scale.rate_rad_s
+    assert rates[2] > 0.1 and abs(rates[0]) < 1e-6 and abs(rates[1]) < 1e-6
+    if action_mode == "thrust_rates":
+        for _ in range(20):
+            obs, *_ = env.step(np.array([0.0, 0.0, 0.0, 0.5], np.float32))
+        rates = obs["state"][10:13] * env.config.obs_scale.rate_rad_s
+        desired = 0.5 * env.config.rate_controller.max_rate_rad_s[2]
+        assert rates[2] == pytest.approx(desired, rel=0.05)
+
+
+def test_crash_terminates_and_reports(make):
+    env = make()
+    env.reset(seed=0)
+    steps = 0
+    while True:
+        _, reward, terminated, truncated, info = env.step(np.array([-1.0, 0, 0, 0], np.float32))
+        steps += 1
+        assert 0.0 < reward <= 1.0
+        if terminated or truncated:
+            break
+    assert terminated and not truncated
+    assert steps < 50
+    assert info["crashed"] and info["crash_reason"] == "position error"
+    assert info["is_success"] is False
+    assert {"rms_error", "max_error", "task", "cost_position", "cost_velocity"} <= set(info)
+
+
+def test_upside_down_is_a_crash(make):
+    env = make(action_mode="thrust_torque", speed_m_s=0.01, **QUIET)
+    env.reset(seed=0)
+    for _ in range(100):
+        _, _, terminated, _, info = env.step(np.array([0.0, 1.0, 0.0, 0.0], np.float32))
+        if terminated:
+            break
+    assert terminated and info["crash_reason"] in {"upside down", "body rate"}
+
+
+def test_time_limit_is_truncation_and_success(make):
+    from multitask_quad.controller import CascadedController
+
+    env = make(episode_s=2.0, tasks=[one_hot(1)])
+    controller = CascadedController.for_env(env)
+    obs, _ = env.reset(seed=0)
+    steps = 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(controller.act(obs))
+        steps += 1
+        if terminated or truncated:
+            break
+    assert steps == 100 and truncated and not terminated
+    assert info["is_success"] is True and info["rms_error"] < 0.15
+
+
+def test_same_seed_same_trajectory_and_envs_do_not_interfere(make):
+    actions = np.random.default_rng(0).uniform(-0.3, 0.3, (40, 4)).astype(np.float32)
+
+    def run(env, seed):
+        obs, _ = env.reset(seed=seed)
+        out = [obs["state"]]
+        for a in actions:
+            obs, *_ = env.step(a)
+            out.append(obs["state"])
+        return np.array(out)
+
+    a, b = make(task_set="id"), make(task_set="id")
+    first = run(a, 7)
+    np.testing.assert_array_equal(first, run(b, 7))
+    # Interleaved stepping of two envs gives the same trajectories as stepping each alone.
+    a.reset(seed=7)
+    b.reset(seed=8)
+    trajectories = {0: [], 1: []}
+    for action in actions:
+        for i, env in enumerate((a, b)):
+            trajectories[i].append(env.step(action)[0]["state"])
+    np.testing.assert_array_equal(np.array(trajectories[0]), first[1:])
+    assert not np.array_equal(np.array(trajectories[1]), first[1:])
+
+
+def test_task_sources(make):
+    env = make(tasks=[one_hot(3), one_hot(4)], task_sampling="cycle")
+    seen = [env.reset(seed=i)[0]["task"].argmax() for i in range(4)]
+    assert seen == [3, 4, 3, 4]
+    obs, _ = env.reset(options={"task": one_hot(6)})
+    assert obs["task"].argmax() == 6
+    env = make(task_set="ood")
+    assert all(np.any(env.reset(seed=i)[0]["task"][3:] != 0) for i in range(10))
+
+
+def test_reset_rebuilds_nothing(make):
+    env = make()
+    env.reset(seed=0)
+    body, client = env.sim.body, env.sim.client
+    env.reset(seed=1)
+    assert (env.sim.body, env.sim.client) == (body, client)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"task_set": "hard"}, "accepted"),
+        ({"tasks": [[1.0, 0.0, 0.0]]}, "7 Legendre coefficients"),
+        ({"tasks": [[np.inf] + [0.0] * 6]}, "finite"),
+        ({"tasks": []}, "at least one"),
+        ({"task_set": "id", "tasks": [one_hot(0)]}, "not both"),
+        ({"action_mode": "rpm"}, "accepted"),
+        ({"task_sampling": "roundrobin"}, "accepted"),
+        ({"render_mode": "ascii"}, "accepted"),
+        ({"physics_hz": 75}, "physics_hz"),
+        ({"episode_len": 3}, "unknown QuadConfig field"),
+    ],
+)
+def test_bad_constructor_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MultiTaskQuadEnv(**kwargs)
+
+
+def test_bad_reset_task_and_actions(make):
+    env = make()
+    with pytest.raises(ValueError, match="7 Legendre"):
+        env.reset(options={"task": [1.0]})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([0.0, np.nan, 0.0, 0.0]))
+
+
+def test_out_of_range_actions_are_clipped(make):
+    a, b = make(**QUIET), make(**QUIET)
+    a.reset(seed=0)
+    b.reset(seed=0)
+    obs_a, *_ = a.step(np.array([5.0, -3.0, 2.0, 1.5]))
+    obs_b, *_ = b.step(np.array([1.0, -1.0, 1.0, 1.0]))
+    np.testing.assert_array_equal(obs_a["state"], obs_b["state"])
+
+
+def test_rgb_array_render(make):
+    env = make(render_mode="rgb_array", task_set="ood")
+    env.reset(seed=0)
+    env.step(np.zeros(4))
+    image = env.render()
+    assert image.shape == (240, 320, 3) and image.dtype == np.uint8
+    assert image.std() > 1.0  # not a blank frame
+    assert make().render() is None
+
+
+def test_config_is_typed_and_overridable():
+    cfg = QuadConfig().with_overrides(episode_s=4.0)
+    assert cfg.episode_steps == 200
+    assert cfg.physics_rate("thrust_rates") == 200
+    assert cfg.physics_rate("thrust_torque") == 100
+    assert cfg.quad.max_thrust_n == pytest.approx(2.25 * cfg.quad.weight_n)
