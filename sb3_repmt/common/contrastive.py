@@ -1,0 +1,29 @@
+"""The contrastive feature loss of CTRL (Zhang et al., 2022) used by RepMT-SAC and CTRL-SAC."""
+
+import torch as th
+from torch.nn import functional as F
+
+
+def contrastive_loss(
+    phi: th.Tensor, mu: th.Tensor, temperature: float = 1.0
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    Cross-entropy over the B x B logits ``<phi(s_i, a_i), mu(s'_j)> / temperature``.
+
+    Row i's positive is its own next state s'_i (the diagonal); the other next states of the batch
+    are the negatives. This is the sampled form of fitting P(s'|s,a) ~ <phi(s,a), mu(s')>.
+    Computed in float32 whatever the input precision; ``F.cross_entropy`` uses a numerically
+    stable log-softmax. With uninformative features the loss is log(B).
+
+    :param phi: features phi(s, a), shape (B, d)
+    :param mu: next-state features mu(s'), shape (B, d)
+    :param temperature: divides the logits
+    :return: the loss and the top-1 accuracy (fraction of rows whose largest logit is the diagonal)
+    """
+    with th.autocast(device_type=phi.device.type, enabled=False):
+        logits = phi.float() @ mu.float().T / temperature
+        labels = th.arange(logits.shape[0], device=logits.device)
+        loss = F.cross_entropy(logits, labels)
+    with th.no_grad():
+        accuracy = (logits.argmax(dim=1) == labels).float().mean()
+    return loss, accuracy

@@ -1,0 +1,113 @@
+"""Network building blocks shared by RepMT-SAC and CTRL-SAC.
+
+``ObsKeys`` picks the observation keys a network sees (phi and mu see the state, w sees the task
+descriptor); ``mlp`` builds the fully connected trunks.
+"""
+
+from collections.abc import Sequence
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.preprocessing import get_flattened_obs_dim, preprocess_obs
+from stable_baselines3.common.torch_layers import create_mlp
+from stable_baselines3.common.type_aliases import PyTorchObs
+from torch import nn
+
+
+def check_observation_keys(
+    observation_space: spaces.Space,
+    keys: Sequence[str],
+    argument: str,
+    owner: str,
+) -> tuple[str, ...]:
+    """
+    Check that ``keys`` name sub-spaces of a Dict observation space.
+
+    :param observation_space: the observation space of the environment
+    :param keys: the keys to look for
+    :param argument: the ``policy_kwargs`` entry the keys came from (for the error message)
+    :param owner: the class that needs the keys (for the error message)
+    :return: the keys as a tuple
+    """
+    if isinstance(keys, str):
+        keys = (keys,)
+    keys = tuple(keys)
+    if len(keys) == 0:
+        raise ValueError(
+            f"{owner}: policy_kwargs['{argument}'] must name at least one observation key"
+        )
+    assert isinstance(observation_space, spaces.Dict)
+    available = list(observation_space.spaces)
+    missing = [key for key in keys if key not in observation_space.spaces]
+    if missing:
+        raise ValueError(
+            f"{owner}: the observation keys {missing} given by policy_kwargs['{argument}'] "
+            f"are not in the observation space. Available keys: {available}. "
+            f"Pass policy_kwargs=dict({argument}=(...)) with keys of your environment."
+        )
+    return keys
+
+
+class ObsKeys(nn.Module):
+    """
+    Select keys of an observation, preprocess them as SB3 does and concatenate them flat.
+
+    :param observation_space: the observation space (Dict, or Box when ``keys`` is None)
+    :param keys: the keys to select, in order; None selects the whole observation
+    """
+
+    def __init__(self, observation_space: spaces.Space, keys: Sequence[str] | None = None):
+        super().__init__()
+        if keys is None and isinstance(observation_space, spaces.Dict):
+            keys = tuple(observation_space.spaces)
+        self.keys = None if keys is None else tuple(keys)
+        if self.keys is None:
+            self._spaces: dict[str, spaces.Space] = {}
+            self._whole_space = observation_space
+            self.output_dim = get_flattened_obs_dim(observation_space)
+        else:
+            assert isinstance(observation_space, spaces.Dict)
+            self._spaces = {key: observation_space[key] for key in self.keys}
+            self.output_dim = sum(get_flattened_obs_dim(space) for space in self._spaces.values())
+
+    def forward(self, obs: PyTorchObs) -> th.Tensor:
+        if self.keys is None:
+            assert isinstance(obs, th.Tensor)
+            return preprocess_obs(obs, self._whole_space, normalize_images=False).flatten(1)  # type: ignore[union-attr]
+        assert isinstance(obs, dict)
+        parts = [
+            preprocess_obs(obs[key], space, normalize_images=False).flatten(1)  # type: ignore[union-attr]
+            for key, space in self._spaces.items()
+        ]
+        return parts[0] if len(parts) == 1 else th.cat(parts, dim=1)
+
+    def extra_repr(self) -> str:
+        return f"keys={self.keys}, output_dim={self.output_dim}"
+
+
+def mlp(
+    input_dim: int,
+    output_dim: int,
+    net_arch: Sequence[int],
+    activation_fn: type[nn.Module] = nn.ReLU,
+    output_module: nn.Module | None = None,
+) -> nn.Sequential:
+    """
+    A fully connected network ``input_dim -> net_arch... -> output_dim``.
+
+    :param input_dim: input size
+    :param output_dim: output size
+    :param net_arch: widths of the hidden layers
+    :param activation_fn: activation after each hidden layer
+    :param output_module: optional module applied to the output (e.g. LayerNorm, Tanh)
+    :return: the network
+    """
+    layers = create_mlp(input_dim, output_dim, list(net_arch), activation_fn)
+    if output_module is not None:
+        layers.append(output_module)
+    return nn.Sequential(*layers)
+
+
+def last_linear(net: nn.Sequential) -> nn.Linear:
+    """The output layer of a network built by :func:`mlp`."""
+    return [module for module in net if isinstance(module, nn.Linear)][-1]

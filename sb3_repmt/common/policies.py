@@ -1,0 +1,277 @@
+"""Networks shared by RepMT-SAC and CTRL-SAC: the linear-in-phi critic, mu, and the policy base.
+
+Both algorithms write each critic as ``Q_i = <phi(s, a), w_i> + b_i`` with one feature map phi
+shared by the twin critics and learned by the contrastive loss against ``mu(s')``. They differ in
+what phi and mu see and in the head: RepMT-SAC's w_i is an MLP of the task descriptor, CTRL-SAC's
+is a learned constant vector (see ``repmt_sac/policies.py`` and ``ctrl_sac/policies.py``).
+"""
+
+from abc import abstractmethod
+from collections.abc import Sequence
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BaseModel
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.torch_layers import (
+    BaseFeaturesExtractor,
+    CombinedExtractor,
+    FlattenExtractor,
+    get_actor_critic_arch,
+)
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.sac.policies import SACPolicy
+from torch import nn
+
+from sb3_repmt.common.networks import ObsKeys, last_linear, mlp
+
+# Scale of mu's output layer at initialisation: logits <phi, mu> start near 0, so the contrastive
+# loss starts near log(B) instead of saturating on random features.
+MU_OUTPUT_INIT_SCALE = 3e-3
+
+# Per-critic head output: w_i of shape (B, d) or (1, d), and b_i of shape (B, 1) or (1, 1).
+TaskWeights = list[tuple[th.Tensor, th.Tensor]]
+
+
+class RepresentationCritic(BaseModel):
+    """
+    Twin critics ``Q_i(s, a) = <phi(s, a), w_i> + b_i`` that share one feature map phi.
+
+    phi is an MLP of (observation keys, action) whose output is LayerNorm'd (the paper authors
+    needed the normalisation for stability). Subclasses build ``w_heads`` and define :meth:`w`.
+
+    :param observation_space: observation space
+    :param action_space: action space
+    :param phi_keys: observation keys phi sees (None: the whole observation)
+    :param feature_dim: dimension d of phi
+    :param phi_arch: hidden widths of phi
+    :param activation_fn: activation function
+    :param n_critics: number of critics (task heads)
+    """
+
+    w_heads: nn.ModuleList
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        phi_keys: Sequence[str] | None,
+        feature_dim: int,
+        phi_arch: Sequence[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+        n_critics: int = 2,
+    ):
+        super().__init__(observation_space, action_space)
+        self.feature_dim = feature_dim
+        self.n_critics = n_critics
+        self.phi_input = ObsKeys(observation_space, phi_keys)
+        phi_in = self.phi_input.output_dim + get_action_dim(action_space)
+        self.phi_net = mlp(phi_in, feature_dim, phi_arch, activation_fn, nn.LayerNorm(feature_dim))
+
+    def phi(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """The features phi(s, a), shape (B, feature_dim)."""
+        return self.phi_net(th.cat([self.phi_input(obs), actions], dim=1))
+
+    @abstractmethod
+    def w(self, obs: PyTorchObs) -> TaskWeights:
+        """The heads (w_i, b_i) of each critic for these observations."""
+
+    @staticmethod
+    def q_values(phi: th.Tensor, w: TaskWeights) -> tuple[th.Tensor, ...]:
+        """``Q_i = <phi, w_i> + b_i`` for each critic, each of shape (B, 1)."""
+        return tuple((phi * w_i).sum(dim=1, keepdim=True) + b_i for w_i, b_i in w)
+
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        return self.q_values(self.phi(obs, actions), self.w(obs))
+
+
+class MuNetwork(nn.Module):
+    """
+    mu(s'): the next-state factor of ``P(s' | s, a) ~ <phi(s, a), mu(s')>``, bounded by tanh.
+
+    :param observation_space: observation space
+    :param keys: observation keys mu sees (None: the whole observation)
+    :param feature_dim: dimension d, as phi's
+    :param net_arch: hidden widths
+    :param activation_fn: activation function
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        keys: Sequence[str] | None,
+        feature_dim: int,
+        net_arch: Sequence[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+    ):
+        super().__init__()
+        self.mu_input = ObsKeys(observation_space, keys)
+        self.mu_net = mlp(self.mu_input.output_dim, feature_dim, net_arch, activation_fn, nn.Tanh())
+        output_layer = last_linear(self.mu_net)
+        with th.no_grad():
+            output_layer.weight.mul_(MU_OUTPUT_INIT_SCALE)
+            output_layer.bias.zero_()
+
+    def forward(self, next_obs: PyTorchObs) -> th.Tensor:
+        return self.mu_net(self.mu_input(next_obs))
+
+
+class RepresentationSACPolicy(SACPolicy):
+    """
+    SAC policy whose critic is linear in learned features phi, plus the contrastive network mu.
+
+    The actor is SAC's, over the whole observation. Optimizers: ``actor.optimizer`` (actor),
+    ``critic.optimizer`` (the heads w, trained by the TD loss) and ``representation_optimizer``
+    (phi and mu, trained by the contrastive loss and, for phi, also by the TD loss).
+
+    :param observation_space: observation space
+    :param action_space: action space
+    :param lr_schedule: learning rate schedule (could be constant)
+    :param net_arch: hidden widths, SAC style: a list for both, or ``dict(pi=[...], qf=[...])``;
+        ``qf`` gives the hidden layers of phi
+    :param activation_fn: activation function
+    :param use_sde: whether to use State Dependent Exploration
+    :param log_std_init: initial value of the log standard deviation
+    :param use_expln: use ``expln()`` instead of ``exp()`` for a positive std with gSDE
+    :param clip_mean: clip the mean output when using gSDE
+    :param features_extractor_class: the actor's features extractor
+        (None: ``CombinedExtractor`` for Dict observations, ``FlattenExtractor`` otherwise)
+    :param features_extractor_kwargs: keyword arguments for the actor's features extractor
+    :param normalize_images: whether to divide image observations by 255
+    :param optimizer_class: the optimizer class, ``th.optim.Adam`` by default
+    :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
+    :param n_critics: number of critics, all sharing phi
+    :param state_keys: observation keys that phi (with the action) and mu see
+    :param feature_dim: dimension d of phi and mu
+    :param mu_arch: hidden widths of mu (None: the same as phi's)
+    """
+
+    critic: RepresentationCritic
+    critic_target: RepresentationCritic
+    mu: MuNetwork
+    representation_optimizer: th.optim.Optimizer
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        use_sde: bool = False,
+        log_std_init: float = -3,
+        use_expln: bool = False,
+        clip_mean: float = 2.0,
+        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        state_keys: Sequence[str] | None = None,
+        feature_dim: int = 128,
+        mu_arch: list[int] | None = None,
+    ):
+        # Set before SACPolicy.__init__, which builds the networks (make_critic, _build).
+        self.state_keys = self._check_observation_space(observation_space, state_keys)
+        self.feature_dim = feature_dim
+        if net_arch is None:
+            net_arch = [256, 256]
+        self.phi_arch = list(get_actor_critic_arch(net_arch)[1])
+        self.mu_arch = list(self.phi_arch if mu_arch is None else mu_arch)
+        if features_extractor_class is None:
+            is_dict = isinstance(observation_space, spaces.Dict)
+            features_extractor_class = CombinedExtractor if is_dict else FlattenExtractor
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            use_sde=use_sde,
+            log_std_init=log_std_init,
+            use_expln=use_expln,
+            clip_mean=clip_mean,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            n_critics=n_critics,
+            share_features_extractor=False,
+        )
+
+    def _check_observation_space(
+        self, observation_space: spaces.Space, state_keys: Sequence[str] | None
+    ) -> tuple[str, ...] | None:
+        """Validate the observation space and the key configuration; return the state keys."""
+        return None if state_keys is None else tuple(state_keys)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        self.actor = self.make_actor()
+        self.actor.optimizer = self.optimizer_class(
+            self.actor.parameters(),
+            lr=lr_schedule(1),  # type: ignore[call-arg]
+            **self.optimizer_kwargs,
+        )
+
+        self.critic = self.make_critic()
+        self.critic_target = self.make_critic()
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        # Target networks are always in eval mode
+        self.critic_target.set_training_mode(False)
+        self.mu = self.make_mu()
+
+        # The TD loss trains the heads w; phi and mu (the representation) have their own optimizer,
+        # which also applies the TD gradient of phi (see RepresentationSAC.train).
+        self.critic.optimizer = self.optimizer_class(
+            self.critic.w_heads.parameters(),
+            lr=lr_schedule(1),  # type: ignore[call-arg]
+            **self.optimizer_kwargs,
+        )
+        self.representation_optimizer = self.optimizer_class(
+            [*self.critic.phi_net.parameters(), *self.mu.parameters()],
+            lr=lr_schedule(1),  # type: ignore[call-arg]
+            **self.optimizer_kwargs,
+        )
+
+    @abstractmethod
+    def make_critic(
+        self, features_extractor: BaseFeaturesExtractor | None = None
+    ) -> RepresentationCritic:
+        """Build the critic (phi and the heads w)."""
+
+    def make_mu(self) -> MuNetwork:
+        return MuNetwork(
+            self.observation_space,
+            self.state_keys,
+            self.feature_dim,
+            self.mu_arch,
+            self.activation_fn,
+        ).to(self.device)
+
+    def set_training_mode(self, mode: bool) -> None:
+        super().set_training_mode(mode)
+        self.mu.train(mode)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(state_keys=self.state_keys, feature_dim=self.feature_dim, mu_arch=self.mu_arch)
+        return data
+
+    def _critic_kwargs(self) -> dict[str, Any]:
+        """Arguments of :class:`RepresentationCritic` common to both algorithms."""
+        return dict(
+            observation_space=self.observation_space,
+            action_space=self.action_space,
+            phi_keys=self.state_keys,
+            feature_dim=self.feature_dim,
+            phi_arch=self.phi_arch,
+            activation_fn=self.activation_fn,
+            n_critics=self.critic_kwargs["n_critics"],
+        )
+
+    def representation_modules(self) -> list[nn.Module]:
+        """phi and mu: what ``freeze_representation()`` freezes (phi's target is handled apart)."""
+        return [self.critic.phi_net, self.mu]

@@ -1,0 +1,436 @@
+"""SAC with a critic linear in contrastively learned features: what RepMT-SAC and CTRL-SAC share.
+
+The training step, ``freeze_representation()``, ``fine_tune()``, saving and the one-liner
+constructor live here; the two algorithms differ only in their policy (what phi, mu and w see).
+"""
+
+from collections import defaultdict
+from typing import Any, ClassVar, Literal, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import maybe_make_env
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
+from torch.nn import functional as F
+
+from sb3_repmt.common.contrastive import contrastive_loss
+from sb3_repmt.common.policies import MuNetwork, RepresentationCritic, RepresentationSACPolicy
+from sb3_repmt.common.utils import resolve_policy_and_env
+
+SelfRepresentationSAC = TypeVar("SelfRepresentationSAC", bound="RepresentationSAC")
+
+PARAMETERS_DOC = """
+    :param policy: the policy (an alias such as ``"{policy}"``, or a class). When ``env`` is not
+        given, an environment (a registered id or an instance) is accepted here instead and the
+        default policy is used: ``{algo}("MultiTaskQuad-v0")``.
+    :param env: the environment to learn from (if registered in Gym, can be str)
+    :param learning_rate: learning rate for Adam, the same for every network (actor, w, phi, mu);
+        it can be a function of the current progress remaining (from 1 to 0)
+    :param buffer_size: size of the replay buffer
+    :param learning_starts: how many steps of the model to collect transitions for before learning
+        starts
+    :param batch_size: minibatch size of each gradient step; also the number B of candidates in the
+        contrastive loss (B - 1 negatives per positive)
+    :param tau: the soft update coefficient ("Polyak update", between 0 and 1) of the target critic
+        (phi and w)
+    :param gamma: the discount factor
+    :param train_freq: update the model every ``train_freq`` steps. Alternatively pass a tuple of
+        frequency and unit like ``(5, "step")`` or ``(2, "episode")``.
+    :param gradient_steps: how many gradient steps to do after each rollout (see ``train_freq``);
+        ``-1`` means as many gradient steps as steps done in the environment during the rollout
+    :param action_noise: the action noise type (None by default)
+    :param replay_buffer_class: replay buffer class to use (None: ``DictReplayBuffer`` for Dict
+        observations, ``ReplayBuffer`` otherwise)
+    :param replay_buffer_kwargs: keyword arguments to pass to the replay buffer on creation
+    :param optimize_memory_usage: enable a memory efficient variant of the replay buffer
+        (not available with Dict observations)
+    :param ent_coef: entropy regularization coefficient alpha; ``"auto"`` learns it
+        (``"auto_0.1"`` starts it at 0.1)
+    :param target_update_interval: update the target network every ``target_update_interval``
+        gradient steps
+    :param target_entropy: target entropy when learning ``ent_coef`` (``"auto"``: -dim(A))
+    :param use_sde: whether to use generalized State Dependent Exploration (gSDE)
+    :param sde_sample_freq: sample a new noise matrix every n steps when using gSDE
+        (-1: only at the beginning of the rollout)
+    :param use_sde_at_warmup: whether to use gSDE instead of uniform sampling during the warm up
+        phase (before learning starts)
+    :param stats_window_size: window size for the rollout logging (number of episodes averaged)
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments of the policy on creation, e.g. ``net_arch``,
+        ``feature_dim``, ``state_keys``{task_keys_doc}; see :class:`{policy}`
+    :param verbose: verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
+    :param seed: seed for the pseudo random generators
+    :param device: device (cpu, cuda, ...) on which the code should be run; ``"auto"`` uses the GPU
+        if possible
+    :param feature_coef: weight of the contrastive feature loss in phi's loss
+        ``td_loss + feature_coef * feature_loss`` (mu's gradient is scaled by it too)
+    :param feature_steps: contrastive updates of (phi, mu) per gradient step, on the same batch;
+        the last one shares phi's forward pass with the TD loss, the others come before it.
+        0 turns the feature loss off.
+    :param td_updates_phi: whether the TD loss also trains phi (the paper: phi "is learned jointly
+        with the TD loss"); False stops the TD gradient at phi, so only the contrastive loss
+        shapes it
+    :param temperature: temperature of the contrastive loss (the logits are divided by it)
+    :param _init_setup_model: whether or not to build the network at the creation of the instance
+"""
+
+
+class RepresentationSAC(SAC):
+    """
+    SAC whose twin critics are linear in a shared feature map:
+    ``Q_i = <phi(s, a), w_i> + b_i``, with phi learned by the contrastive loss against mu(s')
+    (and by the TD loss). Base class of :class:`~sb3_repmt.RepMTSAC` and
+    :class:`~sb3_repmt.CTRLSAC`, whose docstrings list the constructor arguments; use those.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
+    default_policy: ClassVar[str]
+    policy: RepresentationSACPolicy
+    critic: RepresentationCritic
+    critic_target: RepresentationCritic
+    mu: MuNetwork
+    representation_optimizer: th.optim.Optimizer
+
+    def __init__(
+        self,
+        policy: str | type[RepresentationSACPolicy] | GymEnv | None = None,
+        env: GymEnv | str | None = None,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 100,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        feature_coef: float = 1.0,
+        feature_steps: int = 1,
+        td_updates_phi: bool = True,
+        temperature: float = 1.0,
+        _init_setup_model: bool = True,
+    ):
+        name = type(self).__name__
+        policy, env = resolve_policy_and_env(
+            policy, env, self.default_policy, self.policy_aliases, name
+        )
+        if env is None and _init_setup_model:
+            raise ValueError(
+                f"{name} needs an environment: {name}('EnvId-v0') or {name}(policy, env)"
+            )
+        if feature_coef < 0 or feature_steps < 0 or temperature <= 0:
+            raise ValueError("feature_coef and feature_steps must be >= 0 and temperature > 0")
+        # Set before SAC.__init__, which calls _setup_model().
+        self.feature_coef = feature_coef
+        self.feature_steps = int(feature_steps)
+        self.td_updates_phi = td_updates_phi
+        self.temperature = temperature
+        self._representation_frozen = False
+        self._warmup_with_policy = False
+        super().__init__(
+            policy,  # type: ignore[arg-type]
+            env,  # type: ignore[arg-type]
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=_init_setup_model,
+        )
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        # After load() the saved flag is back in __dict__ but requires_grad is not saved: re-apply.
+        self._apply_representation_freeze()
+
+    def _create_aliases(self) -> None:
+        super()._create_aliases()
+        self.mu = self.policy.mu
+        self.representation_optimizer = self.policy.representation_optimizer
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        self.policy.set_training_mode(True)
+        optimizers = [self.actor.optimizer, self.critic.optimizer, self.representation_optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers.append(self.ent_coef_optimizer)
+        self._update_learning_rate(optimizers)
+
+        frozen = self._representation_frozen
+        learn_features = self.feature_steps > 0 and not frozen
+        logs: dict[str, list[float]] = defaultdict(list)
+
+        for gradient_step in range(gradient_steps):
+            # One batch feeds every loss of this gradient step.
+            batch = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            obs, actions, next_obs = batch.observations, batch.actions, batch.next_observations
+            discounts = batch.discounts if batch.discounts is not None else self.gamma
+            if self.use_sde:
+                self.actor.reset_noise()
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef = th.exp(self.log_ent_coef.detach())
+            else:
+                ent_coef = self.ent_coef_tensor
+
+            # 1. Feature loss: contrastive fit of P(s'|s,a) ~ <phi(s,a), mu(s')> over the batch.
+            if learn_features:
+                for _ in range(self.feature_steps - 1):
+                    self._feature_step(obs, actions, next_obs)
+            phi = self.critic.phi(obs, actions)
+            feature_loss = th.zeros((), device=self.device)
+            if learn_features:
+                mu = self.mu(next_obs)
+                feature_loss, feature_accuracy = contrastive_loss(phi, mu, self.temperature)
+                logs["feature_loss"].append(feature_loss.item())
+                logs["feature_accuracy"].append(feature_accuracy.item())
+            logs["phi_spread"].append(phi.detach().std(dim=0).mean().item())
+
+            # 2. TD loss: Q_i(s, a; tau) = <phi(s, a), w_i(tau)> + b_i(tau) against the soft target.
+            with th.no_grad():
+                next_actions, next_log_prob = self.actor.action_log_prob(next_obs)
+                next_q = th.cat(self.critic_target(next_obs, next_actions), dim=1)
+                next_q, _ = th.min(next_q, dim=1, keepdim=True)
+                next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
+                q_target = batch.rewards + (1 - batch.dones) * discounts * next_q
+            w = self.critic.w(obs)
+            q = self.critic.q_values(phi if self.td_updates_phi else phi.detach(), w)
+            td_loss = 0.5 * sum(F.mse_loss(q_i, q_target) for q_i in q)
+            assert isinstance(td_loss, th.Tensor)
+            logs["critic_loss"].append(td_loss.item())
+
+            # phi is learned jointly by both losses: one backward pass, then both optimizers step.
+            # Frozen, phi and mu have no gradient and the representation optimizer does not step.
+            self.critic.optimizer.zero_grad()
+            self.representation_optimizer.zero_grad()
+            (td_loss + self.feature_coef * feature_loss).backward()
+            self.critic.optimizer.step()
+            if not frozen:
+                self.representation_optimizer.step()
+
+            # 3. Actor loss: alpha * log pi(a|s, tau) - min_i Q_i(s, a; tau), a ~ pi reparametrised.
+            actions_pi, log_prob = self.actor.action_log_prob(obs)
+            log_prob = log_prob.reshape(-1, 1)
+            with th.no_grad():
+                w_pi = self.critic.w(obs)  # w(tau) does not depend on the action
+            # Only the action's path through phi matters here: no gradient for phi's weights.
+            self.critic.phi_net.requires_grad_(False)
+            q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
+            min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
+            actor_loss = (ent_coef * log_prob - min_q_pi).mean()
+            logs["actor_loss"].append(actor_loss.item())
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor.optimizer.step()
+            self.critic.phi_net.requires_grad_(not frozen)
+
+            # 4. Entropy-coefficient loss (alpha above is this step's value, as in SAC).
+            logs["ent_coef"].append(ent_coef.item())
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                assert isinstance(self.target_entropy, float)
+                ent_coef_loss = -(
+                    self.log_ent_coef * (log_prob.detach() + self.target_entropy)
+                ).mean()
+                logs["ent_coef_loss"].append(ent_coef_loss.item())
+                self.ent_coef_optimizer.zero_grad()
+                ent_coef_loss.backward()
+                self.ent_coef_optimizer.step()
+
+            # 5. Target critic: Polyak average of phi and w (of w alone while phi is frozen).
+            if gradient_step % self.target_update_interval == 0:
+                polyak_update(*self._target_update_parameters(), self.tau)
+
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        for key, values in logs.items():
+            self.logger.record(f"train/{key}", np.mean(values))
+
+    def _feature_step(self, obs: Any, actions: th.Tensor, next_obs: Any) -> None:
+        """A contrastive-only update of phi and mu (the extra steps when ``feature_steps > 1``)."""
+        feature_loss, _ = contrastive_loss(
+            self.critic.phi(obs, actions), self.mu(next_obs), self.temperature
+        )
+        self.representation_optimizer.zero_grad()
+        (self.feature_coef * feature_loss).backward()
+        self.representation_optimizer.step()
+
+    def _target_update_parameters(self) -> tuple[list[th.Tensor], list[th.Tensor]]:
+        if self._representation_frozen:
+            return list(self.critic.w_heads.parameters()), list(
+                self.critic_target.w_heads.parameters()
+            )
+        return list(self.critic.parameters()), list(self.critic_target.parameters())
+
+    # ----------------------------------------------------------------------------------------
+    # Algorithm 2: frozen representation, fine-tuning
+    # ----------------------------------------------------------------------------------------
+
+    @property
+    def representation_frozen(self) -> bool:
+        """Whether phi and mu are frozen (see :meth:`freeze_representation`)."""
+        return self._representation_frozen
+
+    def freeze_representation(self) -> None:
+        """
+        Freeze the representation phi and mu (the downstream phase, Algorithm 2 of the paper).
+
+        No loss updates phi or mu any more, the feature loss is switched off, and phi's target copy
+        is set equal to phi and left there; the heads w, their targets, the actor and the entropy
+        coefficient keep training. The flag is saved with the model and re-applied by ``load()``.
+        """
+        self._representation_frozen = True
+        self._apply_representation_freeze()
+
+    def unfreeze_representation(self) -> None:
+        """Undo :meth:`freeze_representation`: phi and mu learn again, phi's target follows."""
+        self._representation_frozen = False
+        self._apply_representation_freeze()
+
+    def _apply_representation_freeze(self) -> None:
+        frozen = self._representation_frozen
+        for module in self.policy.representation_modules():
+            module.requires_grad_(not frozen)
+        if frozen:
+            self.critic_target.phi_net.load_state_dict(self.critic.phi_net.state_dict())
+
+    def fine_tune(
+        self: SelfRepresentationSAC,
+        env: GymEnv | str | None,
+        total_timesteps: int,
+        learning_starts: int | None = None,
+        reset_buffer: bool = True,
+        freeze: bool = True,
+        warmup: Literal["policy", "random"] = "policy",
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str | None = None,
+        progress_bar: bool = False,
+    ) -> SelfRepresentationSAC:
+        """
+        Adapt the model to new tasks for ``total_timesteps`` steps, with fresh warm-up data.
+
+        Use it after ``load(path, env=new_env)``, where the replay buffer is empty but
+        ``num_timesteps`` is already past ``learning_starts`` (so ``learn()`` would skip the
+        warm-up), or directly after pre-training. The step counter restarts at 0; the first
+        ``learning_starts`` steps only collect data; then training goes on as in ``learn()``.
+        ``learning_starts`` is restored afterwards.
+
+        :param env: the environment of the new tasks (an instance or a registered id);
+            None keeps the current one
+        :param total_timesteps: number of environment steps of fine-tuning, warm-up included
+        :param learning_starts: steps collected before the first update (None: the model's
+            ``learning_starts``)
+        :param reset_buffer: start from an empty replay buffer, so that the updates see only
+            transitions of the new tasks (also allows a different number of environments)
+        :param freeze: call :meth:`freeze_representation` first (the paper's downstream phase);
+            False fine-tunes every network
+        :param warmup: who acts during the warm-up: ``"policy"`` (the pretrained stochastic policy,
+            so the warm-up data are relevant to it) or ``"random"`` (uniform actions, as SB3)
+        :param callback: callback(s) called at every step, as in ``learn()``
+        :param log_interval: episodes between two logs, as in ``learn()``
+        :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
+        :param progress_bar: display a progress bar
+        :return: the fine-tuned model
+        """
+        if warmup not in ("policy", "random"):
+            raise ValueError(f"warmup must be 'policy' or 'random', not {warmup!r}")
+        if freeze:
+            self.freeze_representation()
+        if env is not None:
+            env = self._wrap_env(maybe_make_env(env, self.verbose), self.verbose)  # type: ignore[arg-type]
+            if reset_buffer:
+                self.n_envs = env.num_envs  # a new buffer may have another number of envs
+            self.set_env(env)
+        if reset_buffer:
+            self._reset_replay_buffer()
+
+        saved = self.learning_starts, self._warmup_with_policy
+        self.learning_starts = self.learning_starts if learning_starts is None else learning_starts
+        self._warmup_with_policy = warmup == "policy"
+        try:
+            return self.learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name or f"{type(self).__name__}_finetune",
+                reset_num_timesteps=True,
+                progress_bar=progress_bar,
+            )
+        finally:
+            self.learning_starts, self._warmup_with_policy = saved
+
+    def _reset_replay_buffer(self) -> None:
+        """A new, empty replay buffer like the one _setup_model() builds."""
+        assert self.replay_buffer_class is not None
+        replay_buffer_kwargs = self.replay_buffer_kwargs.copy()
+        if issubclass(self.replay_buffer_class, HerReplayBuffer):
+            replay_buffer_kwargs["env"] = self.env
+        self.replay_buffer = self.replay_buffer_class(
+            self.buffer_size,
+            self.observation_space,
+            self.action_space,
+            device=self.device,
+            n_envs=self.n_envs,
+            optimize_memory_usage=self.optimize_memory_usage,
+            **replay_buffer_kwargs,
+        )
+
+    def _sample_action(
+        self,
+        learning_starts: int,
+        action_noise: ActionNoise | None = None,
+        n_envs: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        # fine_tune(warmup="policy"): the pretrained policy acts during the warm-up.
+        if self._warmup_with_policy:
+            learning_starts = 0
+        return super()._sample_action(learning_starts, action_noise, n_envs)
+
+    # ----------------------------------------------------------------------------------------
+    # Saving
+    # ----------------------------------------------------------------------------------------
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "mu", "representation_optimizer"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, saved_pytorch_variables = super()._get_torch_save_params()
+        return [*state_dicts, "policy.representation_optimizer"], saved_pytorch_variables

@@ -1,0 +1,58 @@
+"""CTRL-SAC: SAC with a critic linear in contrastively learned features, without task structure."""
+
+from typing import ClassVar, TypeVar
+
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import MaybeCallback
+
+from sb3_repmt.common.representation_sac import PARAMETERS_DOC, RepresentationSAC
+from sb3_repmt.ctrl_sac.policies import CTRLCritic, CTRLPolicy
+
+SelfCTRLSAC = TypeVar("SelfCTRLSAC", bound="CTRLSAC")
+
+
+class CTRLSAC(RepresentationSAC):
+    """
+    CTRL-SAC: the ablation of RepMT-SAC without the task decomposition.
+
+    Paper: "Making Linear MDPs Practical via Contrastive Representation Learning", Zhang, Ren,
+    Yang, Schuurmans, Dai and Dai (ICML 2022), as the baseline of RepMT-SAC's paper. The critics
+    are ``Q_i(x, a) = <phi(x, a), w_i> + b_i`` with x the whole observation (state, task and
+    reference, all keys flattened): the heads are task-agnostic linear maps of phi. phi and mu are
+    learned by the same contrastive loss as in RepMT-SAC; mu sees the whole next observation x',
+    since without a task decomposition the augmented state x is CTRL's MDP state.
+    Hyperparameters mean the same as in :class:`~sb3_repmt.RepMTSAC`.
+    Dict and Box observations are both accepted.
+    """
+
+    __doc__ = (__doc__ or "") + PARAMETERS_DOC.format(
+        policy="CTRLPolicy", algo="CTRLSAC", task_keys_doc=""
+    )
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "CTRLPolicy": CTRLPolicy,
+        "MultiInputPolicy": CTRLPolicy,
+        "MlpPolicy": CTRLPolicy,
+    }
+    default_policy: ClassVar[str] = "CTRLPolicy"
+    policy: CTRLPolicy
+    critic: CTRLCritic
+    critic_target: CTRLCritic
+
+    def learn(
+        self: SelfCTRLSAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "CTRLSAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfCTRLSAC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )

@@ -1,0 +1,153 @@
+"""CTRL-SAC networks: ``Q_i(x, a) = <phi(x, a), w_i> + b_i`` with x the whole observation.
+
+CTRL (Zhang et al., 2022) knows no task decomposition: it treats the augmented state
+x = (state, task, reference) as the MDP state. So phi sees the whole observation and the action,
+mu sees the whole next observation x', and each critic head is a task-agnostic linear map of phi.
+"""
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_repmt.common.networks import check_observation_keys
+from sb3_repmt.common.policies import RepresentationCritic, RepresentationSACPolicy, TaskWeights
+
+
+class CTRLCritic(RepresentationCritic):
+    """
+    Twin critics ``Q_i(x, a) = <phi(x, a), w_i> + b_i``: the heads are learned constant vectors.
+
+    :param observation_space: observation space
+    :param action_space: action space
+    :param phi_keys: observation keys phi sees (None: the whole observation)
+    :param feature_dim: dimension d of phi
+    :param phi_arch: hidden widths of phi
+    :param activation_fn: activation function
+    :param n_critics: number of critics
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        phi_keys: Sequence[str] | None,
+        feature_dim: int,
+        phi_arch: Sequence[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+        n_critics: int = 2,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            phi_keys,
+            feature_dim,
+            phi_arch,
+            activation_fn,
+            n_critics,
+        )
+        self.w_heads = nn.ModuleList(nn.Linear(feature_dim, 1) for _ in range(n_critics))
+
+    def w(self, obs: PyTorchObs) -> TaskWeights:
+        # Shapes (1, d) and (1, 1) broadcast over the batch.
+        return [(head.weight, head.bias.view(1, 1)) for head in self.w_heads]
+
+
+class CTRLPolicy(RepresentationSACPolicy):
+    """
+    Policy of CTRL-SAC: SAC's actor over the whole observation and the critic
+    ``Q_i(x, a) = <phi(x, a), w_i> + b_i``, with phi on the whole observation (all keys
+    flattened) and the action, and mu on the whole next observation.
+
+    Dict and Box observation spaces are both accepted.
+
+    :param observation_space: observation space
+    :param action_space: action space
+    :param lr_schedule: learning rate schedule (could be constant)
+    :param net_arch: hidden widths, SAC style: a list for both, or ``dict(pi=[...], qf=[...])``;
+        ``qf`` gives the hidden layers of phi
+    :param activation_fn: activation function
+    :param use_sde: whether to use State Dependent Exploration
+    :param log_std_init: initial value of the log standard deviation
+    :param use_expln: use ``expln()`` instead of ``exp()`` for a positive std with gSDE
+    :param clip_mean: clip the mean output when using gSDE
+    :param features_extractor_class: the actor's features extractor
+        (None: ``CombinedExtractor`` for Dict observations, ``FlattenExtractor`` otherwise)
+    :param features_extractor_kwargs: keyword arguments for the actor's features extractor
+    :param normalize_images: whether to divide image observations by 255
+    :param optimizer_class: the optimizer class, ``th.optim.Adam`` by default
+    :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
+    :param n_critics: number of critics; they share phi, each has its own linear head
+    :param state_keys: the Dict keys phi and mu see (None: all keys, CTRL's choice)
+    :param feature_dim: dimension d of phi and mu
+    :param mu_arch: hidden widths of mu (None: the same as phi's)
+    """
+
+    critic: CTRLCritic
+    critic_target: CTRLCritic
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        use_sde: bool = False,
+        log_std_init: float = -3,
+        use_expln: bool = False,
+        clip_mean: float = 2.0,
+        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        state_keys: Sequence[str] | None = None,
+        feature_dim: int = 128,
+        mu_arch: list[int] | None = None,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            use_sde=use_sde,
+            log_std_init=log_std_init,
+            use_expln=use_expln,
+            clip_mean=clip_mean,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            n_critics=n_critics,
+            state_keys=state_keys,
+            feature_dim=feature_dim,
+            mu_arch=mu_arch,
+        )
+
+    def _check_observation_space(
+        self, observation_space: spaces.Space, state_keys: Sequence[str] | None
+    ) -> tuple[str, ...] | None:
+        if state_keys is None:
+            return None
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(
+                f"CTRLPolicy: policy_kwargs['state_keys'] selects keys of a gymnasium.spaces.Dict "
+                f"observation space, but got {observation_space}. Leave state_keys=None to use "
+                "the whole observation."
+            )
+        return check_observation_keys(observation_space, state_keys, "state_keys", "CTRLPolicy")
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> CTRLCritic:
+        return CTRLCritic(**self._critic_kwargs()).to(self.device)
+
+
+MlpPolicy = CTRLPolicy
+MultiInputPolicy = CTRLPolicy

@@ -1,0 +1,217 @@
+"""RepMT-SAC networks: ``Q_i(s, a; tau) = <phi(s, a), w_i(tau)> + b_i(tau)``."""
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_repmt.common.networks import ObsKeys, check_observation_keys, mlp
+from sb3_repmt.common.policies import RepresentationCritic, RepresentationSACPolicy, TaskWeights
+
+DEFAULT_STATE_KEYS = ("state",)
+DEFAULT_TASK_KEYS = ("task", "reference")
+
+
+class TaskHead(nn.Module):
+    """
+    w(tau): an MLP of the task descriptor giving the critic's weights on phi (and a bias).
+
+    :param task_dim: size of the flattened task descriptor
+    :param feature_dim: dimension d of phi
+    :param net_arch: hidden widths
+    :param activation_fn: activation function
+    :param task_bias: also output a task-dependent bias b(tau)
+    """
+
+    def __init__(
+        self,
+        task_dim: int,
+        feature_dim: int,
+        net_arch: Sequence[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+        task_bias: bool = True,
+    ):
+        super().__init__()
+        self.feature_dim = feature_dim
+        self.task_bias = task_bias
+        self.net = mlp(task_dim, feature_dim + int(task_bias), net_arch, activation_fn)
+
+    def forward(self, tau: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        out = self.net(tau)
+        if self.task_bias:
+            return out[:, : self.feature_dim], out[:, self.feature_dim :]
+        return out, out.new_zeros(out.shape[0], 1)
+
+
+class RepMTCritic(RepresentationCritic):
+    """
+    Twin critics ``Q_i(s, a; tau) = <phi(s, a), w_i(tau)> + b_i(tau)`` sharing a task-invariant phi.
+
+    :param observation_space: observation space (Dict)
+    :param action_space: action space
+    :param phi_keys: the state keys phi sees
+    :param task_keys: the task-descriptor keys the heads w_i see
+    :param feature_dim: dimension d of phi
+    :param phi_arch: hidden widths of phi
+    :param w_arch: hidden widths of each head w_i
+    :param activation_fn: activation function
+    :param n_critics: number of critics
+    :param task_bias: add a task-dependent bias b_i(tau)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Dict,
+        action_space: spaces.Box,
+        phi_keys: Sequence[str],
+        task_keys: Sequence[str],
+        feature_dim: int,
+        phi_arch: Sequence[int],
+        w_arch: Sequence[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+        n_critics: int = 2,
+        task_bias: bool = True,
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            phi_keys,
+            feature_dim,
+            phi_arch,
+            activation_fn,
+            n_critics,
+        )
+        self.task_input = ObsKeys(observation_space, task_keys)
+        self.w_heads = nn.ModuleList(
+            TaskHead(self.task_input.output_dim, feature_dim, w_arch, activation_fn, task_bias)
+            for _ in range(n_critics)
+        )
+
+    def w(self, obs: PyTorchObs) -> TaskWeights:
+        tau = self.task_input(obs)
+        return [w_head(tau) for w_head in self.w_heads]
+
+
+class RepMTPolicy(RepresentationSACPolicy):
+    """
+    Policy of RepMT-SAC: SAC's actor over the whole observation, and the critic
+    ``Q_i(s, a; tau) = <phi(s, a), w_i(tau)> (+ b_i(tau))`` with phi on the state keys and w_i on
+    the task keys, plus mu on the next state for the contrastive loss.
+
+    The observation must be a ``spaces.Dict``; the defaults match MultiTaskQuad-v0.
+
+    :param observation_space: observation space (Dict)
+    :param action_space: action space
+    :param lr_schedule: learning rate schedule (could be constant)
+    :param net_arch: hidden widths, SAC style: a list for both, or ``dict(pi=[...], qf=[...])``;
+        ``qf`` gives the hidden layers of phi
+    :param activation_fn: activation function
+    :param use_sde: whether to use State Dependent Exploration
+    :param log_std_init: initial value of the log standard deviation
+    :param use_expln: use ``expln()`` instead of ``exp()`` for a positive std with gSDE
+    :param clip_mean: clip the mean output when using gSDE
+    :param features_extractor_class: the actor's features extractor (None: ``CombinedExtractor``)
+    :param features_extractor_kwargs: keyword arguments for the actor's features extractor
+    :param normalize_images: whether to divide image observations by 255
+    :param optimizer_class: the optimizer class, ``th.optim.Adam`` by default
+    :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
+    :param n_critics: number of critics; they share phi, each has its own head w_i
+    :param state_keys: the task-invariant state keys, seen by phi (with the action) and mu
+    :param task_keys: the task-descriptor keys, seen by the heads w_i
+    :param feature_dim: dimension d of phi, mu and w
+    :param mu_arch: hidden widths of mu (None: the same as phi's)
+    :param w_arch: hidden widths of each head w_i (None: phi's hidden widths halved, [128, 128]
+        by default)
+    :param task_bias: add a task-dependent bias b_i(tau) to each critic
+    """
+
+    critic: RepMTCritic
+    critic_target: RepMTCritic
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        use_sde: bool = False,
+        log_std_init: float = -3,
+        use_expln: bool = False,
+        clip_mean: float = 2.0,
+        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        state_keys: Sequence[str] = DEFAULT_STATE_KEYS,
+        task_keys: Sequence[str] = DEFAULT_TASK_KEYS,
+        feature_dim: int = 128,
+        mu_arch: list[int] | None = None,
+        w_arch: list[int] | None = None,
+        task_bias: bool = True,
+    ):
+        # Set before the base class builds the networks.
+        self.task_keys = tuple(task_keys)
+        self.w_arch = w_arch
+        self.task_bias = task_bias
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            use_sde=use_sde,
+            log_std_init=log_std_init,
+            use_expln=use_expln,
+            clip_mean=clip_mean,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            n_critics=n_critics,
+            state_keys=state_keys,
+            feature_dim=feature_dim,
+            mu_arch=mu_arch,
+        )
+
+    def _check_observation_space(
+        self, observation_space: spaces.Space, state_keys: Sequence[str] | None
+    ) -> tuple[str, ...]:
+        state_keys = DEFAULT_STATE_KEYS if state_keys is None else state_keys
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(
+                "RepMTPolicy needs a gymnasium.spaces.Dict observation space that separates "
+                f"the task-invariant state (keys {tuple(state_keys)}, seen by phi and mu) from "
+                f"the task descriptor (keys {self.task_keys}, seen by w), but got "
+                f"{observation_space}. "
+                "Make the environment return a dict of those keys (e.g. with a gymnasium "
+                "ObservationWrapper), or name your keys with "
+                "policy_kwargs=dict(state_keys=(...), task_keys=(...))."
+            )
+        self.task_keys = check_observation_keys(
+            observation_space, self.task_keys, "task_keys", "RepMTPolicy"
+        )
+        return check_observation_keys(observation_space, state_keys, "state_keys", "RepMTPolicy")
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> RepMTCritic:
+        return RepMTCritic(
+            **self._critic_kwargs(),
+            task_keys=self.task_keys,
+            w_arch=[width // 2 for width in self.phi_arch] if self.w_arch is None else self.w_arch,
+            task_bias=self.task_bias,
+        ).to(self.device)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(task_keys=self.task_keys, w_arch=self.w_arch, task_bias=self.task_bias)
+        return data
+
+
+MultiInputPolicy = RepMTPolicy

@@ -1,0 +1,63 @@
+"""RepMT-SAC: representation-based multi-task SAC."""
+
+from typing import ClassVar, TypeVar
+
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import MaybeCallback
+
+from sb3_repmt.common.representation_sac import PARAMETERS_DOC, RepresentationSAC
+from sb3_repmt.repmt_sac.policies import RepMTCritic, RepMTPolicy
+
+SelfRepMTSAC = TypeVar("SelfRepMTSAC", bound="RepMTSAC")
+
+
+class RepMTSAC(RepresentationSAC):
+    """
+    RepMT-SAC (Representation-based Multi-Task SAC).
+
+    Paper: "Learning to Adapt: Representation-Based Reinforcement Learning for Multi-Task Skill
+    Transfer", Naveen, Ma, Balim and Li. SAC whose twin critics are
+    ``Q_i(s, a; tau) = <phi(s, a), w_i(tau)> (+ b_i(tau))``: a task-invariant feature map phi of the
+    state and action, shared by both critics, and per-critic task heads w_i of the task descriptor.
+    phi and mu(s') are learned by the contrastive loss of CTRL (Zhang et al., 2022) and phi also by
+    the TD loss; w by the TD loss; the actor is SAC's, over the whole observation.
+    Downstream (Algorithm 2): :meth:`freeze_representation` then train w and the actor on the new
+    tasks, e.g. with :meth:`fine_tune`.
+
+    The observation must be a ``spaces.Dict``: ``policy_kwargs=dict(state_keys=..., task_keys=...)``
+    says which keys are the state (phi, mu) and the task (w); the defaults
+    (``("state",)``, ``("task", "reference")``) match MultiTaskQuad-v0.
+    """
+
+    __doc__ = (__doc__ or "") + PARAMETERS_DOC.format(
+        policy="RepMTPolicy",
+        algo="RepMTSAC",
+        task_keys_doc=", ``task_keys``, ``w_arch``, ``task_bias``",
+    )
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "RepMTPolicy": RepMTPolicy,
+        "MultiInputPolicy": RepMTPolicy,
+    }
+    default_policy: ClassVar[str] = "RepMTPolicy"
+    policy: RepMTPolicy
+    critic: RepMTCritic
+    critic_target: RepMTCritic
+
+    def learn(
+        self: SelfRepMTSAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "RepMTSAC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfRepMTSAC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
