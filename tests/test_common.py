@@ -1,0 +1,156 @@
+"""sb3_repmt.common: the contrastive loss, observation key selection, the one-liner resolution."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from toy_envs import TOY_ENV_ID, PointMassTasks
+
+from sb3_repmt.common.contrastive import contrastive_loss
+from sb3_repmt.common.networks import ObsKeys, check_observation_keys
+from sb3_repmt.common.utils import resolve_policy_and_env
+
+# ----------------------------------------------------------------------------------------------
+# contrastive_loss
+# ----------------------------------------------------------------------------------------------
+
+
+def reference_contrastive_loss(phi: th.Tensor, mu: th.Tensor, temperature: float) -> float:
+    """The loss written out, in float64."""
+    logits = phi.double() @ mu.double().T / temperature
+    log_softmax = logits - th.logsumexp(logits, dim=1, keepdim=True)
+    return -log_softmax.diagonal().mean().item()
+
+
+def test_uninformative_features_give_log_batch_size():
+    for batch_size in (8, 256):
+        loss, _ = contrastive_loss(th.zeros(batch_size, 16), th.randn(batch_size, 16))
+        assert loss.item() == pytest.approx(math.log(batch_size), rel=1e-6)
+
+
+@pytest.mark.parametrize("temperature", [1.0, 0.3])
+def test_matches_the_written_out_loss(temperature):
+    gen = th.Generator().manual_seed(0)
+    phi, mu = th.randn(32, 8, generator=gen), th.randn(32, 8, generator=gen)
+    loss, _ = contrastive_loss(phi, mu, temperature)
+    assert loss.item() == pytest.approx(reference_contrastive_loss(phi, mu, temperature), rel=1e-5)
+
+
+def test_accuracy_counts_rows_whose_diagonal_wins():
+    phi = th.eye(4)
+    mu = th.eye(4)
+    mu[3] = th.tensor([0.0, 0.0, 2.0, 0.0])  # row 2 now prefers column 3, row 3 prefers column 2
+    _, accuracy = contrastive_loss(phi, mu)
+    assert accuracy.item() == pytest.approx(0.5)
+
+
+def test_float32_and_stable_for_low_precision_and_large_logits():
+    gen = th.Generator().manual_seed(1)
+    phi = (1e3 * th.randn(16, 8, generator=gen)).bfloat16()
+    mu = th.randn(16, 8, generator=gen).bfloat16()
+    loss, _ = contrastive_loss(phi, mu)
+    assert loss.dtype == th.float32
+    assert th.isfinite(loss)
+    assert loss.item() == pytest.approx(reference_contrastive_loss(phi, mu, 1.0), rel=1e-3)
+
+
+def test_gradients_reach_phi_and_mu():
+    phi = th.randn(8, 4, requires_grad=True)
+    mu = th.randn(8, 4, requires_grad=True)
+    loss, _ = contrastive_loss(phi, mu)
+    loss.backward()
+    assert phi.grad is not None and phi.grad.abs().sum() > 0
+    assert mu.grad is not None and mu.grad.abs().sum() > 0
+
+
+# ----------------------------------------------------------------------------------------------
+# ObsKeys, check_observation_keys
+# ----------------------------------------------------------------------------------------------
+
+DICT_SPACE = spaces.Dict(
+    {
+        "state": spaces.Box(-1, 1, (3,)),
+        "task": spaces.Box(-1, 1, (2,)),
+        "reference": spaces.Box(-1, 1, (2, 2)),
+    }
+)
+
+
+def test_obs_keys_selects_and_concatenates_in_order():
+    obs = {
+        "state": th.tensor([[1.0, 2.0, 3.0]]),
+        "task": th.tensor([[4.0, 5.0]]),
+        "reference": th.tensor([[[6.0, 7.0], [8.0, 9.0]]]),
+    }
+    select = ObsKeys(DICT_SPACE, ("reference", "task"))
+    assert select.output_dim == 6
+    assert select(obs).tolist() == [[6.0, 7.0, 8.0, 9.0, 4.0, 5.0]]
+    assert ObsKeys(DICT_SPACE, ("state",))(obs).tolist() == [[1.0, 2.0, 3.0]]
+    assert ObsKeys(DICT_SPACE, None).output_dim == 9  # every key
+
+
+def test_obs_keys_on_a_box_takes_the_whole_observation():
+    select = ObsKeys(spaces.Box(-1, 1, (2, 3)), None)
+    assert select.output_dim == 6
+    assert select(th.ones(5, 2, 3)).shape == (5, 6)
+
+
+def test_missing_keys_error_names_missing_and_available_keys():
+    with pytest.raises(
+        ValueError, match=r"\['goal'\].*Available keys: \['reference', 'state', 'task'\]"
+    ):
+        check_observation_keys(DICT_SPACE, ("state", "goal"), "state_keys", "SomePolicy")
+    with pytest.raises(ValueError, match="at least one"):
+        check_observation_keys(DICT_SPACE, (), "task_keys", "SomePolicy")
+    assert check_observation_keys(DICT_SPACE, "state", "state_keys", "SomePolicy") == ("state",)
+
+
+# ----------------------------------------------------------------------------------------------
+# resolve_policy_and_env: Algo("EnvId-v0"), Algo(env), Algo(policy, env)
+# ----------------------------------------------------------------------------------------------
+
+ALIASES = {"MyPolicy": object, "MultiInputPolicy": object}
+
+
+def resolve(policy, env=None):
+    return resolve_policy_and_env(policy, env, "MyPolicy", ALIASES, "Algo")
+
+
+def test_env_id_alone_selects_the_default_policy():
+    assert resolve(TOY_ENV_ID) == ("MyPolicy", TOY_ENV_ID)
+
+
+def test_env_instance_alone_selects_the_default_policy():
+    env = PointMassTasks()
+    assert resolve(env) == ("MyPolicy", env)
+
+
+def test_sb3_form_is_unchanged():
+    env = PointMassTasks()
+    assert resolve("MultiInputPolicy", env) == ("MultiInputPolicy", env)
+    assert resolve("MyPolicy", TOY_ENV_ID) == ("MyPolicy", TOY_ENV_ID)
+    assert resolve(dict, None) == (dict, None)  # a class, as load() passes it
+    assert resolve(None, env) == ("MyPolicy", env)
+
+
+def test_unknown_name_without_env_is_a_clear_error():
+    with pytest.raises(ValueError, match=r"neither a policy .* nor a registered gymnasium"):
+        resolve("NoSuchThing-v0")
+    assert "NoSuchThing-v0" not in gym.registry
+
+
+def test_toy_env_is_deterministic():
+    """The algorithm tests rely on it: the same actions from the same start give the same path."""
+    paths = []
+    for _ in range(2):
+        env = PointMassTasks()
+        obs, _ = env.reset(seed=3)
+        path = [obs["state"]]
+        for t in range(10):
+            obs, *_ = env.step(np.array([np.sin(t), np.cos(t)], np.float32))
+            path.append(obs["state"])
+        paths.append(np.array(path))
+    np.testing.assert_array_equal(paths[0], paths[1])

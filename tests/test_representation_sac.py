@@ -1,0 +1,430 @@
+"""Behaviour RepMTSAC and CTRLSAC share (sb3_repmt/common/representation_sac.py).
+
+Mirrors SB3's own algorithm tests (run, save/load, determinism), plus the frozen representation,
+fine-tuning, the training-step options and the logged values.
+"""
+
+import os
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium.wrappers import TimeLimit
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+from toy_envs import SMALL, PointMassTasks
+
+from sb3_repmt import CTRLSAC, RepMTSAC
+
+ALGOS = [RepMTSAC, CTRLSAC]
+
+
+def make_model(algo, env=None, **kwargs):
+    kwargs = {
+        "learning_starts": 50,
+        "batch_size": 32,
+        "buffer_size": 5_000,
+        "seed": 0,
+        "policy_kwargs": SMALL,
+        **kwargs,
+    }
+    return algo("MultiInputPolicy", env if env is not None else PointMassTasks(), **kwargs)
+
+
+def snapshot(module: th.nn.Module) -> list[th.Tensor]:
+    return [p.detach().clone() for p in module.state_dict().values()]
+
+
+def unchanged(module: th.nn.Module, before: list[th.Tensor]) -> bool:
+    return all(th.equal(a, b) for a, b in zip(snapshot(module), before, strict=True))
+
+
+def assert_equal_nested(a, b):
+    """Equal state dicts, including optimizer states (nested dicts and lists of tensors)."""
+    if isinstance(a, th.Tensor):
+        assert th.equal(a.cpu(), b.cpu())
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert_equal_nested(a[key], b[key])
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            assert_equal_nested(x, y)
+    else:
+        assert a == b
+
+
+def sample_observations(n: int = 16, seed: int = 0) -> dict[str, np.ndarray]:
+    env = PointMassTasks()
+    env.reset(seed=seed)
+    return {
+        key: np.stack([env.observation_space[key].sample() for _ in range(n)])
+        for key in env.observation_space
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+# test_run (as SB3)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("ent_coef", ["auto", 0.01, "auto_0.1"])
+def test_run_ent_coef(algo, ent_coef):
+    model = make_model(algo, ent_coef=ent_coef)
+    model.learn(total_timesteps=150)
+    assert model._n_updates > 0
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize(
+    "train_freq, gradient_steps",
+    [(4, 2), ((1, "episode"), -1), ((2, "step"), 1)],
+)
+def test_run_train_freq(algo, train_freq, gradient_steps):
+    model = make_model(algo, train_freq=train_freq, gradient_steps=gradient_steps)
+    model.learn(total_timesteps=150)
+    assert model._n_updates > 0
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_run_n_envs(algo):
+    env = make_vec_env(PointMassTasks, n_envs=2, seed=0)
+    model = make_model(algo, env, train_freq=2, gradient_steps=2)
+    model.learn(total_timesteps=200)
+    assert model.num_timesteps == 200
+    assert model._n_updates > 0
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_learning_starts(algo):
+    model = make_model(algo, learning_starts=200)
+    model.learn(total_timesteps=150)
+    assert model._n_updates == 0
+    model.learn(total_timesteps=100, reset_num_timesteps=False)
+    assert model._n_updates > 0
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_callbacks_progress_bar_tensorboard(algo, tmp_path):
+    model = make_model(algo, tensorboard_log=str(tmp_path / "tb"))
+    eval_env = TimeLimit(PointMassTasks(max_steps=10), 10)
+    callbacks = [
+        EvalCallback(eval_env, eval_freq=60, n_eval_episodes=2, log_path=str(tmp_path / "eval")),
+        CheckpointCallback(save_freq=100, save_path=str(tmp_path / "ckpt")),
+    ]
+    model.learn(total_timesteps=120, callback=callbacks, progress_bar=True)
+    assert (tmp_path / "eval" / "evaluations.npz").exists()
+    assert list((tmp_path / "ckpt").glob("*.zip"))
+    runs = os.listdir(tmp_path / "tb")
+    assert runs == [f"{algo.__name__}_1"]
+    assert any(name.startswith("events.out") for name in os.listdir(tmp_path / "tb" / runs[0]))
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_logged_values(algo, tmp_path):
+    model = make_model(algo)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(total_timesteps=150, log_interval=1)
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in [
+        "train/feature_loss",
+        "train/feature_accuracy",
+        "train/phi_spread",
+        "train/critic_loss",
+        "train/actor_loss",
+        "train/ent_coef",
+        "train/ent_coef_loss",
+    ]:
+        assert key in header
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_invalid_arguments(algo):
+    with pytest.raises(ValueError, match="feature_steps"):
+        make_model(algo, feature_steps=-1)
+    with pytest.raises(ValueError, match="temperature"):
+        make_model(algo, temperature=0.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# save / load (as SB3)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_save_load(algo, tmp_path):
+    model = make_model(algo)
+    model.learn(total_timesteps=150)
+    obs = sample_observations()
+    actions, _ = model.predict(obs, deterministic=True)
+    params = model.get_parameters()
+    assert "policy.representation_optimizer" in params
+    assert params["policy.representation_optimizer"]["state"]  # Adam moments are saved
+
+    model.save(tmp_path / "model.zip")
+    loaded = algo.load(tmp_path / "model.zip", device="cpu")
+    assert loaded.device == th.device("cpu")
+    assert_equal_nested(loaded.get_parameters(), params)
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], actions)
+    # The module aliases are not pickled a second time into the zip's data.
+    assert loaded.mu is loaded.policy.mu
+    assert loaded.representation_optimizer is loaded.policy.representation_optimizer
+
+    # set_env, then training goes on with the restored optimizer states.
+    loaded.set_env(PointMassTasks())
+    loaded.learn(total_timesteps=60, reset_num_timesteps=False)
+    assert loaded._n_updates > model._n_updates
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_get_set_parameters(algo):
+    model = make_model(algo)
+    model.learn(total_timesteps=100)
+    other = make_model(algo, seed=1)
+    obs = sample_observations()
+    assert not np.array_equal(
+        other.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
+    )
+    other.set_parameters(model.get_parameters(), exact_match=True)
+    np.testing.assert_array_equal(
+        other.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
+    )
+    assert_equal_nested(other.get_parameters(), model.get_parameters())
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_policy_save_load(algo, tmp_path):
+    model = make_model(algo)
+    model.learn(total_timesteps=100)
+    obs = sample_observations()
+    model.policy.save(tmp_path / "policy.pth")
+    policy = type(model.policy).load(tmp_path / "policy.pth")
+    np.testing.assert_array_equal(
+        policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# determinism (as SB3)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_deterministic_training(algo):
+    results = []
+    for _ in range(2):
+        model = make_model(algo, seed=7)
+        model.learn(total_timesteps=150)
+        env = PointMassTasks()
+        obs, _ = env.reset(seed=0)
+        actions = [model.predict(obs, deterministic=False)[0] for _ in range(5)]
+        results.append((snapshot(model.policy), actions))
+    (params_a, actions_a), (params_b, actions_b) = results
+    assert all(th.equal(a, b) for a, b in zip(params_a, params_b, strict=True))
+    np.testing.assert_array_equal(actions_a, actions_b)
+
+
+# ----------------------------------------------------------------------------------------------
+# freeze_representation (Algorithm 2)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_frozen_representation_stays_frozen(algo, tmp_path):
+    model = make_model(algo)
+    model.learn(total_timesteps=100)
+    assert not unchanged(model.critic_target.phi_net, snapshot(model.critic.phi_net))  # lags phi
+
+    model.freeze_representation()
+    assert model.representation_frozen
+    assert unchanged(model.critic_target.phi_net, snapshot(model.critic.phi_net))  # set to phi
+    frozen = {
+        "phi": snapshot(model.critic.phi_net),
+        "mu": snapshot(model.mu),
+        "phi_target": snapshot(model.critic_target.phi_net),
+    }
+    trained = {
+        "w": (model.critic.w_heads, snapshot(model.critic.w_heads)),
+        "w_target": (model.critic_target.w_heads, snapshot(model.critic_target.w_heads)),
+        "actor": (model.actor, snapshot(model.actor)),
+    }
+    updates = model._n_updates
+    model.learn(total_timesteps=150, reset_num_timesteps=False)
+    assert model._n_updates > updates
+    assert unchanged(model.critic.phi_net, frozen["phi"])
+    assert unchanged(model.mu, frozen["mu"])
+    assert unchanged(model.critic_target.phi_net, frozen["phi_target"])
+    for name, (module, before) in trained.items():
+        assert not unchanged(module, before), f"{name} did not train"
+
+    # The flag survives save/load (requires_grad is not saved: it is re-applied).
+    model.save(tmp_path / "frozen.zip")
+    loaded = algo.load(tmp_path / "frozen.zip", env=PointMassTasks())
+    assert loaded.representation_frozen
+    assert not any(p.requires_grad for p in loaded.critic.phi_net.parameters())
+    assert not any(p.requires_grad for p in loaded.mu.parameters())
+    loaded.learn(total_timesteps=100)
+    assert unchanged(loaded.critic.phi_net, frozen["phi"])
+    assert unchanged(loaded.mu, frozen["mu"])
+    assert unchanged(loaded.critic_target.phi_net, frozen["phi_target"])
+
+    loaded.unfreeze_representation()
+    assert all(p.requires_grad for p in loaded.critic.phi_net.parameters())
+    loaded.learn(total_timesteps=100)
+    assert not unchanged(loaded.critic.phi_net, frozen["phi"])
+    assert not unchanged(loaded.mu, frozen["mu"])
+    assert not unchanged(loaded.critic_target.phi_net, frozen["phi_target"])
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_frozen_representation_turns_the_feature_loss_off(algo):
+    model = make_model(algo)
+    model.learn(total_timesteps=100)
+    model.freeze_representation()
+    model.set_logger(configure(None, []))
+    model.train(gradient_steps=2, batch_size=16)
+    logged = model.logger.name_to_value
+    assert "train/critic_loss" in logged
+    assert "train/phi_spread" in logged
+    assert "train/feature_loss" not in logged
+
+
+# ----------------------------------------------------------------------------------------------
+# fine_tune
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_fine_tune_after_load_gets_fresh_warmup(algo, tmp_path):
+    model = make_model(algo, learning_starts=100)
+    model.learn(total_timesteps=200)
+    model.save(tmp_path / "pretrained.zip")
+
+    new_tasks = PointMassTasks(goals=[(1.0, -1.0)])
+    loaded = algo.load(tmp_path / "pretrained.zip", env=new_tasks)
+    # What SB3 leaves: an empty buffer, but num_timesteps already past learning_starts.
+    assert loaded.replay_buffer.size() == 0 and loaded.num_timesteps > loaded.learning_starts
+    phi = snapshot(loaded.critic.phi_net)
+    updates = loaded._n_updates
+
+    loaded.fine_tune(None, total_timesteps=150, learning_starts=120)
+    assert loaded.representation_frozen
+    assert loaded.num_timesteps == 150
+    assert loaded.replay_buffer.size() == 150
+    assert loaded._n_updates - updates == 150 - 120  # one update per step after the warm-up
+    assert loaded.learning_starts == 100  # restored
+    assert unchanged(loaded.critic.phi_net, phi)
+    assert np.all(
+        loaded.replay_buffer.observations["task"][:150] == np.array([1.0, -1.0], np.float32)
+    )
+
+
+@pytest.mark.parametrize("warmup, expected_predict_calls", [("policy", 40), ("random", 0)])
+def test_fine_tune_warmup_actor(warmup, expected_predict_calls):
+    model = make_model(RepMTSAC)
+    model.learn(total_timesteps=60)
+    calls = []
+    predict = model.predict
+    model.predict = lambda *args, **kwargs: calls.append(1) or predict(*args, **kwargs)
+    model.fine_tune(PointMassTasks(), total_timesteps=40, learning_starts=40, warmup=warmup)
+    assert len(calls) == expected_predict_calls
+    assert not model._warmup_with_policy
+
+
+def test_fine_tune_new_env_resets_buffer_and_allows_other_n_envs():
+    model = make_model(RepMTSAC)
+    model.learn(total_timesteps=100)
+    model.fine_tune(
+        make_vec_env(PointMassTasks, n_envs=2),
+        total_timesteps=100,
+        learning_starts=50,
+        freeze=False,
+    )
+    assert model.n_envs == 2
+    assert not model.representation_frozen
+    assert model.replay_buffer.size() == 50  # 100 steps in 2 envs
+    with pytest.raises(ValueError, match="warmup"):
+        model.fine_tune(None, total_timesteps=10, warmup="expert")
+
+
+# ----------------------------------------------------------------------------------------------
+# Training-step options
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_td_updates_phi(algo):
+    """Without the feature loss, phi learns only through the TD loss, and only if allowed."""
+    for td_updates_phi in (False, True):
+        model = make_model(algo, feature_steps=0, td_updates_phi=td_updates_phi)
+        model.learn(total_timesteps=50)  # fill the buffer, no update yet
+        phi, mu, w = (
+            snapshot(model.critic.phi_net),
+            snapshot(model.mu),
+            snapshot(model.critic.w_heads),
+        )
+        model.train(gradient_steps=5, batch_size=32)
+        assert unchanged(model.critic.phi_net, phi) is not td_updates_phi
+        assert unchanged(model.mu, mu)  # mu is trained by the contrastive loss only
+        assert not unchanged(model.critic.w_heads, w)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_stop_gradient_keeps_td_out_of_phi(algo):
+    """td_updates_phi=False: only the contrastive loss (here weighted 0) updates phi."""
+    model = make_model(algo, feature_coef=0.0, td_updates_phi=False)
+    model.learn(total_timesteps=50)
+    phi = snapshot(model.critic.phi_net)
+    model.train(gradient_steps=5, batch_size=32)
+    assert unchanged(model.critic.phi_net, phi)
+
+
+@pytest.mark.parametrize("feature_steps", [1, 3])
+def test_feature_steps_per_gradient_step(feature_steps):
+    model = make_model(RepMTSAC, feature_steps=feature_steps)
+    model.learn(total_timesteps=50)
+    model.train(gradient_steps=4, batch_size=32)
+    mu_weight = next(model.mu.parameters())
+    assert model.representation_optimizer.state[mu_weight]["step"].item() == 4 * feature_steps
+
+
+def test_learning_rate_schedule_reaches_every_optimizer():
+    model = make_model(RepMTSAC, learning_rate=lambda progress: 1e-3 * progress)
+    model.learn(total_timesteps=100)
+    for optimizer in (
+        model.actor.optimizer,
+        model.critic.optimizer,
+        model.representation_optimizer,
+    ):
+        assert optimizer.param_groups[0]["lr"] < 1e-3
+
+
+def test_one_batch_per_gradient_step():
+    """The feature, TD, actor and temperature losses of a gradient step share one sample."""
+    model = make_model(RepMTSAC, feature_steps=2)
+    model.learn(total_timesteps=50)
+    sample = model.replay_buffer.sample
+    calls = []
+    model.replay_buffer.sample = lambda *args, **kwargs: calls.append(1) or sample(*args, **kwargs)
+    model.train(gradient_steps=3, batch_size=32)
+    assert len(calls) == 3
+    assert isinstance(model, SAC)
+
+
+@pytest.mark.skipif(not th.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("algo", ALGOS)
+def test_cuda(algo, tmp_path):
+    model = make_model(algo, device="cuda")
+    model.learn(total_timesteps=100)
+    assert model.critic.phi_net[0].weight.is_cuda and model.mu.mu_net[0].weight.is_cuda
+    model.save(tmp_path / "cuda.zip")
+    loaded = algo.load(tmp_path / "cuda.zip", device="cpu")
+    np.testing.assert_allclose(
+        loaded.predict(sample_observations(), deterministic=True)[0],
+        model.predict(sample_observations(), deterministic=True)[0],
+        atol=1e-5,
+    )
