@@ -29,9 +29,10 @@ class PointMassTasks(gym.Env):
     :param max_steps: episode length (truncation)
     :param dt: time step (s)
     :param reward_width: width of the reward bump (m^2)
+    :param render_mode: accepted for ``gym.make``; the env does not render
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"]}  # noqa: RUF012
 
     def __init__(
         self,
@@ -39,7 +40,9 @@ class PointMassTasks(gym.Env):
         max_steps: int = 50,
         dt: float = 0.1,
         reward_width: float = 0.25,
+        render_mode: str | None = None,
     ):
+        self.render_mode = render_mode  # accepted for gym.make; nothing is drawn
         self.goals = np.array(goals or [(0.5, 0.5), (-0.5, 0.5), (0.0, -0.5)], dtype=np.float32)
         self.max_steps = max_steps
         self.dt = dt

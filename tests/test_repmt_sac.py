@@ -1,0 +1,254 @@
+"""RepMTSAC and RepMTPolicy (sb3_repmt/repmt_sac/).
+
+What they share with CTRLSAC (run, save/load, determinism, freeze, fine-tune) is tested in
+test_representation_sac.py.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium.wrappers import FlattenObservation
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from toy_envs import SMALL, TOY_ENV_ID, PointMassTasks
+
+from sb3_repmt import RepMTPolicy, RepMTSAC
+from sb3_repmt.common.contrastive import contrastive_loss
+from sb3_repmt.repmt_sac.policies import RepMTCritic
+
+
+def small_model(env=None, **kwargs) -> RepMTSAC:
+    kwargs = {"learning_starts": 50, "batch_size": 32, "buffer_size": 5_000, "seed": 0, **kwargs}
+    kwargs.setdefault("policy_kwargs", SMALL)
+    return RepMTSAC("RepMTPolicy", env if env is not None else PointMassTasks(), **kwargs)
+
+
+def batch_of_observations(n: int = 8, seed: int = 0) -> dict[str, th.Tensor]:
+    env = PointMassTasks()
+    env.observation_space.seed(seed)
+    obs = [env.observation_space.sample() for _ in range(n)]
+    return {key: th.as_tensor(np.stack([o[key] for o in obs])) for key in obs[0]}
+
+
+# ----------------------------------------------------------------------------------------------
+# Construction: aliases, the one-liner, errors
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("alias", ["RepMTPolicy", "MultiInputPolicy"])
+def test_policy_aliases(alias):
+    model = RepMTSAC(alias, PointMassTasks(), policy_kwargs=SMALL)
+    assert type(model.policy) is RepMTPolicy
+    assert isinstance(model.critic, RepMTCritic)
+
+
+def test_sac_aliases_are_not_inherited():
+    with pytest.raises(ValueError, match="Policy MlpPolicy unknown"):
+        RepMTSAC("MlpPolicy", PointMassTasks())
+
+
+def test_one_liner_with_a_registered_env_id():
+    model = RepMTSAC(TOY_ENV_ID, learning_starts=50, batch_size=32, policy_kwargs=SMALL, seed=0)
+    assert type(model.policy) is RepMTPolicy
+    model.learn(100)
+    assert model.num_timesteps == 100 and model._n_updates > 0
+
+
+def test_one_liner_with_an_env_instance():
+    model = RepMTSAC(PointMassTasks(), policy_kwargs=SMALL)
+    assert type(model.policy) is RepMTPolicy
+
+
+def test_one_liner_on_multitask_quad():
+    pytest.importorskip("pybullet")
+    pytest.importorskip("multitask_quad.env")
+    model = RepMTSAC("MultiTaskQuad-v0")
+    # The default keys match the env: phi sees state (13) + action (4), w sees task + reference.
+    assert model.critic.phi_input.keys == ("state",)
+    assert model.critic.phi_net[0].in_features == 13 + 4
+    assert model.critic.task_input.keys == ("task", "reference")
+    assert model.critic.task_input.output_dim == 7 + 60
+    assert model.mu.mu_input.output_dim == 13
+    small = RepMTSAC("MultiTaskQuad-v0", learning_starts=40, batch_size=16, policy_kwargs=SMALL)
+    small.learn(60)
+    assert small._n_updates > 0
+
+
+def test_box_observation_is_a_clear_error():
+    with pytest.raises(ValueError, match=r"needs a gymnasium\.spaces\.Dict .*state_keys"):
+        RepMTSAC("RepMTPolicy", FlattenObservation(PointMassTasks()))
+
+
+def test_missing_keys_are_a_clear_error():
+    kwargs = dict(SMALL, task_keys=("task", "goal"))
+    with pytest.raises(ValueError, match=r"\['goal'\].*task_keys.*Available keys"):
+        RepMTSAC("RepMTPolicy", PointMassTasks(), policy_kwargs=kwargs)
+    with pytest.raises(ValueError, match=r"\['position'\].*state_keys"):
+        RepMTSAC(
+            "RepMTPolicy", PointMassTasks(), policy_kwargs=dict(SMALL, state_keys=["position"])
+        )
+
+
+def test_keys_are_configurable():
+    model = small_model(
+        policy_kwargs=dict(SMALL, state_keys=["state", "reference"], task_keys=["task"])
+    )
+    assert model.critic.phi_input.output_dim == 4 + 2
+    assert model.critic.task_input.output_dim == 2
+    assert model.mu.mu_input.keys == ("state", "reference")
+    model.learn(80)
+
+
+# ----------------------------------------------------------------------------------------------
+# The critic Q_i(s, a; tau) = <phi(s, a), w_i(tau)> + b_i(tau)
+# ----------------------------------------------------------------------------------------------
+
+
+def test_phi_and_mu_see_only_the_state_and_w_only_the_task():
+    model = small_model()
+    obs = batch_of_observations()
+    actions = th.rand(8, 2) * 2 - 1
+    other_task = {**obs, "task": obs["task"] + 1.0, "reference": obs["reference"] - 1.0}
+    other_state = {**obs, "state": obs["state"] + 1.0}
+    critic = model.critic
+    with th.no_grad():
+        assert th.equal(critic.phi(obs, actions), critic.phi(other_task, actions))
+        assert th.equal(model.mu(obs), model.mu(other_task))
+        assert not th.equal(critic.phi(obs, actions), critic.phi(other_state, actions))
+        for (w, b), (w_state, b_state) in zip(critic.w(obs), critic.w(other_state), strict=True):
+            assert th.equal(w, w_state) and th.equal(b, b_state)
+        q, q_task = critic(obs, actions), critic(other_task, actions)
+        assert not th.equal(q[0], q_task[0])
+
+
+def test_q_is_the_inner_product_plus_task_bias():
+    model = small_model()
+    obs = batch_of_observations()
+    actions = th.zeros(8, 2)
+    with th.no_grad():
+        phi = model.critic.phi(obs, actions)
+        assert phi.shape == (8, SMALL["feature_dim"])
+        # LayerNorm'd output (before its affine part, initialised to identity)
+        assert th.allclose(phi.mean(dim=1), th.zeros(8), atol=1e-5)
+        q = model.critic(obs, actions)
+        assert len(q) == 2
+        for q_i, head in zip(q, model.critic.w_heads, strict=True):
+            out = head.net(model.critic.task_input(obs))
+            w, b = out[:, :-1], out[:, -1:]
+            assert th.allclose(q_i, (phi * w).sum(dim=1, keepdim=True) + b, atol=1e-6)
+        # The twin critics have their own heads on the same phi.
+        assert not th.equal(q[0], q[1])
+
+
+def test_without_task_bias():
+    model = small_model(policy_kwargs=dict(SMALL, task_bias=False, w_arch=[8]))
+    head = model.critic.w_heads[0]
+    assert head.net[-1].out_features == SMALL["feature_dim"]
+    assert head.net[0].out_features == 8
+    obs = batch_of_observations()
+    with th.no_grad():
+        _, b = model.critic.w(obs)[0]
+        assert th.equal(b, th.zeros(8, 1))
+    model.learn(80)
+
+
+def test_mu_is_bounded():
+    model = small_model()
+    with th.no_grad():
+        mu = model.mu({k: 1e3 * v for k, v in batch_of_observations().items()})
+    assert mu.abs().max() <= 1.0
+
+
+# ----------------------------------------------------------------------------------------------
+# The contrastive feature loss on a deterministic system
+# ----------------------------------------------------------------------------------------------
+
+
+def collect_transitions(n: int, seed: int = 0):
+    env = PointMassTasks(max_steps=25)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    observations, actions, next_observations = [], [], []
+    for _ in range(n):
+        action = rng.uniform(-1, 1, 2).astype(np.float32)
+        next_obs, _, terminated, truncated, _ = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        next_observations.append(next_obs)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+
+    def stack(items):
+        return {key: th.as_tensor(np.stack([o[key] for o in items])) for key in items[0]}
+
+    return stack(observations), th.as_tensor(np.stack(actions)), stack(next_observations)
+
+
+def test_contrastive_loss_is_log_batch_size_at_init_and_falls_with_training():
+    th.manual_seed(0)
+    model = small_model(policy_kwargs=dict(net_arch=[64, 64], feature_dim=32), learning_rate=1e-3)
+    obs, actions, next_obs = collect_transitions(2_000)
+    batch_size = 128
+    gen = th.Generator().manual_seed(0)
+
+    def loss_on_a_batch():
+        idx = th.randint(0, 2_000, (batch_size,), generator=gen)
+        batch = (
+            {k: v[idx] for k, v in obs.items()},
+            actions[idx],
+            {k: v[idx] for k, v in next_obs.items()},
+        )
+        phi = model.critic.phi(batch[0], batch[1])
+        return contrastive_loss(phi, model.mu(batch[2]))
+
+    with th.no_grad():
+        initial, initial_accuracy = loss_on_a_batch()
+    assert initial.item() == pytest.approx(math.log(batch_size), rel=0.02)
+    assert initial_accuracy.item() < 0.1
+
+    for _ in range(300):
+        loss, _ = loss_on_a_batch()
+        model.representation_optimizer.zero_grad()
+        loss.backward()
+        model.representation_optimizer.step()
+    with th.no_grad():
+        final, final_accuracy = loss_on_a_batch()
+    # The next state of a deterministic system is identifiable from (s, a).
+    assert final.item() < 0.4 * math.log(batch_size)
+    assert final_accuracy.item() > 0.5
+
+
+# ----------------------------------------------------------------------------------------------
+# Learning
+# ----------------------------------------------------------------------------------------------
+
+
+def evaluate(model, goals, episodes: int = 10) -> float:
+    env = Monitor(PointMassTasks(goals=goals, max_steps=30))
+    env.reset(seed=123)
+    mean_return, _ = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True)
+    return float(mean_return)
+
+
+def test_learns_an_easy_task():
+    """One goal, 30-step episodes: after 2,500 steps the return clearly beats the untrained one.
+
+    Untrained, the deterministic policy barely moves (return ~4-5 of at most 30); trained runs
+    reach ~15-20. Broken learning (actor, critic or target) stays near the untrained return.
+    """
+    goals = [(0.5, 0.5)]
+    model = RepMTSAC(
+        "RepMTPolicy",
+        PointMassTasks(goals=goals, max_steps=30),
+        learning_rate=1e-3,
+        learning_starts=300,
+        batch_size=128,
+        policy_kwargs=dict(net_arch=[64, 64], feature_dim=32),
+        seed=0,
+    )
+    untrained = evaluate(model, goals)
+    model.learn(2_500)
+    trained = evaluate(model, goals)
+    assert trained > untrained + 5.0, (untrained, trained)
+    assert trained > 2 * untrained, (untrained, trained)
