@@ -42,7 +42,7 @@ def test_matches_the_written_out_loss(temperature):
 def test_accuracy_counts_rows_whose_diagonal_wins():
     phi = th.eye(4)
     mu = th.eye(4)
-    mu[3] = th.tensor([0.0, 0.0, 2.0, 0.0])  # row 2 now prefers column 3, row 3 prefers column 2
+    mu[3] = th.tensor([0.0, 0.0, 2.0, -1.0])  # rows 2 and 3 now prefer another column
     _, accuracy = contrastive_loss(phi, mu)
     assert accuracy.item() == pytest.approx(0.5)
 

@@ -18,12 +18,29 @@ def contrastive_loss(
     :param phi: features phi(s, a), shape (B, d)
     :param mu: next-state features mu(s'), shape (B, d)
     :param temperature: divides the logits
-    :return: the loss and the top-1 accuracy (fraction of rows whose largest logit is the diagonal)
+    :return: the loss and the top-1 accuracy (fraction of rows whose largest logit is the
+        diagonal)
     """
     with th.autocast(device_type=phi.device.type, enabled=False):
         logits = phi.float() @ mu.float().T / temperature
         labels = th.arange(logits.shape[0], device=logits.device)
         loss = F.cross_entropy(logits, labels)
     with th.no_grad():
-        accuracy = (logits.argmax(dim=1) == labels).float().mean()
+        # (amax is much faster than argmax on CPU; a tie with the diagonal counts as a hit)
+        accuracy = (logits.diagonal() >= logits.amax(dim=1)).float().mean()
     return loss, accuracy
+
+
+def feature_spread(phi: th.Tensor) -> th.Tensor:
+    """
+    Mean over the feature dimensions of the standard deviation of phi over the batch.
+
+    Falls to 0 when the features collapse to a constant. (Written out: ``Tensor.std(dim=0)`` is
+    several times slower on CPU.)
+
+    :param phi: features, shape (B, d)
+    :return: a scalar tensor, without gradient
+    """
+    with th.no_grad():
+        centred = phi - phi.mean(dim=0)
+        return centred.square().mean(dim=0).sqrt().mean()

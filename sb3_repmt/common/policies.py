@@ -30,6 +30,10 @@ from sb3_repmt.common.networks import ObsKeys, last_linear, mlp
 # loss starts near log(B) instead of saturating on random features.
 MU_OUTPUT_INIT_SCALE = 3e-3
 
+# PyTorch >= 2.4 has a fused Adam for CPU (CUDA had it before): 2-3x faster steps on CPU, where
+# Adam is a visible part of an update of these small networks.
+FUSED_ADAM = tuple(int(part) for part in th.__version__.split(".")[:2]) >= (2, 4)
+
 # Per-critic head output: w_i of shape (B, d) or (1, d), and b_i of shape (B, 1) or (1, 1).
 TaskWeights = list[tuple[th.Tensor, th.Tensor]]
 
@@ -141,6 +145,8 @@ class RepresentationSACPolicy(SACPolicy):
     :param normalize_images: whether to divide image observations by 255
     :param optimizer_class: the optimizer class, ``th.optim.Adam`` by default
     :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
+        (None: ``{"fused": True}`` for Adam with PyTorch >= 2.4, the same updates, faster on CPU;
+        pass ``{}`` for PyTorch's default implementation)
     :param n_critics: number of critics, all sharing phi
     :param state_keys: observation keys that phi (with the action) and mu see
     :param feature_dim: dimension d of phi and mu
@@ -183,6 +189,8 @@ class RepresentationSACPolicy(SACPolicy):
         if features_extractor_class is None:
             is_dict = isinstance(observation_space, spaces.Dict)
             features_extractor_class = CombinedExtractor if is_dict else FlattenExtractor
+        if optimizer_kwargs is None and optimizer_class in (th.optim.Adam, th.optim.AdamW):
+            optimizer_kwargs = {"fused": True} if FUSED_ADAM else {}
         super().__init__(
             observation_space,
             action_space,

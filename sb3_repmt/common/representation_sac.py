@@ -19,7 +19,7 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 from torch.nn import functional as F
 
-from sb3_repmt.common.contrastive import contrastive_loss
+from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
 from sb3_repmt.common.policies import MuNetwork, RepresentationCritic, RepresentationSACPolicy
 from sb3_repmt.common.utils import resolve_policy_and_env
 
@@ -197,6 +197,8 @@ class RepresentationSAC(SAC):
 
         frozen = self._representation_frozen
         learn_features = self.feature_steps > 0 and not frozen
+        phi_parameters = list(self.critic.phi_net.parameters())
+        target_update = self._target_update_parameters()
         logs: dict[str, list[float]] = defaultdict(list)
 
         for gradient_step in range(gradient_steps):
@@ -222,7 +224,7 @@ class RepresentationSAC(SAC):
                 feature_loss, feature_accuracy = contrastive_loss(phi, mu, self.temperature)
                 logs["feature_loss"].append(feature_loss.item())
                 logs["feature_accuracy"].append(feature_accuracy.item())
-            logs["phi_spread"].append(phi.detach().std(dim=0).mean().item())
+            logs["phi_spread"].append(feature_spread(phi).item())
 
             # 2. TD loss: Q_i(s, a; tau) = <phi(s, a), w_i(tau)> + b_i(tau) against the soft target.
             with th.no_grad():
@@ -252,7 +254,8 @@ class RepresentationSAC(SAC):
             with th.no_grad():
                 w_pi = self.critic.w(obs)  # w(tau) does not depend on the action
             # Only the action's path through phi matters here: no gradient for phi's weights.
-            self.critic.phi_net.requires_grad_(False)
+            for param in phi_parameters:
+                param.requires_grad_(False)
             q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
             min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
             actor_loss = (ent_coef * log_prob - min_q_pi).mean()
@@ -260,7 +263,8 @@ class RepresentationSAC(SAC):
             self.actor.optimizer.zero_grad()
             actor_loss.backward()
             self.actor.optimizer.step()
-            self.critic.phi_net.requires_grad_(not frozen)
+            for param in phi_parameters:
+                param.requires_grad_(not frozen)
 
             # 4. Entropy-coefficient loss (alpha above is this step's value, as in SAC).
             logs["ent_coef"].append(ent_coef.item())
@@ -276,7 +280,7 @@ class RepresentationSAC(SAC):
 
             # 5. Target critic: Polyak average of phi and w (of w alone while phi is frozen).
             if gradient_step % self.target_update_interval == 0:
-                polyak_update(*self._target_update_parameters(), self.tau)
+                polyak_update(*target_update, self.tau)
 
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")

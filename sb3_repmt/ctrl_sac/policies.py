@@ -81,6 +81,8 @@ class CTRLPolicy(RepresentationSACPolicy):
     :param normalize_images: whether to divide image observations by 255
     :param optimizer_class: the optimizer class, ``th.optim.Adam`` by default
     :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
+        (None: ``{"fused": True}`` for Adam with PyTorch >= 2.4, faster on CPU; ``{}``: PyTorch's
+        default)
     :param n_critics: number of critics; they share phi, each has its own linear head
     :param state_keys: the Dict keys phi and mu see (None: all keys, CTRL's choice)
     :param feature_dim: dimension d of phi and mu

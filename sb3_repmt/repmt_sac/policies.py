@@ -119,13 +119,15 @@ class RepMTPolicy(RepresentationSACPolicy):
     :param normalize_images: whether to divide image observations by 255
     :param optimizer_class: the optimizer class, ``th.optim.Adam`` by default
     :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
+        (None: ``{"fused": True}`` for Adam with PyTorch >= 2.4, faster on CPU; ``{}``: PyTorch's
+        default)
     :param n_critics: number of critics; they share phi, each has its own head w_i
     :param state_keys: the task-invariant state keys, seen by phi (with the action) and mu
     :param task_keys: the task-descriptor keys, seen by the heads w_i
     :param feature_dim: dimension d of phi, mu and w
     :param mu_arch: hidden widths of mu (None: the same as phi's)
-    :param w_arch: hidden widths of each head w_i (None: phi's hidden widths halved, [128, 128]
-        by default)
+    :param w_arch: hidden widths of each head w_i (None: one layer half as wide as phi's first,
+        [128] by default)
     :param task_bias: add a task-dependent bias b_i(tau) to each critic
     """
 
@@ -200,11 +202,15 @@ class RepMTPolicy(RepresentationSACPolicy):
         )
         return check_observation_keys(observation_space, state_keys, "state_keys", "RepMTPolicy")
 
+    def default_w_arch(self) -> list[int]:
+        # Small on purpose: the heads run three times per update (TD, target, actor loss).
+        return [max(self.phi_arch[0] // 2, 1)] if self.phi_arch else []
+
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> RepMTCritic:
         return RepMTCritic(
             **self._critic_kwargs(),
             task_keys=self.task_keys,
-            w_arch=[width // 2 for width in self.phi_arch] if self.w_arch is None else self.w_arch,
+            w_arch=self.default_w_arch() if self.w_arch is None else self.w_arch,
             task_bias=self.task_bias,
         ).to(self.device)
 
