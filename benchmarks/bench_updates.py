@@ -1,0 +1,132 @@
+"""Gradient updates per second of RepMTSAC, CTRLSAC and SB3's SAC, in one run.
+
+The three algorithms get the same hidden widths and batch size, and a replay buffer of random
+transitions on a Dict space of the sizes of MultiTaskQuad-v0 (state 13, task 7, reference 60,
+action 4), so the environment is not needed. Each repeat times ``model.train(gradient_steps=K)``
+for every algorithm in turn (interleaved, so drifts of a shared machine hit all alike); the table
+gives the median over repeats of the wall time per update and its ratio to SAC, and the same for
+the process CPU time (less sensitive to other processes on a shared machine). "SAC-fused" is SB3's
+SAC with the fused Adam that RepMTSAC and CTRLSAC use by default (PyTorch >= 2.4).
+
+    python benchmarks/bench_updates.py                  # default sizes, 1 thread
+    python benchmarks/bench_updates.py --net-arch 64 64 --feature-dim 64
+"""
+
+import argparse
+import statistics
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.logger import Logger
+
+from sb3_repmt import CTRLSAC, RepMTSAC
+
+
+class QuadSizedEnv(gym.Env):
+    """Spaces of MultiTaskQuad-v0; never stepped (the buffer is filled directly)."""
+
+    def __init__(self) -> None:
+        box = lambda n: spaces.Box(-np.inf, np.inf, (n,), np.float32)  # noqa: E731
+        self.observation_space = spaces.Dict(
+            {"state": box(13), "task": box(7), "reference": box(60)}
+        )
+        self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action: np.ndarray):
+        return self.observation_space.sample(), 0.5, False, False, {}
+
+
+def fill_buffer(model: BaseAlgorithm, n: int, rng: np.random.Generator) -> None:
+    obs_space = model.observation_space
+    assert isinstance(obs_space, spaces.Dict)
+    for _ in range(n):
+        obs = {
+            k: rng.standard_normal((1, *s.shape)).astype(np.float32) for k, s in obs_space.items()
+        }
+        next_obs = {
+            k: rng.standard_normal((1, *s.shape)).astype(np.float32) for k, s in obs_space.items()
+        }
+        action = rng.uniform(-1, 1, (1, 4)).astype(np.float32)
+        model.replay_buffer.add(obs, next_obs, action, rng.uniform(0, 1, 1), np.zeros(1), [{}])  # type: ignore[union-attr]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--net-arch", type=int, nargs="+", default=[256, 256], help="hidden widths (all)"
+    )
+    parser.add_argument(
+        "--feature-dim", type=int, default=None, help="phi dimension (default: the policy's)"
+    )
+    parser.add_argument("--w-arch", type=int, nargs="*", default=None, help="RepMT w hidden widths")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=50, help="gradient steps per timing")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+
+    representation_kwargs: dict[str, Any] = dict(net_arch=args.net_arch)
+    if args.feature_dim is not None:
+        representation_kwargs["feature_dim"] = args.feature_dim
+    repmt_kwargs = dict(representation_kwargs)
+    if args.w_arch is not None:
+        repmt_kwargs["w_arch"] = args.w_arch
+    env = QuadSizedEnv()
+    common = dict(buffer_size=10_000, batch_size=args.batch_size, seed=0, device=args.device)
+    sac_fused = dict(net_arch=args.net_arch, optimizer_kwargs=dict(fused=True))
+    models: dict[str, BaseAlgorithm] = {
+        "SAC": SAC("MultiInputPolicy", env, policy_kwargs=dict(net_arch=args.net_arch), **common),
+        "SAC-fused": SAC("MultiInputPolicy", env, policy_kwargs=sac_fused, **common),
+        "RepMTSAC": RepMTSAC("RepMTPolicy", env, policy_kwargs=repmt_kwargs, **common),
+        "CTRLSAC": CTRLSAC("CTRLPolicy", env, policy_kwargs=representation_kwargs, **common),
+    }
+    rng = np.random.default_rng(0)
+    for model in models.values():
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        fill_buffer(model, 5_000, rng)
+        model.train(gradient_steps=5, batch_size=args.batch_size)  # warm-up
+
+    wall: dict[str, list[float]] = {name: [] for name in models}
+    cpu: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(args.repeats):
+        for name, model in models.items():
+            start, start_cpu = time.perf_counter(), time.process_time()
+            model.train(gradient_steps=args.steps, batch_size=args.batch_size)
+            wall[name].append((time.perf_counter() - start) / args.steps * 1e3)
+            cpu[name].append((time.process_time() - start_cpu) / args.steps * 1e3)
+
+    print(
+        f"net_arch={args.net_arch} feature_dim={args.feature_dim or 'default'} "
+        f"w_arch={args.w_arch or 'default'} "
+        f"batch_size={args.batch_size} threads={args.threads} device={args.device} "
+        f"steps={args.steps} repeats={args.repeats}"
+    )
+    print(
+        f"{'algorithm':<10} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
+        f"{'cpu ms':>7} {'x SAC':>7}"
+    )
+    sac_ms, sac_cpu = statistics.median(wall["SAC"]), statistics.median(cpu["SAC"])
+    for name in models:
+        ms, cpu_ms = statistics.median(wall[name]), statistics.median(cpu[name])
+        print(
+            f"{name:<10} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
+            f"{cpu_ms:>7.2f} {cpu_ms / sac_cpu:>7.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
