@@ -1,0 +1,114 @@
+"""Fine-tuning with fresh warm-up data, for RepMT-SAC, CTRL-SAC and plain SB3 off-policy models.
+
+After ``Model.load(path, env=new_env)`` the replay buffer is empty (it is not in the zip) while
+``num_timesteps`` is already past ``learning_starts``, so ``learn(reset_num_timesteps=False)``
+would train on the first few transitions of the new tasks. :func:`fine_tune` restarts the step
+counter, gives the model a fresh buffer and a real warm-up, and (for the representation
+algorithms) freezes phi and mu first.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, TypeVar
+
+from stable_baselines3.common.base_class import maybe_make_env
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
+
+ModelT = TypeVar("ModelT", bound=OffPolicyAlgorithm)
+
+
+def reset_replay_buffer(model: OffPolicyAlgorithm) -> None:
+    """Give ``model`` a new, empty replay buffer like the one ``_setup_model()`` builds."""
+    assert model.replay_buffer_class is not None
+    kwargs = dict(model.replay_buffer_kwargs)
+    if issubclass(model.replay_buffer_class, HerReplayBuffer):
+        kwargs["env"] = model.env
+    model.replay_buffer = model.replay_buffer_class(
+        model.buffer_size,
+        model.observation_space,
+        model.action_space,
+        device=model.device,
+        n_envs=model.n_envs,
+        optimize_memory_usage=model.optimize_memory_usage,
+        **kwargs,
+    )
+
+
+def fine_tune(
+    model: ModelT,
+    env: GymEnv | str | None,
+    total_timesteps: int,
+    learning_starts: int | None = None,
+    reset_buffer: bool = True,
+    freeze: bool = True,
+    warmup: Literal["policy", "random"] = "policy",
+    callback: MaybeCallback = None,
+    log_interval: int = 4,
+    tb_log_name: str | None = None,
+    progress_bar: bool = False,
+) -> ModelT:
+    """Adapt ``model`` to new tasks for ``total_timesteps`` steps, with fresh warm-up data.
+
+    The step counter restarts at 0; the first ``learning_starts`` steps only collect data;
+    then training goes on as in ``learn()``. ``learning_starts`` is restored afterwards.
+
+    :param model: an SB3 off-policy model (RepMTSAC, CTRLSAC, SAC, ...)
+    :param env: the environment of the new tasks (an instance or a registered id);
+        None keeps the current one
+    :param total_timesteps: number of environment steps of fine-tuning, warm-up included
+    :param learning_starts: steps collected before the first update (None: the model's)
+    :param reset_buffer: start from an empty replay buffer, so that the updates see only
+        transitions of the new tasks (this also allows another number of environments)
+    :param freeze: call ``model.freeze_representation()`` first (the paper's downstream phase);
+        False fine-tunes every network, which is the only choice for a plain SAC model
+    :param warmup: who acts during the warm-up: ``"policy"`` (the pretrained stochastic policy,
+        so the warm-up data are relevant to it) or ``"random"`` (uniform actions, as SB3)
+    :param callback: callback(s) called at every step, as in ``learn()``
+    :param log_interval: episodes between two logs, as in ``learn()``
+    :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
+    :param progress_bar: display a progress bar
+    :return: the fine-tuned model
+    """
+    if warmup not in ("policy", "random"):
+        raise ValueError(f"warmup must be 'policy' or 'random', not {warmup!r}")
+    if freeze:
+        if not hasattr(model, "freeze_representation"):
+            raise ValueError(
+                f"{type(model).__name__} has no representation to freeze; use freeze=False to "
+                "fine-tune all of it"
+            )
+        model.freeze_representation()
+    if env is not None:
+        vec_env = model._wrap_env(maybe_make_env(env, model.verbose), model.verbose)  # type: ignore[arg-type]
+        if reset_buffer:
+            model.n_envs = vec_env.num_envs  # a new buffer may have another number of envs
+        model.set_env(vec_env)
+    if reset_buffer:
+        reset_replay_buffer(model)
+
+    saved_learning_starts = model.learning_starts
+    if learning_starts is not None:
+        model.learning_starts = learning_starts
+    if warmup == "policy":
+        # SB3 draws uniform actions while num_timesteps < learning_starts; an instance-level
+        # _sample_action that passes learning_starts=0 lets the policy act from the start.
+        sample_action = type(model)._sample_action
+
+        def policy_warmup(learning_starts: int, *args: Any, **kwargs: Any) -> Any:
+            return sample_action(model, 0, *args, **kwargs)
+
+        model._sample_action = policy_warmup  # type: ignore[method-assign]
+    try:
+        return model.learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name or f"{type(model).__name__}_finetune",
+            reset_num_timesteps=True,
+            progress_bar=progress_bar,
+        )
+    finally:
+        model.learning_starts = saved_learning_starts
+        model.__dict__.pop("_sample_action", None)

@@ -1,0 +1,142 @@
+"""rl-zoo3 integration: our algorithms in rl-zoo3's registry, our yaml files, its trainer.
+
+rl-zoo3 has no plugin hook: its ``--algo`` choices come from ``rl_zoo3.ALGOS`` when its train
+script builds its parser. :func:`register_with_zoo` adds ``repmt_sac`` and ``ctrl_sac`` there
+(and their Optuna samplers); :func:`train` then runs rl-zoo3's trainer with every flag passed
+through, and with ``-conf`` pointing at this package's yaml file for the algorithm unless the
+user gives one.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+HYPERPARAMS_DIR = Path(__file__).parent / "hyperparams"
+ZOO_ALGOS = ("repmt_sac", "ctrl_sac")
+
+# Representation hyperparameters the Optuna sampler adds to SAC's.
+_FEATURE_DIMS = (64, 128, 256)
+
+
+def hyperparams_path(algo: str, finetune: bool = False) -> Path:
+    """The shipped rl-zoo yaml file of ``algo`` (``*_finetune.yml`` for fine-tuning)."""
+    return HYPERPARAMS_DIR / f"{algo}{'_finetune' if finetune else ''}.yml"
+
+
+def read_hyperparams(algo: str, env_id: str, finetune: bool = False) -> dict[str, Any]:
+    """The shipped hyperparameters of ``algo`` on ``env_id`` (an rl-zoo yaml entry)."""
+    path = hyperparams_path(algo, finetune)
+    if not path.is_file():
+        raise ValueError(f"no shipped hyperparameters for {algo!r} ({path.name} missing)")
+    entries = yaml.safe_load(path.read_text())
+    if env_id not in entries:
+        raise ValueError(f"{path.name} has no entry for {env_id!r}; it has {sorted(entries)}")
+    return dict(entries[env_id])
+
+
+def _sample_representation_params(trial: Any, params: dict[str, Any]) -> dict[str, Any]:
+    feature_dim = trial.suggest_categorical("feature_dim", list(_FEATURE_DIMS))
+    params["policy_kwargs"] = {**params.get("policy_kwargs", {}), "feature_dim": feature_dim}
+    params["feature_coef"] = trial.suggest_float("feature_coef", 0.1, 10.0, log=True)
+    params["feature_steps"] = trial.suggest_int("feature_steps", 1, 2)
+    params["temperature"] = trial.suggest_float("temperature", 0.1, 1.0, log=True)
+    return params
+
+
+def sample_representation_sac_params(
+    trial: Any, n_actions: int, n_envs: int, additional_args: dict[str, Any]
+) -> dict[str, Any]:
+    """rl-zoo3 Optuna sampler: SAC's hyperparameters plus the representation ones
+    (``feature_dim``, ``feature_coef``, ``feature_steps``, ``temperature``)."""
+    from rl_zoo3.hyperparams_opt import sample_sac_params
+
+    params = sample_sac_params(trial, n_actions, n_envs, additional_args)
+    return _sample_representation_params(trial, params)
+
+
+def convert_representation_sac_params(sampled: dict[str, Any]) -> dict[str, Any]:
+    """rl-zoo3 converter from the raw Optuna parameters of a trial to hyperparameters."""
+    from rl_zoo3.hyperparams_opt import convert_offpolicy_params
+
+    extra = ("feature_dim", "feature_coef", "feature_steps", "temperature")
+    params = convert_offpolicy_params({k: v for k, v in sampled.items() if k not in extra})
+    if "feature_dim" in sampled:
+        params["policy_kwargs"] = {
+            **params.get("policy_kwargs", {}),
+            "feature_dim": sampled["feature_dim"],
+        }
+    params.update({k: sampled[k] for k in extra[1:] if k in sampled})
+    return params
+
+
+def register_with_zoo() -> None:
+    """Add ``repmt_sac`` and ``ctrl_sac`` to rl-zoo3's algorithms, samplers and converters."""
+    try:
+        from rl_zoo3 import hyperparams_opt
+        from rl_zoo3.utils import ALGOS
+    except ImportError as error:
+        raise ImportError(
+            f"rl-zoo3 is needed for this command ({error}); install it with "
+            "pip install 'sb3-repmt[zoo]'"
+        ) from None
+    from sb3_repmt.evaluation import algorithm_classes
+
+    classes = algorithm_classes()
+    for algo in ZOO_ALGOS:
+        ALGOS[algo] = classes[algo]
+        hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = sample_representation_sac_params
+        hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = convert_representation_sac_params
+
+
+def _flag_value(argv: Sequence[str], *names: str) -> str | None:
+    for i, arg in enumerate(argv):
+        for name in names:
+            if arg == name and i + 1 < len(argv):
+                return argv[i + 1]
+            if arg.startswith(name + "="):
+                return arg.split("=", 1)[1]
+    return None
+
+
+def zoo_argv(argv: Sequence[str]) -> list[str]:
+    """rl-zoo3 train arguments: ``argv`` plus ``-conf`` for our yaml when the user gave none.
+
+    Our yaml is used for ``repmt_sac`` and ``ctrl_sac`` always, and for ``sac`` when the env
+    has an entry in it (``MultiTaskQuad-v0``).
+
+    :raises ValueError: if ``-i/--trained-agent`` holds a model of another algorithm.
+    """
+    from sb3_repmt.evaluation import detect_algorithm
+
+    args = list(argv)
+    algo = _flag_value(args, "--algo") or "ppo"
+    env_id = _flag_value(args, "--env") or "CartPole-v1"
+    trained = _flag_value(args, "-i", "--trained-agent")
+    if trained:
+        found = detect_algorithm(trained)
+        if found != algo:
+            raise ValueError(f"--trained-agent {trained!r} holds a {found} model, not {algo}")
+    if _flag_value(args, "-conf", "--conf-file") is None and hyperparams_path(algo).is_file():
+        entries = yaml.safe_load(hyperparams_path(algo).read_text())
+        if algo in ZOO_ALGOS or env_id in entries:
+            args += ["-conf", str(hyperparams_path(algo))]
+    return args
+
+
+def train(argv: Sequence[str]) -> None:
+    """Run rl-zoo3's trainer (``python -m rl_zoo3.train`` flags) with our algorithms."""
+    register_with_zoo()
+    args = zoo_argv(argv)
+    from rl_zoo3.train import train as zoo_train
+
+    saved = sys.argv
+    sys.argv = ["sb3-repmt train", *args]
+    try:
+        zoo_train()
+    finally:
+        sys.argv = saved
