@@ -91,3 +91,16 @@ def test_unknown_task_set_raises():
         sample_task("easy", np.random.default_rng(0))
     with pytest.raises(ValueError, match="accepted"):
         evaluation_suite("hard")
+
+
+def test_fit_legendre_recovers_a_task_from_its_waypoints():
+    from multitask_quad.trajectories import fit_legendre
+
+    c = np.array([0.0, 0.3, -0.4, 0.2, 0.1, -0.05, 0.02])
+    ref = reference_trajectory(
+        c, speed_m_s=0.5, duration_s=10.0, height_m=1.0, dt_s=0.1, n_samples=101
+    )
+    fitted = fit_legendre(ref.position_m[::5, 0], ref.position_m[::5, 1])
+    np.testing.assert_allclose(fitted, c, atol=1e-9)
+    with pytest.raises(ValueError, match=r"\[0, L\]"):
+        fit_legendre([0.0, 9.0, 1.0, 2.0, 3.0, 4.0], [0.0] * 6)

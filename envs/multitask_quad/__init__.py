@@ -23,6 +23,7 @@ _LAZY = {
     "CascadedController": "multitask_quad.controller",
     "evaluation_suite": "multitask_quad.trajectories",
     "sample_task": "multitask_quad.trajectories",
+    "fit_legendre": "multitask_quad.trajectories",
     "TASK_SETS": "multitask_quad.trajectories",
     "Episode": "multitask_quad.rollout",
     "run_episode": "multitask_quad.rollout",

@@ -158,3 +158,44 @@ def reference_trajectory(
     velocity = np.stack([np.full_like(x, speed_m_s), dy, np.zeros_like(x)], axis=1)
     acceleration = np.stack([np.zeros_like(x), ddy, np.zeros_like(x)], axis=1)
     return Reference(position, velocity, acceleration, dt_s)
+
+
+def fit_legendre(
+    x_m: Sequence[float] | np.ndarray,
+    y_m: Sequence[float] | np.ndarray,
+    *,
+    speed_m_s: float = 0.5,
+    duration_s: float = 10.0,
+    degree: int = NUM_COEFFS - 1,
+) -> np.ndarray:
+    """Least-squares task coefficients whose reference passes through waypoints (x, y).
+
+    The reference is y(x) = g(x) - g(0) on x in [0, L], L = speed * duration (see the module
+    docstring), so it starts at y = 0 and c_0 has no effect on it: the fit returns c_0 = 0.
+
+    :param x_m: waypoint x in m, within [0, L].
+    :param y_m: waypoint y in m (give y(0) = 0 for the path to start where the vehicle does).
+    :param degree: highest Legendre degree used (at most 6).
+    :return: the 7 coefficients c_0..c_6.
+    """
+    x = np.asarray(x_m, dtype=np.float64)
+    y = np.asarray(y_m, dtype=np.float64)
+    length = speed_m_s * duration_s
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"x and y must be 1-d and of one length, got {x.shape} and {y.shape}")
+    if not 1 <= degree <= NUM_COEFFS - 1:
+        raise ValueError(f"degree must be in 1..{NUM_COEFFS - 1}, got {degree}")
+    if len(x) < degree:
+        raise ValueError(f"need at least {degree} waypoints for degree {degree}, got {len(x)}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError("waypoints must be finite")
+    if x.min() < 0.0 or x.max() > length + 1e-9:
+        raise ValueError(f"waypoint x must lie in [0, L] = [0, {length:g}] m")
+    u = 2.0 * x / length - 1.0
+    basis = np.stack(
+        [legendre.legval(u, one_hot(i)) - (-1.0) ** i for i in range(1, degree + 1)], axis=1
+    )
+    coefficients, *_ = np.linalg.lstsq(basis, y, rcond=None)
+    c = np.zeros(NUM_COEFFS)
+    c[1 : degree + 1] = coefficients
+    return c
