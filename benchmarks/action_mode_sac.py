@@ -13,12 +13,12 @@ import json
 import time
 
 import torch
-from multitask_quad.rollout import evaluate_suite
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_repmt  # noqa: F401  (registers MultiTaskQuad-v0)
+from multitask_quad.rollout import evaluate_suite
 
 
 class SuiteEval(BaseCallback):

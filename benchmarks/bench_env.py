@@ -14,9 +14,9 @@ import time
 
 import gymnasium as gym
 import numpy as np
-from multitask_quad.env import ACTION_MODES
 
 import sb3_repmt  # noqa: F401  (registers MultiTaskQuad-v0)
+from multitask_quad.env import ACTION_MODES
 
 
 def steps_per_second(action_mode: str, steps: int, seed: int) -> float:

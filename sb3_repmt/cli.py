@@ -105,25 +105,24 @@ def cmd_finetune(args: argparse.Namespace) -> None:
     from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt.common.finetune import fine_tune
-    from sb3_repmt.zoo import read_hyperparams
+    from sb3_repmt.zoo import model_settings
 
     model_path = Path(args.model)
     algo, model = _load(args.model, device=args.device)
-    defaults = read_hyperparams(algo, ENV_ID, finetune=True)
+    settings = model_settings(algo, ENV_ID, finetune=True)
     env_kwargs = _env_kwargs_for(model_path, args.env_kwargs)
     if args.tasks:
         env_kwargs["tasks"] = _parse_tasks(args.tasks)
         target = "tasks"
     else:
-        task_set = args.task_set or defaults.get("env_kwargs", {}).get("task_set", "ood")
+        task_set = args.task_set or settings["env_kwargs"].get("task_set", "ood")
         env_kwargs["task_set"] = _task_sets([task_set])[0]
         target = task_set
-    steps = args.n_timesteps if args.n_timesteps > 0 else int(defaults["n_timesteps"])
-    learning_starts = (
-        args.learning_starts if args.learning_starts >= 0 else int(defaults["learning_starts"])
-    )
-    n_envs = int(defaults.get("n_envs", 1))
-    env = make_vec_env(ENV_ID, n_envs=n_envs, seed=args.seed, env_kwargs=env_kwargs)
+    steps = args.n_timesteps if args.n_timesteps > 0 else settings["n_timesteps"]
+    learning_starts = args.learning_starts
+    if learning_starts < 0:
+        learning_starts = int(settings["model_kwargs"].get("learning_starts", 0))
+    env = make_vec_env(ENV_ID, n_envs=settings["n_envs"], seed=args.seed, env_kwargs=env_kwargs)
     if args.tensorboard_log:
         model.tensorboard_log = args.tensorboard_log
     freeze = algo != "sac" and not args.no_freeze
@@ -195,6 +194,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 def cmd_render(args: argparse.Namespace) -> None:
     """Save a GIF (or MP4) of one episode per suite task and the path-versus-reference plot."""
     import numpy as np
+
     from multitask_quad.env import MultiTaskQuadEnv
     from multitask_quad.plotting import plot_episodes
     from multitask_quad.rollout import run_episode

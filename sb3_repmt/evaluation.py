@@ -13,9 +13,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from stable_baselines3.common.base_class import BaseAlgorithm
+
 from multitask_quad.rollout import Episode, evaluate_suite
 from multitask_quad.trajectories import TASK_SETS, validate_task_set
-from stable_baselines3.common.base_class import BaseAlgorithm
 
 # Policy modules recorded in a model zip -> algorithm name.
 _POLICY_MODULES = {

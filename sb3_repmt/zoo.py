@@ -140,3 +140,35 @@ def train(argv: Sequence[str]) -> None:
         zoo_train()
     finally:
         sys.argv = saved
+
+
+# Keys of an rl-zoo entry that are not constructor arguments of the model.
+_ZOO_ONLY_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "normalize", "env_wrapper")
+
+
+def model_settings(
+    algo: str, env_id: str = "MultiTaskQuad-v0", finetune: bool = False
+) -> dict[str, Any]:
+    """The shipped yaml entry of ``algo`` split as a Python user needs it.
+
+    :return: ``{"policy", "n_timesteps", "n_envs", "env_kwargs", "model_kwargs"}`` where
+        ``model_kwargs`` are constructor arguments (``policy_kwargs`` evaluated as rl-zoo does,
+        with ``nn``, ``th`` and ``np`` in scope).
+    """
+    import numpy as np
+    import torch as th
+    from torch import nn
+
+    entry = read_hyperparams(algo, env_id, finetune)
+    model_kwargs = {k: v for k, v in entry.items() if k not in _ZOO_ONLY_KEYS}
+    if isinstance(model_kwargs.get("policy_kwargs"), str):
+        model_kwargs["policy_kwargs"] = eval(  # the package's own yaml, as rl-zoo does
+            model_kwargs["policy_kwargs"], {"nn": nn, "th": th, "np": np, "dict": dict}
+        )
+    return {
+        "policy": entry.get("policy"),
+        "n_timesteps": int(float(entry.get("n_timesteps", 0))),
+        "n_envs": int(entry.get("n_envs", 1)),
+        "env_kwargs": dict(entry.get("env_kwargs") or {}),
+        "model_kwargs": model_kwargs,
+    }

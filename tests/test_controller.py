@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from multitask_quad.controller import CascadedController
 from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv
 from multitask_quad.rollout import evaluate_suite

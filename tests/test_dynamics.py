@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from multitask_quad.config import GRAVITY_M_S2, QuadrotorParams
 from multitask_quad.dynamics import QuadrotorSim
 

@@ -7,13 +7,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
-from multitask_quad.config import QuadConfig
-from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv
-from multitask_quad.trajectories import one_hot
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_repmt  # noqa: F401
+from multitask_quad.config import QuadConfig
+from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv
+from multitask_quad.trajectories import one_hot
 
 QUIET = {"init_position_noise_m": 0.0, "init_velocity_noise_m_s": 0.0}
 

@@ -1,6 +1,7 @@
 """Rollouts, suite metrics and the path plot."""
 
 import numpy as np
+
 from multitask_quad.controller import CascadedController
 from multitask_quad.env import MultiTaskQuadEnv
 from multitask_quad.plotting import plot_episodes

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from multitask_quad.trajectories import (
     NUM_COEFFS,
     OOD_DEGREES,
