@@ -332,7 +332,7 @@ def test_fine_tune_warmup_actor(warmup, expected_predict_calls):
     model.predict = lambda *args, **kwargs: calls.append(1) or predict(*args, **kwargs)
     model.fine_tune(PointMassTasks(), total_timesteps=40, learning_starts=40, warmup=warmup)
     assert len(calls) == expected_predict_calls
-    assert not model._warmup_with_policy
+    assert type(model) is RepMTSAC  # the warm-up subclass is gone again
 
 
 def test_fine_tune_new_env_resets_buffer_and_allows_other_n_envs():

@@ -9,6 +9,7 @@ algorithms) freezes phi and mu first.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Literal, TypeVar
 
 from stable_baselines3.common.base_class import maybe_make_env
@@ -17,6 +18,24 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 ModelT = TypeVar("ModelT", bound=OffPolicyAlgorithm)
+
+
+@functools.cache
+def _with_policy_warmup(algorithm: type[OffPolicyAlgorithm]) -> type[OffPolicyAlgorithm]:
+    """A subclass of ``algorithm`` whose policy acts during the warm-up.
+
+    SB3 draws uniform actions while ``num_timesteps < learning_starts``; this subclass passes
+    ``learning_starts=0`` to ``_sample_action`` instead. :func:`fine_tune` swaps the model's
+    class for the duration of the warm-up run only, which keeps saves made meanwhile (by a
+    checkpoint callback) exactly as usual: SB3 saves the model's attributes, not its class.
+    """
+
+    class PolicyWarmup(algorithm):  # type: ignore[valid-type, misc]
+        def _sample_action(self, learning_starts: int, *args: Any, **kwargs: Any) -> Any:
+            return super()._sample_action(0, *args, **kwargs)
+
+    PolicyWarmup.__name__ = PolicyWarmup.__qualname__ = algorithm.__name__
+    return PolicyWarmup
 
 
 def reset_replay_buffer(model: OffPolicyAlgorithm) -> None:
@@ -91,24 +110,18 @@ def fine_tune(
     saved_learning_starts = model.learning_starts
     if learning_starts is not None:
         model.learning_starts = learning_starts
+    algorithm = type(model)
     if warmup == "policy":
-        # SB3 draws uniform actions while num_timesteps < learning_starts; an instance-level
-        # _sample_action that passes learning_starts=0 lets the policy act from the start.
-        sample_action = type(model)._sample_action
-
-        def policy_warmup(learning_starts: int, *args: Any, **kwargs: Any) -> Any:
-            return sample_action(model, 0, *args, **kwargs)
-
-        model._sample_action = policy_warmup  # type: ignore[method-assign]
+        model.__class__ = _with_policy_warmup(algorithm)
     try:
         return model.learn(
             total_timesteps=total_timesteps,
             callback=callback,
             log_interval=log_interval,
-            tb_log_name=tb_log_name or f"{type(model).__name__}_finetune",
+            tb_log_name=tb_log_name or f"{algorithm.__name__}_finetune",
             reset_num_timesteps=True,
             progress_bar=progress_bar,
         )
     finally:
         model.learning_starts = saved_learning_starts
-        model.__dict__.pop("_sample_action", None)
+        model.__class__ = algorithm

@@ -10,16 +10,15 @@ from typing import Any, ClassVar, Literal, TypeVar
 import numpy as np
 import torch as th
 from stable_baselines3 import SAC
-from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
-from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 from torch.nn import functional as F
 
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
+from sb3_repmt.common.finetune import fine_tune
 from sb3_repmt.common.policies import MuNetwork, RepresentationCritic, RepresentationSACPolicy
 from sb3_repmt.common.utils import resolve_policy_and_env
 
@@ -147,7 +146,6 @@ class RepresentationSAC(SAC):
         self.td_updates_phi = td_updates_phi
         self.temperature = temperature
         self._representation_frozen = False
-        self._warmup_with_policy = False
         super().__init__(
             policy,  # type: ignore[arg-type]
             env,  # type: ignore[arg-type]
@@ -374,59 +372,19 @@ class RepresentationSAC(SAC):
         :param progress_bar: display a progress bar
         :return: the fine-tuned model
         """
-        if warmup not in ("policy", "random"):
-            raise ValueError(f"warmup must be 'policy' or 'random', not {warmup!r}")
-        if freeze:
-            self.freeze_representation()
-        if env is not None:
-            env = self._wrap_env(maybe_make_env(env, self.verbose), self.verbose)  # type: ignore[arg-type]
-            if reset_buffer:
-                self.n_envs = env.num_envs  # a new buffer may have another number of envs
-            self.set_env(env)
-        if reset_buffer:
-            self._reset_replay_buffer()
-
-        saved = self.learning_starts, self._warmup_with_policy
-        self.learning_starts = self.learning_starts if learning_starts is None else learning_starts
-        self._warmup_with_policy = warmup == "policy"
-        try:
-            return self.learn(
-                total_timesteps=total_timesteps,
-                callback=callback,
-                log_interval=log_interval,
-                tb_log_name=tb_log_name or f"{type(self).__name__}_finetune",
-                reset_num_timesteps=True,
-                progress_bar=progress_bar,
-            )
-        finally:
-            self.learning_starts, self._warmup_with_policy = saved
-
-    def _reset_replay_buffer(self) -> None:
-        """A new, empty replay buffer like the one _setup_model() builds."""
-        assert self.replay_buffer_class is not None
-        replay_buffer_kwargs = self.replay_buffer_kwargs.copy()
-        if issubclass(self.replay_buffer_class, HerReplayBuffer):
-            replay_buffer_kwargs["env"] = self.env
-        self.replay_buffer = self.replay_buffer_class(
-            self.buffer_size,
-            self.observation_space,
-            self.action_space,
-            device=self.device,
-            n_envs=self.n_envs,
-            optimize_memory_usage=self.optimize_memory_usage,
-            **replay_buffer_kwargs,
+        return fine_tune(
+            self,
+            env,
+            total_timesteps,
+            learning_starts=learning_starts,
+            reset_buffer=reset_buffer,
+            freeze=freeze,
+            warmup=warmup,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            progress_bar=progress_bar,
         )
-
-    def _sample_action(
-        self,
-        learning_starts: int,
-        action_noise: ActionNoise | None = None,
-        n_envs: int = 1,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        # fine_tune(warmup="policy"): the pretrained policy acts during the warm-up.
-        if self._warmup_with_policy:
-            learning_starts = 0
-        return super()._sample_action(learning_starts, action_noise, n_envs)
 
     # ----------------------------------------------------------------------------------------
     # Saving

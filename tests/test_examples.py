@@ -1,0 +1,66 @@
+"""Every example runs end to end with a tiny budget, so none of them rots."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def run(script: str, *args: str, cwd: Path) -> str:
+    result = subprocess.run(
+        [sys.executable, str(EXAMPLES / script), *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result.stdout
+
+
+def test_controller_demo(tmp_path):
+    out = run("controller_demo.py", "--out", str(tmp_path), cwd=tmp_path)
+    assert "thrust_rates   source       3     100%" in out
+    assert (tmp_path / "controller_ood.png").is_file()
+
+
+def test_quickstart(tmp_path):
+    out = run("quickstart.py", "--steps", "300", cwd=tmp_path)
+    assert "source" in out and "id" in out
+    assert (tmp_path / "repmt_sac_quickstart.zip").is_file()
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    text = run(
+        "finetune_ood.py",
+        *("--out", str(out), "--pretrain-steps", "400", "--finetune-steps", "200"),
+        cwd=out,
+    )
+    assert "OOD after fine-tuning" in text
+    return out
+
+
+def test_finetune_ood(demo_dir):
+    for name in ("pretrained.zip", "finetuned_ood.zip", "ood_before.png", "ood_after.png"):
+        assert (demo_dir / name).is_file(), name
+
+
+def test_custom_trajectory(demo_dir):
+    model = demo_dir / "pretrained.zip"
+    out = run(
+        "custom_trajectory.py",
+        "--model",
+        str(model),
+        "--steps",
+        "200",
+        "--out",
+        str(demo_dir),
+        cwd=demo_dir,
+    )
+    assert "fitted coefficients" in out and "fine-tuned" in out
+    assert (demo_dir / "custom_trajectory.png").is_file()

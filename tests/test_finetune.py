@@ -1,0 +1,74 @@
+"""sb3_repmt.common.finetune: fresh warm-up fine-tuning, for plain SAC as for RepMT-SAC."""
+
+import numpy as np
+import pytest
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import CheckpointCallback
+from toy_envs import PointMassTasks
+
+from sb3_repmt import RepMTSAC
+from sb3_repmt.common.finetune import fine_tune
+
+
+def make_sac(**kwargs):
+    return SAC(
+        "MultiInputPolicy",
+        PointMassTasks(),
+        policy_kwargs={"net_arch": [32, 32]},
+        batch_size=32,
+        learning_starts=50,
+        seed=0,
+        **kwargs,
+    )
+
+
+def test_sac_fine_tune_after_load(tmp_path):
+    model = make_sac()
+    model.learn(100)
+    model.save(tmp_path / "sac.zip")
+    loaded = SAC.load(tmp_path / "sac.zip", env=PointMassTasks(goals=[(1.0, -1.0)]))
+    assert loaded.num_timesteps > loaded.learning_starts and loaded.replay_buffer.size() == 0
+    actor = [p.detach().clone() for p in loaded.actor.parameters()]
+    updates = loaded._n_updates
+    fine_tune(loaded, None, total_timesteps=120, learning_starts=80, freeze=False)
+    assert loaded.num_timesteps == 120 and loaded.replay_buffer.size() == 120
+    assert loaded._n_updates - updates == 120 - 80
+    assert loaded.learning_starts == 50
+    assert type(loaded) is SAC
+    assert any(
+        not np.array_equal(a, b.detach())
+        for a, b in zip(actor, loaded.actor.parameters(), strict=True)
+    )
+    assert np.all(loaded.replay_buffer.observations["task"][:120] == np.float32([1.0, -1.0]))
+
+
+def test_freezing_a_model_without_representation_is_an_error():
+    with pytest.raises(ValueError, match="no representation to freeze"):
+        fine_tune(make_sac(), None, total_timesteps=10)
+
+
+@pytest.mark.parametrize("warmup, policy_calls", [("policy", 30), ("random", 0)])
+def test_policy_warmup_for_sac(warmup, policy_calls):
+    model = make_sac()
+    calls = []
+    predict = model.predict
+    model.predict = lambda *a, **k: calls.append(1) or predict(*a, **k)
+    fine_tune(model, None, total_timesteps=30, learning_starts=30, freeze=False, warmup=warmup)
+    assert len(calls) == policy_calls
+
+
+def test_checkpoints_during_fine_tuning_load_as_the_algorithm(tmp_path):
+    model = RepMTSAC(
+        "RepMTPolicy",
+        PointMassTasks(),
+        policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
+        batch_size=32,
+        learning_starts=20,
+        seed=0,
+    )
+    model.learn(40)
+    checkpoint = CheckpointCallback(save_freq=50, save_path=str(tmp_path), name_prefix="ft")
+    fine_tune(model, None, total_timesteps=60, learning_starts=30, callback=checkpoint)
+    (path,) = tmp_path.glob("ft_*.zip")
+    loaded = RepMTSAC.load(path)
+    assert type(loaded) is RepMTSAC and loaded.representation_frozen
