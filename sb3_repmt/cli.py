@@ -4,6 +4,7 @@
     sb3-repmt finetune MODEL.zip --task-set ood -n 25000
     sb3-repmt evaluate MODEL.zip --task-set source --task-set id
     sb3-repmt render MODEL.zip --task-set ood --out renders
+    sb3-repmt reproduce --out results --seeds 3 --pretrain-steps 150000
 
 ``train`` is rl-zoo3's trainer with ``repmt_sac`` and ``ctrl_sac`` added and this package's
 yaml files as the default ``-conf``; every rl-zoo3 flag passes through (``sb3-repmt train -h``).
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -244,6 +246,38 @@ def cmd_render(args: argparse.Namespace) -> None:
     print(f"plot written to {plot}")
 
 
+def cmd_reproduce(args: argparse.Namespace) -> None:
+    """The paper's protocol: pretrain, evaluate, fine-tune on OOD, evaluate; resumable."""
+    from sb3_repmt.reproduce import ProtocolConfig, run_protocol
+
+    overrides = {
+        k: v
+        for k, v in {
+            "methods": args.methods,
+            "seeds": args.seeds,
+            "pretrain_steps": args.pretrain_steps,
+            "finetune_steps": args.finetune_steps,
+            "eval_every": args.eval_every,
+            "finetune_eval_every": args.finetune_eval_every,
+            "episodes_per_task": args.episodes_per_task,
+            "workers": args.workers,
+        }.items()
+        if v is not None
+    }
+    if args.smoke:
+        config = ProtocolConfig.smoke(args.out, **overrides)
+    else:
+        if "workers" not in overrides:
+            overrides["workers"] = os.cpu_count() or 1
+        config = ProtocolConfig(out=args.out, **overrides)
+    try:
+        config.validate()
+    except ValueError as error:
+        raise CLIError(str(error)) from None
+    run_protocol(config)
+    print(f"results in {args.out}/ (table.md, results.json, *.png)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every command but ``train`` (which is rl-zoo3's)."""
     parser = argparse.ArgumentParser(
@@ -290,6 +324,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-skip", type=int, default=2, help="keep every k-th frame")
     p.add_argument("--format", choices=["gif", "mp4"], default="gif")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("reproduce", help="the paper's protocol (Table 1, curves), resumable")
+    p.add_argument("--out", required=True, help="results folder (rerun to resume)")
+    p.add_argument("--methods", nargs="+", help="default: repmt_sac ctrl_sac sac")
+    p.add_argument("--seeds", type=int, help="number of seeds (default 5)")
+    p.add_argument("--pretrain-steps", type=int, help="default 250000, as the paper")
+    p.add_argument("--finetune-steps", type=int, help="default 25000 (10%% of pretraining)")
+    p.add_argument("--eval-every", type=int, help="steps between learning-curve evaluations")
+    p.add_argument("--finetune-eval-every", type=int, help="the same while fine-tuning")
+    p.add_argument("--episodes-per-task", type=int, help="final evaluations (default 2)")
+    p.add_argument("--workers", type=int, help="parallel runs (default: one per core)")
+    p.add_argument("--smoke", action="store_true", help="a budget of a couple of minutes")
+    p.set_defaults(func=cmd_reproduce)
     return parser
 
 

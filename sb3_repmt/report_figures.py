@@ -1,0 +1,132 @@
+"""Figures of the protocol report: learning curves, fine-tuning curves, OOD paths, task family."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+LABELS = {"repmt_sac": "RepMT-SAC", "ctrl_sac": "CTRL-SAC", "sac": "SAC"}
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _curves(runs: Sequence[dict[str, Any]], method: str, key: str) -> list[list[dict[str, Any]]]:
+    return [r[key] for r in runs if r["method"] == method and r[key]]
+
+
+def _plot_mean_spread(ax: Any, curves: list[list[dict[str, Any]]], metric: str, label: str) -> None:
+    """Mean over seeds and min-max band, on the steps all seeds share."""
+    n = min(len(c) for c in curves)
+    steps = np.array([row["steps"] for row in curves[0][:n]])
+    values = np.array([[row[metric] for row in c[:n]] for c in curves])
+    (line,) = ax.plot(steps, values.mean(axis=0), label=f"{label} ({len(curves)} seeds)")
+    ax.fill_between(
+        steps, values.min(axis=0), values.max(axis=0), alpha=0.2, color=line.get_color()
+    )
+
+
+def _two_panel_curves(
+    runs: Sequence[dict[str, Any]], methods: Sequence[str], key: str, title: str, path: Path
+) -> None:
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for method in methods:
+        curves = _curves(runs, method, key)
+        if curves:
+            _plot_mean_spread(axes[0], curves, "success_rate", LABELS[method])
+            _plot_mean_spread(axes[1], curves, "mean_reward", LABELS[method])
+    axes[0].set_ylabel("success rate")
+    axes[0].set_ylim(-0.05, 1.05)
+    axes[1].set_ylabel("episode reward")
+    for ax in axes:
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title + " (line: mean over seeds, band: min-max)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def learning_curves(runs: Sequence[dict[str, Any]], methods: Sequence[str], path: Path) -> None:
+    """Source-suite success and reward during pretraining."""
+    _two_panel_curves(runs, methods, "curve_pretrain", "Pretraining on source tasks", path)
+
+
+def finetune_curves(runs: Sequence[dict[str, Any]], methods: Sequence[str], path: Path) -> None:
+    """OOD-suite success and reward during fine-tuning."""
+    _two_panel_curves(runs, methods, "curve_finetune", "Fine-tuning on OOD tasks", path)
+
+
+def ood_trajectories(config: Any, path: Path, seed: int = 0) -> None:
+    """Top-down OOD paths of each method after fine-tuning (seed 0) against the reference."""
+    from sb3_repmt.reproduce import run_dir
+
+    files = [(m, run_dir(config, m, seed) / "ood_after_paths.npz") for m in config.methods]
+    files = [(m, f) for m, f in files if f.is_file()]
+    if not files:
+        return
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(files), figsize=(5 * len(files), 4.5), squeeze=False)
+    for ax, (method, file) in zip(axes[0], files, strict=True):
+        data = np.load(file)
+        n = len(data["tasks"])
+        for i in range(n):
+            ref, pos = data[f"reference_{i}"], data[f"positions_{i}"]
+            (line,) = ax.plot(ref[:, 0], ref[:, 1], "--", alpha=0.5)
+            style = "-" if data["success"][i] else ":"
+            ax.plot(pos[:, 0], pos[:, 1], style, color=line.get_color())
+        ax.set_title(f"{LABELS[method]}: {int(data['success'].sum())}/{n} OOD successes")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.grid(alpha=0.3)
+    fig.suptitle(
+        f"OOD suite after fine-tuning, seed {seed} (dashed: reference, solid: success, "
+        "dotted: failure)"
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def task_family(path: Path) -> None:
+    """The task family: source basis, in-distribution combinations, OOD suite (y versus x)."""
+    from multitask_quad.config import QuadConfig
+    from multitask_quad.trajectories import evaluation_suite, reference_trajectory
+
+    cfg = QuadConfig()
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4), sharey=True)
+    for ax, task_set, title in zip(
+        axes,
+        ("source", "id", "ood"),
+        ("source: P_0, P_1, P_2", "in-distribution suite", "out-of-distribution suite"),
+        strict=True,
+    ):
+        for task in evaluation_suite(task_set):
+            ref = reference_trajectory(
+                task,
+                speed_m_s=cfg.speed_m_s,
+                duration_s=cfg.episode_s,
+                height_m=cfg.start_height_m,
+                dt_s=cfg.control_dt,
+                n_samples=cfg.episode_steps + 1,
+            )
+            ax.plot(ref.position_m[:, 0], ref.position_m[:, 1])
+        ax.set_title(title)
+        ax.set_xlabel("x [m]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("y [m]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

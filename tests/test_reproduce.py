@@ -1,0 +1,96 @@
+"""The protocol runner: a smoke run writes the report; reruns resume instead of redoing."""
+
+import json
+
+import pytest
+
+from sb3_repmt.cli import main
+from sb3_repmt.reproduce import (
+    ProtocolConfig,
+    first_reaching,
+    run_dir,
+    run_protocol,
+    table_markdown,
+)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("protocol")
+    assert main(["reproduce", "--out", str(out), "--smoke", "--workers", "2"]) == 0
+    return out
+
+
+def test_smoke_protocol_writes_every_report_file(smoke):
+    for name in (
+        "results.json",
+        "table.md",
+        "learning_curves.png",
+        "finetune_curves.png",
+        "ood_trajectories.png",
+        "task_family.png",
+    ):
+        assert (smoke / name).is_file(), name
+    results = json.loads((smoke / "results.json").read_text())
+    assert {r["method"] for r in results["runs"]} == {"repmt_sac", "ctrl_sac", "sac"}
+    assert results["versions"]["torch"] and results["config"]["pretrain_steps"] == 800
+    run = results["runs"][0]
+    assert set(run) >= {
+        "source",
+        "id",
+        "ood_before",
+        "ood_after",
+        "curve_pretrain",
+        "curve_finetune",
+    }
+    assert [row["steps"] for row in run["curve_pretrain"]] == [400, 800]
+    assert run["ood_after"]["episodes"] == 10
+    table = (smoke / "table.md").read_text()
+    assert "| RepMT-SAC | 1 |" in table and "OOD (after) S (%)" in table
+
+
+def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke):
+    config = ProtocolConfig.smoke(str(smoke), methods=["sac"])
+    folder = run_dir(config, "sac", 0)
+    pretrained_mtime = (folder / "pretrained.zip").stat().st_mtime_ns
+    finetuned_mtime = (folder / "finetuned.zip").stat().st_mtime_ns
+    repmt_metrics = (run_dir(config, "repmt_sac", 0) / "metrics.json").stat().st_mtime_ns
+    (folder / "metrics.json").unlink()  # as if the run died while fine-tuning
+    logs = []
+    run_protocol(config, log=logs.append)
+    assert "config differs" in logs[0] and "methods" in logs[0]  # told, not refused
+    assert "0 of 1 runs already done" in logs[1]
+    assert (folder / "pretrained.zip").stat().st_mtime_ns == pretrained_mtime  # not retrained
+    assert (folder / "finetuned.zip").stat().st_mtime_ns != finetuned_mtime
+    assert (folder / "metrics.json").is_file()
+    logs.clear()
+    run_protocol(config, log=logs.append)
+    assert "1 of 1 runs already done; running 0" in logs[0]
+    assert (run_dir(config, "repmt_sac", 0) / "metrics.json").stat().st_mtime_ns == repmt_metrics
+
+
+def test_table_and_time_to_success_helpers():
+    run = {
+        name: {"mean_reward": 10.0, "success_rate": 0.5}
+        for name in ("source", "id", "ood_before", "ood_after")
+    }
+    runs = [
+        {"method": "sac", **run},
+        {"method": "sac", **run, "source": {"mean_reward": 20.0, "success_rate": 1.0}},
+    ]
+    table = table_markdown(runs, ["sac"])
+    assert "| SAC | 2 | 15.0 ± 5.0 | 75.0 ± 25.0 |" in table
+    curve = [
+        {"steps": 10, "success_rate": 0.3},
+        {"steps": 20, "success_rate": 0.95},
+        {"steps": 30, "success_rate": 1.0},
+    ]
+    assert first_reaching(curve)["steps"] == 20
+    assert first_reaching(curve[:1]) is None
+
+
+def test_bad_protocol_arguments(tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path), "--methods", "ppo"]) == 2
+    assert "unknown method" in capsys.readouterr().err
+    assert main(["reproduce", "--out", str(tmp_path), "--seeds", "0"]) == 2
+    assert "seeds must be at least 1" in capsys.readouterr().err
