@@ -284,7 +284,14 @@ def run_protocol(config: ProtocolConfig, log: Any = print) -> dict[str, Any]:
                     except Exception as error:  # one failed run must not lose the others
                         failures.append(f"{method} seed {seed}: {error!r}")
                         log(f"FAILED {method} seed {seed}: {error!r}")
-                running = [futures[f] for f in pending][: config.workers]
+                # Runs in flight: the pending ones (in submission order) that have started.
+                started_runs = [
+                    run
+                    for run in todo
+                    if any(futures[f] == run for f in pending)
+                    and (run_dir(config, *run) / "progress.json").is_file()
+                ]
+                running = started_runs[: config.workers]
                 if pending:
                     log(_progress_line(config, running, done_count, len(runs)))
     results = write_report(config, wall_s=time.time() - started)

@@ -187,6 +187,11 @@ class RepresentationSAC(SAC):
         self.representation_optimizer = self.policy.representation_optimizer
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        # Once the contrastive loss is well fit, the off-diagonal softmax terms of its gradient
+        # underflow to subnormal floats, which made CPU backward passes 2-3x slower in training
+        # on MultiTaskQuad. Flushing them to zero (a process-wide CPU setting) costs nothing in
+        # accuracy here; it has no effect on CUDA.
+        th.set_flush_denormal(True)
         self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer, self.representation_optimizer]
         if self.ent_coef_optimizer is not None:
@@ -351,25 +356,10 @@ class RepresentationSAC(SAC):
 
         Use it after ``load(path, env=new_env)``, where the replay buffer is empty but
         ``num_timesteps`` is already past ``learning_starts`` (so ``learn()`` would skip the
-        warm-up), or directly after pre-training. The step counter restarts at 0; the first
-        ``learning_starts`` steps only collect data; then training goes on as in ``learn()``.
-        ``learning_starts`` is restored afterwards.
+        warm-up), or directly after pre-training. By default it freezes the representation
+        first (the paper's downstream phase). The arguments are those of
+        :func:`sb3_repmt.common.finetune.fine_tune`, which documents each of them.
 
-        :param env: the environment of the new tasks (an instance or a registered id);
-            None keeps the current one
-        :param total_timesteps: number of environment steps of fine-tuning, warm-up included
-        :param learning_starts: steps collected before the first update (None: the model's
-            ``learning_starts``)
-        :param reset_buffer: start from an empty replay buffer, so that the updates see only
-            transitions of the new tasks (also allows a different number of environments)
-        :param freeze: call :meth:`freeze_representation` first (the paper's downstream phase);
-            False fine-tunes every network
-        :param warmup: who acts during the warm-up: ``"policy"`` (the pretrained stochastic policy,
-            so the warm-up data are relevant to it) or ``"random"`` (uniform actions, as SB3)
-        :param callback: callback(s) called at every step, as in ``learn()``
-        :param log_interval: episodes between two logs, as in ``learn()``
-        :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
-        :param progress_bar: display a progress bar
         :return: the fine-tuned model
         """
         return fine_tune(
