@@ -1,6 +1,6 @@
 """Pretrain RepMT-SAC on the source tasks, freeze its representation, fine-tune on OOD tasks.
 
-    python examples/finetune_ood.py --out demo_output                  # about 10 min on 2 cores
+    python examples/finetune_ood.py --out demo_output                  # a few minutes on 2 cores
     python examples/finetune_ood.py --model demo_output/pretrained.zip  # skip pretraining
 
 Uses the shipped hyperparameters (sb3_repmt/hyperparams/repmt_sac*.yml) at a shorter budget,
@@ -38,7 +38,7 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", default="demo_output")
-    parser.add_argument("--pretrain-steps", type=int, default=40_000)
+    parser.add_argument("--pretrain-steps", type=int, default=60_000)
     parser.add_argument("--finetune-steps", type=int, default=10_000)
     parser.add_argument("--model", help="a pretrained RepMTSAC zip (skips pretraining)")
     parser.add_argument("--seed", type=int, default=0)

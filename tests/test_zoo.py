@@ -1,0 +1,59 @@
+"""rl-zoo3 integration: registry, default yaml, Optuna sampler and converter."""
+
+import optuna
+import pytest
+
+from sb3_repmt.zoo import (
+    convert_representation_sac_params,
+    hyperparams_path,
+    model_settings,
+    register_with_zoo,
+    sample_representation_sac_params,
+    zoo_argv,
+)
+
+
+def test_registration_adds_our_algorithms_to_the_zoo():
+    from rl_zoo3 import hyperparams_opt
+    from rl_zoo3.utils import ALGOS
+
+    from sb3_repmt import CTRLSAC, RepMTSAC
+
+    register_with_zoo()
+    assert ALGOS["repmt_sac"] is RepMTSAC and ALGOS["ctrl_sac"] is CTRLSAC
+    assert hyperparams_opt.HYPERPARAMS_SAMPLER["repmt_sac"] is sample_representation_sac_params
+
+
+def test_our_yaml_is_the_default_conf_unless_given():
+    args = zoo_argv(["--algo", "repmt_sac", "--env", "MultiTaskQuad-v0"])
+    assert args[-2:] == ["-conf", str(hyperparams_path("repmt_sac"))]
+    assert "-conf" not in zoo_argv(["--algo", "sac", "--env", "Pendulum-v1"])  # zoo's own yaml
+    mine = ["--algo", "repmt_sac", "-conf", "my.yml"]
+    assert zoo_argv(mine) == mine
+
+
+def test_sampler_samples_representation_hyperparameters():
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    trial = study.ask()
+    args = {"using_her_replay_buffer": False}
+    params = sample_representation_sac_params(trial, n_actions=4, n_envs=1, additional_args=args)
+    assert params["policy_kwargs"]["feature_dim"] in (64, 128, 256)
+    assert "net_arch" in params["policy_kwargs"]
+    assert 0.1 <= params["feature_coef"] <= 10.0
+    assert params["feature_steps"] in (1, 2) and 0.1 <= params["temperature"] <= 1.0
+    assert 0.97 <= params["gamma"] < 1.0  # SAC's own part is there too
+    assert convert_representation_sac_params(trial.params) == params
+
+
+@pytest.mark.parametrize("algo", ["repmt_sac", "ctrl_sac", "sac"])
+def test_shipped_settings_build_a_model(algo):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_repmt.evaluation import algorithm_classes
+
+    settings = model_settings(algo)
+    assert settings["env_kwargs"] == {"task_set": "source"} and settings["n_envs"] == 4
+    env = make_vec_env("MultiTaskQuad-v0", n_envs=1, env_kwargs=settings["env_kwargs"])
+    model = algorithm_classes()[algo](settings["policy"], env, **settings["model_kwargs"])
+    assert model.batch_size == 256 and model.policy.net_arch == [128, 128]
+    assert model_settings(algo, finetune=True)["env_kwargs"] == {"task_set": "ood"}
