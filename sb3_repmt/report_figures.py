@@ -81,7 +81,12 @@ def ood_trajectories(config: Any, path: Path, seed: int = 0) -> None:
     for ax, (method, file) in zip(axes[0], files, strict=True):
         data = np.load(file)
         n = len(data["tasks"])
-        for i in range(n):
+        first = [
+            i
+            for i in range(n)
+            if not any(np.array_equal(data["tasks"][i], data["tasks"][j]) for j in range(i))
+        ]
+        for i in first:  # one episode per suite task keeps the picture readable
             ref, pos = data[f"reference_{i}"], data[f"positions_{i}"]
             (line,) = ax.plot(ref[:, 0], ref[:, 1], "--", alpha=0.5)
             style = "-" if data["success"][i] else ":"

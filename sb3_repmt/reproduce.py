@@ -313,6 +313,8 @@ def _load_runs(config: ProtocolConfig) -> list[dict[str, Any]]:
                 curve = folder / f"curve_{stage}.jsonl"
                 lines = curve.read_text().splitlines() if curve.is_file() else []
                 run[f"curve_{stage}"] = [json.loads(line) for line in lines if line]
+            # The fine-tuning curve starts where pretraining left the OOD suite.
+            run["curve_finetune"].insert(0, {"steps": 0, "wall_s": 0.0, **run["ood_before"]})
             runs.append(run)
     return runs
 

@@ -44,6 +44,8 @@ def test_smoke_protocol_writes_every_report_file(smoke):
         "curve_finetune",
     }
     assert [row["steps"] for row in run["curve_pretrain"]] == [400, 800]
+    assert [row["steps"] for row in run["curve_finetune"]] == [0, 200, 400]
+    assert run["curve_finetune"][0]["mean_reward"] == run["ood_before"]["mean_reward"]
     assert run["ood_after"]["episodes"] == 10
     table = (smoke / "table.md").read_text()
     assert "| RepMT-SAC | 1 |" in table and "OOD (after) S (%)" in table
