@@ -261,6 +261,7 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
             "finetune_eval_every": args.finetune_eval_every,
             "episodes_per_task": args.episodes_per_task,
             "workers": args.workers,
+            "conf_dir": args.conf_dir,
         }.items()
         if v is not None
     }
@@ -336,6 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes-per-task", type=int, help="final evaluations (default 2)")
     p.add_argument("--workers", type=int, help="parallel runs (default: one per core)")
     p.add_argument("--smoke", action="store_true", help="a budget of a couple of minutes")
+    p.add_argument(
+        "--conf-dir", help="folder of <method>[_finetune].yml files replacing the shipped ones"
+    )
     p.set_defaults(func=cmd_reproduce)
     return parser
 

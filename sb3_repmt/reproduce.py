@@ -47,6 +47,8 @@ class ProtocolConfig:
     :param pretrain_learning_starts: warm-up steps of pretraining (None: the shipped yaml's).
     :param finetune_learning_starts: warm-up steps of fine-tuning (None: the shipped yaml's).
     :param workers: parallel worker processes (one torch thread each).
+    :param conf_dir: a folder of rl-zoo yaml files (``<method>.yml``, ``<method>_finetune.yml``)
+        that replace the shipped ones; None uses the shipped hyperparameters.
     """
 
     out: str
@@ -60,6 +62,7 @@ class ProtocolConfig:
     pretrain_learning_starts: int | None = None
     finetune_learning_starts: int | None = None
     workers: int = 2
+    conf_dir: str | None = None
 
     @classmethod
     def smoke(cls, out: str, **overrides: Any) -> ProtocolConfig:
@@ -82,6 +85,8 @@ class ProtocolConfig:
         unknown = sorted(set(self.methods) - set(METHODS))
         if unknown or not self.methods:
             raise ValueError(f"unknown method(s) {unknown}; accepted: {list(METHODS)}")
+        if self.conf_dir is not None and not Path(self.conf_dir).is_dir():
+            raise ValueError(f"conf_dir {self.conf_dir!r} is not a folder")
         for name in ("seeds", "pretrain_steps", "finetune_steps", "eval_every", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -143,8 +148,8 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     folder = run_dir(config, method, seed)
     folder.mkdir(parents=True, exist_ok=True)
     algo_class = algorithm_classes()[method]
-    pre = model_settings(method)
-    ft = model_settings(method, finetune=True)
+    pre = model_settings(method, conf_dir=config.conf_dir)
+    ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
     timings: dict[str, float] = {}
 
     pretrained = folder / "pretrained.zip"
@@ -400,7 +405,10 @@ def write_report(config: ProtocolConfig, wall_s: float | None = None) -> dict[st
     results = {
         "config": asdict(config),
         "hyperparameters": {
-            m: {"pretrain": model_settings(m), "finetune": model_settings(m, finetune=True)}
+            m: {
+                "pretrain": model_settings(m, conf_dir=config.conf_dir),
+                "finetune": model_settings(m, finetune=True, conf_dir=config.conf_dir),
+            }
             for m in config.methods
         },
         "versions": _versions(),

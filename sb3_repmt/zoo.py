@@ -23,14 +23,23 @@ ZOO_ALGOS = ("repmt_sac", "ctrl_sac")
 _FEATURE_DIMS = (64, 128, 256)
 
 
-def hyperparams_path(algo: str, finetune: bool = False) -> Path:
-    """The shipped rl-zoo yaml file of ``algo`` (``*_finetune.yml`` for fine-tuning)."""
-    return HYPERPARAMS_DIR / f"{algo}{'_finetune' if finetune else ''}.yml"
+def hyperparams_path(algo: str, finetune: bool = False, conf_dir: str | Path | None = None) -> Path:
+    """The rl-zoo yaml file of ``algo`` (``*_finetune.yml`` for fine-tuning).
+
+    With ``conf_dir``, a file of that name there takes the place of the shipped one.
+    """
+    name = f"{algo}{'_finetune' if finetune else ''}.yml"
+    if conf_dir is not None and (Path(conf_dir) / name).is_file():
+        return Path(conf_dir) / name
+    return HYPERPARAMS_DIR / name
 
 
-def read_hyperparams(algo: str, env_id: str, finetune: bool = False) -> dict[str, Any]:
-    """The shipped hyperparameters of ``algo`` on ``env_id`` (an rl-zoo yaml entry)."""
-    path = hyperparams_path(algo, finetune)
+def read_hyperparams(
+    algo: str, env_id: str, finetune: bool = False, conf_dir: str | Path | None = None
+) -> dict[str, Any]:
+    """The hyperparameters of ``algo`` on ``env_id`` (an rl-zoo yaml entry; see
+    :func:`hyperparams_path` for ``conf_dir``)."""
+    path = hyperparams_path(algo, finetune, conf_dir)
     if not path.is_file():
         raise ValueError(f"no shipped hyperparameters for {algo!r} ({path.name} missing)")
     entries = yaml.safe_load(path.read_text())
@@ -147,10 +156,14 @@ _ZOO_ONLY_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "normalize", 
 
 
 def model_settings(
-    algo: str, env_id: str = "MultiTaskQuad-v0", finetune: bool = False
+    algo: str,
+    env_id: str = "MultiTaskQuad-v0",
+    finetune: bool = False,
+    conf_dir: str | Path | None = None,
 ) -> dict[str, Any]:
     """The shipped yaml entry of ``algo`` split as a Python user needs it.
 
+    :param conf_dir: a folder whose ``<algo>[_finetune].yml`` replaces the shipped file.
     :return: ``{"policy", "n_timesteps", "n_envs", "env_kwargs", "model_kwargs"}`` where
         ``model_kwargs`` are constructor arguments (``policy_kwargs`` evaluated as rl-zoo does,
         with ``nn``, ``th`` and ``np`` in scope).
@@ -159,7 +172,7 @@ def model_settings(
     import torch as th
     from torch import nn
 
-    entry = read_hyperparams(algo, env_id, finetune)
+    entry = read_hyperparams(algo, env_id, finetune, conf_dir)
     model_kwargs = {k: v for k, v in entry.items() if k not in _ZOO_ONLY_KEYS}
     if isinstance(model_kwargs.get("policy_kwargs"), str):
         model_kwargs["policy_kwargs"] = eval(  # the package's own yaml, as rl-zoo does

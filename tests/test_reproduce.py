@@ -96,3 +96,20 @@ def test_bad_protocol_arguments(tmp_path, capsys):
     assert "unknown method" in capsys.readouterr().err
     assert main(["reproduce", "--out", str(tmp_path), "--seeds", "0"]) == 2
     assert "seeds must be at least 1" in capsys.readouterr().err
+
+
+def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
+    from sb3_repmt.evaluation import load_model
+    from sb3_repmt.reproduce import run_one
+    from sb3_repmt.zoo import hyperparams_path
+
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    text = hyperparams_path("sac").read_text().replace("batch_size: 256", "batch_size: 64")
+    (conf / "sac.yml").write_text(text.replace("gradient_steps: 1", "gradient_steps: 2"))
+    config = ProtocolConfig.smoke(str(tmp_path / "out"), methods=["sac"], conf_dir=str(conf))
+    run_one(config, "sac", 0)
+    _, model = load_model(run_dir(config, "sac", 0) / "finetuned.zip")
+    assert model.batch_size == 64 and model.gradient_steps == 2
+    with pytest.raises(ValueError, match="not a folder"):
+        ProtocolConfig.smoke(str(tmp_path), conf_dir=str(tmp_path / "missing")).validate()
