@@ -290,13 +290,12 @@ def run_protocol(config: ProtocolConfig, log: Any = print) -> dict[str, Any]:
                         failures.append(f"{method} seed {seed}: {error!r}")
                         log(f"FAILED {method} seed {seed}: {error!r}")
                 # Runs in flight: the pending ones (in submission order) that have started.
-                started_runs = [
+                in_flight = {futures[f] for f in pending}
+                running = [
                     run
                     for run in todo
-                    if any(futures[f] == run for f in pending)
-                    and (run_dir(config, *run) / "progress.json").is_file()
-                ]
-                running = started_runs[: config.workers]
+                    if run in in_flight and (run_dir(config, *run) / "progress.json").is_file()
+                ][: config.workers]
                 if pending:
                     log(_progress_line(config, running, done_count, len(runs)))
     results = write_report(config, wall_s=time.time() - started)

@@ -147,7 +147,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._prev_action = np.zeros(4)
         self._sq_error_sum = 0.0
         self._max_error = 0.0
-        self._position = np.zeros(3)
+        self.position = np.zeros(3)  # vehicle position in m (world frame), kept for rollouts
 
     # ----------------------------------------------------------------- tasks
     def _next_task(self, options: dict[str, Any] | None) -> np.ndarray:
@@ -191,7 +191,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         if self.render_mode is not None:
             self._place_markers()
         state = self.sim.state()
-        self._position = state.position
+        self.position = state.position
         return self._observation(state), {"task": self.task.copy()}
 
     def step(
@@ -222,7 +222,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
 
         self._step += 1
         state = sim.state()
-        self._position = state.position
+        self.position = state.position
         ref = self.reference
         pos_error = state.position - ref.position_m[self._step]
         vel_error = state.velocity - ref.velocity_m_s[self._step]
@@ -331,7 +331,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         cid = self.sim.client
         width, height = 320, 240
         view = pb.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=list(self._position),
+            cameraTargetPosition=list(self.position),
             distance=1.2,
             yaw=-60.0,
             pitch=-35.0,

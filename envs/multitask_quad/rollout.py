@@ -63,12 +63,12 @@ def run_episode(
     options = {"task": task} if task is not None else None
     obs, _ = env.reset(seed=seed, options=options)
     base: MultiTaskQuadEnv = env.unwrapped
-    positions = [base.sim.state().position]
+    positions = [base.position]
     rewards = []
     while True:
         action, _ = policy.predict(obs, deterministic=deterministic)
         obs, reward, terminated, truncated, info = env.step(action)
-        positions.append(base.sim.state().position)
+        positions.append(base.position)
         rewards.append(reward)
         if terminated or truncated:
             break
