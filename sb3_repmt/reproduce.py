@@ -139,6 +139,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     """Pretrain, evaluate, fine-tune and evaluate one method and seed; resumes a started run."""
     import torch as th
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
 
     from sb3_repmt.common.finetune import fine_tune
     from sb3_repmt.evaluation import algorithm_classes, evaluate
@@ -164,6 +165,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
             kwargs["learning_starts"] = config.pretrain_learning_starts
         env = make_vec_env(ENV_ID, n_envs=pre["n_envs"], seed=seed, env_kwargs=pre["env_kwargs"])
         model = algo_class(pre["policy"], env, seed=seed, device="cpu", **kwargs)
+        model.set_logger(configure(str(folder / "log_pretrain"), ["csv"]))
         start = time.time()
         model.learn(
             config.pretrain_steps,
@@ -184,6 +186,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     ood_env = make_vec_env(
         ENV_ID, n_envs=ft["n_envs"], seed=1000 + seed, env_kwargs=ft["env_kwargs"]
     )
+    model.set_logger(configure(str(folder / "log_finetune"), ["csv"]))
     start = time.time()
     fine_tune(
         model,

@@ -47,6 +47,11 @@ def test_smoke_protocol_writes_every_report_file(smoke):
     assert [row["steps"] for row in run["curve_finetune"]] == [0, 200, 400]
     assert run["curve_finetune"][0]["mean_reward"] == run["ood_before"]["mean_reward"]
     assert run["ood_after"]["episodes"] == 10
+    # SB3's training log of each stage is kept beside the curves (losses, entropy, phi spread).
+    folder = smoke / "runs" / "repmt_sac_seed0"
+    for stage in ("pretrain", "finetune"):
+        header = (folder / f"log_{stage}" / "progress.csv").read_text().splitlines()[0]
+        assert "train/critic_loss" in header.split(","), stage
     table = (smoke / "table.md").read_text()
     assert "| RepMT-SAC | 1 |" in table and "OOD (after) S (%)" in table
 
@@ -106,10 +111,10 @@ def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
     conf = tmp_path / "conf"
     conf.mkdir()
     text = hyperparams_path("sac").read_text().replace("batch_size: 256", "batch_size: 64")
-    (conf / "sac.yml").write_text(text.replace("gradient_steps: 1", "gradient_steps: 2"))
+    (conf / "sac.yml").write_text(text.replace("gradient_steps: 2", "gradient_steps: 3"))
     config = ProtocolConfig.smoke(str(tmp_path / "out"), methods=["sac"], conf_dir=str(conf))
     run_one(config, "sac", 0)
     _, model = load_model(run_dir(config, "sac", 0) / "finetuned.zip")
-    assert model.batch_size == 64 and model.gradient_steps == 2
+    assert model.batch_size == 64 and model.gradient_steps == 3
     with pytest.raises(ValueError, match="not a folder"):
         ProtocolConfig.smoke(str(tmp_path), conf_dir=str(tmp_path / "missing")).validate()

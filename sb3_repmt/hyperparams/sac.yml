@@ -9,10 +9,10 @@ MultiTaskQuad-v0:
   learning_starts: 5000
   buffer_size: 300000
   batch_size: 256
-  learning_rate: !!float 3e-4
+  learning_rate: !!float 7.3e-4
   train_freq: 1
-  gradient_steps: 1
-  gamma: 0.99
-  tau: 0.005
+  gradient_steps: 2
+  gamma: 0.98
+  tau: 0.02
   ent_coef: 'auto'
   policy_kwargs: "dict(net_arch=[128, 128])"
