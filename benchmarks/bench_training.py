@@ -3,7 +3,7 @@
     python benchmarks/bench_training.py [--warmup 8000] [--steps 4000] [--repeats 3]
 
 Unlike bench_updates.py (random transitions), this times real ``learn()`` calls on the
-environment with the shipped yaml settings (4 envs, one gradient step per 4 env steps), so it
+environment with the shipped yaml settings (4 envs, one gradient step per 2 env steps), so it
 includes the simulator, the rollouts and the numerics of a trained representation. Each model
 first learns ``--warmup`` steps (past learning_starts, so updates run); then the algorithms are
 timed in turn, ``--steps`` env steps each, repeated; the median is reported with its ratio to

@@ -102,6 +102,16 @@ def _task_sets(values: Sequence[str] | None) -> list[str]:
     return names
 
 
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
 def cmd_finetune(args: argparse.Namespace) -> None:
     """Load, freeze the representation (RepMT-SAC, CTRL-SAC), train on new tasks, save."""
     from stable_baselines3.common.env_util import make_vec_env
@@ -138,6 +148,7 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         total_timesteps=steps,
         learning_starts=learning_starts,
         freeze=freeze,
+        critic_warmup_updates=args.critic_warmup,
         progress_bar=args.progress,
     )
     output = (
@@ -306,6 +317,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-n", "--n-timesteps", type=int, default=-1, help="steps (default: yaml)")
     p.add_argument("--learning-starts", type=int, default=-1, help="warm-up steps (default: yaml)")
     p.add_argument("--no-freeze", action="store_true", help="also train phi and mu")
+    p.add_argument(
+        "--critic-warmup",
+        type=_non_negative_int,
+        default=0,
+        metavar="N",
+        help="first N updates train only the critic (default 0)",
+    )
     p.add_argument("--output", help="where to save (default: MODEL_finetuned_<set>.zip)")
     p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.add_argument("-tb", "--tensorboard-log", default="", help="TensorBoard log folder")

@@ -64,6 +64,24 @@ def test_sac_finetune_trains_everything(trained, tmp_path):
     assert detect_algorithm(out) == "sac"
 
 
+def test_finetune_critic_warmup_keeps_the_actor(trained, tmp_path):
+    out = tmp_path / "warm.zip"
+    argv = ["finetune", str(trained["ctrl_sac"]), "-n", "150", "--learning-starts", "100"]
+    assert main([*argv, "--critic-warmup", "1000", "--output", str(out)]) == 0
+    (_, before), (_, after) = load_model(trained["ctrl_sac"]), load_model(out)
+    actor = zip(before.actor.parameters(), after.actor.parameters(), strict=True)
+    assert all(a.equal(b) for a, b in actor)
+    critic = zip(before.critic.parameters(), after.critic.parameters(), strict=True)
+    assert not all(a.equal(b) for a, b in critic)
+
+
+def test_negative_critic_warmup_is_refused(trained, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["finetune", str(trained["sac"]), "--critic-warmup", "-1"])
+    assert exit_info.value.code == 2
+    assert "expected a non-negative integer" in capsys.readouterr().err
+
+
 def test_user_tasks_finetune(trained, tmp_path):
     out = tmp_path / "user.zip"
     tasks = "0,0.5,0.5,0,0,0,0;0,0,0,0.3,0,0,0"

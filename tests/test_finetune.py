@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import CheckpointCallback
 from toy_envs import PointMassTasks
@@ -72,3 +73,41 @@ def test_checkpoints_during_fine_tuning_load_as_the_algorithm(tmp_path):
     (path,) = tmp_path.glob("ft_*.zip")
     loaded = RepMTSAC.load(path)
     assert type(loaded) is RepMTSAC and loaded.representation_frozen
+
+
+def _params(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _changed(before, module):
+    return any(not th.equal(a, b) for a, b in zip(before, module.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("algo", ["sac", "repmt_sac"])
+def test_critic_warmup_holds_the_actor_and_entropy_then_releases_them(algo):
+    if algo == "sac":
+        model = make_sac()
+    else:
+        model = RepMTSAC(
+            "RepMTPolicy",
+            PointMassTasks(),
+            policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
+            batch_size=32,
+            learning_starts=50,
+            seed=0,
+        )
+    model.learn(100)
+    actor, critic = _params(model.actor), _params(model.critic)
+    log_ent_coef = model.log_ent_coef.detach().clone()
+    kwargs = {"freeze": algo != "sac", "learning_starts": 20, "critic_warmup_updates": 40}
+    fine_tune(model, None, total_timesteps=60, **kwargs)  # exactly 40 updates
+    assert not _changed(actor, model.actor) and th.equal(log_ent_coef, model.log_ent_coef)
+    assert _changed(critic, model.critic)
+    assert type(model) in (SAC, RepMTSAC)
+    fine_tune(model, None, total_timesteps=30, **{**kwargs, "critic_warmup_updates": 5})
+    assert _changed(actor, model.actor) and not th.equal(log_ent_coef, model.log_ent_coef)
+
+
+def test_negative_critic_warmup_is_an_error():
+    with pytest.raises(ValueError, match="critic_warmup_updates must be a non-negative"):
+        fine_tune(make_sac(), None, total_timesteps=10, freeze=False, critic_warmup_updates=-1)

@@ -9,7 +9,6 @@ algorithms) freezes phi and mu first.
 
 from __future__ import annotations
 
-import functools
 from typing import Any, Literal, TypeVar
 
 from stable_baselines3.common.base_class import maybe_make_env
@@ -20,22 +19,36 @@ from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 ModelT = TypeVar("ModelT", bound=OffPolicyAlgorithm)
 
 
-@functools.cache
-def _with_policy_warmup(algorithm: type[OffPolicyAlgorithm]) -> type[OffPolicyAlgorithm]:
-    """A subclass of ``algorithm`` whose policy acts during the warm-up.
+def _fine_tuning_class(
+    algorithm: type[OffPolicyAlgorithm], policy_warmup: bool, actor_frozen_until: int
+) -> type[OffPolicyAlgorithm]:
+    """A subclass of ``algorithm`` for one fine-tuning run.
 
-    SB3 draws uniform actions while ``num_timesteps < learning_starts``; this subclass passes
-    ``learning_starts=0`` to ``_sample_action`` instead. :func:`fine_tune` swaps the model's
-    class for the duration of the warm-up run only, which keeps saves made meanwhile (by a
-    checkpoint callback) exactly as usual: SB3 saves the model's attributes, not its class.
+    With ``policy_warmup``, the policy acts during the warm-up: SB3 draws uniform actions while
+    ``num_timesteps < learning_starts``, and this subclass passes ``learning_starts=0`` to
+    ``_sample_action`` instead. While ``_n_updates < actor_frozen_until``, the learning rates of
+    the actor and of the entropy coefficient are set to 0 after SB3 sets them, so that only the
+    critic learns (Adam with a zero learning rate leaves the parameters unchanged).
+    :func:`fine_tune` swaps the model's class for the duration of the run only, which keeps
+    saves made meanwhile (by a checkpoint callback) exactly as usual: SB3 saves the model's
+    attributes, not its class.
     """
 
-    class PolicyWarmup(algorithm):  # type: ignore[valid-type, misc]
+    class FineTuning(algorithm):  # type: ignore[valid-type, misc]
         def _sample_action(self, learning_starts: int, *args: Any, **kwargs: Any) -> Any:
-            return super()._sample_action(0, *args, **kwargs)
+            if policy_warmup:
+                learning_starts = 0
+            return super()._sample_action(learning_starts, *args, **kwargs)
 
-    PolicyWarmup.__name__ = PolicyWarmup.__qualname__ = algorithm.__name__
-    return PolicyWarmup
+        def _update_learning_rate(self, optimizers: Any) -> None:
+            super()._update_learning_rate(optimizers)
+            if self._n_updates < actor_frozen_until:
+                for optimizer in (self.actor.optimizer, getattr(self, "ent_coef_optimizer", None)):
+                    for group in getattr(optimizer, "param_groups", []):
+                        group["lr"] = 0.0
+
+    FineTuning.__name__ = FineTuning.__qualname__ = algorithm.__name__
+    return FineTuning
 
 
 def reset_replay_buffer(model: OffPolicyAlgorithm) -> None:
@@ -63,6 +76,7 @@ def fine_tune(
     reset_buffer: bool = True,
     freeze: bool = True,
     warmup: Literal["policy", "random"] = "policy",
+    critic_warmup_updates: int = 0,
     callback: MaybeCallback = None,
     log_interval: int = 4,
     tb_log_name: str | None = None,
@@ -84,6 +98,9 @@ def fine_tune(
         False fine-tunes every network, which is the only choice for a plain SAC model
     :param warmup: who acts during the warm-up: ``"policy"`` (the pretrained stochastic policy,
         so the warm-up data are relevant to it) or ``"random"`` (uniform actions, as SB3)
+    :param critic_warmup_updates: number of first gradient steps in which only the critic
+        (for RepMT/CTRL-SAC: the task heads w) learns, while the actor and the entropy
+        coefficient keep their pretrained values; 0 updates everything from the start
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
@@ -92,6 +109,10 @@ def fine_tune(
     """
     if warmup not in ("policy", "random"):
         raise ValueError(f"warmup must be 'policy' or 'random', not {warmup!r}")
+    if critic_warmup_updates < 0:
+        raise ValueError(
+            f"critic_warmup_updates must be a non-negative int, got {critic_warmup_updates!r}"
+        )
     if freeze:
         if not hasattr(model, "freeze_representation"):
             raise ValueError(
@@ -111,8 +132,10 @@ def fine_tune(
     if learning_starts is not None:
         model.learning_starts = learning_starts
     algorithm = type(model)
-    if warmup == "policy":
-        model.__class__ = _with_policy_warmup(algorithm)
+    if warmup == "policy" or critic_warmup_updates > 0:
+        model.__class__ = _fine_tuning_class(
+            algorithm, warmup == "policy", model._n_updates + critic_warmup_updates
+        )
     try:
         return model.learn(
             total_timesteps=total_timesteps,

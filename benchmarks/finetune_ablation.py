@@ -1,0 +1,182 @@
+"""Fine-tuning variants on the pretrained models of a protocol run: what causes the OOD dip?
+
+    python benchmarks/finetune_ablation.py --protocol docs/results/cpu_150k \
+        --out docs/results/cpu_150k/finetune_ablation [--methods repmt_sac ctrl_sac] \
+        [--variants critic_warmup no_freeze] [--workers 2]
+
+Every ``runs/<method>_seed<k>/pretrained.zip`` of the protocol folder is fine-tuned on the OOD
+set once per variant, with the protocol's own fine-tuning budget, warm-up, env seed and OOD
+evaluations (read from the folder's ``config.json``), so the only difference to the protocol's
+"OOD after" is the variant:
+
+- ``shipped``: what the protocol does (frozen representation, policy warm-up); reruns it;
+- ``critic_warmup``: the same, but the first ``--critic-warmup`` updates train only the critic;
+- ``no_freeze``: phi and mu are trained too;
+- ``random_warmup``: uniform random actions during the warm-up instead of the policy's.
+
+Results go to ``<out>/results.jsonl`` (one line per method, seed and variant, with the OOD
+curve) and ``<out>/table.md``; a rerun skips the lines already there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+VARIANTS = ("shipped", "critic_warmup", "no_freeze", "random_warmup")
+
+
+def run_variant(
+    protocol: str, out: str, method: str, seed: int, variant: str, critic_warmup: int
+) -> dict[str, Any]:
+    """Fine-tune one pretrained model with one variant; return its OOD curve and result."""
+    import torch as th
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_repmt.common.finetune import fine_tune
+    from sb3_repmt.evaluation import algorithm_classes, evaluate
+    from sb3_repmt.reproduce import ENV_ID, ProtocolConfig, _curve_callback, run_dir
+    from sb3_repmt.zoo import model_settings
+
+    th.set_num_threads(1)
+    saved = json.loads((Path(protocol) / "config.json").read_text())
+    config = ProtocolConfig(**{**saved, "out": protocol})  # the folder may have moved
+    folder = run_dir(config, method, seed)
+    model = algorithm_classes()[method].load(folder / "pretrained.zip", device="cpu")
+    ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
+    learning_starts = config.finetune_learning_starts
+    if learning_starts is None:
+        learning_starts = int(ft["model_kwargs"].get("learning_starts", 0))
+    env = make_vec_env(ENV_ID, n_envs=ft["n_envs"], seed=1000 + seed, env_kwargs=ft["env_kwargs"])
+    log_dir = Path(out) / f"{method}_seed{seed}_{variant}"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    callback = _curve_callback(
+        log_dir, "finetune", "ood", config.finetune_eval_every, config.finetune_steps, 1
+    )
+
+    start = time.time()
+    fine_tune(
+        model,
+        env,
+        total_timesteps=config.finetune_steps,
+        learning_starts=learning_starts,
+        freeze=method != "sac" and variant != "no_freeze",
+        warmup="random" if variant == "random_warmup" else "policy",
+        critic_warmup_updates=critic_warmup if variant == "critic_warmup" else 0,
+        callback=callback,
+    )
+    after = evaluate(model, "ood", episodes_per_task=config.episodes_per_task)["ood"]
+    return {
+        "method": method,
+        "seed": seed,
+        "variant": variant,
+        "critic_warmup_updates": critic_warmup if variant == "critic_warmup" else 0,
+        "ood_after": after,
+        "curve": [json.loads(line) for line in (log_dir / "curve_finetune.jsonl").open()],
+        "wall_s": time.time() - start,
+    }
+
+
+def table(rows: list[dict[str, Any]], protocol: str) -> str:
+    """Markdown: OOD reward and success after fine-tuning, mean and std over seeds, beside the
+    protocol's own "OOD before" and "OOD after" of the same pretrained models."""
+    metrics: dict[tuple[str, int], dict[str, Any]] = {}
+    for row in rows:
+        key = (row["method"], row["seed"])
+        path = Path(protocol) / "runs" / f"{key[0]}_seed{key[1]}" / "metrics.json"
+        if key not in metrics and path.is_file():
+            metrics[key] = json.loads(path.read_text())
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for key, m in sorted(metrics.items()):
+        groups.setdefault((key[0], "(protocol) before"), []).append(m["ood_before"])
+        groups.setdefault((key[0], "(protocol) after"), []).append(m["ood_after"])
+    for row in rows:
+        groups.setdefault((row["method"], row["variant"]), []).append(row["ood_after"])
+
+    def stat(values: list[float]) -> str:
+        spread = statistics.pstdev(values) if len(values) > 1 else 0.0
+        return f"{statistics.fmean(values):.1f} ± {spread:.1f}"
+
+    lines = [
+        "| method | fine-tuning | seeds | OOD R | OOD S (%) | OOD RMS error (m) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (method, variant), group in sorted(groups.items()):
+        lines.append(
+            f"| {method} | {variant} | {len(group)} "
+            f"| {stat([g['mean_reward'] for g in group])} "
+            f"| {stat([100 * g['success_rate'] for g in group])} "
+            f"| {stat([g['mean_rms_error'] for g in group])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--protocol", required=True, help="a finished `sb3-repmt reproduce` folder")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--methods", nargs="+", default=["repmt_sac", "ctrl_sac"])
+    parser.add_argument("--variants", nargs="+", default=["critic_warmup", "no_freeze"])
+    parser.add_argument("--critic-warmup", type=int, default=2500, help="updates (critic_warmup)")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    unknown = sorted(set(args.variants) - set(VARIANTS))
+    if unknown:
+        parser.error(f"unknown variant(s) {unknown}; accepted: {list(VARIANTS)}")
+    protocol = Path(args.protocol)
+    if not (protocol / "config.json").is_file():
+        parser.error(f"{protocol} has no config.json: it is not a `sb3-repmt reproduce` folder")
+    seeds = json.loads((protocol / "config.json").read_text())["seeds"]
+    missing = [
+        f"{m}_seed{s}"
+        for m in args.methods
+        for s in range(seeds)
+        if not (protocol / "runs" / f"{m}_seed{s}" / "pretrained.zip").is_file()
+    ]
+    if missing:
+        parser.error(f"no pretrained.zip yet for {missing}: let the protocol pretrain them first")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results_file = out / "results.jsonl"
+    rows = (
+        [json.loads(line) for line in results_file.read_text().splitlines()]
+        if (results_file.is_file())
+        else []
+    )
+    done = {(r["method"], r["seed"], r["variant"]) for r in rows}
+    todo = [
+        (m, s, v)
+        for v in args.variants
+        for m in args.methods
+        for s in range(seeds)
+        if (m, s, v) not in done
+    ]
+    print(f"{len(done)} done, {len(todo)} to run with {args.workers} worker(s)", flush=True)
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        futures = [
+            pool.submit(run_variant, str(protocol), str(out), m, s, v, args.critic_warmup)
+            for m, s, v in todo
+        ]
+        for future in futures:
+            row = future.result()
+            rows.append(row)
+            with results_file.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            after = row["ood_after"]
+            print(
+                f"{row['method']} seed {row['seed']} {row['variant']}: OOD reward "
+                f"{after['mean_reward']:.1f}, success {after['success_rate']:.0%}",
+                flush=True,
+            )
+    (out / "table.md").write_text(table(rows, str(protocol)))
+    print((out / "table.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
