@@ -273,6 +273,7 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
             "episodes_per_task": args.episodes_per_task,
             "workers": args.workers,
             "conf_dir": args.conf_dir,
+            "finetune_critic_warmup": args.finetune_critic_warmup,
         }.items()
         if v is not None
     }
@@ -357,6 +358,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--smoke", action="store_true", help="a budget of a couple of minutes")
     p.add_argument(
         "--conf-dir", help="folder of <method>[_finetune].yml files replacing the shipped ones"
+    )
+    p.add_argument(
+        "--finetune-critic-warmup",
+        type=_non_negative_int,
+        metavar="N",
+        help="first N fine-tuning updates train only the critic (default 0)",
     )
     p.set_defaults(func=cmd_reproduce)
     return parser

@@ -49,6 +49,8 @@ class ProtocolConfig:
     :param workers: parallel worker processes (one torch thread each).
     :param conf_dir: a folder of rl-zoo yaml files (``<method>.yml``, ``<method>_finetune.yml``)
         that replace the shipped ones; None uses the shipped hyperparameters.
+    :param finetune_critic_warmup: first fine-tuning updates that train only the critic
+        (``critic_warmup_updates`` of :func:`sb3_repmt.common.finetune.fine_tune`).
     """
 
     out: str
@@ -63,6 +65,7 @@ class ProtocolConfig:
     finetune_learning_starts: int | None = None
     workers: int = 2
     conf_dir: str | None = None
+    finetune_critic_warmup: int = 0
 
     @classmethod
     def smoke(cls, out: str, **overrides: Any) -> ProtocolConfig:
@@ -90,6 +93,10 @@ class ProtocolConfig:
         for name in ("seeds", "pretrain_steps", "finetune_steps", "eval_every", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.finetune_critic_warmup < 0:
+            raise ValueError(
+                f"finetune_critic_warmup must be at least 0, got {self.finetune_critic_warmup}"
+            )
 
 
 def run_dir(config: ProtocolConfig, method: str, seed: int) -> Path:
@@ -194,6 +201,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         total_timesteps=config.finetune_steps,
         learning_starts=learning_starts,
         freeze=method != "sac",
+        critic_warmup_updates=config.finetune_critic_warmup,
         callback=_curve_callback(
             folder,
             "finetune",

@@ -101,6 +101,8 @@ def test_bad_protocol_arguments(tmp_path, capsys):
     assert "unknown method" in capsys.readouterr().err
     assert main(["reproduce", "--out", str(tmp_path), "--seeds", "0"]) == 2
     assert "seeds must be at least 1" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="finetune_critic_warmup must be at least 0"):
+        ProtocolConfig(out=str(tmp_path), finetune_critic_warmup=-5).validate()
 
 
 def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
@@ -112,9 +114,15 @@ def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
     conf.mkdir()
     text = hyperparams_path("sac").read_text().replace("batch_size: 256", "batch_size: 64")
     (conf / "sac.yml").write_text(text.replace("gradient_steps: 2", "gradient_steps: 3"))
-    config = ProtocolConfig.smoke(str(tmp_path / "out"), methods=["sac"], conf_dir=str(conf))
+    config = ProtocolConfig.smoke(
+        str(tmp_path / "out"), methods=["sac"], conf_dir=str(conf), finetune_critic_warmup=10**6
+    )
     run_one(config, "sac", 0)
     _, model = load_model(run_dir(config, "sac", 0) / "finetuned.zip")
     assert model.batch_size == 64 and model.gradient_steps == 3
+    # every fine-tuning update was a critic warm-up update: the actor is the pretrained one
+    _, pretrained = load_model(run_dir(config, "sac", 0) / "pretrained.zip")
+    actors = zip(pretrained.actor.parameters(), model.actor.parameters(), strict=True)
+    assert all(a.equal(b) for a, b in actors)
     with pytest.raises(ValueError, match="not a folder"):
         ProtocolConfig.smoke(str(tmp_path), conf_dir=str(tmp_path / "missing")).validate()
