@@ -135,3 +135,42 @@ def task_family(path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def training_diagnostics(
+    runs: Sequence[dict[str, Any]], methods: Sequence[str], path: Path
+) -> None:
+    """SB3's training log of pretraining, one line per run: critic loss, entropy coefficient,
+    and for the representation methods the contrastive accuracy and phi's spread (collapse)."""
+    plt = _pyplot()
+    panels = [
+        ("train/critic_loss", "critic (TD) loss", "log"),
+        ("train/ent_coef", "entropy coefficient", "log"),
+        ("train/feature_accuracy", "contrastive top-1 accuracy", "linear"),
+        ("train/phi_spread", "phi spread (mean per-dim std)", "linear"),
+    ]
+    fig, axes = plt.subplots(1, len(panels), figsize=(16, 3.6))
+    colors = {m: f"C{i}" for i, m in enumerate(methods)}
+    for ax, (key, title, scale) in zip(axes, panels, strict=True):
+        for method in methods:
+            first = True
+            for run in runs:
+                log = run.get("train_log_pretrain") or {}
+                if run["method"] != method or key not in log:
+                    continue
+                points = [(s, v) for s, v in zip(log["steps"], log[key], strict=True) if v]
+                if points:
+                    steps, values = zip(*points, strict=True)
+                    label = LABELS[method] if first else None
+                    ax.plot(steps, values, color=colors[method], alpha=0.7, lw=1, label=label)
+                    first = False
+        ax.set_title(title, fontsize=10)
+        ax.set_yscale(scale)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.suptitle("Pretraining, SB3 training log (one line per seed)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

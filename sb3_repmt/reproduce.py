@@ -13,6 +13,7 @@ flight.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import platform
@@ -330,8 +331,44 @@ def _load_runs(config: ProtocolConfig) -> list[dict[str, Any]]:
                 run[f"curve_{stage}"] = [json.loads(line) for line in lines if line]
             # The fine-tuning curve starts where pretraining left the OOD suite.
             run["curve_finetune"].insert(0, {"steps": 0, "wall_s": 0.0, **run["ood_before"]})
+            for stage in ("pretrain", "finetune"):
+                run[f"train_log_{stage}"] = read_train_log(folder / f"log_{stage}" / "progress.csv")
             runs.append(run)
     return runs
+
+
+TRAIN_LOG_KEYS = (
+    "train/critic_loss",
+    "train/actor_loss",
+    "train/ent_coef",
+    "train/feature_loss",
+    "train/feature_accuracy",
+    "train/phi_spread",
+    "rollout/ep_rew_mean",
+)
+
+
+def read_train_log(path: Path) -> dict[str, list[float | None]]:
+    """The columns of SB3's ``progress.csv`` that explain training, keyed by name.
+
+    ``steps`` holds ``time/total_timesteps``; a missing value (e.g. the feature loss of SAC, or
+    the losses before the first update) is None. A missing file gives an empty dict.
+    """
+    if not path.is_file():
+        return {}
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+
+    def number(text: str | None) -> float | None:
+        return float(text) if text not in (None, "") else None
+
+    log: dict[str, list[float | None]] = {
+        "steps": [number(row.get("time/total_timesteps")) for row in rows]
+    }
+    for key in TRAIN_LOG_KEYS:
+        if any(row.get(key) for row in rows):
+            log[key] = [number(row.get(key)) for row in rows]
+    return log
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -440,5 +477,6 @@ def write_report(config: ProtocolConfig, wall_s: float | None = None) -> dict[st
         report_figures.learning_curves(runs, config.methods, out / "learning_curves.png")
         report_figures.finetune_curves(runs, config.methods, out / "finetune_curves.png")
         report_figures.ood_trajectories(config, out / "ood_trajectories.png")
+        report_figures.training_diagnostics(runs, config.methods, out / "training_log.png")
     report_figures.task_family(out / "task_family.png")
     return results

@@ -29,6 +29,7 @@ def test_smoke_protocol_writes_every_report_file(smoke):
         "finetune_curves.png",
         "ood_trajectories.png",
         "task_family.png",
+        "training_log.png",
     ):
         assert (smoke / name).is_file(), name
     results = json.loads((smoke / "results.json").read_text())
@@ -52,6 +53,9 @@ def test_smoke_protocol_writes_every_report_file(smoke):
     for stage in ("pretrain", "finetune"):
         header = (folder / f"log_{stage}" / "progress.csv").read_text().splitlines()[0]
         assert "train/critic_loss" in header.split(","), stage
+    log = run["train_log_pretrain"]  # ... and read into results.json
+    assert len(log["steps"]) == len(log["train/critic_loss"]) >= 1
+    assert "train/phi_spread" in log and log["steps"] == sorted(log["steps"])
     table = (smoke / "table.md").read_text()
     assert "| RepMT-SAC | 1 |" in table and "OOD (after) S (%)" in table
 
