@@ -11,11 +11,13 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 
 - ``shipped``: what the protocol does (frozen representation, policy warm-up); reruns it;
 - ``critic_warmup``: the same, but the first ``--critic-warmup`` updates train only the critic;
+- ``low_lr``: the same, with every learning rate at ``--low-lr`` (the paper's code: 1e-4);
 - ``no_freeze``: phi and mu are trained too;
 - ``random_warmup``: uniform random actions during the warm-up instead of the policy's.
 
 Results go to ``<out>/results.jsonl`` (one line per method, seed and variant, with the OOD
-curve) and ``<out>/table.md``; a rerun skips the lines already there.
+curve and SB3's training log) and ``<out>/table.md``; a rerun skips the lines already there.
+Each variant run keeps its curve and ``progress.csv`` in ``<out>/runs/``.
 """
 
 from __future__ import annotations
@@ -29,19 +31,32 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-VARIANTS = ("shipped", "critic_warmup", "no_freeze", "random_warmup")
+VARIANTS = ("shipped", "critic_warmup", "low_lr", "no_freeze", "random_warmup")
 
 
 def run_variant(
-    protocol: str, out: str, method: str, seed: int, variant: str, critic_warmup: int
+    protocol: str,
+    out: str,
+    method: str,
+    seed: int,
+    variant: str,
+    critic_warmup: int,
+    low_lr: float,
 ) -> dict[str, Any]:
     """Fine-tune one pretrained model with one variant; return its OOD curve and result."""
     import torch as th
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
 
     from sb3_repmt.common.finetune import fine_tune
     from sb3_repmt.evaluation import algorithm_classes, evaluate
-    from sb3_repmt.reproduce import ENV_ID, ProtocolConfig, _curve_callback, run_dir
+    from sb3_repmt.reproduce import (
+        ENV_ID,
+        ProtocolConfig,
+        curve_callback,
+        read_train_log,
+        run_dir,
+    )
     from sb3_repmt.zoo import model_settings
 
     th.set_num_threads(1)
@@ -49,14 +64,18 @@ def run_variant(
     config = ProtocolConfig(**{**saved, "out": protocol})  # the folder may have moved
     folder = run_dir(config, method, seed)
     model = algorithm_classes()[method].load(folder / "pretrained.zip", device="cpu")
+    if variant == "low_lr":
+        model.learning_rate = low_lr
+        model._setup_lr_schedule()
     ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
     learning_starts = config.finetune_learning_starts
     if learning_starts is None:
         learning_starts = int(ft["model_kwargs"].get("learning_starts", 0))
     env = make_vec_env(ENV_ID, n_envs=ft["n_envs"], seed=1000 + seed, env_kwargs=ft["env_kwargs"])
-    log_dir = Path(out) / f"{method}_seed{seed}_{variant}"
+    log_dir = Path(out) / "runs" / f"{method}_seed{seed}_{variant}"
     log_dir.mkdir(parents=True, exist_ok=True)
-    callback = _curve_callback(
+    model.set_logger(configure(str(log_dir), ["csv"]))  # SB3's training log, progress.csv
+    callback = curve_callback(
         log_dir, "finetune", "ood", config.finetune_eval_every, config.finetune_steps, 1
     )
 
@@ -77,7 +96,9 @@ def run_variant(
         "seed": seed,
         "variant": variant,
         "critic_warmup_updates": critic_warmup if variant == "critic_warmup" else 0,
+        "learning_rate": model.lr_schedule(1.0),
         "ood_after": after,
+        "train_log": read_train_log(log_dir / "progress.csv"),
         "curve": [json.loads(line) for line in (log_dir / "curve_finetune.jsonl").open()],
         "wall_s": time.time() - start,
     }
@@ -124,6 +145,7 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=["repmt_sac", "ctrl_sac"])
     parser.add_argument("--variants", nargs="+", default=["critic_warmup", "no_freeze"])
     parser.add_argument("--critic-warmup", type=int, default=2500, help="updates (critic_warmup)")
+    parser.add_argument("--low-lr", type=float, default=1e-4, help="learning rate (low_lr)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     unknown = sorted(set(args.variants) - set(VARIANTS))
@@ -160,7 +182,9 @@ def main() -> None:
     print(f"{len(done)} done, {len(todo)} to run with {args.workers} worker(s)", flush=True)
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         futures = [
-            pool.submit(run_variant, str(protocol), str(out), m, s, v, args.critic_warmup)
+            pool.submit(
+                run_variant, str(protocol), str(out), m, s, v, args.critic_warmup, args.low_lr
+            )
             for m, s, v in todo
         ]
         for future in futures:

@@ -111,7 +111,7 @@ def _write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)  # atomic: a crash never leaves half a file
 
 
-def _curve_callback(
+def curve_callback(
     folder: Path, stage: str, task_set: str, every: int, total: int, episodes_per_task: int
 ) -> Any:
     """An SB3 callback that evaluates a suite every ``every`` steps into ``curve_<stage>.jsonl``
@@ -177,7 +177,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         start = time.time()
         model.learn(
             config.pretrain_steps,
-            callback=_curve_callback(
+            callback=curve_callback(
                 folder, "pretrain", "source", config.eval_every, config.pretrain_steps, 2
             ),
         )
@@ -203,7 +203,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         learning_starts=learning_starts,
         freeze=method != "sac",
         critic_warmup_updates=config.finetune_critic_warmup,
-        callback=_curve_callback(
+        callback=curve_callback(
             folder,
             "finetune",
             "ood",
