@@ -263,7 +263,8 @@ def run_protocol(config: ProtocolConfig, log: Any = print) -> dict[str, Any]:
     if config_file.is_file():
         previous = json.loads(config_file.read_text())
         if previous != asdict(config):
-            changed = sorted(k for k in previous if previous[k] != asdict(config).get(k))
+            current = asdict(config)
+            changed = sorted(k for k in {*previous, *current} if previous.get(k) != current.get(k))
             log(
                 f"note: config differs from the earlier call in {out} ({changed}); finished "
                 "runs are kept as they are"
