@@ -23,6 +23,17 @@ def make_sac(**kwargs):
     )
 
 
+def make_repmt(learning_starts=50):
+    return RepMTSAC(
+        "RepMTPolicy",
+        PointMassTasks(),
+        policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
+        batch_size=32,
+        learning_starts=learning_starts,
+        seed=0,
+    )
+
+
 def test_sac_fine_tune_after_load(tmp_path):
     model = make_sac()
     model.learn(100)
@@ -59,14 +70,7 @@ def test_policy_warmup_for_sac(warmup, policy_calls):
 
 
 def test_checkpoints_during_fine_tuning_load_as_the_algorithm(tmp_path):
-    model = RepMTSAC(
-        "RepMTPolicy",
-        PointMassTasks(),
-        policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
-        batch_size=32,
-        learning_starts=20,
-        seed=0,
-    )
+    model = make_repmt(learning_starts=20)
     model.learn(40)
     checkpoint = CheckpointCallback(save_freq=50, save_path=str(tmp_path), name_prefix="ft")
     fine_tune(model, None, total_timesteps=60, learning_starts=30, callback=checkpoint)
@@ -85,17 +89,7 @@ def _changed(before, module):
 
 @pytest.mark.parametrize("algo", ["sac", "repmt_sac"])
 def test_critic_warmup_holds_the_actor_and_entropy_then_releases_them(algo):
-    if algo == "sac":
-        model = make_sac()
-    else:
-        model = RepMTSAC(
-            "RepMTPolicy",
-            PointMassTasks(),
-            policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
-            batch_size=32,
-            learning_starts=50,
-            seed=0,
-        )
+    model = make_sac() if algo == "sac" else make_repmt()
     model.learn(100)
     actor, critic = _params(model.actor), _params(model.critic)
     log_ent_coef = model.log_ent_coef.detach().clone()
