@@ -17,7 +17,7 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 
 Results go to ``<out>/results.jsonl`` (one line per method, seed and variant, with the OOD
 curve and SB3's training log) and ``<out>/table.md``; a rerun skips the lines already there.
-Each variant run keeps its curve and ``progress.csv`` in ``<out>/runs/``.
+Each variant run keeps its curve and SB3's CSV log in ``<out>/runs/``.
 """
 
 from __future__ import annotations
@@ -25,13 +25,20 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 VARIANTS = ("shipped", "critic_warmup", "low_lr", "no_freeze", "random_warmup")
+
+
+def load_config(protocol: str) -> Any:
+    """The ``ProtocolConfig`` of a protocol folder (which may have moved since the run)."""
+    from sb3_repmt.reproduce import ProtocolConfig
+
+    saved = json.loads((Path(protocol) / "config.json").read_text())
+    return ProtocolConfig(**{**saved, "out": protocol})
 
 
 def run_variant(
@@ -45,72 +52,52 @@ def run_variant(
 ) -> dict[str, Any]:
     """Fine-tune one pretrained model with one variant; return its OOD curve and result."""
     import torch as th
-    from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.logger import configure
 
-    from sb3_repmt.common.finetune import fine_tune
     from sb3_repmt.evaluation import algorithm_classes, evaluate
-    from sb3_repmt.reproduce import (
-        ENV_ID,
-        ProtocolConfig,
-        curve_callback,
-        read_train_log,
-        run_dir,
-    )
-    from sb3_repmt.zoo import model_settings
+    from sb3_repmt.reproduce import fine_tune_stage, read_train_log, run_dir
 
     th.set_num_threads(1)
-    saved = json.loads((Path(protocol) / "config.json").read_text())
-    config = ProtocolConfig(**{**saved, "out": protocol})  # the folder may have moved
-    folder = run_dir(config, method, seed)
-    model = algorithm_classes()[method].load(folder / "pretrained.zip", device="cpu")
+    config = load_config(protocol)
+    model = algorithm_classes()[method].load(
+        run_dir(config, method, seed) / "pretrained.zip", device="cpu"
+    )
     if variant == "low_lr":
         model.learning_rate = low_lr
         model._setup_lr_schedule()
-    ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
-    learning_starts = config.finetune_learning_starts
-    if learning_starts is None:
-        learning_starts = int(ft["model_kwargs"].get("learning_starts", 0))
-    env = make_vec_env(ENV_ID, n_envs=ft["n_envs"], seed=1000 + seed, env_kwargs=ft["env_kwargs"])
-    log_dir = Path(out) / "runs" / f"{method}_seed{seed}_{variant}"
-    log_dir.mkdir(parents=True, exist_ok=True)
-    model.set_logger(configure(str(log_dir), ["csv"]))  # SB3's training log, progress.csv
-    callback = curve_callback(
-        log_dir, "finetune", "ood", config.finetune_eval_every, config.finetune_steps, 1
-    )
-
-    start = time.time()
-    fine_tune(
-        model,
-        env,
-        total_timesteps=config.finetune_steps,
-        learning_starts=learning_starts,
-        freeze=method != "sac" and variant != "no_freeze",
-        warmup="random" if variant == "random_warmup" else "policy",
-        critic_warmup_updates=critic_warmup if variant == "critic_warmup" else 0,
-        callback=callback,
-    )
+    overrides: dict[str, Any] = {}
+    if variant == "no_freeze":
+        overrides["freeze"] = False
+    if variant == "random_warmup":
+        overrides["warmup"] = "random"
+    if variant == "critic_warmup":
+        overrides["critic_warmup_updates"] = critic_warmup
+    folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}"
+    folder.mkdir(parents=True, exist_ok=True)
+    wall_s = fine_tune_stage(config, method, seed, model, folder, **overrides)
     after = evaluate(model, "ood", episodes_per_task=config.episodes_per_task)["ood"]
     return {
         "method": method,
         "seed": seed,
         "variant": variant,
-        "critic_warmup_updates": critic_warmup if variant == "critic_warmup" else 0,
+        "critic_warmup_updates": overrides.get("critic_warmup_updates", 0),
         "learning_rate": model.lr_schedule(1.0),
         "ood_after": after,
-        "train_log": read_train_log(log_dir / "progress.csv"),
-        "curve": [json.loads(line) for line in (log_dir / "curve_finetune.jsonl").open()],
-        "wall_s": time.time() - start,
+        "train_log": read_train_log(folder / "log_finetune" / "progress.csv"),
+        "curve": [json.loads(line) for line in (folder / "curve_finetune.jsonl").open()],
+        "wall_s": wall_s,
     }
 
 
 def table(rows: list[dict[str, Any]], protocol: str) -> str:
     """Markdown: OOD reward and success after fine-tuning, mean and std over seeds, beside the
     protocol's own "OOD before" and "OOD after" of the same pretrained models."""
+    from sb3_repmt.reproduce import run_dir
+
+    config = load_config(protocol)
     metrics: dict[tuple[str, int], dict[str, Any]] = {}
     for row in rows:
         key = (row["method"], row["seed"])
-        path = Path(protocol) / "runs" / f"{key[0]}_seed{key[1]}" / "metrics.json"
+        path = run_dir(config, *key) / "metrics.json"
         if key not in metrics and path.is_file():
             metrics[key] = json.loads(path.read_text())
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
@@ -154,12 +141,15 @@ def main() -> None:
     protocol = Path(args.protocol)
     if not (protocol / "config.json").is_file():
         parser.error(f"{protocol} has no config.json: it is not a `sb3-repmt reproduce` folder")
-    seeds = json.loads((protocol / "config.json").read_text())["seeds"]
+    from sb3_repmt.reproduce import run_dir
+
+    config = load_config(str(protocol))
+    seeds = config.seeds
     missing = [
         f"{m}_seed{s}"
         for m in args.methods
         for s in range(seeds)
-        if not (protocol / "runs" / f"{m}_seed{s}" / "pretrained.zip").is_file()
+        if not (run_dir(config, m, s) / "pretrained.zip").is_file()
     ]
     if missing:
         parser.error(f"no pretrained.zip yet for {missing}: let the protocol pretrain them first")

@@ -143,13 +143,51 @@ def curve_callback(
     return Curve()
 
 
+def fine_tune_stage(
+    config: ProtocolConfig, method: str, seed: int, model: Any, folder: Path, **overrides: Any
+) -> float:
+    """The protocol's fine-tuning of ``model`` on the OOD set; returns its wall time in s.
+
+    Fresh OOD envs (seed ``1000 + seed``), the fine-tuning yaml's envs and warm-up, SB3's CSV
+    log in ``folder/log_finetune`` and the OOD curve in ``folder/curve_finetune.jsonl``.
+    ``overrides`` replace arguments of :func:`sb3_repmt.common.finetune.fine_tune` (``freeze``,
+    ``warmup``, ``critic_warmup_updates``, ...), which is how the fine-tuning ablation varies
+    this stage and nothing else.
+    """
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
+
+    from sb3_repmt.common.finetune import fine_tune
+    from sb3_repmt.zoo import model_settings
+
+    ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
+    learning_starts = config.finetune_learning_starts
+    if learning_starts is None:
+        learning_starts = int(ft["model_kwargs"].get("learning_starts", 0))
+    ood_env = make_vec_env(
+        ENV_ID, n_envs=ft["n_envs"], seed=1000 + seed, env_kwargs=ft["env_kwargs"]
+    )
+    model.set_logger(configure(str(folder / "log_finetune"), ["csv"]))
+    kwargs: dict[str, Any] = {
+        "learning_starts": learning_starts,
+        "freeze": method != "sac",
+        "critic_warmup_updates": config.finetune_critic_warmup,
+        "callback": curve_callback(
+            folder, "finetune", "ood", config.finetune_eval_every, config.finetune_steps, 1
+        ),
+        **overrides,
+    }
+    start = time.time()
+    fine_tune(model, ood_env, total_timesteps=config.finetune_steps, **kwargs)
+    return time.time() - start
+
+
 def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     """Pretrain, evaluate, fine-tune and evaluate one method and seed; resumes a started run."""
     import torch as th
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.logger import configure
 
-    from sb3_repmt.common.finetune import fine_tune
     from sb3_repmt.evaluation import algorithm_classes, evaluate
     from sb3_repmt.zoo import model_settings
 
@@ -158,7 +196,6 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     folder.mkdir(parents=True, exist_ok=True)
     algo_class = algorithm_classes()[method]
     pre = model_settings(method, conf_dir=config.conf_dir)
-    ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
     timings: dict[str, float] = {}
 
     pretrained = folder / "pretrained.zip"
@@ -188,31 +225,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         )
         _write_json(before_file, {**before, "_timings": timings})
 
-    learning_starts = config.finetune_learning_starts
-    if learning_starts is None:
-        learning_starts = int(ft["model_kwargs"].get("learning_starts", 0))
-    ood_env = make_vec_env(
-        ENV_ID, n_envs=ft["n_envs"], seed=1000 + seed, env_kwargs=ft["env_kwargs"]
-    )
-    model.set_logger(configure(str(folder / "log_finetune"), ["csv"]))
-    start = time.time()
-    fine_tune(
-        model,
-        ood_env,
-        total_timesteps=config.finetune_steps,
-        learning_starts=learning_starts,
-        freeze=method != "sac",
-        critic_warmup_updates=config.finetune_critic_warmup,
-        callback=curve_callback(
-            folder,
-            "finetune",
-            "ood",
-            config.finetune_eval_every,
-            config.finetune_steps,
-            1,
-        ),
-    )
-    timings["finetune_s"] = time.time() - start
+    timings["finetune_s"] = fine_tune_stage(config, method, seed, model, folder)
     model.save(folder / "finetuned.zip")
     after, episodes = evaluate(
         model, "ood", episodes_per_task=config.episodes_per_task, return_episodes=True
@@ -330,10 +343,9 @@ def _load_runs(config: ProtocolConfig) -> list[dict[str, Any]]:
                 curve = folder / f"curve_{stage}.jsonl"
                 lines = curve.read_text().splitlines() if curve.is_file() else []
                 run[f"curve_{stage}"] = [json.loads(line) for line in lines if line]
+                run[f"train_log_{stage}"] = read_train_log(folder / f"log_{stage}" / "progress.csv")
             # The fine-tuning curve starts where pretraining left the OOD suite.
             run["curve_finetune"].insert(0, {"steps": 0, "wall_s": 0.0, **run["ood_before"]})
-            for stage in ("pretrain", "finetune"):
-                run[f"train_log_{stage}"] = read_train_log(folder / f"log_{stage}" / "progress.csv")
             runs.append(run)
     return runs
 

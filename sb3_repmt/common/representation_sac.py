@@ -5,7 +5,7 @@ constructor live here; the two algorithms differ only in their policy (what phi,
 """
 
 from collections import defaultdict
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
@@ -13,7 +13,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
@@ -342,15 +342,7 @@ class RepresentationSAC(SAC):
         self: SelfRepresentationSAC,
         env: GymEnv | str | None,
         total_timesteps: int,
-        learning_starts: int | None = None,
-        reset_buffer: bool = True,
-        freeze: bool = True,
-        warmup: Literal["policy", "random"] = "policy",
-        critic_warmup_updates: int = 0,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str | None = None,
-        progress_bar: bool = False,
+        **kwargs: Any,
     ) -> SelfRepresentationSAC:
         """
         Adapt the model to new tasks for ``total_timesteps`` steps, with fresh warm-up data.
@@ -358,25 +350,13 @@ class RepresentationSAC(SAC):
         Use it after ``load(path, env=new_env)``, where the replay buffer is empty but
         ``num_timesteps`` is already past ``learning_starts`` (so ``learn()`` would skip the
         warm-up), or directly after pre-training. By default it freezes the representation
-        first (the paper's downstream phase). The arguments are those of
-        :func:`sb3_repmt.common.finetune.fine_tune`, which documents each of them.
+        first (the paper's downstream phase). The keyword arguments (``learning_starts``,
+        ``reset_buffer``, ``freeze``, ``warmup``, ``critic_warmup_updates``, ``callback``, ...)
+        are those of :func:`sb3_repmt.common.finetune.fine_tune`, which documents each of them.
 
         :return: the fine-tuned model
         """
-        return fine_tune(
-            self,
-            env,
-            total_timesteps,
-            learning_starts=learning_starts,
-            reset_buffer=reset_buffer,
-            freeze=freeze,
-            warmup=warmup,
-            critic_warmup_updates=critic_warmup_updates,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            progress_bar=progress_bar,
-        )
+        return fine_tune(self, env, total_timesteps, **kwargs)
 
     # ----------------------------------------------------------------------------------------
     # Saving
