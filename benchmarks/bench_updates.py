@@ -92,6 +92,9 @@ def main() -> None:
         "SAC": SAC("MultiInputPolicy", env, policy_kwargs=dict(net_arch=args.net_arch), **common),
         "SAC-fused": SAC("MultiInputPolicy", env, policy_kwargs=sac_fused, **common),
         "RepMTSAC": RepMTSAC("RepMTPolicy", env, policy_kwargs=repmt_kwargs, **common),
+        "RepMT-shared": RepMTSAC(
+            "RepMTPolicy", env, policy_kwargs={**repmt_kwargs, "independent_phi": False}, **common
+        ),
         "CTRLSAC": CTRLSAC("CTRLPolicy", env, policy_kwargs=representation_kwargs, **common),
     }
     rng = np.random.default_rng(0)
@@ -116,14 +119,14 @@ def main() -> None:
         f"steps={args.steps} repeats={args.repeats}"
     )
     print(
-        f"{'algorithm':<10} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
+        f"{'algorithm':<12} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
         f"{'cpu ms':>7} {'x SAC':>7}"
     )
     sac_ms, sac_cpu = statistics.median(wall["SAC"]), statistics.median(cpu["SAC"])
     for name in models:
         ms, cpu_ms = statistics.median(wall[name]), statistics.median(cpu[name])
         print(
-            f"{name:<10} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
+            f"{name:<12} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
             f"{cpu_ms:>7.2f} {cpu_ms / sac_cpu:>7.2f}"
         )
 

@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from multitask_quad.rollout import Episode, evaluate_suite
@@ -110,3 +112,37 @@ def evaluate(
             model, name, episodes_per_task=episodes_per_task, seed=seed, **kwargs
         )
     return (metrics, episodes) if return_episodes else metrics
+
+
+def value_estimates(model: Any, episodes: Sequence[Episode]) -> dict[str, float]:
+    """The critic's value of the episodes' first states against what the episodes earned.
+
+    ``q_s0`` is the mean over episodes of ``min_i Q_i(s_0, pi(s_0))`` (the deterministic action,
+    the one the evaluation flew), ``mc_return_s0`` the mean Monte-Carlo discounted return
+    ``sum_t gamma^t r_t`` of the same episodes. A critic that runs away shows ``q_s0`` far above
+    ``mc_return_s0`` while the TD loss stays small (its targets come from the same critic). The
+    soft critic's Q also holds the entropy bonus, so expect it slightly above the return. An
+    episode cut by the time limit earns less than the critic's infinite-horizon value near its
+    end, which only matters for the first state when the horizon is short against 1 / (1 - gamma).
+
+    :param model: an SB3 actor-critic model with ``critic``, ``gamma`` and ``predict``.
+    :param episodes: episodes of :func:`evaluate` (``return_episodes=True``).
+    :return: ``q_s0`` and ``mc_return_s0``.
+    """
+    import torch as th
+
+    observations = [e.first_observation for e in episodes]
+    if not observations or any(o is None for o in observations):
+        raise ValueError("value_estimates needs episodes that kept their first observation")
+    if isinstance(observations[0], dict):
+        batch = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+    else:
+        batch = np.stack(observations)
+    actions, _ = model.predict(batch, deterministic=True)
+    obs_tensor, _ = model.policy.obs_to_tensor(batch)
+    with th.no_grad():
+        action_tensor = th.as_tensor(model.policy.scale_action(actions), device=model.device)
+        q_values = th.cat(model.critic(obs_tensor, action_tensor.float()), dim=1)
+        q_s0 = q_values.min(dim=1).values.mean().item()
+    returns = [e.discounted_return(model.gamma) for e in episodes]
+    return {"q_s0": float(q_s0), "mc_return_s0": float(np.mean(returns))}

@@ -118,7 +118,7 @@ def curve_callback(
     and keeps ``progress.json`` up to date."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_repmt.evaluation import evaluate
+    from sb3_repmt.evaluation import evaluate, value_estimates
 
     class Curve(BaseCallback):
         def _on_training_start(self) -> None:
@@ -131,8 +131,15 @@ def curve_callback(
             steps = self.num_timesteps
             if steps >= self.next_eval or steps >= total:
                 self.next_eval += every
-                metrics = evaluate(self.model, task_set, episodes_per_task=episodes_per_task)
+                metrics, episodes = evaluate(
+                    self.model, task_set, episodes_per_task=episodes_per_task, return_episodes=True
+                )
                 row = {"steps": steps, "wall_s": time.time() - self.start, **metrics[task_set]}
+                if hasattr(self.model, "critic"):
+                    values = value_estimates(self.model, episodes[task_set])
+                    row.update(values)
+                    for key, value in values.items():
+                        self.logger.record(f"eval/{key}", value)
                 with self.curve.open("a") as f:
                     f.write(json.dumps(row) + "\n")
             if steps % 500 == 0 or steps >= total:

@@ -9,8 +9,8 @@ import torch as th
 from gymnasium import spaces
 from toy_envs import TOY_ENV_ID, PointMassTasks
 
-from sb3_repmt.common.contrastive import contrastive_loss
-from sb3_repmt.common.networks import ObsKeys, check_observation_keys
+from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
+from sb3_repmt.common.networks import EnsembleLinear, ObsKeys, check_observation_keys, ensemble_mlp
 from sb3_repmt.common.utils import resolve_policy_and_env
 
 # ----------------------------------------------------------------------------------------------
@@ -154,3 +154,34 @@ def test_toy_env_is_deterministic():
             path.append(obs["state"])
         paths.append(np.array(path))
     np.testing.assert_array_equal(paths[0], paths[1])
+
+
+def test_contrastive_loss_of_an_ensemble_is_the_mean_of_its_members():
+    gen = th.Generator().manual_seed(3)
+    phi, mu = th.randn(2, 16, 8, generator=gen), th.randn(16, 8, generator=gen)
+    loss, accuracy = contrastive_loss(phi, mu)
+    losses = [contrastive_loss(phi[k], mu) for k in range(2)]
+    assert loss.item() == pytest.approx(np.mean([l_k.item() for l_k, _ in losses]), rel=1e-6)
+    assert accuracy.item() == pytest.approx(np.mean([a_k.item() for _, a_k in losses]))
+    assert feature_spread(phi).item() == pytest.approx(
+        np.mean([feature_spread(phi[k]).item() for k in range(2)]), rel=1e-6
+    )
+
+
+def test_ensemble_mlp_members_are_independent_mlps():
+    net = ensemble_mlp(3, 5, 4, [7], layer_norm_output=True)
+    x = th.randn(6, 5)
+    out = net(x)
+    assert out.shape == (3, 6, 4)
+    # Member k equals the plain MLP built from its slices, whether the input is shared or not.
+    linears = [m for m in net if isinstance(m, EnsembleLinear)]
+    norm = net[-1]
+    for k in range(3):
+        hidden = th.relu(x @ linears[0].weight[k] + linears[0].bias[k])
+        expected = th.nn.functional.layer_norm(
+            hidden @ linears[1].weight[k] + linears[1].bias[k], (4,)
+        )
+        expected = expected * norm.weight[k] + norm.bias[k]
+        assert th.allclose(out[k], expected, atol=1e-6)
+    assert th.allclose(net(x.expand(3, 6, 5)), out, atol=1e-6)
+    assert not th.allclose(linears[0].weight[0], linears[0].weight[1])

@@ -71,7 +71,7 @@ def test_heads_are_task_agnostic_linear_maps_of_phi():
         phi = model.critic.phi(obs, actions)
         for q_i, head in zip(model.critic(obs, actions), model.critic.w_heads, strict=True):
             assert isinstance(head, th.nn.Linear) and head.out_features == 1
-            assert th.allclose(q_i, head(phi), atol=1e-6)
+            assert th.allclose(q_i, head(phi[0]), atol=1e-6)
 
 
 def test_box_observations_are_accepted():

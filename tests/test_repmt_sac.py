@@ -129,17 +129,57 @@ def test_q_is_the_inner_product_plus_task_bias():
     actions = th.zeros(8, 2)
     with th.no_grad():
         phi = model.critic.phi(obs, actions)
-        assert phi.shape == (8, SMALL["feature_dim"])
+        assert phi.shape == (2, 8, SMALL["feature_dim"])  # one phi_i per twin critic
         # LayerNorm'd output (before its affine part, initialised to identity)
-        assert th.allclose(phi.mean(dim=1), th.zeros(8), atol=1e-5)
+        assert th.allclose(phi.mean(dim=2), th.zeros(2, 8), atol=1e-5)
         q = model.critic(obs, actions)
         assert len(q) == 2
-        for q_i, head in zip(q, model.critic.w_heads, strict=True):
+        for i, (q_i, head) in enumerate(zip(q, model.critic.w_heads, strict=True)):
             out = head.net(model.critic.task_input(obs))
             w, b = out[:, :-1], out[:, -1:]
-            assert th.allclose(q_i, (phi * w).sum(dim=1, keepdim=True) + b, atol=1e-6)
-        # The twin critics have their own heads on the same phi.
+            assert th.allclose(q_i, (phi[i] * w).sum(dim=1, keepdim=True) + b, atol=1e-6)
         assert not th.equal(q[0], q[1])
+
+
+def test_twin_critics_have_independent_phi_parameters():
+    model = small_model()
+    obs = batch_of_observations()
+    actions = th.rand(8, 2) * 2 - 1
+    critic = model.critic
+    assert critic.independent_phi and critic.n_phi == 2
+    with th.no_grad():
+        phi = critic.phi(obs, actions)
+        assert not th.allclose(phi[0], phi[1])  # initialised independently
+        # Each phi_i is its own network: changing member 0's weights leaves phi_1 unchanged.
+        for module in critic.phi_net:
+            if hasattr(module, "weight"):
+                module.weight[0].add_(0.5)
+        changed = critic.phi(obs, actions)
+    assert not th.allclose(changed[0], phi[0]) and th.equal(changed[1], phi[1])
+    # A gradient of critic 1's Q alone reaches only phi_1 (and head 1).
+    model = small_model()
+    q = model.critic(obs, actions)
+    q[1].sum().backward()
+    for module in model.critic.phi_net:
+        if hasattr(module, "weight"):
+            assert module.weight.grad[0].abs().sum() == 0
+            assert module.weight.grad[1].abs().sum() > 0
+
+
+def test_shared_phi_option(tmp_path):
+    model = small_model(policy_kwargs={**SMALL, "independent_phi": False})
+    obs = batch_of_observations()
+    actions = th.zeros(8, 2)
+    with th.no_grad():
+        phi = model.critic.phi(obs, actions)
+        assert phi.shape == (1, 8, SMALL["feature_dim"])
+        q = model.critic(obs, actions)
+        for q_i, head in zip(q, model.critic.w_heads, strict=True):
+            out = head.net(model.critic.task_input(obs))
+            assert th.allclose(q_i, (phi[0] * out[:, :-1]).sum(1, keepdim=True) + out[:, -1:])
+    model.learn(80)
+    model.save(tmp_path / "shared.zip")
+    assert not RepMTSAC.load(tmp_path / "shared.zip").critic.independent_phi
 
 
 def test_without_task_bias():

@@ -76,6 +76,8 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+    # Every step earns exp(-cost) in (0, 1]; what q_target_bounds="auto" of RepMT-SAC reads.
+    reward_bounds: ClassVar[tuple[float, float]] = (0.0, 1.0)
 
     def __init__(
         self,

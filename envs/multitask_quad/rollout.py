@@ -32,6 +32,8 @@ class Episode:
     :param reference: reference positions at the same times, shape (steps + 1, 3).
     :param rewards: per-step rewards.
     :param info: the ``info`` of the last step (``is_success``, ``rms_error``, ...).
+    :param first_observation: the observation the episode started from (what a critic's
+        value estimate of the episode is computed on).
     """
 
     task: np.ndarray
@@ -39,6 +41,11 @@ class Episode:
     reference: np.ndarray
     rewards: np.ndarray
     info: dict[str, Any] = field(default_factory=dict)
+    first_observation: Any = None
+
+    def discounted_return(self, gamma: float) -> float:
+        """The Monte-Carlo discounted return from the first step, sum_t gamma^t r_t."""
+        return float(np.sum(self.rewards * gamma ** np.arange(len(self.rewards))))
 
     @property
     def episode_return(self) -> float:
@@ -62,6 +69,7 @@ def run_episode(
     """Run one episode of ``env`` (a MultiTaskQuad env, possibly wrapped) with ``policy``."""
     options = {"task": task} if task is not None else None
     obs, _ = env.reset(seed=seed, options=options)
+    first_observation = obs
     base: MultiTaskQuadEnv = env.unwrapped
     positions = [base.position]
     rewards = []
@@ -80,6 +88,7 @@ def run_episode(
         reference=base.reference.position_m[: steps + 1].copy(),
         rewards=np.asarray(rewards, dtype=np.float64),
         info=info,
+        first_observation=first_observation,
     )
 
 

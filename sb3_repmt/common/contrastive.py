@@ -15,19 +15,26 @@ def contrastive_loss(
     Computed in float32 whatever the input precision; ``F.cross_entropy`` uses a numerically
     stable log-softmax. With uninformative features the loss is log(B).
 
-    :param phi: features phi(s, a), shape (B, d)
+    :param phi: features phi(s, a), shape (B, d), or (n, B, d) for an ensemble of n feature
+        maps, each fitted against the same mu (the loss and accuracy are then their means)
     :param mu: next-state features mu(s'), shape (B, d)
     :param temperature: divides the logits
     :return: the loss and the top-1 accuracy (fraction of rows whose largest logit is the
         diagonal)
     """
     with th.autocast(device_type=phi.device.type, enabled=False):
-        logits = phi.float() @ mu.float().T / temperature
-        labels = th.arange(logits.shape[0], device=logits.device)
+        # Scaling mu (B x d) instead of the logits (B x B, or n x B x B) is the same product
+        # and cheaper; at temperature 1 nothing is divided.
+        mu = mu.float() if temperature == 1.0 else mu.float() / temperature
+        logits = phi.float() @ mu.T  # (B, B) or (n, B, B)
+        batch_size = logits.shape[-1]
+        logits = logits.reshape(-1, batch_size)
+        labels = th.arange(batch_size, device=logits.device).repeat(logits.shape[0] // batch_size)
         loss = F.cross_entropy(logits, labels)
     with th.no_grad():
         # (amax is much faster than argmax on CPU; a tie with the diagonal counts as a hit)
-        accuracy = (logits.diagonal() >= logits.amax(dim=1)).float().mean()
+        positives = logits.gather(1, labels.unsqueeze(1)).squeeze(1)
+        accuracy = (positives >= logits.amax(dim=1)).float().mean()
     return loss, accuracy
 
 
@@ -38,9 +45,9 @@ def feature_spread(phi: th.Tensor) -> th.Tensor:
     Falls to 0 when the features collapse to a constant. (Written out: ``Tensor.std(dim=0)`` is
     several times slower on CPU.)
 
-    :param phi: features, shape (B, d)
+    :param phi: features, shape (B, d) or (n, B, d) (then the mean over the n feature maps)
     :return: a scalar tensor, without gradient
     """
     with th.no_grad():
-        centred = phi - phi.mean(dim=0)
-        return centred.square().mean(dim=0).sqrt().mean()
+        centred = phi - phi.mean(dim=-2, keepdim=True)
+        return centred.square().mean(dim=-2).sqrt().mean()

@@ -1,9 +1,11 @@
 """Network building blocks shared by RepMT-SAC and CTRL-SAC.
 
 ``ObsKeys`` picks the observation keys a network sees (phi and mu see the state, w sees the task
-descriptor); ``mlp`` builds the fully connected trunks.
+descriptor); ``mlp`` builds the fully connected trunks, ``ensemble_mlp`` several independent
+trunks evaluated as one batched network (one phi per twin critic).
 """
 
+import itertools
 from collections.abc import Sequence
 
 import torch as th
@@ -12,6 +14,7 @@ from stable_baselines3.common.preprocessing import get_flattened_obs_dim, prepro
 from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
+from torch.nn import functional as F
 
 
 def check_observation_keys(
@@ -111,3 +114,86 @@ def mlp(
 def last_linear(net: nn.Sequential) -> nn.Linear:
     """The output layer of a network built by :func:`mlp`."""
     return [module for module in net if isinstance(module, nn.Linear)][-1]
+
+
+class EnsembleLinear(nn.Module):
+    """
+    ``n`` independent linear layers evaluated as one batched matrix product.
+
+    Input (B, in) (the same input for every member) or (n, B, in); output (n, B, out). Each
+    member is initialised as ``nn.Linear`` would be, independently of the others.
+
+    :param n: number of members
+    :param in_features: input size
+    :param out_features: output size
+    """
+
+    def __init__(self, n: int, in_features: int, out_features: int):
+        super().__init__()
+        self.n, self.in_features, self.out_features = n, in_features, out_features
+        self.weight = nn.Parameter(th.empty(n, in_features, out_features))
+        self.bias = nn.Parameter(th.empty(n, 1, out_features))
+        for k in range(n):
+            member = nn.Linear(in_features, out_features)
+            with th.no_grad():
+                self.weight[k].copy_(member.weight.T)
+                self.bias[k, 0].copy_(member.bias)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        if x.dim() == 2:
+            # One input for all members: a single (B, in) x (in, n * out) product.
+            weight = self.weight.permute(1, 0, 2).reshape(self.in_features, -1)
+            out = (x @ weight).view(x.shape[0], self.n, self.out_features).transpose(0, 1)
+            return out + self.bias
+        return th.baddbmm(self.bias, x, self.weight)
+
+    def extra_repr(self) -> str:
+        return f"n={self.n}, in_features={self.in_features}, out_features={self.out_features}"
+
+
+class EnsembleLayerNorm(nn.Module):
+    """LayerNorm over the last dimension with a separate affine map per ensemble member.
+
+    :param n: number of members
+    :param dim: normalised size
+    """
+
+    def __init__(self, n: int, dim: int):
+        super().__init__()
+        self.dim = dim
+        self.weight = nn.Parameter(th.ones(n, 1, dim))
+        self.bias = nn.Parameter(th.zeros(n, 1, dim))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return F.layer_norm(x, (self.dim,)) * self.weight + self.bias
+
+
+def ensemble_mlp(
+    n: int,
+    input_dim: int,
+    output_dim: int,
+    net_arch: Sequence[int],
+    activation_fn: type[nn.Module] = nn.ReLU,
+    layer_norm_output: bool = False,
+) -> nn.Sequential:
+    """
+    ``n`` independent MLPs ``input_dim -> net_arch... -> output_dim`` as one batched network.
+
+    The input is (B, input_dim) or (n, B, input_dim); the output (n, B, output_dim).
+
+    :param n: number of members
+    :param input_dim: input size
+    :param output_dim: output size
+    :param net_arch: widths of the hidden layers
+    :param activation_fn: activation after each hidden layer
+    :param layer_norm_output: LayerNorm the output (one affine map per member)
+    :return: the network
+    """
+    widths = [input_dim, *net_arch]
+    layers: list[nn.Module] = []
+    for width_in, width_out in itertools.pairwise(widths):
+        layers += [EnsembleLinear(n, width_in, width_out), activation_fn()]
+    layers.append(EnsembleLinear(n, widths[-1], output_dim))
+    if layer_norm_output:
+        layers.append(EnsembleLayerNorm(n, output_dim))
+    return nn.Sequential(*layers)

@@ -24,7 +24,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
-from sb3_repmt.common.networks import ObsKeys, last_linear, mlp
+from sb3_repmt.common.networks import ObsKeys, ensemble_mlp, last_linear, mlp
 
 # Scale of mu's output layer at initialisation: logits <phi, mu> start near 0, so the contrastive
 # loss starts near log(B) instead of saturating on random features.
@@ -40,10 +40,15 @@ TaskWeights = list[tuple[th.Tensor, th.Tensor]]
 
 class RepresentationCritic(BaseModel):
     """
-    Twin critics ``Q_i(s, a) = <phi(s, a), w_i> + b_i`` that share one feature map phi.
+    Twin critics ``Q_i(s, a) = <phi_i(s, a), w_i> + b_i``: one feature map phi shared by the
+    critics, or (``independent_phi``) one phi_i per critic.
 
     phi is an MLP of (observation keys, action) whose output is LayerNorm'd (the paper authors
-    needed the normalisation for stability). Subclasses build ``w_heads`` and define :meth:`w`.
+    needed the normalisation for stability). With a shared phi the clipped double-Q minimum
+    cannot hedge phi's own extrapolation error, and RepMT-SAC's critic ran away in pretraining
+    (``shared/REFERENCE.md`` section 9); independent phis are computed as one batched ensemble
+    (:func:`~sb3_repmt.common.networks.ensemble_mlp`). Subclasses build ``w_heads`` and define
+    :meth:`w`.
 
     :param observation_space: observation space
     :param action_space: action space
@@ -52,6 +57,7 @@ class RepresentationCritic(BaseModel):
     :param phi_arch: hidden widths of phi
     :param activation_fn: activation function
     :param n_critics: number of critics (task heads)
+    :param independent_phi: one phi per critic (True) or one phi shared by all (False)
     """
 
     w_heads: nn.ModuleList
@@ -65,17 +71,30 @@ class RepresentationCritic(BaseModel):
         phi_arch: Sequence[int],
         activation_fn: type[nn.Module] = nn.ReLU,
         n_critics: int = 2,
+        independent_phi: bool = False,
     ):
         super().__init__(observation_space, action_space)
         self.feature_dim = feature_dim
         self.n_critics = n_critics
+        self.independent_phi = independent_phi
+        self.n_phi = n_critics if independent_phi else 1
         self.phi_input = ObsKeys(observation_space, phi_keys)
         phi_in = self.phi_input.output_dim + get_action_dim(action_space)
-        self.phi_net = mlp(phi_in, feature_dim, phi_arch, activation_fn, nn.LayerNorm(feature_dim))
+        self.phi_net: nn.Sequential
+        if independent_phi:
+            self.phi_net = ensemble_mlp(
+                n_critics, phi_in, feature_dim, phi_arch, activation_fn, layer_norm_output=True
+            )
+        else:
+            self.phi_net = mlp(
+                phi_in, feature_dim, phi_arch, activation_fn, nn.LayerNorm(feature_dim)
+            )
 
     def phi(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
-        """The features phi(s, a), shape (B, feature_dim)."""
-        return self.phi_net(th.cat([self.phi_input(obs), actions], dim=1))
+        """The features phi_k(s, a), shape (n_phi, B, feature_dim): n_phi is 1 for a shared
+        phi, ``n_critics`` for independent ones (critic i uses phi_i)."""
+        features = self.phi_net(th.cat([self.phi_input(obs), actions], dim=1))
+        return features if self.independent_phi else features.unsqueeze(0)
 
     @abstractmethod
     def w(self, obs: PyTorchObs) -> TaskWeights:
@@ -83,8 +102,17 @@ class RepresentationCritic(BaseModel):
 
     @staticmethod
     def q_values(phi: th.Tensor, w: TaskWeights) -> tuple[th.Tensor, ...]:
-        """``Q_i = <phi, w_i> + b_i`` for each critic, each of shape (B, 1)."""
-        return tuple((phi * w_i).sum(dim=1, keepdim=True) + b_i for w_i, b_i in w)
+        """``Q_i = <phi_i, w_i> + b_i`` for each critic, each of shape (B, 1).
+
+        :param phi: features of shape (n_phi, B, d) as :meth:`phi` returns them (n_phi = 1: one
+            phi for every critic)
+        :param w: the heads of each critic, as :meth:`w` returns them
+        """
+        shared = phi.shape[0] == 1
+        return tuple(
+            (phi[0 if shared else i] * w_i).sum(dim=1, keepdim=True) + b_i
+            for i, (w_i, b_i) in enumerate(w)
+        )
 
     def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         return self.q_values(self.phi(obs, actions), self.w(obs))
@@ -147,10 +175,11 @@ class RepresentationSACPolicy(SACPolicy):
     :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
         (None: ``{"fused": True}`` for Adam with PyTorch >= 2.4, the same updates, faster on CPU;
         pass ``{}`` for PyTorch's default implementation)
-    :param n_critics: number of critics, all sharing phi
+    :param n_critics: number of critics
     :param state_keys: observation keys that phi (with the action) and mu see
     :param feature_dim: dimension d of phi and mu
     :param mu_arch: hidden widths of mu (None: the same as phi's)
+    :param independent_phi: one phi per critic (a batched ensemble) instead of one shared phi
     """
 
     critic: RepresentationCritic
@@ -178,10 +207,12 @@ class RepresentationSACPolicy(SACPolicy):
         state_keys: Sequence[str] | None = None,
         feature_dim: int = 128,
         mu_arch: list[int] | None = None,
+        independent_phi: bool = False,
     ):
         # Set before SACPolicy.__init__, which builds the networks (make_critic, _build).
         self.state_keys = self._check_observation_space(observation_space, state_keys)
         self.feature_dim = feature_dim
+        self.independent_phi = bool(independent_phi)
         if net_arch is None:
             net_arch = [256, 256]
         self.phi_arch = list(get_actor_critic_arch(net_arch)[1])
@@ -265,7 +296,12 @@ class RepresentationSACPolicy(SACPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(state_keys=self.state_keys, feature_dim=self.feature_dim, mu_arch=self.mu_arch)
+        data.update(
+            state_keys=self.state_keys,
+            feature_dim=self.feature_dim,
+            mu_arch=self.mu_arch,
+            independent_phi=self.independent_phi,
+        )
         return data
 
     def _critic_kwargs(self) -> dict[str, Any]:
@@ -278,6 +314,7 @@ class RepresentationSACPolicy(SACPolicy):
             phi_arch=self.phi_arch,
             activation_fn=self.activation_fn,
             n_critics=self.critic_kwargs["n_critics"],
+            independent_phi=self.independent_phi,
         )
 
     def representation_modules(self) -> list[nn.Module]:

@@ -24,6 +24,11 @@ from sb3_repmt.common.utils import resolve_policy_and_env
 
 SelfRepresentationSAC = TypeVar("SelfRepresentationSAC", bound="RepresentationSAC")
 
+ACTOR_LOSSES = ("sac", "awac")
+# Largest advantage weight of the AWAC actor loss (as in AWAC and IQL: keeps one lucky
+# transition from dominating the batch).
+AWAC_MAX_WEIGHT = 100.0
+
 PARAMETERS_DOC = """
     :param policy: the policy (an alias such as ``"{policy}"``, or a class). When ``env`` is not
         given, an environment (a registered id or an instance) is accepted here instead and the
@@ -76,8 +81,63 @@ PARAMETERS_DOC = """
         with the TD loss"); False stops the TD gradient at phi, so only the contrastive loss
         shapes it
     :param temperature: temperature of the contrastive loss (the logits are divided by it)
+    :param q_target_bounds: bounds of the TD target. None (default): no bound. ``(low, high)``:
+        targets are clipped to this range. ``"auto"``: the upper bound implied by the reward
+        range of the env (its ``reward_bounds`` attribute, ``(r_min, r_max)``):
+        ``(r_max + gamma * alpha * |A| log 2) / (1 - gamma)``, the soft return of a policy that
+        earns ``r_max`` and has the largest entropy a distribution on ``[-1, 1]^|A|`` can have;
+        the lower bound ``r_min / (1 - gamma)`` is applied only with a fixed ``ent_coef`` of 0
+        (the entropy term of a soft target has no lower bound)
+    :param actor_loss: ``"sac"`` (the reparametrised SAC step, ``alpha log pi - min_i Q_i``) or
+        ``"awac"``: advantage-weighted regression on the replay actions,
+        ``-exp(A(s, a) / awac_temperature) log pi(a | s)`` with ``A = min_i Q_i(s, a) -
+        min_i Q_i(s, a_pi)``, which never follows dQ/da outside the data (for fine-tuning on
+        frozen features, see :meth:`fine_tune`)
+    :param awac_temperature: temperature of the advantage weights of ``actor_loss="awac"``
+        (the weights are clipped at ``AWAC_MAX_WEIGHT``)
     :param _init_setup_model: whether or not to build the network at the creation of the instance
 """
+
+
+def check_actor_loss(actor_loss: str, awac_temperature: float) -> None:
+    """Raise ``ValueError`` for an unknown actor loss or a non-positive AWAC temperature."""
+    if actor_loss not in ACTOR_LOSSES:
+        raise ValueError(f"actor_loss must be one of {list(ACTOR_LOSSES)}, not {actor_loss!r}")
+    if not (np.isfinite(awac_temperature) and awac_temperature > 0):
+        raise ValueError(f"awac_temperature must be a finite number > 0, got {awac_temperature!r}")
+
+
+def check_q_target_bounds(
+    bounds: tuple[float, float] | str | None,
+) -> tuple[float, float] | str | None:
+    """Validate ``q_target_bounds``: None, ``"auto"`` or ``(low, high)`` with low < high."""
+    if bounds is None or bounds == "auto":
+        return bounds
+    message = f"q_target_bounds must be None, 'auto' or (low, high) with low < high, not {bounds!r}"
+    if isinstance(bounds, str):
+        raise ValueError(message)
+    try:
+        low, high = (float(value) for value in bounds)
+    except (TypeError, ValueError):
+        raise ValueError(message) from None
+    if np.isnan(low) or np.isnan(high) or not low < high:
+        raise ValueError(message)
+    return (low, high)
+
+
+def env_reward_bounds(env: Any) -> tuple[float, float]:
+    """The ``reward_bounds`` attribute ``(r_min, r_max)`` of a (vectorised) env."""
+    if env is None:
+        raise ValueError("q_target_bounds='auto' needs an env with a reward_bounds attribute")
+    try:
+        bounds = env.get_attr("reward_bounds")[0]
+    except AttributeError:
+        raise ValueError(
+            "q_target_bounds='auto' reads the env's reward_bounds attribute, (r_min, r_max), "
+            "which this env does not have; pass q_target_bounds=(low, high) instead"
+        ) from None
+    r_min, r_max = (float(value) for value in bounds)
+    return r_min, r_max
 
 
 class RepresentationSAC(SAC):
@@ -128,6 +188,9 @@ class RepresentationSAC(SAC):
         feature_steps: int = 1,
         td_updates_phi: bool = True,
         temperature: float = 1.0,
+        q_target_bounds: tuple[float, float] | str | None = None,
+        actor_loss: str = "sac",
+        awac_temperature: float = 1.0,
         _init_setup_model: bool = True,
     ):
         name = type(self).__name__
@@ -140,6 +203,11 @@ class RepresentationSAC(SAC):
             )
         if feature_coef < 0 or feature_steps < 0 or temperature <= 0:
             raise ValueError("feature_coef and feature_steps must be >= 0 and temperature > 0")
+        check_actor_loss(actor_loss, awac_temperature)
+        self.q_target_bounds = check_q_target_bounds(q_target_bounds)
+        self.actor_loss = actor_loss
+        self.awac_temperature = float(awac_temperature)
+        self._reward_bounds: tuple[float, float] | None = None
         # Set before SAC.__init__, which calls _setup_model().
         self.feature_coef = feature_coef
         self.feature_steps = int(feature_steps)
@@ -181,6 +249,10 @@ class RepresentationSAC(SAC):
         # After load() the saved flag is back in __dict__ but requires_grad is not saved: re-apply.
         self._apply_representation_freeze()
 
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset=force_reset)
+        self._reward_bounds = None  # read again from the new env when q_target_bounds="auto"
+
     def _create_aliases(self) -> None:
         super()._create_aliases()
         self.mu = self.policy.mu
@@ -202,6 +274,7 @@ class RepresentationSAC(SAC):
         learn_features = self.feature_steps > 0 and not frozen
         phi_parameters = list(self.critic.phi_net.parameters())
         target_update = self._target_update_parameters()
+        q_bounds = self._resolve_q_target_bounds()
         logs: dict[str, list[float]] = defaultdict(list)
 
         for gradient_step in range(gradient_steps):
@@ -229,13 +302,21 @@ class RepresentationSAC(SAC):
                 logs["feature_accuracy"].append(feature_accuracy.item())
             logs["phi_spread"].append(feature_spread(phi).item())
 
-            # 2. TD loss: Q_i(s, a; tau) = <phi(s, a), w_i(tau)> + b_i(tau) against the soft target.
+            # 2. TD loss: Q_i(s, a; tau) = <phi_i(s, a), w_i(tau)> + b_i(tau) against the soft
+            # target (phi_i = phi when the critics share it).
             with th.no_grad():
                 next_actions, next_log_prob = self.actor.action_log_prob(next_obs)
                 next_q = th.cat(self.critic_target(next_obs, next_actions), dim=1)
                 next_q, _ = th.min(next_q, dim=1, keepdim=True)
                 next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
                 q_target = batch.rewards + (1 - batch.dones) * discounts * next_q
+                if q_bounds is not None:
+                    low, high = self._q_target_range(q_bounds, ent_coef)
+                    logs["q_target_clipped"].append(
+                        ((q_target < low) | (q_target > high)).float().mean().item()
+                    )
+                    q_target = q_target.clamp(low, high)
+                logs["q_target_max"].append(q_target.max().item())
             w = self.critic.w(obs)
             q = self.critic.q_values(phi if self.td_updates_phi else phi.detach(), w)
             td_loss = 0.5 * sum(F.mse_loss(q_i, q_target) for q_i in q)
@@ -251,7 +332,9 @@ class RepresentationSAC(SAC):
             if not frozen:
                 self.representation_optimizer.step()
 
-            # 3. Actor loss: alpha * log pi(a|s, tau) - min_i Q_i(s, a; tau), a ~ pi reparametrised.
+            # 3. Actor loss. SAC: alpha * log pi(a|s, tau) - min_i Q_i(s, a; tau), a ~ pi
+            # reparametrised. AWAC: the log-likelihood of the replay actions, weighted by
+            # exp(advantage / temperature), so the actor never climbs dQ/da off the data.
             actions_pi, log_prob = self.actor.action_log_prob(obs)
             log_prob = log_prob.reshape(-1, 1)
             with th.no_grad():
@@ -259,9 +342,26 @@ class RepresentationSAC(SAC):
             # Only the action's path through phi matters here: no gradient for phi's weights.
             for param in phi_parameters:
                 param.requires_grad_(False)
-            q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
-            min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
-            actor_loss = (ent_coef * log_prob - min_q_pi).mean()
+            if self.actor_loss == "awac":
+                with th.no_grad():
+                    q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), 1)
+                    min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
+                    q_data, _ = th.min(th.cat([q_i.detach() for q_i in q], dim=1), 1, True)
+                    advantage = q_data - min_q_pi
+                    weights = th.exp(advantage / self.awac_temperature).clamp(max=AWAC_MAX_WEIGHT)
+                mean_actions, log_std, kwargs = self.actor.get_action_dist_params(obs)
+                distribution = self.actor.action_dist.proba_distribution(
+                    mean_actions, log_std, **kwargs
+                )
+                data_log_prob = distribution.log_prob(actions).reshape(-1, 1)
+                actor_loss = -(weights * data_log_prob).mean()
+                logs["awac_weight"].append(weights.mean().item())
+                logs["advantage"].append(advantage.mean().item())
+            else:
+                q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
+                min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
+                actor_loss = (ent_coef * log_prob - min_q_pi).mean()
+            logs["q_pi"].append(min_q_pi.mean().item())
             logs["actor_loss"].append(actor_loss.item())
             self.actor.optimizer.zero_grad()
             actor_loss.backward()
@@ -289,6 +389,32 @@ class RepresentationSAC(SAC):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, values in logs.items():
             self.logger.record(f"train/{key}", np.mean(values))
+
+    def _resolve_q_target_bounds(self) -> tuple[float, float] | str | None:
+        """``q_target_bounds`` with ``"auto"`` replaced by ``("auto", r_min, r_max)`` lookups."""
+        bounds = self.q_target_bounds
+        if bounds != "auto":
+            return bounds
+        if self._reward_bounds is None:
+            self._reward_bounds = env_reward_bounds(self.env)
+        return "auto"
+
+    def _q_target_range(
+        self, bounds: tuple[float, float] | str, ent_coef: th.Tensor
+    ) -> tuple[float, float]:
+        """The (low, high) clip of this gradient step's TD targets."""
+        if bounds != "auto":
+            low, high = bounds  # type: ignore[misc]
+            return float(low), float(high)
+        assert self._reward_bounds is not None
+        r_min, r_max = self._reward_bounds
+        alpha = float(ent_coef.item())
+        max_entropy = float(np.prod(self.action_space.shape)) * np.log(2.0)  # type: ignore[arg-type]
+        horizon = 1.0 / (1.0 - self.gamma)
+        high = (r_max + self.gamma * alpha * max_entropy) * horizon
+        fixed_zero_alpha = self.ent_coef_optimizer is None and alpha == 0.0
+        low = r_min * horizon if fixed_zero_alpha else -np.inf
+        return low, high
 
     def _feature_step(self, obs: Any, actions: th.Tensor, next_obs: Any) -> None:
         """A contrastive-only update of phi and mu (the extra steps when ``feature_steps > 1``)."""

@@ -27,6 +27,7 @@ class CTRLCritic(RepresentationCritic):
     :param phi_arch: hidden widths of phi
     :param activation_fn: activation function
     :param n_critics: number of critics
+    :param independent_phi: one phi per critic instead of one shared phi
     """
 
     def __init__(
@@ -38,6 +39,7 @@ class CTRLCritic(RepresentationCritic):
         phi_arch: Sequence[int],
         activation_fn: type[nn.Module] = nn.ReLU,
         n_critics: int = 2,
+        independent_phi: bool = False,
     ):
         super().__init__(
             observation_space,
@@ -47,6 +49,7 @@ class CTRLCritic(RepresentationCritic):
             phi_arch,
             activation_fn,
             n_critics,
+            independent_phi,
         )
         self.w_heads = nn.ModuleList(nn.Linear(feature_dim, 1) for _ in range(n_critics))
 
@@ -81,10 +84,12 @@ class CTRLPolicy(RepresentationSACPolicy):
     :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
         (None: ``{"fused": True}`` for Adam with PyTorch >= 2.4, faster on CPU; ``{}``: PyTorch's
         default)
-    :param n_critics: number of critics; they share phi, each has its own linear head
+    :param n_critics: number of critics, each with its own linear head
     :param state_keys: the Dict keys phi and mu see (None: all keys, CTRL's choice)
     :param feature_dim: dimension d of phi and mu
     :param mu_arch: hidden widths of mu (None: the same as phi's)
+    :param independent_phi: one phi per critic (a batched ensemble); False (the default, CTRL's
+        own form and what the committed CTRL-SAC results ran with) shares one phi
     """
 
     critic: CTRLCritic

@@ -61,6 +61,7 @@ class RepMTCritic(RepresentationCritic):
     :param activation_fn: activation function
     :param n_critics: number of critics
     :param task_bias: add a task-dependent bias b_i(tau)
+    :param independent_phi: one phi per critic instead of one shared phi
     """
 
     def __init__(
@@ -75,6 +76,7 @@ class RepMTCritic(RepresentationCritic):
         activation_fn: type[nn.Module] = nn.ReLU,
         n_critics: int = 2,
         task_bias: bool = True,
+        independent_phi: bool = False,
     ):
         super().__init__(
             observation_space,
@@ -84,6 +86,7 @@ class RepMTCritic(RepresentationCritic):
             phi_arch,
             activation_fn,
             n_critics,
+            independent_phi,
         )
         self.task_input = ObsKeys(observation_space, task_keys)
         self.w_heads = nn.ModuleList(
@@ -121,7 +124,7 @@ class RepMTPolicy(RepresentationSACPolicy):
     :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
         (None: ``{"fused": True}`` for Adam with PyTorch >= 2.4, faster on CPU; ``{}``: PyTorch's
         default)
-    :param n_critics: number of critics; they share phi, each has its own head w_i
+    :param n_critics: number of critics, each with its own head w_i
     :param state_keys: the task-invariant state keys, seen by phi (with the action) and mu
     :param task_keys: the task-descriptor keys, seen by the heads w_i
     :param feature_dim: dimension d of phi, mu and w
@@ -129,6 +132,9 @@ class RepMTPolicy(RepresentationSACPolicy):
     :param w_arch: hidden widths of each head w_i (None: one layer half as wide as phi's first,
         [128] by default)
     :param task_bias: add a task-dependent bias b_i(tau) to each critic
+    :param independent_phi: give each critic its own phi_i (one batched ensemble), so that the
+        twin minimum hedges phi's extrapolation error too (True, the default); False shares one
+        phi between the critics, as the paper writes the critic
     """
 
     critic: RepMTCritic
@@ -157,6 +163,7 @@ class RepMTPolicy(RepresentationSACPolicy):
         mu_arch: list[int] | None = None,
         w_arch: list[int] | None = None,
         task_bias: bool = True,
+        independent_phi: bool = True,
     ):
         # Set before the base class builds the networks.
         self.task_keys = tuple(task_keys)
@@ -181,6 +188,7 @@ class RepMTPolicy(RepresentationSACPolicy):
             state_keys=state_keys,
             feature_dim=feature_dim,
             mu_arch=mu_arch,
+            independent_phi=independent_phi,
         )
 
     def _check_observation_space(
