@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from multitask_quad.rollout import Episode, evaluate_suite

@@ -20,7 +20,10 @@ ModelT = TypeVar("ModelT", bound=OffPolicyAlgorithm)
 
 
 def _fine_tuning_class(
-    algorithm: type[OffPolicyAlgorithm], policy_warmup: bool, actor_frozen_until: int
+    algorithm: type[OffPolicyAlgorithm],
+    policy_warmup: bool,
+    actor_frozen_until: int,
+    fit_heads: bool = False,
 ) -> type[OffPolicyAlgorithm]:
     """A subclass of ``algorithm`` for one fine-tuning run.
 
@@ -28,13 +31,23 @@ def _fine_tuning_class(
     ``num_timesteps < learning_starts``, and this subclass passes ``learning_starts=0`` to
     ``_sample_action`` instead. While ``_n_updates < actor_frozen_until``, the learning rates of
     the actor and of the entropy coefficient are set to 0 after SB3 sets them, so that only the
-    critic learns (Adam with a zero learning rate leaves the parameters unchanged).
+    critic learns (Adam with a zero learning rate leaves the parameters unchanged). With
+    ``fit_heads``, the first call of ``train()`` (at the end of the warm-up) first fits the
+    critic heads in closed form on the warm-up transitions (``model.fit_task_heads()``).
     :func:`fine_tune` swaps the model's class for the duration of the run only, which keeps
     saves made meanwhile (by a checkpoint callback) exactly as usual: SB3 saves the model's
     attributes, not its class.
     """
 
     class FineTuning(algorithm):  # type: ignore[valid-type, misc]
+        _heads_fitted = not fit_heads
+
+        def train(self, *args: Any, **kwargs: Any) -> None:
+            if not self._heads_fitted:
+                type(self)._heads_fitted = True
+                self.head_fit_report = self.fit_task_heads()
+            super().train(*args, **kwargs)
+
         def _sample_action(self, learning_starts: int, *args: Any, **kwargs: Any) -> Any:
             if policy_warmup:
                 learning_starts = 0
@@ -77,6 +90,8 @@ def fine_tune(
     freeze: bool = True,
     warmup: Literal["policy", "random"] = "policy",
     critic_warmup_updates: int = 0,
+    actor_loss: str | None = None,
+    fit_heads: bool = False,
     callback: MaybeCallback = None,
     log_interval: int = 4,
     tb_log_name: str | None = None,
@@ -101,6 +116,11 @@ def fine_tune(
     :param critic_warmup_updates: number of first gradient steps in which only the critic
         (for RepMT/CTRL-SAC: the task heads w) learns, while the actor and the entropy
         coefficient keep their pretrained values; 0 updates everything from the start
+    :param actor_loss: the actor loss during fine-tuning (RepMT/CTRL-SAC: ``"sac"`` or
+        ``"awac"``, see :class:`~sb3_repmt.RepMTSAC`); None keeps the model's. The model's own
+        setting is restored afterwards.
+    :param fit_heads: at the end of the warm-up, fit the critic heads in closed form on the
+        warm-up transitions (:meth:`~sb3_repmt.RepMTSAC.fit_task_heads`) before the first update
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
@@ -113,6 +133,20 @@ def fine_tune(
         raise ValueError(
             f"critic_warmup_updates must be a non-negative int, got {critic_warmup_updates!r}"
         )
+    representation_only = [
+        name
+        for name, given in (("freeze", freeze), ("actor_loss", actor_loss), ("fit_heads", fit_heads))
+        if given and not hasattr(model, "freeze_representation")
+    ]
+    if representation_only and representation_only != ["freeze"]:
+        raise ValueError(
+            f"{type(model).__name__} has no representation critic: {representation_only} apply "
+            "to RepMTSAC and CTRLSAC models only"
+        )
+    if actor_loss is not None:
+        from sb3_repmt.common.representation_sac import check_actor_loss
+
+        check_actor_loss(actor_loss, getattr(model, "awac_temperature", 1.0))
     if freeze:
         if not hasattr(model, "freeze_representation"):
             raise ValueError(
@@ -132,9 +166,12 @@ def fine_tune(
     if learning_starts is not None:
         model.learning_starts = learning_starts
     algorithm = type(model)
-    if warmup == "policy" or critic_warmup_updates > 0:
+    saved_actor_loss = getattr(model, "actor_loss", None)
+    if actor_loss is not None:
+        model.actor_loss = actor_loss  # type: ignore[attr-defined]
+    if warmup == "policy" or critic_warmup_updates > 0 or fit_heads:
         model.__class__ = _fine_tuning_class(
-            algorithm, warmup == "policy", model._n_updates + critic_warmup_updates
+            algorithm, warmup == "policy", model._n_updates + critic_warmup_updates, fit_heads
         )
     try:
         return model.learn(
@@ -147,4 +184,6 @@ def fine_tune(
         )
     finally:
         model.learning_starts = saved_learning_starts
+        if actor_loss is not None:
+            model.actor_loss = saved_actor_loss  # type: ignore[attr-defined]
         model.__class__ = algorithm

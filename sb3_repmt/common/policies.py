@@ -117,6 +117,29 @@ class RepresentationCritic(BaseModel):
     def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         return self.q_values(self.phi(obs, actions), self.w(obs))
 
+    # What the closed-form head fit (sb3_repmt.common.head_fit) needs: critic i is
+    # Q_i = [phi_i; 1]^T P_i [h_i; 1] with P_i the output layer of head i.
+
+    @abstractmethod
+    def head_has_bias(self, i: int) -> bool:
+        """Whether critic i has a bias b_i (then phi_i is extended by a constant 1)."""
+
+    @abstractmethod
+    def head_inputs(self, obs: PyTorchObs, i: int) -> th.Tensor:
+        """``[h_i(x); 1]``: the last hidden layer of head i and a constant 1, shape (B, H + 1)."""
+
+    @abstractmethod
+    def head_output_size(self, i: int) -> int:
+        """H + 1 for head i (its last hidden width plus the bias input)."""
+
+    @abstractmethod
+    def set_head_parameters(self, i: int, theta: th.Tensor) -> None:
+        """Set the output layer P_i of head i from ``vec(P_i)`` (row-major, (d [+ 1]) x (H + 1))."""
+
+    def head_dimension(self, i: int) -> int:
+        """Number of parameters of head i's output layer (the size of its closed-form fit)."""
+        return (self.feature_dim + int(self.head_has_bias(i))) * self.head_output_size(i)
+
 
 class MuNetwork(nn.Module):
     """

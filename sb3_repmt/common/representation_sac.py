@@ -484,6 +484,35 @@ class RepresentationSAC(SAC):
         """
         return fine_tune(self, env, total_timesteps, **kwargs)
 
+    def fit_task_heads(
+        self,
+        data: ReplayBuffer | dict[str, Any] | None = None,
+        *,
+        ridge: float = 1e-3,
+        n_action_samples: int = 4,
+    ) -> dict[str, Any]:
+        """
+        Fit the output layer of every critic head in closed form (ridge LSTD-Q) and install it.
+
+        With phi fixed, each critic is linear in its head's output layer, so the soft policy
+        evaluation of the current actor on ``data`` is a linear system, solved exactly (see
+        :mod:`sb3_repmt.common.head_fit`). A few hundred transitions of a new task give a
+        fitted critic in well under a second, without any gradient step. The target heads get
+        the same parameters.
+
+        :param data: a replay buffer, a dict of arrays (``observations``,
+            ``next_observations``, ``actions``, ``rewards``, ``dones``), or None for the
+            model's replay buffer
+        :param ridge: ridge coefficient, relative to the number of transitions
+        :param n_action_samples: next actions sampled per transition for the soft value of s'
+            (0: the deterministic action, without entropy bonus)
+        :return: a report: ``n_transitions``, ``n_parameters`` per head, ``td_rmse`` per critic
+            (RMS Bellman residual on ``data`` after the fit) and the ``form`` solved
+        """
+        from sb3_repmt.common.head_fit import fit_task_heads
+
+        return fit_task_heads(self, data, ridge=ridge, n_action_samples=n_action_samples)
+
     # ----------------------------------------------------------------------------------------
     # Saving
     # ----------------------------------------------------------------------------------------

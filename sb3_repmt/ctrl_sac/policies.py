@@ -7,6 +7,7 @@ mu sees the whole next observation x', and each critic head is a task-agnostic l
 
 from collections.abc import Sequence
 
+import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
@@ -56,6 +57,23 @@ class CTRLCritic(RepresentationCritic):
     def w(self, obs: PyTorchObs) -> TaskWeights:
         # Shapes (1, d) and (1, 1) broadcast over the batch.
         return [(head.weight, head.bias.view(1, 1)) for head in self.w_heads]
+
+    def head_has_bias(self, i: int) -> bool:
+        return True
+
+    def head_inputs(self, obs: PyTorchObs, i: int) -> th.Tensor:
+        # A task-agnostic head: its only "input" is the constant 1.
+        batch_size = self.phi_input(obs).shape[0]
+        return th.ones(batch_size, 1, device=self.device)
+
+    def head_output_size(self, i: int) -> int:
+        return 1
+
+    def set_head_parameters(self, i: int, theta: th.Tensor) -> None:
+        head = self.w_heads[i]
+        with th.no_grad():
+            head.weight.copy_(theta[:-1].reshape(1, -1))
+            head.bias.copy_(theta[-1:])
 
 
 class CTRLPolicy(RepresentationSACPolicy):

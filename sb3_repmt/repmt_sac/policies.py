@@ -9,7 +9,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_repmt.common.networks import ObsKeys, check_observation_keys, mlp
+from sb3_repmt.common.networks import ObsKeys, check_observation_keys, last_linear, mlp
 from sb3_repmt.common.policies import RepresentationCritic, RepresentationSACPolicy, TaskWeights
 
 DEFAULT_STATE_KEYS = ("state",)
@@ -97,6 +97,23 @@ class RepMTCritic(RepresentationCritic):
     def w(self, obs: PyTorchObs) -> TaskWeights:
         tau = self.task_input(obs)
         return [w_head(tau) for w_head in self.w_heads]
+
+    def head_has_bias(self, i: int) -> bool:
+        return self.w_heads[i].task_bias
+
+    def head_inputs(self, obs: PyTorchObs, i: int) -> th.Tensor:
+        hidden = self.w_heads[i].net[:-1](self.task_input(obs))  # the task input if no hidden layer
+        return th.cat([hidden, th.ones_like(hidden[:, :1])], dim=1)
+
+    def head_output_size(self, i: int) -> int:
+        return last_linear(self.w_heads[i].net).in_features + 1
+
+    def set_head_parameters(self, i: int, theta: th.Tensor) -> None:
+        output_layer = last_linear(self.w_heads[i].net)
+        p = theta.reshape(output_layer.out_features, output_layer.in_features + 1)
+        with th.no_grad():
+            output_layer.weight.copy_(p[:, :-1])
+            output_layer.bias.copy_(p[:, -1])
 
 
 class RepMTPolicy(RepresentationSACPolicy):
