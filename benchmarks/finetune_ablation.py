@@ -9,11 +9,22 @@ set once per variant, with the protocol's own fine-tuning budget, warm-up, env s
 evaluations (read from the folder's ``config.json``), so the only difference to the protocol's
 "OOD after" is the variant:
 
+- ``pretrained``: no fine-tuning at all (the "before" of the validation tasks);
 - ``shipped``: what the protocol does (frozen representation, policy warm-up); reruns it;
 - ``critic_warmup``: the same, but the first ``--critic-warmup`` updates train only the critic;
 - ``low_lr``: the same, with every learning rate at ``--low-lr`` (the paper's code: 1e-4);
 - ``no_freeze``: phi and mu are trained too;
-- ``random_warmup``: uniform random actions during the warm-up instead of the policy's.
+- ``random_warmup``: uniform random actions during the warm-up instead of the policy's;
+- ``awac``: frozen, the actor trained by advantage-weighted regression on the replay actions
+  (``actor_loss="awac"``) instead of the SAC step;
+- ``fit_sac``: frozen, the critic heads fitted in closed form on the warm-up data
+  (``fit_heads=True``), then the SAC step;
+- ``fit_awac``: both: closed-form head fit, then the AWAC actor;
+- ``awac_t01``: ``awac`` with ``--awac-temperature-low`` (default 0.1) instead of the model's 1.0.
+
+Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_TASKS`` tasks drawn
+from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
+choice between variants is made on it, so that the evaluation suite is not tuned on.
 
 Results go to ``<out>/results.jsonl`` (one line per method, seed and variant, with the OOD
 curve and SB3's training log) and ``<out>/table.md``; a rerun skips the lines already there.
@@ -30,7 +41,46 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-VARIANTS = ("shipped", "critic_warmup", "low_lr", "no_freeze", "random_warmup")
+VARIANTS = (
+    "pretrained",
+    "shipped",
+    "critic_warmup",
+    "low_lr",
+    "no_freeze",
+    "random_warmup",
+    "awac",
+    "fit_sac",
+    "fit_awac",
+    "awac_t01",
+)
+VALIDATION_SEED = 777
+VALIDATION_TASKS = 10
+
+
+def validation_tasks() -> Any:
+    """OOD tasks drawn with another seed than the evaluation suite: variants are chosen on them."""
+    import numpy as np
+
+    from multitask_quad.trajectories import sample_task
+
+    rng = np.random.default_rng(VALIDATION_SEED)
+    return np.stack([sample_task("ood", rng) for _ in range(VALIDATION_TASKS)])
+
+
+def evaluate_validation(model: Any, episodes_per_task: int = 1) -> dict[str, float]:
+    """The summary of deterministic episodes on :func:`validation_tasks`."""
+    import numpy as np
+
+    from multitask_quad.env import MultiTaskQuadEnv
+    from multitask_quad.rollout import run_episode, summarize
+
+    env = MultiTaskQuadEnv(task_set="ood")
+    try:
+        tasks = np.repeat(validation_tasks(), episodes_per_task, axis=0)
+        episodes = [run_episode(env, model, task=t, seed=k) for k, t in enumerate(tasks)]
+    finally:
+        env.close()
+    return summarize(episodes)
 
 
 def load_config(protocol: str) -> Any:
@@ -49,6 +99,7 @@ def run_variant(
     variant: str,
     critic_warmup: int,
     low_lr: float,
+    awac_temperature_low: float = 0.1,
 ) -> dict[str, Any]:
     """Fine-tune one pretrained model with one variant; return its OOD curve and result."""
     import torch as th
@@ -71,10 +122,20 @@ def run_variant(
         overrides["warmup"] = "random"
     if variant == "critic_warmup":
         overrides["critic_warmup_updates"] = critic_warmup
+    if variant in ("awac", "fit_awac", "awac_t01"):
+        overrides["actor_loss"] = "awac"
+    if variant in ("fit_sac", "fit_awac"):
+        overrides["fit_heads"] = True
+    if variant == "awac_t01":
+        model.awac_temperature = awac_temperature_low
     folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}"
     folder.mkdir(parents=True, exist_ok=True)
-    wall_s = fine_tune_stage(config, method, seed, model, folder, **overrides)
+    wall_s = 0.0
+    if variant != "pretrained":
+        wall_s = fine_tune_stage(config, method, seed, model, folder, **overrides)
+    curve_file = folder / "curve_finetune.jsonl"
     after = evaluate(model, "ood", episodes_per_task=config.episodes_per_task)["ood"]
+    validation = evaluate_validation(model)
     return {
         "method": method,
         "seed": seed,
@@ -82,8 +143,10 @@ def run_variant(
         "critic_warmup_updates": overrides.get("critic_warmup_updates", 0),
         "learning_rate": model.lr_schedule(1.0),
         "ood_after": after,
+        "ood_validation_after": validation,
+        "head_fit": getattr(model, "head_fit_report", None),
         "train_log": read_train_log(folder / "log_finetune" / "progress.csv"),
-        "curve": [json.loads(line) for line in (folder / "curve_finetune.jsonl").open()],
+        "curve": [json.loads(line) for line in curve_file.open()] if curve_file.is_file() else [],
         "wall_s": wall_s,
     }
 
@@ -111,13 +174,27 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
         spread = statistics.pstdev(values) if len(values) > 1 else 0.0
         return f"{statistics.fmean(values):.1f} ± {spread:.1f}"
 
+    validation: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for row in rows:
+        if row.get("ood_validation_after"):
+            key = (row["method"], row["variant"])
+            validation.setdefault(key, []).append(row["ood_validation_after"])
+
     lines = [
-        "| method | fine-tuning | seeds | OOD R | OOD S (%) | OOD RMS error (m) |",
-        "|---|---|---|---|---|---|",
+        "| method | fine-tuning | seeds | validation R | validation S (%) "
+        "| OOD suite R | OOD suite S (%) | OOD suite RMS error (m) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for (method, variant), group in sorted(groups.items()):
+        val = validation.get((method, variant))
+        val_cells = (
+            f"{stat([v['mean_reward'] for v in val])} "
+            f"| {stat([100 * v['success_rate'] for v in val])}"
+            if val
+            else "- | -"
+        )
         lines.append(
-            f"| {method} | {variant} | {len(group)} "
+            f"| {method} | {variant} | {len(group)} | {val_cells} "
             f"| {stat([g['mean_reward'] for g in group])} "
             f"| {stat([100 * g['success_rate'] for g in group])} "
             f"| {stat([g['mean_rms_error'] for g in group])} |"
@@ -133,6 +210,9 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=["critic_warmup", "no_freeze"])
     parser.add_argument("--critic-warmup", type=int, default=2500, help="updates (critic_warmup)")
     parser.add_argument("--low-lr", type=float, default=1e-4, help="learning rate (low_lr)")
+    parser.add_argument(
+        "--awac-temperature-low", type=float, default=0.1, help="AWAC temperature (awac_t01)"
+    )
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     unknown = sorted(set(args.variants) - set(VARIANTS))
@@ -173,7 +253,15 @@ def main() -> None:
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         futures = [
             pool.submit(
-                run_variant, str(protocol), str(out), m, s, v, args.critic_warmup, args.low_lr
+                run_variant,
+                str(protocol),
+                str(out),
+                m,
+                s,
+                v,
+                args.critic_warmup,
+                args.low_lr,
+                args.awac_temperature_low,
             )
             for m, s, v in todo
         ]

@@ -138,6 +138,17 @@ def cmd_finetune(args: argparse.Namespace) -> None:
     if args.tensorboard_log:
         model.tensorboard_log = args.tensorboard_log
     freeze = algo != "sac" and not args.no_freeze
+    options = dict(settings["fine_tune_kwargs"])
+    if args.critic_warmup:
+        options["critic_warmup_updates"] = args.critic_warmup
+    if args.actor_loss is not None:
+        options["actor_loss"] = args.actor_loss
+    if args.fit_heads is not None:
+        options["fit_heads"] = args.fit_heads
+    if algo == "sac" and (options.get("actor_loss") or options.get("fit_heads")):
+        raise CLIError(
+            "--actor-loss and --fit-heads apply to repmt_sac and ctrl_sac models, not sac"
+        )
     print(
         f"fine-tuning {algo} from {model_path} on {target} for {steps} steps "
         f"({learning_starts} warm-up, representation {'frozen' if freeze else 'trained'})"
@@ -148,8 +159,8 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         total_timesteps=steps,
         learning_starts=learning_starts,
         freeze=freeze,
-        critic_warmup_updates=args.critic_warmup,
         progress_bar=args.progress,
+        **options,
     )
     output = (
         Path(args.output)
@@ -324,6 +335,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         metavar="N",
         help="first N updates train only the critic (default 0)",
+    )
+    p.add_argument(
+        "--actor-loss",
+        choices=["sac", "awac"],
+        help="RepMT/CTRL-SAC actor loss while fine-tuning (default: the fine-tuning yaml's)",
+    )
+    p.add_argument(
+        "--fit-heads",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="fit the critic heads in closed form after the warm-up (default: the yaml's)",
     )
     p.add_argument("--output", help="where to save (default: MODEL_finetuned_<set>.zip)")
     p.add_argument("--progress", action="store_true", help="show a progress bar")

@@ -141,7 +141,9 @@ def training_diagnostics(
     runs: Sequence[dict[str, Any]], methods: Sequence[str], path: Path
 ) -> None:
     """SB3's training log of pretraining, one line per run: critic loss, entropy coefficient,
-    and for the representation methods the contrastive accuracy and phi's spread (collapse)."""
+    for the representation methods the contrastive accuracy and phi's spread (collapse), and at
+    every source evaluation the critic's Q(s0) minus the Monte-Carlo discounted return of the
+    same episodes (overestimation, which the TD loss does not show)."""
     plt = _pyplot()
     panels = [
         ("train/critic_loss", "critic (TD) loss", "log"),
@@ -149,9 +151,26 @@ def training_diagnostics(
         ("train/feature_accuracy", "contrastive top-1 accuracy", "linear"),
         ("train/phi_spread", "phi spread (mean per-dim std)", "linear"),
     ]
-    fig, axes = plt.subplots(1, len(panels), figsize=(16, 3.6))
+    fig, axes = plt.subplots(1, len(panels) + 1, figsize=(20, 3.6))
     colors = {m: f"C{i}" for i, m in enumerate(methods)}
-    for ax, (key, title, scale) in zip(axes, panels, strict=True):
+    ax = axes[-1]
+    for method in methods:
+        first = True
+        for run in runs:
+            rows = [r for r in run.get("curve_pretrain", []) if "q_s0" in r]
+            if run["method"] != method or not rows:
+                continue
+            gap = [r["q_s0"] - r["mc_return_s0"] for r in rows]
+            label = LABELS[method] if first else None
+            ax.plot([r["steps"] for r in rows], gap, color=colors[method], alpha=0.7, label=label)
+            first = False
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_title("Q(s0) - Monte-Carlo return (evaluations)", fontsize=10)
+    ax.set_xlabel("env steps")
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+    for ax, (key, title, scale) in zip(axes[:-1], panels, strict=True):
         for method in methods:
             first = True
             for run in runs:

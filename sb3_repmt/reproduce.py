@@ -155,7 +155,8 @@ def fine_tune_stage(
 ) -> float:
     """The protocol's fine-tuning of ``model`` on the OOD set; returns its wall time in s.
 
-    Fresh OOD envs (seed ``1000 + seed``), the fine-tuning yaml's envs and warm-up, SB3's CSV
+    Fresh OOD envs (seed ``1000 + seed``), the fine-tuning yaml's envs, warm-up and fine-tuning
+    options (``actor_loss``, ``fit_heads``), SB3's CSV
     log in ``folder/log_finetune`` and the OOD curve in ``folder/curve_finetune.jsonl``.
     ``overrides`` replace arguments of :func:`sb3_repmt.common.finetune.fine_tune` (``freeze``,
     ``warmup``, ``critic_warmup_updates``, ...), which is how the fine-tuning ablation varies
@@ -174,11 +175,14 @@ def fine_tune_stage(
     ood_env = make_vec_env(
         ENV_ID, n_envs=ft["n_envs"], seed=1000 + seed, env_kwargs=ft["env_kwargs"]
     )
+    if config.finetune_critic_warmup:  # the command line's, over the yaml's
+        overrides = {"critic_warmup_updates": config.finetune_critic_warmup, **overrides}
     model.set_logger(configure(str(folder / "log_finetune"), ["csv"]))
     kwargs: dict[str, Any] = {
         "learning_starts": learning_starts,
         "freeze": method != "sac",
         "critic_warmup_updates": config.finetune_critic_warmup,
+        **ft["fine_tune_kwargs"],
         "callback": curve_callback(
             folder, "finetune", "ood", config.finetune_eval_every, config.finetune_steps, 1
         ),
@@ -359,6 +363,11 @@ def _load_runs(config: ProtocolConfig) -> list[dict[str, Any]]:
 
 TRAIN_LOG_KEYS = (
     "train/critic_loss",
+    "train/q_pi",
+    "train/q_target_max",
+    "train/awac_weight",
+    "eval/q_s0",
+    "eval/mc_return_s0",
     "train/actor_loss",
     "train/ent_coef",
     "train/feature_loss",

@@ -105,3 +105,10 @@ def test_critic_warmup_holds_the_actor_and_entropy_then_releases_them(algo):
 def test_negative_critic_warmup_is_an_error():
     with pytest.raises(ValueError, match="critic_warmup_updates must be a non-negative"):
         fine_tune(make_sac(), None, total_timesteps=10, freeze=False, critic_warmup_updates=-1)
+
+
+def test_representation_options_on_a_model_without_representation_are_an_error():
+    with pytest.raises(ValueError, match="no representation critic"):
+        fine_tune(make_sac(), None, total_timesteps=10, freeze=False, fit_heads=True)
+    with pytest.raises(ValueError, match="no representation critic"):
+        fine_tune(make_sac(), None, total_timesteps=10, freeze=False, actor_loss="awac")

@@ -428,3 +428,120 @@ def test_cuda(algo, tmp_path):
         model.predict(sample_observations(), deterministic=True)[0],
         atol=1e-5,
     )
+
+
+# ----------------------------------------------------------------------------------------------
+# TD-target bounds, q_pi, the AWAC actor loss
+# ----------------------------------------------------------------------------------------------
+
+
+def inflate_critic_target(model, bias: float = 1e3) -> None:
+    """Make the target critic overestimate wildly: every next Q is about ``bias``."""
+    with th.no_grad():
+        for head in model.critic_target.w_heads:
+            output = head.net[-1] if hasattr(head, "net") else head
+            output.bias.fill_(bias)
+
+
+@pytest.mark.parametrize("bounds", [(0.0, 10.0), "auto"])
+def test_q_target_bounds_hold(bounds):
+    env = PointMassTasks()
+    env.reward_bounds = (0.0, 1.0)  # the toy's reward is exp(-error) in (0, 1]
+    model = make_model(RepMTSAC, env=env, q_target_bounds=bounds, gamma=0.9)
+    unbounded = make_model(RepMTSAC, env=PointMassTasks(), gamma=0.9)
+    for m in (model, unbounded):
+        m.learn(total_timesteps=60)
+        inflate_critic_target(m)
+        m.set_logger(configure(None, []))
+        m.train(gradient_steps=1, batch_size=16)
+    # Without a bound the targets follow the inflated critic far above any possible return.
+    assert unbounded.logger.name_to_value["train/q_target_max"] > 100
+    logged = model.logger.name_to_value
+    if bounds == "auto":
+        # (r_max + gamma alpha |A| log 2) / (1 - gamma), with this step's alpha
+        alpha = logged["train/ent_coef"]
+        high = (1.0 + 0.9 * alpha * 2 * np.log(2.0)) / (1 - 0.9)
+    else:
+        high = 10.0
+    assert logged["train/q_target_max"] <= high + 1e-4
+    assert logged["train/q_target_clipped"] == 1.0
+    assert "train/q_pi" in logged
+
+
+def test_q_target_bounds_validation():
+    with pytest.raises(ValueError, match="q_target_bounds"):
+        make_model(RepMTSAC, q_target_bounds=(5.0, 1.0))
+    with pytest.raises(ValueError, match="q_target_bounds"):
+        make_model(RepMTSAC, q_target_bounds="tight")
+    model = make_model(RepMTSAC, q_target_bounds="auto")  # the toy has no reward_bounds
+    with pytest.raises(ValueError, match="reward_bounds"):
+        model.learn(total_timesteps=60)
+
+
+def test_actor_loss_validation():
+    with pytest.raises(ValueError, match="actor_loss"):
+        make_model(RepMTSAC, actor_loss="ppo")
+    with pytest.raises(ValueError, match="awac_temperature"):
+        make_model(RepMTSAC, awac_temperature=0.0)
+    with pytest.raises(ValueError, match="actor_loss"):
+        make_model(RepMTSAC).fine_tune(None, total_timesteps=10, actor_loss="ppo")
+
+
+def test_awac_actor_moves_towards_high_advantage_replay_actions():
+    # One state, two replay actions: the critic prefers the second; AWAC raises its likelihood.
+    model = make_model(RepMTSAC, actor_loss="awac", awac_temperature=0.1, learning_rate=1e-2)
+    model.learn(total_timesteps=60)
+    obs = sample_observations(1)
+    obs_tensor, _ = model.policy.obs_to_tensor(obs)
+    good, bad = th.tensor([[0.5, 0.5]]), th.tensor([[-0.5, -0.5]])
+    with th.no_grad():
+        q_good = min(q.item() for q in model.critic(obs_tensor, good))
+        q_bad = min(q.item() for q in model.critic(obs_tensor, bad))
+    better, worse = (good, bad) if q_good > q_bad else (bad, good)
+
+    def log_likelihood(action: th.Tensor) -> float:
+        with th.no_grad():
+            mean, log_std, kwargs = model.actor.get_action_dist_params(obs_tensor)
+            dist = model.actor.action_dist.proba_distribution(mean, log_std, **kwargs)
+            return dist.log_prob(action).item()
+
+    gap = log_likelihood(better) - log_likelihood(worse)
+    buffer = model.replay_buffer
+    buffer.reset()
+    for action in (good, bad):
+        buffer.add(obs, obs, action.numpy(), np.zeros(1), np.zeros(1), [{}])
+    model.set_logger(configure(None, []))
+    for _ in range(20):
+        model.train(gradient_steps=1, batch_size=2)
+    assert log_likelihood(better) - log_likelihood(worse) > gap
+    assert "train/awac_weight" in model.logger.name_to_value
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("actor_loss, fit_heads", [("awac", True), ("awac", False), ("sac", True)])
+def test_new_fine_tuning_paths_keep_the_representation_bit_identical(
+    algo, actor_loss, fit_heads, tmp_path
+):
+    model = make_model(algo, learning_starts=50)
+    model.learn(total_timesteps=100)
+    model.save(tmp_path / "pretrained.zip")
+    loaded = algo.load(tmp_path / "pretrained.zip", env=PointMassTasks(goals=[(1.0, -1.0)]))
+    frozen = {
+        "phi": snapshot(loaded.critic.phi_net),
+        "mu": snapshot(loaded.mu),
+        "phi_target": snapshot(loaded.critic.phi_net),
+    }
+    heads = snapshot(loaded.critic.w_heads)
+    actor = snapshot(loaded.actor)
+    loaded.fine_tune(
+        None, total_timesteps=120, learning_starts=60, actor_loss=actor_loss, fit_heads=fit_heads
+    )
+    assert loaded.actor_loss == "sac"  # the model's own setting is restored
+    assert (getattr(loaded, "head_fit_report", None) is not None) is fit_heads
+    assert not unchanged(loaded.critic.w_heads, heads) and not unchanged(loaded.actor, actor)
+    loaded.save(tmp_path / "finetuned.zip")
+    reloaded = algo.load(tmp_path / "finetuned.zip")
+    for model_ in (loaded, reloaded):
+        assert unchanged(model_.critic.phi_net, frozen["phi"])
+        assert unchanged(model_.mu, frozen["mu"])
+        assert unchanged(model_.critic_target.phi_net, frozen["phi_target"])

@@ -135,7 +135,11 @@ def fine_tune(
         )
     representation_only = [
         name
-        for name, given in (("freeze", freeze), ("actor_loss", actor_loss), ("fit_heads", fit_heads))
+        for name, given in (
+            ("freeze", freeze),
+            ("actor_loss", actor_loss),
+            ("fit_heads", fit_heads),
+        )
         if given and not hasattr(model, "freeze_representation")
     ]
     if representation_only and representation_only != ["freeze"]:
