@@ -10,17 +10,21 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 "OOD after" is the variant:
 
 - ``pretrained``: no fine-tuning at all (the "before" of the validation tasks);
-- ``shipped``: what the protocol does (frozen representation, policy warm-up); reruns it;
-- ``critic_warmup``: the same, but the first ``--critic-warmup`` updates train only the critic;
-- ``low_lr``: the same, with every learning rate at ``--low-lr`` (the paper's code: 1e-4);
-- ``no_freeze``: phi and mu are trained too;
-- ``random_warmup``: uniform random actions during the warm-up instead of the policy's;
+- ``shipped``: what the protocol does now (the fine-tuning yaml's options, else the class's
+  ``fine_tune_defaults``: for RepMT-SAC the head fit, then AWAC at temperature 0.1);
+- ``sac``: frozen representation, policy warm-up, the SAC actor step, no head fit (what the
+  protocol did before, ``docs/results/cpu_150k``);
+- ``critic_warmup``: ``sac``, but the first ``--critic-warmup`` updates train only the critic;
+- ``low_lr``: ``sac``, with every learning rate at ``--low-lr`` (the paper's code: 1e-4);
+- ``no_freeze``: ``sac`` with phi and mu trained too;
+- ``random_warmup``: ``sac`` with uniform random actions during the warm-up;
 - ``awac``: frozen, the actor trained by advantage-weighted regression on the replay actions
-  (``actor_loss="awac"``) instead of the SAC step;
+  (``actor_loss="awac"``, temperature 1.0) instead of the SAC step, no head fit;
 - ``fit_sac``: frozen, the critic heads fitted in closed form on the warm-up data
   (``fit_heads=True``), then the SAC step;
-- ``fit_awac``: both: closed-form head fit, then the AWAC actor;
-- ``awac_t01``: ``awac`` with ``--awac-temperature-low`` (default 0.1) instead of the model's 1.0.
+- ``fit_awac``: both: closed-form head fit, then the AWAC actor (temperature 1.0);
+- ``awac_t01``, ``fit_awac_t01``: ``awac`` and ``fit_awac`` at temperature
+  ``--awac-temperature-low`` (default 0.1).
 
 Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_TASKS`` tasks drawn
 from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
@@ -44,6 +48,7 @@ from typing import Any
 VARIANTS = (
     "pretrained",
     "shipped",
+    "sac",
     "critic_warmup",
     "low_lr",
     "no_freeze",
@@ -52,6 +57,7 @@ VARIANTS = (
     "fit_sac",
     "fit_awac",
     "awac_t01",
+    "fit_awac_t01",
 )
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
@@ -116,18 +122,23 @@ def run_variant(
         model.learning_rate = low_lr
         model._setup_lr_schedule()
     overrides: dict[str, Any] = {}
+    if variant in ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac"):
+        overrides.update(actor_loss="sac", fit_heads=False)
+    if variant in ("awac", "fit_awac", "awac_t01", "fit_awac_t01"):
+        overrides.update(actor_loss="awac", awac_temperature=1.0, fit_heads=False)
+    if variant in ("fit_sac", "fit_awac", "fit_awac_t01"):
+        overrides["fit_heads"] = True
+    if variant in ("awac_t01", "fit_awac_t01"):
+        overrides["awac_temperature"] = awac_temperature_low
     if variant == "no_freeze":
         overrides["freeze"] = False
     if variant == "random_warmup":
         overrides["warmup"] = "random"
     if variant == "critic_warmup":
         overrides["critic_warmup_updates"] = critic_warmup
-    if variant in ("awac", "fit_awac", "awac_t01"):
-        overrides["actor_loss"] = "awac"
-    if variant in ("fit_sac", "fit_awac"):
-        overrides["fit_heads"] = True
-    if variant == "awac_t01":
-        model.awac_temperature = awac_temperature_low
+    if method == "sac":  # plain SAC has no representation options
+        for key in ("actor_loss", "awac_temperature", "fit_heads"):
+            overrides.pop(key, None)
     folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}"
     folder.mkdir(parents=True, exist_ok=True)
     wall_s = 0.0
@@ -140,6 +151,7 @@ def run_variant(
         "method": method,
         "seed": seed,
         "variant": variant,
+        "fine_tune_options": overrides,
         "critic_warmup_updates": overrides.get("critic_warmup_updates", 0),
         "learning_rate": model.lr_schedule(1.0),
         "ood_after": after,
@@ -213,6 +225,9 @@ def main() -> None:
     parser.add_argument(
         "--awac-temperature-low", type=float, default=0.1, help="AWAC temperature (awac_t01)"
     )
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=None, help="seeds to run (default: the protocol's)"
+    )
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     unknown = sorted(set(args.variants) - set(VARIANTS))
@@ -224,11 +239,11 @@ def main() -> None:
     from sb3_repmt.reproduce import run_dir
 
     config = load_config(str(protocol))
-    seeds = config.seeds
+    seeds = list(range(config.seeds)) if args.seeds is None else args.seeds
     missing = [
         f"{m}_seed{s}"
         for m in args.methods
-        for s in range(seeds)
+        for s in seeds
         if not (run_dir(config, m, s) / "pretrained.zip").is_file()
     ]
     if missing:
@@ -246,7 +261,7 @@ def main() -> None:
         (m, s, v)
         for v in args.variants
         for m in args.methods
-        for s in range(seeds)
+        for s in seeds
         if (m, s, v) not in done
     ]
     print(f"{len(done)} done, {len(todo)} to run with {args.workers} worker(s)", flush=True)

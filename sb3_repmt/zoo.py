@@ -154,7 +154,7 @@ def train(argv: Sequence[str]) -> None:
 # Keys of an rl-zoo entry that are not constructor arguments of the model.
 _ZOO_ONLY_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "normalize", "env_wrapper")
 # Keys of a *_finetune.yml entry that are arguments of sb3_repmt.fine_tune, not of the model.
-FINE_TUNE_KEYS = ("actor_loss", "fit_heads", "critic_warmup_updates", "warmup")
+FINE_TUNE_KEYS = ("actor_loss", "awac_temperature", "fit_heads", "critic_warmup_updates", "warmup")
 
 
 def model_settings(
@@ -169,17 +169,16 @@ def model_settings(
     :return: ``{"policy", "n_timesteps", "n_envs", "env_kwargs", "model_kwargs",
         "fine_tune_kwargs"}`` where ``model_kwargs`` are constructor arguments (``policy_kwargs``
         evaluated as rl-zoo does, with ``nn``, ``th`` and ``np`` in scope) and
-        ``fine_tune_kwargs`` the arguments of :func:`sb3_repmt.fine_tune` a fine-tuning yaml
-        sets (``FINE_TUNE_KEYS``: ``actor_loss``, ``fit_heads``, ...).
+        ``fine_tune_kwargs`` the arguments of :func:`sb3_repmt.fine_tune` that a fine-tuning
+        yaml (``finetune=True``) sets (``FINE_TUNE_KEYS``: ``actor_loss``, ``fit_heads``, ...).
     """
     import numpy as np
     import torch as th
     from torch import nn
 
     entry = read_hyperparams(algo, env_id, finetune, conf_dir)
-    model_kwargs = {
-        k: v for k, v in entry.items() if k not in _ZOO_ONLY_KEYS and k not in FINE_TUNE_KEYS
-    }
+    not_model = (*_ZOO_ONLY_KEYS, *(FINE_TUNE_KEYS if finetune else ()))
+    model_kwargs = {k: v for k, v in entry.items() if k not in not_model}
     if isinstance(model_kwargs.get("policy_kwargs"), str):
         model_kwargs["policy_kwargs"] = eval(  # the package's own yaml, as rl-zoo does
             model_kwargs["policy_kwargs"], {"nn": nn, "th": th, "np": np, "dict": dict}
@@ -190,5 +189,5 @@ def model_settings(
         "n_envs": int(entry.get("n_envs", 1)),
         "env_kwargs": dict(entry.get("env_kwargs") or {}),
         "model_kwargs": model_kwargs,
-        "fine_tune_kwargs": {k: entry[k] for k in FINE_TUNE_KEYS if k in entry},
+        "fine_tune_kwargs": {k: entry[k] for k in FINE_TUNE_KEYS if finetune and k in entry},
     }

@@ -112,3 +112,42 @@ def test_representation_options_on_a_model_without_representation_are_an_error()
         fine_tune(make_sac(), None, total_timesteps=10, freeze=False, fit_heads=True)
     with pytest.raises(ValueError, match="no representation critic"):
         fine_tune(make_sac(), None, total_timesteps=10, freeze=False, actor_loss="awac")
+
+
+def test_default_adaptation_improves_the_return_on_new_toy_tasks(tmp_path):
+    """RepMT-SAC's default fine-tuning (frozen phi, closed-form head fit, AWAC actor) raises the
+    return on goals it was not pretrained on, where the SAC actor step on frozen features lowers
+    it (what the protocol measured on MultiTaskQuad)."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    new_goals = [(1.0, -1.0), (-1.0, -1.0)]
+
+    def mean_return(model) -> float:
+        env = Monitor(PointMassTasks(goals=new_goals))
+        env.reset(seed=0)
+        return evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)[0]
+
+    model = RepMTSAC(
+        "RepMTPolicy",
+        PointMassTasks(),
+        policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
+        learning_starts=300,
+        batch_size=64,
+        learning_rate=1e-3,
+        gamma=0.95,
+        seed=2,
+    )
+    model.learn(3_000)
+    model.save(tmp_path / "pretrained.zip")
+    before = mean_return(model)
+    returns = {}
+    for name, options in (
+        ("default", {}),
+        ("sac_actor", {"actor_loss": "sac", "fit_heads": False}),
+    ):
+        tuned = RepMTSAC.load(tmp_path / "pretrained.zip", env=PointMassTasks(goals=new_goals))
+        tuned.fine_tune(None, total_timesteps=3_000, learning_starts=300, **options)
+        returns[name] = mean_return(tuned)
+    assert returns["default"] > before + 3.0, (before, returns)
+    assert returns["sac_actor"] < returns["default"], (before, returns)

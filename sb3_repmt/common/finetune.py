@@ -91,7 +91,8 @@ def fine_tune(
     warmup: Literal["policy", "random"] = "policy",
     critic_warmup_updates: int = 0,
     actor_loss: str | None = None,
-    fit_heads: bool = False,
+    awac_temperature: float | None = None,
+    fit_heads: bool | None = None,
     callback: MaybeCallback = None,
     log_interval: int = 4,
     tb_log_name: str | None = None,
@@ -117,10 +118,14 @@ def fine_tune(
         (for RepMT/CTRL-SAC: the task heads w) learns, while the actor and the entropy
         coefficient keep their pretrained values; 0 updates everything from the start
     :param actor_loss: the actor loss during fine-tuning (RepMT/CTRL-SAC: ``"sac"`` or
-        ``"awac"``, see :class:`~sb3_repmt.RepMTSAC`); None keeps the model's. The model's own
-        setting is restored afterwards.
+        ``"awac"``, see :class:`~sb3_repmt.RepMTSAC`). None: the model class's
+        ``fine_tune_defaults`` (``"awac"`` for RepMTSAC), else the model's own setting, which is
+        restored afterwards.
+    :param awac_temperature: the temperature of the AWAC advantage weights during fine-tuning
+        (None: ``fine_tune_defaults``, 0.1 for RepMTSAC, else the model's); restored afterwards
     :param fit_heads: at the end of the warm-up, fit the critic heads in closed form on the
         warm-up transitions (:meth:`~sb3_repmt.RepMTSAC.fit_task_heads`) before the first update
+        (None: ``fine_tune_defaults``, True for RepMTSAC, else False)
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
@@ -133,6 +138,13 @@ def fine_tune(
         raise ValueError(
             f"critic_warmup_updates must be a non-negative int, got {critic_warmup_updates!r}"
         )
+    defaults = getattr(model, "fine_tune_defaults", {})
+    if actor_loss is None:
+        actor_loss = defaults.get("actor_loss")
+    if awac_temperature is None:
+        awac_temperature = defaults.get("awac_temperature")
+    if fit_heads is None:
+        fit_heads = bool(defaults.get("fit_heads", False))
     representation_only = [
         name
         for name, given in (
@@ -147,10 +159,13 @@ def fine_tune(
             f"{type(model).__name__} has no representation critic: {representation_only} apply "
             "to RepMTSAC and CTRLSAC models only"
         )
-    if actor_loss is not None:
+    if actor_loss is not None or awac_temperature is not None:
         from sb3_repmt.common.representation_sac import check_actor_loss
 
-        check_actor_loss(actor_loss, getattr(model, "awac_temperature", 1.0))
+        check_actor_loss(
+            actor_loss or model.actor_loss,  # type: ignore[attr-defined]
+            model.awac_temperature if awac_temperature is None else awac_temperature,  # type: ignore[attr-defined]
+        )
     if freeze:
         if not hasattr(model, "freeze_representation"):
             raise ValueError(
@@ -171,8 +186,11 @@ def fine_tune(
         model.learning_starts = learning_starts
     algorithm = type(model)
     saved_actor_loss = getattr(model, "actor_loss", None)
+    saved_awac_temperature = getattr(model, "awac_temperature", None)
     if actor_loss is not None:
         model.actor_loss = actor_loss  # type: ignore[attr-defined]
+    if awac_temperature is not None:
+        model.awac_temperature = float(awac_temperature)  # type: ignore[attr-defined]
     if warmup == "policy" or critic_warmup_updates > 0 or fit_heads:
         model.__class__ = _fine_tuning_class(
             algorithm, warmup == "policy", model._n_updates + critic_warmup_updates, fit_heads
@@ -190,4 +208,6 @@ def fine_tune(
         model.learning_starts = saved_learning_starts
         if actor_loss is not None:
             model.actor_loss = saved_actor_loss  # type: ignore[attr-defined]
+        if awac_temperature is not None:
+            model.awac_temperature = saved_awac_temperature  # type: ignore[attr-defined]
         model.__class__ = algorithm

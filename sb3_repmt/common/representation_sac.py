@@ -150,6 +150,8 @@ class RepresentationSAC(SAC):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
     default_policy: ClassVar[str]
+    # Arguments of fine_tune() that apply unless given (RepMTSAC sets its adaptation here).
+    fine_tune_defaults: ClassVar[dict[str, Any]] = {}
     policy: RepresentationSACPolicy
     critic: RepresentationCritic
     critic_target: RepresentationCritic
@@ -477,8 +479,10 @@ class RepresentationSAC(SAC):
         ``num_timesteps`` is already past ``learning_starts`` (so ``learn()`` would skip the
         warm-up), or directly after pre-training. By default it freezes the representation
         first (the paper's downstream phase). The keyword arguments (``learning_starts``,
-        ``reset_buffer``, ``freeze``, ``warmup``, ``critic_warmup_updates``, ``callback``, ...)
-        are those of :func:`sb3_repmt.common.finetune.fine_tune`, which documents each of them.
+        ``reset_buffer``, ``freeze``, ``warmup``, ``critic_warmup_updates``, ``actor_loss``,
+        ``awac_temperature``, ``fit_heads``, ``callback``, ...) are those of
+        :func:`sb3_repmt.common.finetune.fine_tune`, which documents each of them; those not
+        given take the class's ``fine_tune_defaults``.
 
         :return: the fine-tuned model
         """

@@ -1,6 +1,6 @@
 """RepMT-SAC: representation-based multi-task SAC."""
 
-from typing import ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import MaybeCallback
@@ -40,6 +40,12 @@ class RepMTSAC(RepresentationSAC):
         "MultiInputPolicy": RepMTPolicy,
     }
     default_policy: ClassVar[str] = "RepMTPolicy"
+    # What fine_tune() does unless told otherwise (docs/results/indep_phi_150k: the ablation).
+    fine_tune_defaults: ClassVar[dict[str, Any]] = {
+        "actor_loss": "awac",
+        "awac_temperature": 0.1,
+        "fit_heads": True,
+    }
     policy: RepMTPolicy
     critic: RepMTCritic
     critic_target: RepMTCritic
