@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from sb3_repmt.cli import main
@@ -58,6 +59,14 @@ def test_smoke_protocol_writes_every_report_file(smoke):
     assert "train/phi_spread" in log and log["steps"] == sorted(log["steps"])
     table = (smoke / "table.md").read_text()
     assert "| RepMT-SAC | 1 |" in table and "OOD (after) S (%)" in table
+    # Every evaluation puts the critic's Q(s0) beside the Monte-Carlo return of its episodes.
+    for r in results["runs"]:
+        for row in r["curve_pretrain"]:
+            assert row["mc_return_s0"] > 0 and abs(row["q_s0"]) < 1e3
+    assert "train/q_pi" in log
+    # The fine-tuning yaml's options reach fine_tune and are recorded with the hyperparameters.
+    options = results["hyperparameters"]["repmt_sac"]["finetune"]["fine_tune_kwargs"]
+    assert options == {"actor_loss": "awac", "awac_temperature": 0.1, "fit_heads": True}
 
 
 def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke):
@@ -130,3 +139,30 @@ def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
     assert all(a.equal(b) for a, b in actors)
     with pytest.raises(ValueError, match="not a folder"):
         ProtocolConfig.smoke(str(tmp_path), conf_dir=str(tmp_path / "missing")).validate()
+
+
+def test_value_estimates_compare_the_critic_with_the_episodes_returns():
+    import torch as th
+    from stable_baselines3 import SAC
+
+    from sb3_repmt import RepMTSAC
+    from sb3_repmt.evaluation import evaluate, value_estimates
+
+    for model in (
+        RepMTSAC("MultiTaskQuad-v0", policy_kwargs=dict(net_arch=[16], feature_dim=8), seed=0),
+        SAC("MultiInputPolicy", "MultiTaskQuad-v0", policy_kwargs=dict(net_arch=[16]), seed=0),
+    ):
+        _, episodes = evaluate(model, "source", env_kwargs={"episode_s": 0.5}, return_episodes=True)
+        values = value_estimates(model, episodes["source"])
+        returns = [e.discounted_return(model.gamma) for e in episodes["source"]]
+        assert values["mc_return_s0"] == pytest.approx(np.mean(returns))
+        # Q(s0) is the twin minimum at the deterministic action of the first observations.
+        e = episodes["source"][0]
+        obs, _ = model.policy.obs_to_tensor(e.first_observation)
+        with th.no_grad():
+            q = th.cat(model.critic(obs, model.actor(obs, deterministic=True)), dim=1)
+        one = value_estimates(model, [e])["q_s0"]
+        assert one == pytest.approx(q.min().item(), rel=1e-5)
+    with pytest.raises(ValueError, match="first observation"):
+        e.first_observation = None
+        value_estimates(model, [e])

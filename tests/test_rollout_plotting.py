@@ -23,6 +23,12 @@ def test_run_episode_records_path_and_reference():
     crashed = run_episode(env, Falling(), task=one_hot(0), seed=0)
     assert not crashed.success and crashed.info["crashed"]
     assert crashed.episode_return < episode.episode_return
+    # The first observation is kept (for critic value estimates) and the discounted return is
+    # sum_t gamma^t r_t.
+    assert set(episode.first_observation) == {"state", "task", "reference"}
+    gammas = 0.9 ** np.arange(50)
+    assert episode.discounted_return(0.9) == np.float64(np.sum(episode.rewards * gammas))
+    assert episode.discounted_return(1.0) == episode.episode_return
     env.close()
 
 

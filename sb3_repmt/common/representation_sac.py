@@ -348,6 +348,8 @@ class RepresentationSAC(SAC):
                 with th.no_grad():
                     q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), 1)
                     min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
+                    # Q of the replay action from this step's TD forward pass (before the
+                    # critic step, which moves it little), against one policy sample after it.
                     q_data, _ = th.min(th.cat([q_i.detach() for q_i in q], dim=1), 1, True)
                     advantage = q_data - min_q_pi
                     weights = th.exp(advantage / self.awac_temperature).clamp(max=AWAC_MAX_WEIGHT)
