@@ -75,6 +75,18 @@ def test_finetune_critic_warmup_keeps_the_actor(trained, tmp_path):
     assert not all(a.equal(b) for a, b in critic)
 
 
+def test_finetune_adaptation_options(trained, tmp_path, capsys):
+    # The shipped yaml's options for repmt_sac (head fit, AWAC) and the flags that override them.
+    out = tmp_path / "awac.zip"
+    argv = ["finetune", str(trained["ctrl_sac"]), "-n", "150", "--learning-starts", "100"]
+    assert main([*argv, "--actor-loss", "awac", "--fit-heads", "--output", str(out)]) == 0
+    _, model = load_model(out)
+    assert model.actor_loss == "sac"  # the model's own setting is restored after fine-tuning
+    assert model.head_fit_report["n_transitions"] >= 100  # fitted on the warm-up transitions
+    assert main(["finetune", str(trained["sac"]), "--fit-heads", "-n", "10"]) == 2
+    assert "apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
+
+
 def test_negative_critic_warmup_is_refused(trained, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["finetune", str(trained["sac"]), "--critic-warmup", "-1"])

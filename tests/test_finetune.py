@@ -112,6 +112,8 @@ def test_representation_options_on_a_model_without_representation_are_an_error()
         fine_tune(make_sac(), None, total_timesteps=10, freeze=False, fit_heads=True)
     with pytest.raises(ValueError, match="no representation critic"):
         fine_tune(make_sac(), None, total_timesteps=10, freeze=False, actor_loss="awac")
+    with pytest.raises(ValueError, match="no representation critic"):
+        fine_tune(make_sac(), None, total_timesteps=10, freeze=False, awac_temperature=0.5)
 
 
 def test_default_adaptation_improves_the_return_on_new_toy_tasks(tmp_path):

@@ -150,6 +150,7 @@ def fine_tune(
         for name, given in (
             ("freeze", freeze),
             ("actor_loss", actor_loss),
+            ("awac_temperature", awac_temperature),
             ("fit_heads", fit_heads),
         )
         if given and not hasattr(model, "freeze_representation")
