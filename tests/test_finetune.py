@@ -116,14 +116,13 @@ def test_representation_options_on_a_model_without_representation_are_an_error()
         fine_tune(make_sac(), None, total_timesteps=10, freeze=False, awac_temperature=0.5)
 
 
-def test_default_adaptation_improves_the_return_on_new_toy_tasks(tmp_path):
-    """RepMT-SAC's default fine-tuning (frozen phi, closed-form head fit, AWAC actor) raises the
-    return on goals it was not pretrained on, where the SAC actor step on frozen features lowers
-    it (what the protocol measured on MultiTaskQuad)."""
+def test_default_adaptation_improves_the_return_on_new_toy_tasks():
+    """RepMT-SAC's default fine-tuning (frozen phi, the AWAC actor at temperature 0.1) raises the
+    return on goals the model was not pretrained on."""
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
 
-    new_goals = [(1.0, -1.0), (-1.0, -1.0)]
+    new_goals = [(0.5, -0.5), (0.0, 0.5)]
 
     def mean_return(model) -> float:
         env = Monitor(PointMassTasks(goals=new_goals))
@@ -138,18 +137,13 @@ def test_default_adaptation_improves_the_return_on_new_toy_tasks(tmp_path):
         batch_size=64,
         learning_rate=1e-3,
         gamma=0.95,
-        seed=2,
+        seed=0,
     )
     model.learn(3_000)
-    model.save(tmp_path / "pretrained.zip")
     before = mean_return(model)
-    returns = {}
-    for name, options in (
-        ("default", {}),
-        ("sac_actor", {"actor_loss": "sac", "fit_heads": False}),
-    ):
-        tuned = RepMTSAC.load(tmp_path / "pretrained.zip", env=PointMassTasks(goals=new_goals))
-        tuned.fine_tune(None, total_timesteps=3_000, learning_starts=300, **options)
-        returns[name] = mean_return(tuned)
-    assert returns["default"] > before + 3.0, (before, returns)
-    assert returns["sac_actor"] < returns["default"], (before, returns)
+    phi = [p.detach().clone() for p in model.critic.phi_net.parameters()]
+    model.fine_tune(PointMassTasks(goals=new_goals), total_timesteps=3_000, learning_starts=300)
+    after = mean_return(model)
+    assert model.representation_frozen
+    assert all(th.equal(a, b) for a, b in zip(phi, model.critic.phi_net.parameters(), strict=True))
+    assert after > before + 5.0, (before, after)

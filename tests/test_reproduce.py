@@ -66,7 +66,7 @@ def test_smoke_protocol_writes_every_report_file(smoke):
     assert "train/q_pi" in log
     # The fine-tuning yaml's options reach fine_tune and are recorded with the hyperparameters.
     options = results["hyperparameters"]["repmt_sac"]["finetune"]["fine_tune_kwargs"]
-    assert options == {"actor_loss": "awac", "awac_temperature": 0.1, "fit_heads": True}
+    assert options == {"actor_loss": "awac", "awac_temperature": 0.1, "fit_heads": False}
 
 
 def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke):

@@ -125,7 +125,7 @@ def fine_tune(
         (None: ``fine_tune_defaults``, 0.1 for RepMTSAC, else the model's); restored afterwards
     :param fit_heads: at the end of the warm-up, fit the critic heads in closed form on the
         warm-up transitions (:meth:`~sb3_repmt.RepMTSAC.fit_task_heads`) before the first update
-        (None: ``fine_tune_defaults``, True for RepMTSAC, else False)
+        (None: ``fine_tune_defaults``; False for RepMTSAC and every other model)
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)

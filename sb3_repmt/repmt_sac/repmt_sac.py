@@ -44,7 +44,7 @@ class RepMTSAC(RepresentationSAC):
     fine_tune_defaults: ClassVar[dict[str, Any]] = {
         "actor_loss": "awac",
         "awac_temperature": 0.1,
-        "fit_heads": True,
+        "fit_heads": False,
     }
     policy: RepMTPolicy
     critic: RepMTCritic
