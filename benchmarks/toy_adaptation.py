@@ -1,0 +1,80 @@
+"""Frozen-representation fine-tuning variants on the toy point-mass task, a few seeds, minutes.
+
+    python benchmarks/toy_adaptation.py [--seeds 3] [--pretrain-steps 3000] [--finetune-steps 3000]
+
+RepMT-SAC is pretrained on the toy's three default goals (``tests/toy_envs.py``), then fine-tuned
+with its representation frozen on two new goal sets: ``near`` (between the pretraining goals)
+and ``far`` (corners outside them). Prints the mean return of 10 deterministic episodes (50 steps,
+reward in (0, 1] per step) before and after each variant, per seed. The same fine-tuning options
+as ``benchmarks/finetune_ablation.py`` on MultiTaskQuad: ``sac`` (the SAC actor step),
+``awac_t01`` (the default: AWAC at temperature 0.1), ``fit_awac_t01`` (closed-form head fit first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch as th
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from toy_envs import PointMassTasks
+
+from sb3_repmt import RepMTSAC
+
+GOALS = {"near": [(0.5, -0.5), (0.0, 0.5)], "far": [(1.0, -1.0), (-1.0, -1.0)]}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "sac": dict(actor_loss="sac", fit_heads=False),
+    "awac_t01": dict(actor_loss="awac", awac_temperature=0.1, fit_heads=False),
+    "fit_awac_t01": dict(actor_loss="awac", awac_temperature=0.1, fit_heads=True),
+}
+
+
+def mean_return(model: Any, goals: list[tuple[float, float]]) -> float:
+    env = Monitor(PointMassTasks(goals=goals))
+    env.reset(seed=0)
+    return float(evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)[0])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--pretrain-steps", type=int, default=3_000)
+    parser.add_argument("--finetune-steps", type=int, default=3_000)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    print(f"| goals | seed | before | {' | '.join(VARIANTS)} |")
+    print("|---|---|---|" + "---|" * len(VARIANTS))
+    with tempfile.TemporaryDirectory() as folder:
+        for seed in range(args.seeds):
+            model = RepMTSAC(
+                "RepMTPolicy",
+                PointMassTasks(),
+                policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
+                learning_starts=300,
+                batch_size=64,
+                learning_rate=1e-3,
+                gamma=0.95,
+                seed=seed,
+            )
+            model.learn(args.pretrain_steps)
+            path = Path(folder) / f"pretrained_{seed}.zip"
+            model.save(path)
+            for name, goals in GOALS.items():
+                cells = [f"{mean_return(model, goals):.1f}"]
+                for options in VARIANTS.values():
+                    tuned = RepMTSAC.load(path, env=PointMassTasks(goals=goals))
+                    tuned.fine_tune(
+                        None, total_timesteps=args.finetune_steps, learning_starts=300, **options
+                    )
+                    cells.append(f"{mean_return(tuned, goals):.1f}")
+                print(f"| {name} | {seed} | " + " | ".join(cells) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
