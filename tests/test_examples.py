@@ -1,5 +1,6 @@
 """Every example runs end to end with a tiny budget, so none of them rots."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,12 +11,15 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
 def run(script: str, *args: str, cwd: Path) -> str:
+    # One torch thread, as the other tests: with two OpenMP threads per process, an example
+    # that runs while anything else uses the other core spends minutes waiting on its threads.
     result = subprocess.run(
         [sys.executable, str(EXAMPLES / script), *args],
         capture_output=True,
         text=True,
         cwd=cwd,
         timeout=300,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     assert result.returncode == 0, result.stderr[-3000:]
     return result.stdout
