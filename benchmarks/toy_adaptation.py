@@ -19,11 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import torch as th
-from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.monitor import Monitor
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from toy_envs import PointMassTasks
+from toy_envs import TOY_REPMT_KWARGS, PointMassTasks, toy_mean_return
 
 from sb3_repmt import RepMTSAC
 
@@ -33,12 +31,6 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "awac_t01": dict(actor_loss="awac", awac_temperature=0.1, fit_heads=False),
     "fit_awac_t01": dict(actor_loss="awac", awac_temperature=0.1, fit_heads=True),
 }
-
-
-def mean_return(model: Any, goals: list[tuple[float, float]]) -> float:
-    env = Monitor(PointMassTasks(goals=goals))
-    env.reset(seed=0)
-    return float(evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)[0])
 
 
 def main() -> None:
@@ -52,27 +44,18 @@ def main() -> None:
     print("|---|---|---|" + "---|" * len(VARIANTS))
     with tempfile.TemporaryDirectory() as folder:
         for seed in range(args.seeds):
-            model = RepMTSAC(
-                "RepMTPolicy",
-                PointMassTasks(),
-                policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
-                learning_starts=300,
-                batch_size=64,
-                learning_rate=1e-3,
-                gamma=0.95,
-                seed=seed,
-            )
+            model = RepMTSAC("RepMTPolicy", PointMassTasks(), seed=seed, **TOY_REPMT_KWARGS)
             model.learn(args.pretrain_steps)
             path = Path(folder) / f"pretrained_{seed}.zip"
             model.save(path)
             for name, goals in GOALS.items():
-                cells = [f"{mean_return(model, goals):.1f}"]
+                cells = [f"{toy_mean_return(model, goals):.1f}"]
                 for options in VARIANTS.values():
                     tuned = RepMTSAC.load(path, env=PointMassTasks(goals=goals))
                     tuned.fine_tune(
                         None, total_timesteps=args.finetune_steps, learning_starts=300, **options
                     )
-                    cells.append(f"{mean_return(tuned, goals):.1f}")
+                    cells.append(f"{toy_mean_return(tuned, goals):.1f}")
                 print(f"| {name} | {seed} | " + " | ".join(cells) + " |", flush=True)
 
 

@@ -5,7 +5,7 @@ import pytest
 import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import CheckpointCallback
-from toy_envs import PointMassTasks
+from toy_envs import TOY_REPMT_KWARGS, PointMassTasks, toy_mean_return
 
 from sb3_repmt import RepMTSAC
 from sb3_repmt.common.finetune import fine_tune
@@ -119,31 +119,13 @@ def test_representation_options_on_a_model_without_representation_are_an_error()
 def test_default_adaptation_improves_the_return_on_new_toy_tasks():
     """RepMT-SAC's default fine-tuning (frozen phi, the AWAC actor at temperature 0.1) raises the
     return on goals the model was not pretrained on."""
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.monitor import Monitor
-
     new_goals = [(0.5, -0.5), (0.0, 0.5)]
-
-    def mean_return(model) -> float:
-        env = Monitor(PointMassTasks(goals=new_goals))
-        env.reset(seed=0)
-        return evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)[0]
-
-    model = RepMTSAC(
-        "RepMTPolicy",
-        PointMassTasks(),
-        policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
-        learning_starts=300,
-        batch_size=64,
-        learning_rate=1e-3,
-        gamma=0.95,
-        seed=0,
-    )
+    model = RepMTSAC("RepMTPolicy", PointMassTasks(), seed=0, **TOY_REPMT_KWARGS)
     model.learn(3_000)
-    before = mean_return(model)
+    before = toy_mean_return(model, new_goals)
     phi = [p.detach().clone() for p in model.critic.phi_net.parameters()]
     model.fine_tune(PointMassTasks(goals=new_goals), total_timesteps=3_000, learning_starts=300)
-    after = mean_return(model)
+    after = toy_mean_return(model, new_goals)
     assert model.representation_frozen
     assert all(th.equal(a, b) for a, b in zip(phi, model.critic.phi_net.parameters(), strict=True))
     assert after > before + 5.0, (before, after)

@@ -487,10 +487,18 @@ def test_actor_loss_validation():
         make_model(RepMTSAC).fine_tune(None, total_timesteps=10, actor_loss="ppo")
 
 
-def test_awac_actor_moves_towards_high_advantage_replay_actions():
-    # One state, two replay actions: the critic prefers the second; AWAC raises its likelihood.
-    model = make_model(RepMTSAC, actor_loss="awac", awac_temperature=0.1, learning_rate=1e-2)
+def test_awac_actor_moves_towards_high_advantage_replay_actions(monkeypatch):
+    # One state, two replay actions, a critic held fixed: AWAC raises the likelihood of the
+    # action the critic prefers, relative to the other. (Unclipped weights: with both weights at
+    # the clip, AWAC would be plain behaviour cloning of the two actions.)
+    from sb3_repmt.common import representation_sac
+
+    monkeypatch.setattr(representation_sac, "AWAC_MAX_WEIGHT", 1e12)
+    model = make_model(RepMTSAC, actor_loss="awac", learning_rate=1e-2)
     model.learn(total_timesteps=60)
+    model.freeze_representation()
+    for group in model.critic.optimizer.param_groups:
+        group["lr"] = 0.0  # (_update_learning_rate resets it: see below)
     obs = sample_observations(1)
     obs_tensor, _ = model.policy.obs_to_tensor(obs)
     good, bad = th.tensor([[0.5, 0.5]]), th.tensor([[-0.5, -0.5]])
@@ -498,6 +506,8 @@ def test_awac_actor_moves_towards_high_advantage_replay_actions():
         q_good = min(q.item() for q in model.critic(obs_tensor, good))
         q_bad = min(q.item() for q in model.critic(obs_tensor, bad))
     better, worse = (good, bad) if q_good > q_bad else (bad, good)
+    # A temperature that makes the weights of the two actions differ by a factor e^3.
+    model.awac_temperature = abs(q_good - q_bad) / 3
 
     def log_likelihood(action: th.Tensor) -> float:
         with th.no_grad():
@@ -511,8 +521,11 @@ def test_awac_actor_moves_towards_high_advantage_replay_actions():
     for action in (good, bad):
         buffer.add(obs, obs, action.numpy(), np.zeros(1), np.zeros(1), [{}])
     model.set_logger(configure(None, []))
+    critic = snapshot(model.critic)
+    model._update_learning_rate = lambda optimizers: None  # keep the critic's lr at 0
     for _ in range(20):
         model.train(gradient_steps=1, batch_size=2)
+    assert unchanged(model.critic, critic)
     assert log_likelihood(better) - log_likelihood(worse) > gap
     assert "train/awac_weight" in model.logger.name_to_value
 

@@ -90,3 +90,24 @@ class PointMassTasks(gym.Env):
 
 if TOY_ENV_ID not in gym.registry:
     gym.register(id=TOY_ENV_ID, entry_point=PointMassTasks)
+
+
+# RepMT-SAC settings that learn the toy in a few thousand steps (the adaptation test and
+# benchmarks/toy_adaptation.py pretrain with these).
+TOY_REPMT_KWARGS: dict[str, Any] = dict(
+    policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
+    learning_starts=300,
+    batch_size=64,
+    learning_rate=1e-3,
+    gamma=0.95,
+)
+
+
+def toy_mean_return(model: Any, goals: list[tuple[float, float]], episodes: int = 10) -> float:
+    """Mean return of deterministic episodes of ``model`` on the toy with these goals."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(PointMassTasks(goals=goals))
+    env.reset(seed=0)
+    return float(evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True)[0])

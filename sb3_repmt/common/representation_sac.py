@@ -276,7 +276,6 @@ class RepresentationSAC(SAC):
         learn_features = self.feature_steps > 0 and not frozen
         phi_parameters = list(self.critic.phi_net.parameters())
         target_update = self._target_update_parameters()
-        q_bounds = self._resolve_q_target_bounds()
         logs: dict[str, list[float]] = defaultdict(list)
 
         for gradient_step in range(gradient_steps):
@@ -312,8 +311,9 @@ class RepresentationSAC(SAC):
                 next_q, _ = th.min(next_q, dim=1, keepdim=True)
                 next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
                 q_target = batch.rewards + (1 - batch.dones) * discounts * next_q
-                if q_bounds is not None:
-                    low, high = self._q_target_range(q_bounds, ent_coef)
+                q_range = self._q_target_range(ent_coef)
+                if q_range is not None:
+                    low, high = q_range
                     logs["q_target_clipped"].append(
                         ((q_target < low) | (q_target > high)).float().mean().item()
                     )
@@ -344,10 +344,12 @@ class RepresentationSAC(SAC):
             # Only the action's path through phi matters here: no gradient for phi's weights.
             for param in phi_parameters:
                 param.requires_grad_(False)
+            # (AWAC only weighs the replay actions by Q: no gradient through Q there.)
+            with th.set_grad_enabled(self.actor_loss == "sac"):
+                q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
+                min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
             if self.actor_loss == "awac":
                 with th.no_grad():
-                    q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), 1)
-                    min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
                     # Q of the replay action from this step's TD forward pass (before the
                     # critic step, which moves it little), against one policy sample after it.
                     q_data, _ = th.min(th.cat([q_i.detach() for q_i in q], dim=1), 1, True)
@@ -362,8 +364,6 @@ class RepresentationSAC(SAC):
                 logs["awac_weight"].append(weights.mean().item())
                 logs["advantage"].append(advantage.mean().item())
             else:
-                q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
-                min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
                 actor_loss = (ent_coef * log_prob - min_q_pi).mean()
             logs["q_pi"].append(min_q_pi.mean().item())
             logs["actor_loss"].append(actor_loss.item())
@@ -394,23 +394,16 @@ class RepresentationSAC(SAC):
         for key, values in logs.items():
             self.logger.record(f"train/{key}", np.mean(values))
 
-    def _resolve_q_target_bounds(self) -> tuple[float, float] | str | None:
-        """``q_target_bounds`` with ``"auto"`` replaced by ``("auto", r_min, r_max)`` lookups."""
+    def _q_target_range(self, ent_coef: th.Tensor) -> tuple[float, float] | None:
+        """The (low, high) clip of this gradient step's TD targets, or None without bounds."""
         bounds = self.q_target_bounds
-        if bounds != "auto":
-            return bounds
-        if self._reward_bounds is None:
-            self._reward_bounds = env_reward_bounds(self.env)
-        return "auto"
-
-    def _q_target_range(
-        self, bounds: tuple[float, float] | str, ent_coef: th.Tensor
-    ) -> tuple[float, float]:
-        """The (low, high) clip of this gradient step's TD targets."""
+        if bounds is None:
+            return None
         if bounds != "auto":
             low, high = bounds  # type: ignore[misc]
             return float(low), float(high)
-        assert self._reward_bounds is not None
+        if self._reward_bounds is None:
+            self._reward_bounds = env_reward_bounds(self.env)
         r_min, r_max = self._reward_bounds
         alpha = float(ent_coef.item())
         max_entropy = float(np.prod(self.action_space.shape)) * np.log(2.0)  # type: ignore[arg-type]
