@@ -111,7 +111,8 @@ def run_variant(
     import torch as th
 
     from sb3_repmt.evaluation import algorithm_classes, evaluate
-    from sb3_repmt.reproduce import fine_tune_stage, read_train_log, run_dir
+    from sb3_repmt.report import read_train_log
+    from sb3_repmt.reproduce import fine_tune_stage, run_dir
 
     th.set_num_threads(1)
     config = load_config(protocol)
@@ -239,7 +240,7 @@ def main() -> None:
     from sb3_repmt.reproduce import run_dir
 
     config = load_config(str(protocol))
-    seeds = list(range(config.seeds)) if args.seeds is None else args.seeds
+    seeds = config.seed_list() if args.seeds is None else args.seeds
     missing = [
         f"{m}_seed{s}"
         for m in args.methods

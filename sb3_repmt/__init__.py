@@ -18,7 +18,7 @@ __version__ = "0.1.0"
 
 _LAZY = {
     "evaluate": "sb3_repmt.evaluation",
-    "load_model": "sb3_repmt.evaluation",
+    "load_model": "sb3_repmt.algorithms",
     "fine_tune": "sb3_repmt.common.finetune",
 }
 

@@ -1,20 +1,23 @@
-"""The ``sb3-repmt`` command (also ``python -m sb3_repmt``).
+"""The sb3-repmt command (also python -m sb3_repmt).
 
-    sb3-repmt train --algo repmt_sac --env MultiTaskQuad-v0 -n 600 -f logs --seed 1
+    sb3-repmt train --algo repmt_sac --env MultiTaskQuad-v0 -n 5000 -f logs --seed 1
     sb3-repmt finetune MODEL.zip --task-set ood -n 25000
     sb3-repmt evaluate MODEL.zip --task-set source --task-set id
     sb3-repmt render MODEL.zip --task-set ood --out renders
     sb3-repmt reproduce --out results --seeds 3 --pretrain-steps 150000
 
-``train`` is rl-zoo3's trainer with ``repmt_sac`` and ``ctrl_sac`` added and this package's
-yaml files as the default ``-conf``; every rl-zoo3 flag passes through (``sb3-repmt train -h``).
+train is rl-zoo3's trainer with this package's algorithms added and its yaml files as the
+default -conf; every rl-zoo3 flag passes through (sb3-repmt train -h).
+
+Model files are SB3 zips, which hold pickled Python objects: loading one runs code from it.
+Only load model files you trust.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,6 +25,12 @@ from typing import Any
 
 from multitask_quad import ENV_ID
 from multitask_quad.trajectories import TASK_SETS, validate_task, validate_task_set
+from sb3_repmt import __version__, algorithms
+
+PICKLE_WARNING = (
+    "MODEL is an SB3 zip, which holds pickled Python objects: loading it runs code from the "
+    "file. Only load model files you trust."
+)
 
 
 class CLIError(Exception):
@@ -31,7 +40,9 @@ class CLIError(Exception):
 def _parse_tasks(text: str) -> list[list[float]]:
     """'c0,...,c6;c0,...,c6' -> list of coefficient vectors."""
     try:
-        tasks = [[float(v) for v in chunk.split(",")] for chunk in text.split(";") if chunk]
+        tasks = [[float(v) for v in chunk.split(",")] for chunk in text.split(";") if chunk.strip()]
+        if not tasks:
+            raise ValueError("no task given")
         for task in tasks:
             validate_task(task)
     except ValueError as error:
@@ -56,18 +67,30 @@ def _parse_env_kwargs(items: Sequence[str] | None) -> dict[str, Any]:
     return kwargs
 
 
+def _zoo_config_dir(model_path: Path) -> Path:
+    """rl-zoo3's folder of a model's saved settings (config.yml, vecnormalize.pkl)."""
+    return model_path.parent / ENV_ID
+
+
 def _saved_env_kwargs(model_path: Path) -> dict[str, Any]:
     """The env kwargs stored beside a model: our ``<model>.env.json`` or rl-zoo's config.yml."""
     ours = model_path.with_suffix(".env.json")
     if ours.is_file():
-        return dict(json.loads(ours.read_text()))
-    zoo_config = model_path.parent / ENV_ID / "config.yml"
+        try:
+            saved = json.loads(ours.read_text())
+        except ValueError as error:
+            raise CLIError(f"{ours} is not valid JSON ({error}); delete or fix it") from None
+        if not isinstance(saved, dict):
+            raise CLIError(f"{ours} must hold a JSON object of env kwargs")
+        return saved
+    zoo_config = _zoo_config_dir(model_path) / "config.yml"
     if zoo_config.is_file():
-        import yaml
+        from sb3_repmt.zoo import read_zoo_config
 
-        # rl-zoo writes an OrderedDict with Python tags; the file sits beside the model the
-        # user chose to load, which is code anyway (SB3 zips are unpickled).
-        config = dict(yaml.load(zoo_config.read_text(), Loader=yaml.UnsafeLoader))
+        try:
+            config = read_zoo_config(zoo_config)
+        except ValueError as error:
+            raise CLIError(str(error)) from None
         env_kwargs = config.get("env_kwargs") or {}
         return dict(env_kwargs) if isinstance(env_kwargs, dict) else {}
     return {}
@@ -81,25 +104,118 @@ def _env_kwargs_for(model_path: Path, cli_items: Sequence[str] | None) -> dict[s
     return kwargs
 
 
-def _load(path: str, **kwargs: Any) -> tuple[str, Any]:
-    from sb3_repmt.evaluation import load_model
+def _make_env(env_kwargs: dict[str, Any], **extra: Any) -> Any:
+    """A MultiTaskQuad env, with a one-line error for unknown or invalid ``--env-kwargs``."""
+    from multitask_quad.config import QuadConfig
+    from multitask_quad.env import MultiTaskQuadEnv
 
+    accepted = [p for p in inspect.signature(MultiTaskQuadEnv.__init__).parameters][1:-1]
+    accepted += list(QuadConfig.__dataclass_fields__)
+    unknown = sorted(set(env_kwargs) - set(accepted))
+    if unknown:
+        raise CLIError(f"--env-kwargs: unknown field(s) {unknown}; accepted: {sorted(accepted)}")
     try:
-        return load_model(path, **kwargs)
-    except FileNotFoundError as error:
-        raise CLIError(str(error)) from None
-    except ValueError as error:
-        raise CLIError(str(error)) from None
+        return MultiTaskQuadEnv(**env_kwargs, **extra)
+    except (TypeError, ValueError) as error:
+        raise CLIError(f"--env-kwargs {env_kwargs}: {error}") from None
 
 
-def _task_sets(values: Sequence[str] | None) -> list[str]:
-    names = list(values or ["source"])
-    for name in names:
-        try:
-            validate_task_set(name)
-        except ValueError as error:
-            raise CLIError(f"--task-set: {error}") from None
-    return names
+def _check_spaces(model: Any, env: Any, model_path: Path, env_kwargs: dict[str, Any]) -> None:
+    """Refuse a model whose observation or action space is not the env's."""
+    for name in ("observation_space", "action_space"):
+        if getattr(model, name) != getattr(env, name):
+            raise CLIError(
+                f"{model_path} expects the {name.replace('_', ' ')} {getattr(model, name)}, but "
+                f"{ENV_ID} with env kwargs {env_kwargs} gives {getattr(env, name)}; pass "
+                "the env kwargs the model was trained with (--env-kwargs KEY:VALUE)"
+            )
+
+
+def _load(path: str, **kwargs: Any) -> tuple[str, Any]:
+    try:
+        return algorithms.load_model(path, **kwargs)
+    except (FileNotFoundError, ValueError) as error:
+        raise CLIError(str(error)) from None
+    except Exception as error:
+        raise CLIError(
+            f"{path!r} could not be loaded ({type(error).__name__}: {error}); is it a model "
+            "saved by this package's version of SB3?"
+        ) from None
+
+
+def _model_and_env(args: argparse.Namespace) -> tuple[str, Any, dict[str, Any]]:
+    """Load ``args.model``; check it against the env its saved and given env kwargs make."""
+    model_path = Path(args.model)
+    env_kwargs = _env_kwargs_for(model_path, args.env_kwargs)
+    probe = _make_env(env_kwargs)
+    try:
+        algo, model = _load(args.model, device=args.device)
+        _check_spaces(model, probe, model_path, env_kwargs)
+    finally:
+        probe.close()
+    return algo, model, env_kwargs
+
+
+def vecnormalize_path(model_path: Path) -> Path | None:
+    """The VecNormalize statistics saved beside a model, if any: ``<model>.vecnormalize.pkl``
+    (this package's fine-tuning) or rl-zoo3's ``<env id>/vecnormalize.pkl``."""
+    for path in (
+        model_path.with_suffix(".vecnormalize.pkl"),
+        _zoo_config_dir(model_path) / "vecnormalize.pkl",
+    ):
+        if path.is_file():
+            return path
+    return None
+
+
+def _load_vecnormalize(
+    path: Path, env_kwargs: dict[str, Any], training: bool, venv: Any = None
+) -> Any:
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    if venv is None:
+        venv = DummyVecEnv([lambda: _make_env(env_kwargs)])
+    try:
+        normalizer = VecNormalize.load(str(path), venv)
+    except Exception as error:
+        raise CLIError(f"{path} could not be loaded as VecNormalize statistics ({error})") from None
+    normalizer.training = training
+    if not training:
+        normalizer.norm_reward = False
+    return normalizer
+
+
+class NormalizedPolicy:
+    """A model whose ``predict`` first normalizes observations with saved VecNormalize
+    statistics, as the model saw them in training (what rl-zoo3's enjoy does)."""
+
+    def __init__(self, model: Any, normalizer: Any) -> None:
+        self.model = model
+        self.normalizer = normalizer
+
+    def predict(self, observation: Any, deterministic: bool = True) -> Any:
+        """SB3's ``predict`` on the normalized observation."""
+        return self.model.predict(
+            self.normalizer.normalize_obs(observation), deterministic=deterministic
+        )
+
+
+def _policy_for_rollouts(model: Any, model_path: Path, env_kwargs: dict[str, Any]) -> Any:
+    path = vecnormalize_path(model_path)
+    if path is None:
+        return model
+    print(f"normalizing observations with {path}")
+    return NormalizedPolicy(model, _load_vecnormalize(path, env_kwargs, training=False))
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 def _non_negative_int(text: str) -> int:
@@ -112,17 +228,45 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _task_sets(values: Sequence[str] | None) -> list[str]:
+    names = list(values or ["source"])
+    for name in names:
+        try:
+            validate_task_set(name)
+        except ValueError as error:
+            raise CLIError(f"--task-set: {error}") from None
+    return names
+
+
+def _output_file(path: str, option: str) -> Path:
+    """A file to write: its folder is created; an existing folder is refused."""
+    output = Path(path)
+    if output.is_dir():
+        raise CLIError(f"{option} {path!r} is a folder; give a file name")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    return output
+
+
+def _output_folder(path: str, option: str) -> Path:
+    """A folder to write into (created); an existing file is refused."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"{option} {path!r} is a file, not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
 def cmd_finetune(args: argparse.Namespace) -> None:
-    """Load, freeze the representation (RepMT-SAC, CTRL-SAC), train on new tasks, save."""
+    """Load, freeze the representation (if the algorithm has one), train on new tasks, save."""
     from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt.common.finetune import fine_tune
     from sb3_repmt.zoo import model_settings
 
     model_path = Path(args.model)
-    algo, model = _load(args.model, device=args.device)
+    algo, model, env_kwargs = _model_and_env(args)
+    spec = algorithms.get(algo)
     settings = model_settings(algo, ENV_ID, finetune=True)
-    env_kwargs = _env_kwargs_for(model_path, args.env_kwargs)
     if args.tasks:
         env_kwargs["tasks"] = _parse_tasks(args.tasks)
         target = "tasks"
@@ -130,14 +274,15 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         task_set = args.task_set or settings["env_kwargs"].get("task_set", "ood")
         env_kwargs["task_set"] = _task_sets([task_set])[0]
         target = task_set
-    steps = args.n_timesteps if args.n_timesteps > 0 else settings["n_timesteps"]
+    steps = args.n_timesteps if args.n_timesteps is not None else settings["n_timesteps"]
     learning_starts = args.learning_starts
-    if learning_starts < 0:
+    if learning_starts is None:
         learning_starts = int(settings["model_kwargs"].get("learning_starts", 0))
-    env = make_vec_env(ENV_ID, n_envs=settings["n_envs"], seed=args.seed, env_kwargs=env_kwargs)
-    if args.tensorboard_log:
-        model.tensorboard_log = args.tensorboard_log
-    freeze = algo != "sac" and not args.no_freeze
+    if steps <= learning_starts:
+        raise CLIError(
+            f"-n {steps} is not more than the {learning_starts} warm-up steps, so fine-tuning "
+            "would make no update; give a larger -n or a smaller --learning-starts"
+        )
     options = dict(settings["fine_tune_kwargs"])
     if args.critic_warmup:
         options["critic_warmup_updates"] = args.critic_warmup
@@ -145,10 +290,29 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         options["actor_loss"] = args.actor_loss
     if args.fit_heads is not None:
         options["fit_heads"] = args.fit_heads
-    if algo == "sac" and (options.get("actor_loss") or options.get("fit_heads")):
+    if not spec.has_representation and (options.get("actor_loss") or options.get("fit_heads")):
+        with_representation = [n for n, s in algorithms.ALGORITHMS.items() if s.has_representation]
         raise CLIError(
-            "--actor-loss and --fit-heads apply to repmt_sac and ctrl_sac models, not sac"
+            f"--actor-loss and --fit-heads apply to {' and '.join(with_representation)} models, "
+            f"not {algo}"
         )
+    freeze = spec.has_representation and not args.no_freeze
+    if args.output:
+        output = Path(args.output)
+        if output.is_dir():  # a folder: save into it under the default name
+            output = output / f"{model_path.stem}_finetuned_{target}.zip"
+    else:
+        output = model_path.with_name(f"{model_path.stem}_finetuned_{target}.zip")
+    if output.suffix != ".zip":  # what SB3's save does; say the real name
+        output = output.with_name(output.name + ".zip")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    env = make_vec_env(ENV_ID, n_envs=settings["n_envs"], seed=args.seed, env_kwargs=env_kwargs)
+    normalizer_file = vecnormalize_path(model_path)
+    if normalizer_file is not None:
+        print(f"normalizing observations with {normalizer_file} (statistics keep updating)")
+        env = _load_vecnormalize(normalizer_file, env_kwargs, training=True, venv=env)
+    if args.tensorboard_log:
+        model.tensorboard_log = args.tensorboard_log
     print(
         f"fine-tuning {algo} from {model_path} on {target} for {steps} steps "
         f"({learning_starts} warm-up, representation {'frozen' if freeze else 'trained'})"
@@ -162,14 +326,11 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         progress_bar=args.progress,
         **options,
     )
-    output = (
-        Path(args.output)
-        if args.output
-        else model_path.with_name(f"{model_path.stem}_finetuned_{target}.zip")
-    )
     model.save(output)
     saved_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("task_set", "tasks")}
     output.with_suffix(".env.json").write_text(json.dumps(saved_kwargs))
+    if normalizer_file is not None:
+        env.save(str(output.with_suffix(".vecnormalize.pkl")))
     print(f"saved fine-tuned model to {output}")
 
 
@@ -188,13 +349,16 @@ def _print_metrics(title: str, metrics: dict[str, dict[str, float]]) -> None:
 def cmd_evaluate(args: argparse.Namespace) -> None:
     """Evaluate a model on the fixed suites, print the table and write JSON."""
     from sb3_repmt.evaluation import evaluate
+    from sb3_repmt.protocol import json_safe
 
     task_sets = _task_sets(args.task_set)
     model_path = Path(args.model)
-    algo, model = _load(args.model, device=args.device)
-    env_kwargs = _env_kwargs_for(model_path, args.env_kwargs)
+    output = _output_file(
+        args.json or str(model_path.with_name(f"{model_path.stem}_eval.json")), "--json"
+    )
+    algo, model, env_kwargs = _model_and_env(args)
     metrics, episodes = evaluate(
-        model,
+        _policy_for_rollouts(model, model_path, env_kwargs),
         task_sets,
         episodes_per_task=args.episodes_per_task,
         seed=args.seed,
@@ -202,15 +366,15 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         return_episodes=True,
     )
     _print_metrics(f"{algo} model {model_path}", metrics)
-    output = Path(args.json) if args.json else model_path.with_name(f"{model_path.stem}_eval.json")
     result = {"model": str(model_path), "algo": algo, "env_kwargs": env_kwargs, "metrics": metrics}
-    output.write_text(json.dumps(result, indent=2))
+    output.write_text(json.dumps(json_safe(result), indent=2, allow_nan=False))
     print(f"metrics written to {output}")
     if args.plot:
         from multitask_quad.plotting import plot_episodes
 
+        folder = _output_folder(args.plot, "--plot")
         for name, eps in episodes.items():
-            path = Path(args.plot) / f"{model_path.stem}_{name}.png"
+            path = folder / f"{model_path.stem}_{name}.png"
             plot_episodes(eps, path, title=f"{algo}: {name} suite")
             print(f"plot written to {path}")
 
@@ -219,7 +383,6 @@ def cmd_render(args: argparse.Namespace) -> None:
     """Save a GIF (or MP4) of one episode per suite task and the path-versus-reference plot."""
     import numpy as np
 
-    from multitask_quad.env import MultiTaskQuadEnv
     from multitask_quad.plotting import plot_episodes
     from multitask_quad.rollout import run_episode
     from multitask_quad.trajectories import evaluation_suite
@@ -230,11 +393,10 @@ def cmd_render(args: argparse.Namespace) -> None:
         raise CLIError("render needs imageio: pip install 'sb3-repmt[plots]'") from None
     task_set = _task_sets([args.task_set])[0]
     model_path = Path(args.model)
-    algo, model = _load(args.model, device=args.device)
-    env_kwargs = _env_kwargs_for(model_path, args.env_kwargs)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    env = MultiTaskQuadEnv(render_mode="rgb_array", **env_kwargs)
+    out = _output_folder(args.out, "--out")
+    algo, model, env_kwargs = _model_and_env(args)
+    policy = _policy_for_rollouts(model, model_path, env_kwargs)
+    env = _make_env(env_kwargs, render_mode="rgb_array")
     tasks = evaluation_suite(task_set)[: args.max_tasks]
 
     class Recorder:
@@ -248,35 +410,58 @@ def cmd_render(args: argparse.Namespace) -> None:
             if self.steps % args.frame_skip == 0:
                 self.frames.append(env.render())
             self.steps += 1
-            return model.predict(observation, deterministic=deterministic)
+            return policy.predict(observation, deterministic=deterministic)
 
     episodes = []
-    for i, task in enumerate(tasks):
-        recorder = Recorder()
-        episodes.append(run_episode(env, recorder, task=task, seed=args.seed + i))
-        frames = recorder.frames
-        path = out / f"{model_path.stem}_{task_set}_{i}.{args.format}"
-        fps = env.metadata["render_fps"] / args.frame_skip
-        if args.format == "gif":
-            imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
-        else:
-            imageio.mimsave(path, frames, fps=fps)
-        print(f"video written to {path}")
-    env.close()
+    try:
+        for i, task in enumerate(tasks):
+            recorder = Recorder()
+            episodes.append(run_episode(env, recorder, task=task, seed=args.seed + i))
+            path = out / f"{model_path.stem}_{task_set}_{i}.{args.format}"
+            fps = env.metadata["render_fps"] / args.frame_skip
+            if args.format == "gif":
+                # imageio's GIF writer takes the frame duration in milliseconds.
+                imageio.mimsave(path, recorder.frames, duration=1000.0 / fps, loop=0)
+            else:
+                imageio.mimsave(path, recorder.frames, fps=fps)
+            print(f"video written to {path}")
+    finally:
+        env.close()
     plot = out / f"{model_path.stem}_{task_set}_paths.png"
     plot_episodes(episodes, plot, title=f"{algo}: {task_set} suite")
     print(f"plot written to {plot}")
 
 
-def cmd_reproduce(args: argparse.Namespace) -> None:
+def _parse_seeds(values: Sequence[str] | None) -> int | list[int] | None:
+    """``--seeds 5`` (a number of seeds) or ``--seeds 0 3 7`` / ``--seeds 3,4`` (a list)."""
+    if not values:
+        return None
+    items = [item for value in values for item in value.split(",") if item != ""]
+    try:
+        seeds = [int(item) for item in items]
+    except ValueError:
+        raise CLIError(f"--seeds {' '.join(values)!r}: expected integers") from None
+    if len(values) == 1 and "," not in values[0]:
+        return seeds[0]
+    return seeds
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
     """The paper's protocol: pretrain, evaluate, fine-tune on OOD, evaluate; resumable."""
-    from sb3_repmt.reproduce import ProtocolConfig, run_protocol
+    import os
+
+    from sb3_repmt.reproduce import (
+        ProtocolBusy,
+        ProtocolConfig,
+        ProtocolInterrupted,
+        run_protocol,
+    )
 
     overrides = {
         k: v
         for k, v in {
             "methods": args.methods,
-            "seeds": args.seeds,
+            "seeds": _parse_seeds(args.seeds),
             "pretrain_steps": args.pretrain_steps,
             "finetune_steps": args.finetune_steps,
             "eval_every": args.eval_every,
@@ -296,10 +481,17 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
         config = ProtocolConfig(out=args.out, **overrides)
     try:
         config.validate()
-    except ValueError as error:
+        run_protocol(config)
+    except (ValueError, ProtocolBusy) as error:
         raise CLIError(str(error)) from None
-    run_protocol(config)
+    except ProtocolInterrupted as interrupt:
+        print(f"sb3-repmt: {interrupt}", file=sys.stderr)
+        return 128 + interrupt.signal_number
+    except RuntimeError as error:
+        print(f"sb3-repmt: {error}", file=sys.stderr)
+        return 1
     print(f"results in {args.out}/ (table.md, results.json, *.png)")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -307,12 +499,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sb3-repmt", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
+    parser.add_argument("--version", action="version", version=f"sb3-repmt {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("train", help="rl-zoo3's trainer with repmt_sac and ctrl_sac (all its flags)")
+    sub.add_parser("train", help="rl-zoo3's trainer with this package's algorithms (all its flags)")
+    names = algorithms.names()
 
     def model_command(name: str, help_text: str) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help_text)
-        p.add_argument("model", help="an SB3 model zip of repmt_sac, ctrl_sac or sac")
+        p = sub.add_parser(name, help=help_text, description=f"{help_text}. {PICKLE_WARNING}")
+        p.add_argument("model", help=f"an SB3 model zip of {', '.join(names)}")
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--device", default="auto", help="torch device (auto, cpu, cuda)")
         p.add_argument(
@@ -323,12 +517,19 @@ def build_parser() -> argparse.ArgumentParser:
         )
         return p
 
-    p = model_command("finetune", "fine-tune a model on a task set or on user tasks")
+    p = model_command("finetune", "Fine-tune a model on a task set or on user tasks")
     p.add_argument("--task-set", help=f"one of {list(TASK_SETS)} (default: the yaml's, ood)")
     p.add_argument("--tasks", help="user tasks instead: 'c0,...,c6;c0,...,c6'")
-    p.add_argument("-n", "--n-timesteps", type=int, default=-1, help="steps (default: yaml)")
-    p.add_argument("--learning-starts", type=int, default=-1, help="warm-up steps (default: yaml)")
-    p.add_argument("--no-freeze", action="store_true", help="also train phi and mu")
+    p.add_argument(
+        "-n",
+        "--n-timesteps",
+        type=_positive_int,
+        help="env steps, warm-up included (default: yaml)",
+    )
+    p.add_argument(
+        "--learning-starts", type=_non_negative_int, help="warm-up steps (default: yaml)"
+    )
+    p.add_argument("--no-freeze", action="store_true", help="also train the representation")
     p.add_argument(
         "--critic-warmup",
         type=_non_negative_int,
@@ -347,30 +548,50 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="fit the critic heads in closed form after the warm-up (default: the yaml's)",
     )
-    p.add_argument("--output", help="where to save (default: MODEL_finetuned_<set>.zip)")
+    p.add_argument(
+        "--output", help="file or folder to save to (default: MODEL_finetuned_<set>.zip)"
+    )
     p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.add_argument("-tb", "--tensorboard-log", default="", help="TensorBoard log folder")
     p.set_defaults(func=cmd_finetune)
 
-    p = model_command("evaluate", "evaluate a model on the fixed task suites")
+    p = model_command("evaluate", "Evaluate a model on the fixed task suites")
     p.add_argument("--task-set", action="append", help=f"{list(TASK_SETS)}, repeatable")
-    p.add_argument("--episodes-per-task", type=int, default=1)
+    p.add_argument("--episodes-per-task", type=_positive_int, default=1)
     p.add_argument("--json", help="where to write the metrics (default: MODEL_eval.json)")
     p.add_argument("--plot", metavar="DIR", help="also save path-versus-reference plots here")
     p.set_defaults(func=cmd_evaluate)
 
-    p = model_command("render", "a GIF/MP4 of episodes and the path-versus-reference plot")
+    p = model_command("render", "Save a GIF/MP4 of episodes and the path-versus-reference plot")
     p.add_argument("--task-set", default="source", help=f"one of {list(TASK_SETS)}")
     p.add_argument("--out", default="renders", help="output folder")
-    p.add_argument("--max-tasks", type=int, default=3, help="suite tasks to render")
-    p.add_argument("--frame-skip", type=int, default=2, help="keep every k-th frame")
+    p.add_argument("--max-tasks", type=_positive_int, default=3, help="suite tasks to render")
+    p.add_argument(
+        "--frame-skip", type=_positive_int, default=2, help="keep every k-th frame (k >= 1)"
+    )
     p.add_argument("--format", choices=["gif", "mp4"], default="gif")
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("reproduce", help="the paper's protocol (Table 1, curves), resumable")
+    p = sub.add_parser(
+        "reproduce",
+        help="the paper's protocol (Table 1, curves), resumable",
+        description=(
+            "The paper's protocol: pretrain, evaluate, fine-tune on OOD, evaluate, for every "
+            "method and seed, in parallel workers. Rerun the same command to resume: finished "
+            "runs are kept, a run restarts at its first unfinished stage, and the metrics are "
+            "those of an uninterrupted run. One call per --out at a time (a file lock). "
+            "SIGTERM or Ctrl-C stops every worker, keeps what finished and exits with status "
+            "143 or 130."
+        ),
+    )
     p.add_argument("--out", required=True, help="results folder (rerun to resume)")
-    p.add_argument("--methods", nargs="+", help="default: repmt_sac ctrl_sac sac")
-    p.add_argument("--seeds", type=int, help="number of seeds (default 5)")
+    p.add_argument("--methods", nargs="+", help=f"default: {' '.join(names)}")
+    p.add_argument(
+        "--seeds",
+        nargs="+",
+        metavar="SEED",
+        help="a number of seeds (0..N-1, default 5), or a list: --seeds 0 3 7 or --seeds 3,",
+    )
     p.add_argument("--pretrain-steps", type=int, help="default 250000, as the paper")
     p.add_argument("--finetune-steps", type=int, help="default 25000 (10%% of pretraining)")
     p.add_argument("--eval-every", type=int, help="steps between learning-curve evaluations")
@@ -404,11 +625,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise CLIError(str(error)) from None
             return 0
         args = build_parser().parse_args(argv)
-        args.func(args)
+        status = args.func(args)
     except CLIError as error:
         print(f"sb3-repmt: error: {error}", file=sys.stderr)
         return 2
-    return 0
+    return int(status or 0)
 
 
 if __name__ == "__main__":

@@ -1,79 +1,28 @@
-"""Load models of any of the package's algorithms, evaluate them on the fixed task suites.
+"""Evaluate models on the fixed task suites; load models of any of the package's algorithms.
 
-A model file is an SB3 zip. Which algorithm wrote it is read from the policy class recorded in
-the zip's JSON metadata, without unpickling anything. Loading a model does unpickle it with
-cloudpickle: only load model files you trust, as with any SB3 model.
+``load_model``, ``detect_algorithm`` and ``algorithm_classes`` live in
+:mod:`sb3_repmt.algorithms` (the registry) and are re-exported here. Loading a model unpickles
+it with cloudpickle: only load model files you trust, as with any SB3 model.
 """
 
 from __future__ import annotations
 
-import json
-import zipfile
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.base_class import BaseAlgorithm
 
 from multitask_quad.rollout import Episode, evaluate_suite
 from multitask_quad.trajectories import TASK_SETS, validate_task_set
+from sb3_repmt.algorithms import algorithm_classes, detect_algorithm, load_model
 
-# Policy modules recorded in a model zip -> algorithm name.
-_POLICY_MODULES = {
-    "sb3_repmt.repmt_sac.policies": "repmt_sac",
-    "sb3_repmt.ctrl_sac.policies": "ctrl_sac",
-    "stable_baselines3.sac.policies": "sac",
-}
-
-
-def algorithm_classes() -> dict[str, type[BaseAlgorithm]]:
-    """The algorithms this package trains, by rl-zoo name."""
-    from stable_baselines3 import SAC
-
-    from sb3_repmt.ctrl_sac import CTRLSAC
-    from sb3_repmt.repmt_sac import RepMTSAC
-
-    return {"repmt_sac": RepMTSAC, "ctrl_sac": CTRLSAC, "sac": SAC}
-
-
-def detect_algorithm(path: str | Path) -> str:
-    """The algorithm name (``"repmt_sac"``, ``"ctrl_sac"`` or ``"sac"``) of a model file.
-
-    :raises FileNotFoundError: if there is no such file.
-    :raises ValueError: if the file is not an SB3 model of one of these algorithms.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"model file {str(path)!r} does not exist")
-    try:
-        with zipfile.ZipFile(path) as archive:
-            data = json.loads(archive.read("data"))
-        module = data["policy_class"]["__module__"]
-    except (zipfile.BadZipFile, KeyError, ValueError, TypeError) as error:
-        raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model file ({error})") from None
-    if module not in _POLICY_MODULES:
-        raise ValueError(
-            f"{str(path)!r} holds a model with a policy from {module!r}; accepted: models of "
-            f"{sorted(set(_POLICY_MODULES.values()))}"
-        )
-    return _POLICY_MODULES[module]
-
-
-def load_model(
-    path: str | Path, expected_algo: str | None = None, **load_kwargs: Any
-) -> tuple[str, BaseAlgorithm]:
-    """Load a model file with the class of the algorithm that saved it.
-
-    :param path: the model zip.
-    :param expected_algo: if given, raise ``ValueError`` unless the file holds this algorithm.
-    :param load_kwargs: passed to ``load`` (``env``, ``device``, ...).
-    :return: the algorithm name and the model.
-    """
-    algo = detect_algorithm(path)
-    if expected_algo is not None and algo != expected_algo:
-        raise ValueError(f"{str(path)!r} holds a {algo} model, not a {expected_algo} model")
-    return algo, algorithm_classes()[algo].load(path, **load_kwargs)
+__all__ = [
+    "algorithm_classes",
+    "detect_algorithm",
+    "evaluate",
+    "load_model",
+    "value_estimates",
+]
 
 
 def evaluate(

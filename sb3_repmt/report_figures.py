@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-LABELS = {"repmt_sac": "RepMT-SAC", "ctrl_sac": "CTRL-SAC", "sac": "SAC"}
+from sb3_repmt import algorithms
 
 
 def _pyplot() -> Any:
@@ -24,15 +24,17 @@ def _curves(runs: Sequence[dict[str, Any]], method: str, key: str) -> list[list[
     return [r[key] for r in runs if r["method"] == method and r[key]]
 
 
-def _plot_mean_spread(ax: Any, curves: list[list[dict[str, Any]]], metric: str, label: str) -> None:
-    """Mean over seeds and min-max band, on the steps all seeds share."""
+def _plot_mean_spread(
+    ax: Any, curves: list[list[dict[str, Any]]], metric: str, method: str
+) -> None:
+    """Mean over seeds and min-max band, on the steps all seeds share, in the method's colour."""
+    spec = algorithms.get(method)
     n = min(len(c) for c in curves)
     steps = np.array([row["steps"] for row in curves[0][:n]])
     values = np.array([[row[metric] for row in c[:n]] for c in curves])
-    (line,) = ax.plot(steps, values.mean(axis=0), label=f"{label} ({len(curves)} seeds)")
-    ax.fill_between(
-        steps, values.min(axis=0), values.max(axis=0), alpha=0.2, color=line.get_color()
-    )
+    label = f"{spec.label} ({len(curves)} seeds)"
+    ax.plot(steps, values.mean(axis=0), label=label, color=spec.color)
+    ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.2, color=spec.color)
 
 
 def _two_panel_curves(
@@ -43,8 +45,8 @@ def _two_panel_curves(
     for method in methods:
         curves = _curves(runs, method, key)
         if curves:
-            _plot_mean_spread(axes[0], curves, "success_rate", LABELS[method])
-            _plot_mean_spread(axes[1], curves, "mean_reward", LABELS[method])
+            _plot_mean_spread(axes[0], curves, "success_rate", method)
+            _plot_mean_spread(axes[1], curves, "mean_reward", method)
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(-0.05, 1.05)
     axes[1].set_ylabel("episode reward")
@@ -68,11 +70,12 @@ def finetune_curves(runs: Sequence[dict[str, Any]], methods: Sequence[str], path
     _two_panel_curves(runs, methods, "curve_finetune", "Fine-tuning on OOD tasks", path)
 
 
-def ood_trajectories(config: Any, path: Path, seed: int = 0) -> None:
-    """Top-down OOD paths of each method after fine-tuning (seed 0) against the reference."""
-    from sb3_repmt.reproduce import run_dir
+def ood_trajectories(folders: dict[str, Path], path: Path) -> None:
+    """Top-down OOD paths after fine-tuning against the reference, one panel per method.
 
-    files = [(m, run_dir(config, m, seed) / "ood_after_paths.npz") for m in config.methods]
+    :param folders: per method, the run folder (``runs/<method>_seed<seed>``) to draw.
+    """
+    files = [(m, Path(f) / "ood_after_paths.npz") for m, f in folders.items()]
     files = [(m, f) for m, f in files if f.is_file()]
     if not files:
         return
@@ -91,14 +94,13 @@ def ood_trajectories(config: Any, path: Path, seed: int = 0) -> None:
             (line,) = ax.plot(ref[:, 0], ref[:, 1], "--", alpha=0.5)
             style = "-" if data["success"][i] else ":"
             ax.plot(pos[:, 0], pos[:, 1], style, color=line.get_color())
-        ax.set_title(f"{LABELS[method]}: {int(data['success'].sum())}/{n} OOD successes")
+        seed = file.parent.name.rpartition("_seed")[2]
+        successes = int(data["success"].sum())
+        ax.set_title(f"{algorithms.label(method)} seed {seed}: {successes}/{n} OOD successes")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.grid(alpha=0.3)
-    fig.suptitle(
-        f"OOD suite after fine-tuning, seed {seed} (dashed: reference, solid: success, "
-        "dotted: failure)"
-    )
+    fig.suptitle("OOD suite after fine-tuning (dashed: reference, solid: success, dotted: failure)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -152,7 +154,7 @@ def training_diagnostics(
         ("train/phi_spread", "phi spread (mean per-dim std)", "linear"),
     ]
     fig, axes = plt.subplots(1, len(panels) + 1, figsize=(20, 3.6))
-    colors = {m: f"C{i}" for i, m in enumerate(methods)}
+    colors = {m: algorithms.get(m).color for m in methods}
     ax = axes[-1]
     for method in methods:
         first = True
@@ -161,7 +163,7 @@ def training_diagnostics(
             if run["method"] != method or not rows:
                 continue
             gap = [r["q_s0"] - r["mc_return_s0"] for r in rows]
-            label = LABELS[method] if first else None
+            label = algorithms.label(method) if first else None
             ax.plot([r["steps"] for r in rows], gap, color=colors[method], alpha=0.7, label=label)
             first = False
     ax.axhline(0.0, color="k", lw=0.8)
@@ -180,7 +182,7 @@ def training_diagnostics(
                 points = [(s, v) for s, v in zip(log["steps"], log[key], strict=True) if v]
                 if points:
                     steps, values = zip(*points, strict=True)
-                    label = LABELS[method] if first else None
+                    label = algorithms.label(method) if first else None
                     ax.plot(steps, values, color=colors[method], alpha=0.7, lw=1, label=label)
                     first = False
         ax.set_title(title, fontsize=10)

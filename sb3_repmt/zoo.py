@@ -14,10 +14,24 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import yaml
+from sb3_repmt.algorithms import ALGORITHMS
+from sb3_repmt.common.config_files import read_zoo_config, safe_load_yaml, safe_policy_kwargs
+
+__all__ = [
+    "FINE_TUNE_KEYS",
+    "ZOO_ALGOS",
+    "hyperparams_path",
+    "model_settings",
+    "read_hyperparams",
+    "read_zoo_config",
+    "register_with_zoo",
+    "train",
+    "zoo_argv",
+]
 
 HYPERPARAMS_DIR = Path(__file__).parent / "hyperparams"
-ZOO_ALGOS = ("repmt_sac", "ctrl_sac")
+# The algorithms rl-zoo3 lacks, which register_with_zoo adds (from the registry).
+ZOO_ALGOS = tuple(name for name, spec in ALGORITHMS.items() if spec.zoo_custom)
 
 # Representation hyperparameters the Optuna sampler adds to SAC's.
 _FEATURE_DIMS = (64, 128, 256)
@@ -42,7 +56,9 @@ def read_hyperparams(
     path = hyperparams_path(algo, finetune, conf_dir)
     if not path.is_file():
         raise ValueError(f"no shipped hyperparameters for {algo!r} ({path.name} missing)")
-    entries = yaml.safe_load(path.read_text())
+    entries = safe_load_yaml(path.read_text(), str(path))
+    if not isinstance(entries, dict):
+        raise ValueError(f"{path} must map env ids to hyperparameters")
     if env_id not in entries:
         raise ValueError(f"{path.name} has no entry for {env_id!r}; it has {sorted(entries)}")
     return dict(entries[env_id])
@@ -53,7 +69,9 @@ def _sample_representation_params(trial: Any, params: dict[str, Any]) -> dict[st
     params["policy_kwargs"] = {**params.get("policy_kwargs", {}), "feature_dim": feature_dim}
     params["feature_coef"] = trial.suggest_float("feature_coef", 0.1, 10.0, log=True)
     params["feature_steps"] = trial.suggest_int("feature_steps", 1, 2)
-    params["temperature"] = trial.suggest_float("temperature", 0.1, 1.0, log=True)
+    params["contrastive_temperature"] = trial.suggest_float(
+        "contrastive_temperature", 0.1, 1.0, log=True
+    )
     return params
 
 
@@ -61,7 +79,7 @@ def sample_representation_sac_params(
     trial: Any, n_actions: int, n_envs: int, additional_args: dict[str, Any]
 ) -> dict[str, Any]:
     """rl-zoo3 Optuna sampler: SAC's hyperparameters plus the representation ones
-    (``feature_dim``, ``feature_coef``, ``feature_steps``, ``temperature``)."""
+    (``feature_dim``, ``feature_coef``, ``feature_steps``, ``contrastive_temperature``)."""
     from rl_zoo3.hyperparams_opt import sample_sac_params
 
     params = sample_sac_params(trial, n_actions, n_envs, additional_args)
@@ -69,10 +87,17 @@ def sample_representation_sac_params(
 
 
 def convert_representation_sac_params(sampled: dict[str, Any]) -> dict[str, Any]:
-    """rl-zoo3 converter from the raw Optuna parameters of a trial to hyperparameters."""
+    """rl-zoo3 converter from the raw Optuna parameters of a trial to hyperparameters.
+
+    A trial of a study sampled before the rename holds ``temperature``: it becomes
+    ``contrastive_temperature``.
+    """
     from rl_zoo3.hyperparams_opt import convert_offpolicy_params
 
-    extra = ("feature_dim", "feature_coef", "feature_steps", "temperature")
+    sampled = dict(sampled)
+    if "temperature" in sampled:
+        sampled.setdefault("contrastive_temperature", sampled.pop("temperature"))
+    extra = ("feature_dim", "feature_coef", "feature_steps", "contrastive_temperature")
     params = convert_offpolicy_params({k: v for k, v in sampled.items() if k not in extra})
     if "feature_dim" in sampled:
         params["policy_kwargs"] = {
@@ -93,11 +118,8 @@ def register_with_zoo() -> None:
             f"rl-zoo3 is needed for this command ({error}); install it with "
             "pip install 'sb3-repmt[zoo]'"
         ) from None
-    from sb3_repmt.evaluation import algorithm_classes
-
-    classes = algorithm_classes()
     for algo in ZOO_ALGOS:
-        ALGOS[algo] = classes[algo]
+        ALGOS[algo] = ALGORITHMS[algo].algorithm_class()
         hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = sample_representation_sac_params
         hyperparams_opt.HYPERPARAMS_CONVERTER[algo] = convert_representation_sac_params
 
@@ -118,9 +140,15 @@ def zoo_argv(argv: Sequence[str]) -> list[str]:
     Our yaml is used for ``repmt_sac`` and ``ctrl_sac`` always, and for ``sac`` when the env
     has an entry in it (``MultiTaskQuad-v0``).
 
-    :raises ValueError: if ``-i/--trained-agent`` holds a model of another algorithm.
+    The yaml file that rl-zoo3 will read is checked first: its ``policy_kwargs`` strings, which
+    rl-zoo3 ``eval``s, must pass :func:`~sb3_repmt.common.config_files.safe_policy_kwargs`.
+    A budget (``-n`` or the yaml's ``n_timesteps``) at or below ``learning_starts`` makes no
+    update at all: a warning says so.
+
+    :raises ValueError: if ``-i/--trained-agent`` holds a model of another algorithm, or the
+        yaml file asks for code to run.
     """
-    from sb3_repmt.evaluation import detect_algorithm
+    from sb3_repmt.algorithms import detect_algorithm
 
     args = list(argv)
     algo = _flag_value(args, "--algo") or "ppo"
@@ -130,11 +158,45 @@ def zoo_argv(argv: Sequence[str]) -> list[str]:
         found = detect_algorithm(trained)
         if found != algo:
             raise ValueError(f"--trained-agent {trained!r} holds a {found} model, not {algo}")
-    if _flag_value(args, "-conf", "--conf-file") is None and hyperparams_path(algo).is_file():
-        entries = yaml.safe_load(hyperparams_path(algo).read_text())
+    conf = _flag_value(args, "-conf", "--conf-file")
+    if conf is None and hyperparams_path(algo).is_file():
+        entries = safe_load_yaml(hyperparams_path(algo).read_text(), str(hyperparams_path(algo)))
         if algo in ZOO_ALGOS or env_id in entries:
-            args += ["-conf", str(hyperparams_path(algo))]
+            conf = str(hyperparams_path(algo))
+            args += ["-conf", conf]
+    if conf is not None and Path(conf).suffix in (".yml", ".yaml") and Path(conf).is_file():
+        _check_zoo_yaml(Path(conf), env_id, args)
     return args
+
+
+def _check_zoo_yaml(path: Path, env_id: str, args: Sequence[str]) -> None:
+    """Refuse code in the yaml rl-zoo3 will read; warn when the budget makes no update."""
+    entries = safe_load_yaml(path.read_text(), str(path))
+    if not isinstance(entries, dict):
+        raise ValueError(f"{path} must map env ids to hyperparameters")
+    for name, entry in entries.items():
+        if isinstance(entry, dict) and isinstance(entry.get("policy_kwargs"), str):
+            safe_policy_kwargs(entry["policy_kwargs"], f"{path}: {name}: policy_kwargs")
+    entry = entries.get(env_id)
+    if not isinstance(entry, dict):
+        return
+    steps = _flag_value(args, "-n", "--n-timesteps") or entry.get("n_timesteps")
+    learning_starts = entry.get("learning_starts", 100)  # SB3 SAC's default
+    params = list(args)
+    for i, arg in enumerate(params):
+        if arg.startswith("learning_starts:") and any(p == "-params" for p in params[:i]):
+            learning_starts = arg.split(":", 1)[1]
+    try:
+        steps_value, starts_value = int(float(steps)), int(float(learning_starts))
+    except (TypeError, ValueError):
+        return
+    if steps_value > 0 and steps_value <= starts_value:
+        print(
+            f"warning: {steps_value} steps is not more than learning_starts {starts_value}: the "
+            "model collects data and makes no update (give a larger -n, or "
+            "-params learning_starts:N)",
+            file=sys.stderr,
+        )
 
 
 def train(argv: Sequence[str]) -> None:
@@ -172,17 +234,12 @@ def model_settings(
         ``fine_tune_kwargs`` the arguments of :func:`sb3_repmt.fine_tune` that a fine-tuning
         yaml (``finetune=True``) sets (``FINE_TUNE_KEYS``: ``actor_loss``, ``fit_heads``, ...).
     """
-    import numpy as np
-    import torch as th
-    from torch import nn
-
     entry = read_hyperparams(algo, env_id, finetune, conf_dir)
     not_model = (*_ZOO_ONLY_KEYS, *(FINE_TUNE_KEYS if finetune else ()))
     model_kwargs = {k: v for k, v in entry.items() if k not in not_model}
     if isinstance(model_kwargs.get("policy_kwargs"), str):
-        model_kwargs["policy_kwargs"] = eval(  # the package's own yaml, as rl-zoo does
-            model_kwargs["policy_kwargs"], {"nn": nn, "th": th, "np": np, "dict": dict}
-        )
+        where = f"{hyperparams_path(algo, finetune, conf_dir)}: {env_id}: policy_kwargs"
+        model_kwargs["policy_kwargs"] = safe_policy_kwargs(model_kwargs["policy_kwargs"], where)
     return {
         "policy": entry.get("policy"),
         "n_timesteps": int(float(entry.get("n_timesteps", 0))),

@@ -1,18 +1,20 @@
-"""The protocol runner: a smoke run writes the report; reruns resume instead of redoing."""
+"""The protocol runner: a smoke run writes the report; reruns resume instead of redoing; a
+killed, corrupted or doubly started protocol ends with the metrics of an uninterrupted one."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 
 from sb3_repmt.cli import main
-from sb3_repmt.reproduce import (
-    ProtocolConfig,
-    first_reaching,
-    run_dir,
-    run_protocol,
-    table_markdown,
-)
+from sb3_repmt.protocol import ProtocolConfig, run_dir
+from sb3_repmt.report import first_reaching, load_run, read_curve, table_markdown
+from sb3_repmt.reproduce import run_protocol
 
 
 @pytest.fixture(scope="module")
@@ -69,24 +71,134 @@ def test_smoke_protocol_writes_every_report_file(smoke):
     assert options == {"actor_loss": "awac", "awac_temperature": 0.1, "fit_heads": False}
 
 
+METRIC_KEYS = ("source", "id", "ood_before", "ood_after")
+
+
+def same_metrics(run, reference):
+    """The evaluations and the curves (all but their wall times) of two runs are equal."""
+    assert run is not None and reference is not None
+    for key in METRIC_KEYS:
+        assert run[key] == reference[key], key
+    for key in ("curve_pretrain", "curve_finetune"):
+        strip = [{k: v for k, v in row.items() if k != "wall_s"} for row in run[key]]
+        assert strip == [{k: v for k, v in row.items() if k != "wall_s"} for row in reference[key]]
+
+
 def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke):
     config = ProtocolConfig.smoke(str(smoke), methods=["sac"])
     folder = run_dir(config, "sac", 0)
+    reference = load_run(folder)
     pretrained_mtime = (folder / "pretrained.zip").stat().st_mtime_ns
     finetuned_mtime = (folder / "finetuned.zip").stat().st_mtime_ns
     repmt_metrics = (run_dir(config, "repmt_sac", 0) / "metrics.json").stat().st_mtime_ns
-    (folder / "metrics.json").unlink()  # as if the run died while fine-tuning
+    # As if the run died while writing its metrics (before atomic writes, this crashed reruns).
+    text = (folder / "metrics.json").read_text()
+    (folder / "metrics.json").write_text(text[: len(text) // 2])
     logs = []
     run_protocol(config, log=logs.append)
     assert "config differs" in logs[0] and "methods" in logs[0]  # told, not refused
-    assert "0 of 1 runs already done" in logs[1]
+    assert "metrics.json is unreadable; redoing its fine-tuning" in logs[1]
+    assert "0 of 1 runs already done" in logs[2]
+    assert any("metrics.json is unreadable; redoing its fine-tuning" in line for line in logs)
     assert (folder / "pretrained.zip").stat().st_mtime_ns == pretrained_mtime  # not retrained
     assert (folder / "finetuned.zip").stat().st_mtime_ns != finetuned_mtime
-    assert (folder / "metrics.json").is_file()
+    same_metrics(load_run(folder), reference)  # fine-tuning from the file gives the same result
     logs.clear()
     run_protocol(config, log=logs.append)
     assert "1 of 1 runs already done; running 0" in logs[0]
     assert (run_dir(config, "repmt_sac", 0) / "metrics.json").stat().st_mtime_ns == repmt_metrics
+
+
+def test_a_truncated_model_redoes_its_stage(smoke):
+    config = ProtocolConfig.smoke(str(smoke), methods=["sac"])
+    folder = run_dir(config, "sac", 0)
+    reference = load_run(folder)
+    data = (folder / "pretrained.zip").read_bytes()
+    (folder / "pretrained.zip").write_bytes(data[: len(data) // 3])
+    (folder / "metrics.json").unlink()
+    logs = []
+    run_protocol(config, log=logs.append)
+    assert any("pretrained.zip is unreadable" in line and "redoing" in line for line in logs)
+    same_metrics(load_run(folder), reference)  # pretraining again gives the same model
+
+
+def _start_protocol(out, *extra):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    argv = [sys.executable, "-m", "sb3_repmt", "reproduce", "--out", str(out), "--smoke"]
+    argv += ["--methods", "repmt_sac", "--workers", "1", *extra]
+    pipe = subprocess.PIPE
+    return subprocess.Popen(argv, stdout=pipe, stderr=pipe, text=True, env=env)
+
+
+def _wait_for(condition, process, timeout=300.0):
+    start = time.time()
+    while not condition():
+        assert process.poll() is None, "the protocol ended before the kill point"
+        assert time.time() - start < timeout, "the kill point was never reached"
+        time.sleep(0.02)
+
+
+@pytest.mark.parametrize(
+    "kill_point, signal_number",
+    [("stage boundary", signal.SIGINT), ("mid fine-tuning", signal.SIGTERM)],
+)
+def test_a_killed_protocol_stops_cleanly_and_resumes_to_the_same_metrics(
+    smoke, tmp_path, kill_point, signal_number
+):
+    out = tmp_path / "killed"
+    folder = run_dir(out, "repmt_sac", 0)
+    if kill_point == "stage boundary":  # the pretrained model is saved, nothing after it
+        condition = (folder / "pretrained.zip").is_file
+    else:  # the first fine-tuning evaluation (of two) is written
+
+        def condition():
+            return len(read_curve(folder / "curve_finetune.jsonl")) >= 1
+
+    process = _start_protocol(out)
+    _wait_for(condition, process)
+    process.send_signal(signal_number)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 128 + signal_number
+    name = signal.Signals(signal_number).name
+    assert f"interrupted by {name}: 0 of 1 runs finished" in err.strip().splitlines()[-1]
+    assert "Traceback" not in err
+    # The worker ended with the main process; the unfinished run is listed in the report.
+    worker = json.loads((folder / "progress.json").read_text())["pid"]
+    with pytest.raises(ProcessLookupError):
+        os.kill(worker, 0)
+    results = json.loads((out / "results.json").read_text())
+    assert results["runs"] == [] and results["unfinished"][0].startswith("repmt_sac seed 0: ")
+    assert "Unfinished runs" in (out / "table.md").read_text()
+    assert not (folder / "metrics.json").exists()
+    # The same command again finishes the run with the metrics of the uninterrupted one.
+    process = _start_protocol(out)
+    _, err = process.communicate(timeout=600)
+    assert process.returncode == 0, err
+    same_metrics(load_run(folder), load_run(run_dir(smoke, "repmt_sac", 0)))
+    assert json.loads((out / "results.json").read_text())["unfinished"] == []
+
+
+def test_a_folder_in_use_is_refused(tmp_path, capsys):
+    from filelock import FileLock
+
+    with FileLock(str(tmp_path / ".protocol.lock")):
+        assert main(["reproduce", "--out", str(tmp_path), "--smoke", "--methods", "sac"]) == 2
+    err = capsys.readouterr().err
+    assert "in use by another 'sb3-repmt reproduce'" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "runs").exists()
+
+
+def test_explicit_seed_lists(tmp_path):
+    from sb3_repmt.cli import _parse_seeds
+
+    config = ProtocolConfig.smoke(str(tmp_path), methods=["sac", "repmt_sac"], seeds=[3, 7])
+    config.validate()
+    assert config.runs() == [("sac", 3), ("sac", 7), ("repmt_sac", 3), ("repmt_sac", 7)]
+    assert _parse_seeds(["4"]) == 4 and _parse_seeds(["0", "3"]) == [0, 3]
+    assert _parse_seeds(["5,"]) == [5] and _parse_seeds(["1,2"]) == [1, 2]
+    for seeds in ([], [1, 1], [-1]):
+        with pytest.raises(ValueError, match="seed"):
+            ProtocolConfig.smoke(str(tmp_path), seeds=seeds).validate()
 
 
 def test_table_and_time_to_success_helpers():
@@ -113,9 +225,19 @@ def test_bad_protocol_arguments(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path), "--methods", "ppo"]) == 2
     assert "unknown method" in capsys.readouterr().err
     assert main(["reproduce", "--out", str(tmp_path), "--seeds", "0"]) == 2
-    assert "seeds must be at least 1" in capsys.readouterr().err
-    with pytest.raises(ValueError, match="finetune_critic_warmup must be at least 0"):
-        ProtocolConfig(out=str(tmp_path), finetune_critic_warmup=-5).validate()
+    assert "seeds must be an integer of at least 1" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(["reproduce", "--out", str(tmp_path / "file"), "--smoke"]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    for name, value in [
+        ("finetune_critic_warmup", -5),
+        ("episodes_per_task", 0),
+        ("pretrain_steps", 2.5),
+        ("finetune_eval_every", 0),
+        ("workers", True),
+    ]:
+        with pytest.raises(ValueError, match=f"{name} must be an integer of at least"):
+            ProtocolConfig(out=str(tmp_path), **{name: value}).validate()
 
 
 def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):

@@ -1,0 +1,169 @@
+"""The one registry of the algorithms this package trains, evaluates and compares.
+
+Every other module (the protocol, the report, the CLI, the rl-zoo3 integration, model loading)
+reads what an algorithm is from :data:`ALGORITHMS`: its rl-zoo name, its label in tables and
+figures, its class, whether it has a representation to freeze when fine-tuning, how to tell its
+model files apart, and its colour. Adding an algorithm is one entry here (plus its yaml files).
+
+Which algorithm wrote a model file is read from the policy class recorded in the zip's JSON
+metadata, without unpickling anything. Loading a model does unpickle it with cloudpickle: only
+load model files you trust, as with any SB3 model.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    """What the package knows about one algorithm.
+
+    :param name: the rl-zoo name (``--algo``, ``--methods``, yaml file names).
+    :param label: the name in tables and figures.
+    :param class_path: ``"module:Class"`` of the SB3 algorithm class (imported on first use).
+    :param policy_modules: modules of the policy classes its model files record.
+    :param has_representation: whether fine-tuning freezes a representation (phi, mu); the
+        others are fine-tuned in full.
+    :param zoo_custom: whether rl-zoo3 lacks it, so :func:`sb3_repmt.zoo.register_with_zoo` adds
+        it (with the representation Optuna sampler).
+    :param color: its matplotlib colour, the same in every figure.
+    """
+
+    name: str
+    label: str
+    class_path: str
+    policy_modules: tuple[str, ...]
+    has_representation: bool
+    zoo_custom: bool
+    color: str
+
+    def algorithm_class(self) -> type[BaseAlgorithm]:
+        """The SB3 algorithm class (imports its module)."""
+        module, _, attribute = self.class_path.partition(":")
+        return getattr(importlib.import_module(module), attribute)  # type: ignore[no-any-return]
+
+
+ALGORITHMS: dict[str, AlgorithmSpec] = {
+    spec.name: spec
+    for spec in (
+        AlgorithmSpec(
+            name="repmt_sac",
+            label="RepMT-SAC",
+            class_path="sb3_repmt.repmt_sac:RepMTSAC",
+            policy_modules=("sb3_repmt.repmt_sac.policies",),
+            has_representation=True,
+            zoo_custom=True,
+            color="tab:blue",
+        ),
+        AlgorithmSpec(
+            name="ctrl_sac",
+            label="CTRL-SAC",
+            class_path="sb3_repmt.ctrl_sac:CTRLSAC",
+            policy_modules=("sb3_repmt.ctrl_sac.policies",),
+            has_representation=True,
+            zoo_custom=True,
+            color="tab:orange",
+        ),
+        AlgorithmSpec(
+            name="sac",
+            label="SAC",
+            class_path="stable_baselines3:SAC",
+            policy_modules=("stable_baselines3.sac.policies",),
+            has_representation=False,
+            zoo_custom=False,
+            color="tab:green",
+        ),
+    )
+}
+
+
+def names() -> list[str]:
+    """The algorithm names, in the registry's order."""
+    return list(ALGORITHMS)
+
+
+def get(name: str) -> AlgorithmSpec:
+    """The entry of ``name``.
+
+    :raises ValueError: for an unknown name (the message lists the accepted ones).
+    """
+    try:
+        return ALGORITHMS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown algorithm {name!r}; accepted: {names()}") from None
+
+
+def label(name: str) -> str:
+    """The table and figure label of ``name``."""
+    return get(name).label
+
+
+def algorithm_classes() -> dict[str, type[BaseAlgorithm]]:
+    """Every algorithm's class, by name (imports them all)."""
+    return {name: spec.algorithm_class() for name, spec in ALGORITHMS.items()}
+
+
+def _model_path(path: str | Path) -> Path:
+    """The file SB3's ``load`` would open: ``path``, or ``path.zip`` when only that exists."""
+    path = Path(path)
+    if not path.is_file() and path.with_name(path.name + ".zip").is_file():
+        return path.with_name(path.name + ".zip")
+    return path
+
+
+def detect_algorithm(path: str | Path) -> str:
+    """The algorithm name of a model file, read from its metadata (nothing is unpickled).
+
+    :raises FileNotFoundError: if there is no such file.
+    :raises ValueError: if the file is not an SB3 model of one of these algorithms.
+    """
+    path = _model_path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"model file {str(path)!r} does not exist")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+        module = data["policy_class"]["__module__"]
+    except (zipfile.BadZipFile, KeyError, ValueError, TypeError, OSError) as error:
+        raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model file ({error})") from None
+    for spec in ALGORITHMS.values():
+        if module in spec.policy_modules:
+            return spec.name
+    raise ValueError(
+        f"{str(path)!r} holds a model with a policy from {module!r}; accepted: models of {names()}"
+    )
+
+
+def load_model(
+    path: str | Path, expected_algo: str | None = None, **load_kwargs: Any
+) -> tuple[str, BaseAlgorithm]:
+    """Load a model file with the class of the algorithm that saved it.
+
+    The file is unpickled (SB3 model zips hold cloudpickled objects): load only files you trust.
+
+    :param path: the model zip.
+    :param expected_algo: if given, raise ``ValueError`` unless the file holds this algorithm.
+    :param load_kwargs: passed to ``load`` (``env``, ``device``, ...).
+    :return: the algorithm name and the model.
+    :raises ValueError: if the file is not a model of a registered algorithm, or is corrupt.
+    """
+    algo = detect_algorithm(path)
+    if expected_algo is not None and algo != expected_algo:
+        raise ValueError(f"{str(path)!r} holds a {algo} model, not a {expected_algo} model")
+    try:
+        model = get(algo).algorithm_class().load(_model_path(path), **load_kwargs)
+    except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, OSError) as error:
+        raise ValueError(
+            f"{str(path)!r} could not be loaded as a {algo} model ({type(error).__name__}: "
+            f"{error}); the file may be truncated or corrupt"
+        ) from None
+    return algo, model

@@ -1,0 +1,184 @@
+"""What a protocol run is: its configuration, the layout of its folder, safe file writes.
+
+Shared by the runner (:mod:`sb3_repmt.reproduce`) and the report (:mod:`sb3_repmt.report`),
+which do not import each other's internals.
+
+An ``--out`` folder holds ``config.json``, the report files (``results.json``, ``table.md``,
+figures) and one folder per run, ``runs/<method>_seed<seed>/``, with:
+
+- ``pretrained.zip``, ``eval_pretrained.json`` (the suites after pretraining): the pretraining
+  stage, done when both are readable;
+- ``finetuned.zip``, ``ood_after_paths.npz``, ``metrics.json``: the fine-tuning stage, done (and
+  the run finished) when ``metrics.json`` is readable;
+- ``curve_<stage>.jsonl``, ``log_<stage>/`` (SB3's CSV and TensorBoard logs), ``progress.json``.
+
+Every file the resume logic reads is written atomically (written beside, then renamed), so a
+killed run never leaves half a file that a rerun would trust.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sb3_repmt import algorithms
+
+ENV_ID = "MultiTaskQuad-v0"
+
+
+@dataclass
+class ProtocolConfig:
+    """Budgets and scope of a protocol run (defaults: the paper's budget).
+
+    :param out: results folder.
+    :param methods: algorithms, names of :data:`sb3_repmt.algorithms.ALGORITHMS`.
+    :param seeds: a number of seeds (0..seeds-1) or an explicit list of seeds.
+    :param pretrain_steps: pretraining env steps on the source set (paper: 250,000).
+    :param finetune_steps: fine-tuning env steps on the OOD set (paper: 10% of pretraining).
+    :param eval_every: env steps between two source-suite evaluations while pretraining.
+    :param finetune_eval_every: env steps between two OOD-suite evaluations while fine-tuning.
+    :param episodes_per_task: episodes per suite task in the final evaluations.
+    :param pretrain_learning_starts: warm-up steps of pretraining (None: the shipped yaml's).
+    :param finetune_learning_starts: warm-up steps of fine-tuning (None: the shipped yaml's).
+    :param workers: parallel worker processes (one torch thread each).
+    :param conf_dir: a folder of rl-zoo yaml files (``<method>.yml``, ``<method>_finetune.yml``)
+        that replace the shipped ones; None uses the shipped hyperparameters.
+    :param finetune_critic_warmup: first fine-tuning updates that train only the critic
+        (``critic_warmup_updates`` of :func:`sb3_repmt.common.finetune.fine_tune`).
+    """
+
+    out: str
+    methods: list[str] = field(default_factory=algorithms.names)
+    seeds: int | list[int] = 5
+    pretrain_steps: int = 250_000
+    finetune_steps: int = 25_000
+    eval_every: int = 10_000
+    finetune_eval_every: int = 2_500
+    episodes_per_task: int = 2
+    pretrain_learning_starts: int | None = None
+    finetune_learning_starts: int | None = None
+    workers: int = 2
+    conf_dir: str | None = None
+    finetune_critic_warmup: int = 0
+
+    @classmethod
+    def smoke(cls, out: str, **overrides: Any) -> ProtocolConfig:
+        """A budget that finishes in a couple of minutes (what the tests run)."""
+        settings: dict[str, Any] = dict(
+            seeds=1,
+            pretrain_steps=800,
+            finetune_steps=400,
+            eval_every=400,
+            finetune_eval_every=200,
+            episodes_per_task=1,
+            pretrain_learning_starts=200,
+            finetune_learning_starts=100,
+        )
+        settings.update(overrides)
+        return cls(out=out, **settings)
+
+    def seed_list(self) -> list[int]:
+        """The seeds of the runs."""
+        if isinstance(self.seeds, int):
+            return list(range(self.seeds))
+        return list(self.seeds)
+
+    def runs(self) -> list[tuple[str, int]]:
+        """Every (method, seed) of the protocol, in order."""
+        return [(m, s) for m in self.methods for s in self.seed_list()]
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` for a budget, method or folder that cannot run."""
+        unknown = sorted(set(self.methods) - set(algorithms.names()))
+        if unknown or not self.methods:
+            raise ValueError(f"unknown method(s) {unknown}; accepted: {algorithms.names()}")
+        if len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"methods {self.methods} name a method twice")
+        if self.conf_dir is not None and not Path(self.conf_dir).is_dir():
+            raise ValueError(f"conf_dir {self.conf_dir!r} is not a folder")
+        if Path(self.out).exists() and not Path(self.out).is_dir():
+            raise ValueError(f"out {self.out!r} is a file, not a folder")
+        _check_int(self.seeds if isinstance(self.seeds, int) else 1, "seeds", 1)
+        if not isinstance(self.seeds, int):
+            seeds = list(self.seeds)
+            for seed in seeds:
+                _check_int(seed, "every seed", 0)
+            if not seeds or len(set(seeds)) != len(seeds):
+                raise ValueError(f"seeds {seeds} must be a non-empty list of distinct seeds")
+        for name in (
+            "pretrain_steps",
+            "finetune_steps",
+            "eval_every",
+            "finetune_eval_every",
+            "episodes_per_task",
+            "workers",
+        ):
+            _check_int(getattr(self, name), name, 1)
+        for name in ("pretrain_learning_starts", "finetune_learning_starts"):
+            if getattr(self, name) is not None:
+                _check_int(getattr(self, name), name, 0)
+        _check_int(self.finetune_critic_warmup, "finetune_critic_warmup", 0)
+
+
+def _check_int(value: Any, name: str, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer of at least {minimum}, got {value!r}")
+
+
+def run_dir(config: ProtocolConfig | str | Path, method: str, seed: int) -> Path:
+    """The folder of one run (``config`` may also be the ``--out`` folder itself)."""
+    out = config.out if isinstance(config, ProtocolConfig) else config
+    return Path(out) / "runs" / f"{method}_seed{seed}"
+
+
+def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
+    """Call ``write(tmp)`` on a file beside ``path``, then rename it to ``path``.
+
+    A crash or a kill at any point leaves either the old file or the new one, never half of one.
+    ``tmp`` keeps ``path``'s suffix (SB3's ``save`` and numpy's ``savez`` add theirs otherwise).
+    """
+    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def json_safe(data: Any) -> Any:
+    """``data`` with every NaN or infinite float replaced by None, so that it is valid JSON."""
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {key: json_safe(value) for key, value in data.items()}
+    if isinstance(data, list | tuple):
+        return [json_safe(value) for value in data]
+    return data
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write ``data`` as valid JSON (NaN becomes null), atomically (see :func:`atomic_write`)."""
+    text = json.dumps(json_safe(data), indent=2, allow_nan=False)
+    atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def read_json(path: Path, required: Sequence[str] = ()) -> dict[str, Any] | None:
+    """The JSON object in ``path``, or None when the file is missing, unreadable, not an object
+    or lacks one of the ``required`` keys."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or any(key not in data for key in required):
+        return None
+    return data
+
+
+# The keys a finished run's metrics.json must have to be trusted on resume and in the report.
+METRICS_KEYS = ("method", "seed", "source", "id", "ood_before", "ood_after")

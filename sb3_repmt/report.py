@@ -1,0 +1,247 @@
+"""The protocol's report: ``results.json``, ``table.md`` and the figures, from run folders.
+
+Reads what :mod:`sb3_repmt.reproduce` wrote (the layout is in :mod:`sb3_repmt.protocol`) and
+never trains anything, so it can run on any machine, on folders copied from others:
+
+    sb3-repmt report results_machine_a results_machine_b --out merged
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_repmt import algorithms
+from sb3_repmt.protocol import (
+    METRICS_KEYS,
+    ProtocolConfig,
+    atomic_write,
+    read_json,
+    run_dir,
+    write_json,
+)
+
+
+def read_curve(path: Path) -> list[dict[str, Any]]:
+    """The rows of a ``curve_<stage>.jsonl`` file (a missing file or a torn last line, from a
+    run killed while writing it, is left out)."""
+    rows = []
+    lines = path.read_text().splitlines() if path.is_file() else []
+    for line in lines:
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            continue
+    return rows
+
+
+def load_run(folder: Path) -> dict[str, Any] | None:
+    """A finished run read from its folder (metrics, curves, training logs), or None when the
+    run has no readable ``metrics.json`` (not finished)."""
+    run = read_json(folder / "metrics.json", required=METRICS_KEYS)
+    if run is None:
+        return None
+    for stage in ("pretrain", "finetune"):
+        run[f"curve_{stage}"] = read_curve(folder / f"curve_{stage}.jsonl")
+        run[f"train_log_{stage}"] = read_train_log(folder / f"log_{stage}" / "progress.csv")
+    # The fine-tuning curve starts where pretraining left the OOD suite.
+    run["curve_finetune"].insert(0, {"steps": 0, "wall_s": 0.0, **run["ood_before"]})
+    return run
+
+
+def load_runs(config: ProtocolConfig) -> list[dict[str, Any]]:
+    """The finished runs of ``config`` (its methods and seeds), in order."""
+    runs = []
+    for method, seed in config.runs():
+        run = load_run(run_dir(config, method, seed))
+        if run is not None:
+            runs.append(run)
+    return runs
+
+
+TRAIN_LOG_KEYS = (
+    "train/critic_loss",
+    "train/q_pi",
+    "train/q_target_max",
+    "train/awac_weight",
+    "eval/q_s0",
+    "eval/mc_return_s0",
+    "train/actor_loss",
+    "train/ent_coef",
+    "train/feature_loss",
+    "train/feature_accuracy",
+    "train/phi_spread",
+    "rollout/ep_rew_mean",
+)
+
+
+def read_train_log(path: Path) -> dict[str, list[float | None]]:
+    """The columns of SB3's ``progress.csv`` that explain training, keyed by name.
+
+    ``steps`` holds ``time/total_timesteps``; a missing value (e.g. the feature loss of SAC, or
+    the losses before the first update) is None. A missing file gives an empty dict.
+    """
+    if not path.is_file():
+        return {}
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+
+    def number(text: str | None) -> float | None:
+        return float(text) if text not in (None, "") else None
+
+    log: dict[str, list[float | None]] = {
+        "steps": [number(row.get("time/total_timesteps")) for row in rows]
+    }
+    for key in TRAIN_LOG_KEYS:
+        if any(row.get(key) for row in rows):
+            log[key] = [number(row.get(key)) for row in rows]
+    return log
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    return float(np.mean(values)), float(np.std(values))
+
+
+def first_reaching(curve: Sequence[dict[str, Any]], success: float = 0.9) -> dict[str, Any] | None:
+    """The first evaluation of a learning curve at or above ``success``, or None."""
+    for row in curve:
+        if row["success_rate"] >= success:
+            return row
+    return None
+
+
+def table_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
+    """Table 1's layout: mean +- std over seeds of reward R and success S (%)."""
+    columns = [
+        ("source", "Source"),
+        ("id", "ID"),
+        ("ood_before", "OOD (before)"),
+        ("ood_after", "OOD (after)"),
+    ]
+    header = "| Method | seeds | " + " | ".join(f"{t} R | {t} S (%)" for _, t in columns) + " |"
+    lines = [header, "|" + "---|" * (2 + 2 * len(columns))]
+    for method in methods:
+        mine = [r for r in runs if r["method"] == method]
+        if not mine:
+            continue
+        cells = [algorithms.label(method), str(len(mine))]
+        for key, _ in columns:
+            r_mean, r_std = _mean_std([r[key]["mean_reward"] for r in mine])
+            s_mean, s_std = _mean_std([100 * r[key]["success_rate"] for r in mine])
+            cells += [f"{r_mean:.1f} ± {r_std:.1f}", f"{s_mean:.1f} ± {s_std:.1f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def speed_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
+    """Env steps and wall time to first reach 90% source success, per method (median)."""
+    lines = [
+        "| Method | runs reaching 90% | median env steps | median wall time (s) |",
+        "|---|---|---|---|",
+    ]
+    for method in methods:
+        mine = [r for r in runs if r["method"] == method]
+        if not mine:
+            continue
+        hits = [h for h in (first_reaching(r["curve_pretrain"]) for r in mine) if h]
+        steps = f"{np.median([h['steps'] for h in hits]):.0f}" if hits else "-"
+        wall = f"{np.median([h['wall_s'] for h in hits]):.0f}" if hits else "-"
+        lines.append(f"| {algorithms.label(method)} | {len(hits)}/{len(mine)} | {steps} | {wall} |")
+    return "\n".join(lines) + "\n"
+
+
+def _versions() -> dict[str, str]:
+    import gymnasium
+    import pybullet  # noqa: F401
+    import stable_baselines3
+    import torch
+
+    from sb3_repmt import __version__
+
+    return {
+        "sb3_repmt": __version__,
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "gymnasium": gymnasium.__version__,
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+        "cpus": str(os.cpu_count()),
+    }
+
+
+def write_report(
+    config: ProtocolConfig,
+    wall_s: float | None = None,
+    unfinished: Sequence[str] = (),
+    runs: Sequence[dict[str, Any]] | None = None,
+    folders: dict[str, Path] | None = None,
+) -> dict[str, Any]:
+    """Write ``results.json``, ``table.md`` and the figures from the finished runs.
+
+    :param config: the protocol (its ``out`` is where the report goes).
+    :param wall_s: wall time of the runner's call, recorded as ``wall_s_last_call``.
+    :param unfinished: runs that did not finish (``"method seed N: why"``), recorded as
+        ``unfinished`` and listed under the table.
+    :param runs: the finished runs (default: read from ``config.out``).
+    :param folders: per method, the run folder whose OOD paths are drawn (default: seed 0's, or
+        the method's first seed, under ``config.out``).
+    """
+    from sb3_repmt.zoo import model_settings
+
+    out = Path(config.out)
+    runs = load_runs(config) if runs is None else list(runs)
+    if folders is None:
+        folders = {}
+        for method in config.methods:
+            seeds = sorted(r["seed"] for r in runs if r["method"] == method)
+            if seeds:
+                folders[method] = run_dir(config, method, seeds[0])
+    results = {
+        "config": asdict(config),
+        "hyperparameters": {
+            m: {
+                "pretrain": model_settings(m, conf_dir=config.conf_dir),
+                "finetune": model_settings(m, finetune=True, conf_dir=config.conf_dir),
+            }
+            for m in config.methods
+        },
+        "versions": _versions(),
+        "wall_s_last_call": wall_s,
+        "unfinished": list(unfinished),
+        "runs": runs,
+    }
+    write_json(out / "results.json", results)
+    table = table_markdown(runs, config.methods)
+    speed = speed_markdown(runs, config.methods)
+    text = (
+        "## Table 1 layout (mean ± std over seeds; R = episode reward, S = success %)\n\n"
+        + table
+        + "\n## Time to 90% success on the source suite (pretraining curves)\n\n"
+        + speed
+        + (
+            "\n## Unfinished runs (not in the table; rerun the same command to resume)\n\n"
+            + "".join(f"- {line}\n" for line in unfinished)
+            if unfinished
+            else ""
+        )
+    )
+    atomic_write(out / "table.md", lambda tmp: tmp.write_text(text))
+    from sb3_repmt import report_figures
+
+    if runs:
+        report_figures.learning_curves(runs, config.methods, out / "learning_curves.png")
+        report_figures.finetune_curves(runs, config.methods, out / "finetune_curves.png")
+        report_figures.ood_trajectories(folders, out / "ood_trajectories.png")
+        report_figures.training_diagnostics(runs, config.methods, out / "training_log.png")
+    report_figures.task_family(out / "task_family.png")
+    return results
