@@ -1,5 +1,7 @@
 """The MultiTaskQuad-v0 gymnasium environment."""
 
+import dataclasses
+import re
 import subprocess
 import sys
 
@@ -11,7 +13,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.env_util import make_vec_env
 
 import sb3_repmt  # noqa: F401
-from multitask_quad.config import QuadConfig
+from multitask_quad.config import QuadConfig, QuadrotorParams, RewardWeights
 from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv
 from multitask_quad.trajectories import one_hot
 
@@ -201,11 +203,76 @@ def test_reset_rebuilds_nothing(make):
         ({"render_mode": "ascii"}, "accepted"),
         ({"physics_hz": 75}, "physics_hz"),
         ({"episode_len": 3}, "unknown QuadConfig field"),
+        ({"tasks": [[1e39] + [0.0] * 6]}, r"\|c_i\| <= 1000"),
+        ({"tasks": [["a"] * 7]}, "7 Legendre coefficients"),
+        # Fewer than one control step per episode.
+        ({"episode_s": 0.01}, r"episode_s=0.01 gives fewer than 1 control step.*>= .*0.02 s"),
+        ({"episode_s": 1e9}, r"at most 1000000.*episode_s <= 20000 s"),
+        # Values that used to pass validation and break later.
+        ({"crash_distance_m": -1.0}, "crash_distance_m must be a finite number > 0"),
+        ({"crash_distance_m": np.nan}, "crash_distance_m must be a finite number > 0"),
+        ({"max_rate_rad_s": -28.0}, "max_rate_rad_s must be a finite number > 0"),
+        ({"max_rate_rad_s": np.nan}, "max_rate_rad_s must be a finite number > 0"),
+        ({"init_position_noise_m": -0.02}, "init_position_noise_m must be a finite number >= 0"),
+        ({"init_velocity_noise_m_s": np.nan}, "init_velocity_noise_m_s must be a finite number"),
+        ({"physics_hz": 200.0}, "physics_hz must be None or an integer >= 100"),
+        ({"window": 2.5}, "window must be an integer >= 1"),
+        ({"window": True}, "window must be an integer >= 1 .*not a bool"),
+        ({"control_hz": np.float64(50.0)}, "control_hz must be an integer >= 1"),
+        ({"episode_s": "10"}, "episode_s must be a finite number > 0"),
+        ({"quad": {"mass_kg": 1.0}}, "quad must be a QuadrotorParams"),
+        ({"config": QuadConfig(quad=QuadrotorParams(mass_kg=-1.0))}, "quad.mass_kg must be"),
+        ({"config": QuadConfig(reward=RewardWeights(rate=np.nan))}, "reward.rate must be"),
+        (
+            {"config": QuadConfig(quad=QuadrotorParams(inertia_kg_m2=(1e-5, 1e-5)))},
+            "quad.inertia_kg_m2 must be a sequence of 3 finite numbers > 0",
+        ),
     ],
 )
 def test_bad_constructor_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         MultiTaskQuadEnv(**kwargs)
+
+
+def _leaf_fields(obj, prefix=""):
+    """(dotted name, Range) of every numeric field of a config dataclass, sections included."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _leaf_fields(value, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", f.metadata["range"]  # KeyError: a field without a Range
+
+
+def _replace(config, dotted, value):
+    head, _, rest = dotted.partition(".")
+    if rest:
+        value = _replace(getattr(config, head), rest, value)
+    return dataclasses.replace(config, **{head: value})
+
+
+def _bad_values(accepted):
+    if accepted.length is not None:
+        return [(np.nan,) * accepted.length, (1.0,) * (accepted.length - 1), 1.0]
+    values = [True, "1", None] if not accepted.optional else [True, "1"]
+    if accepted.integer:
+        return [*values, 2.5, np.float64(200.0), accepted.low - 1]
+    return [*values, np.nan, np.inf, -np.inf, accepted.low - 1.0]
+
+
+def test_every_numeric_config_field_is_validated():
+    leaves = dict(_leaf_fields(QuadConfig()))
+    assert len(leaves) == 29 and "quad.inertia_kg_m2" in leaves and "physics_hz" in leaves
+    for name, accepted in leaves.items():
+        for bad in _bad_values(accepted):
+            config = _replace(QuadConfig(), name, bad)
+            with pytest.raises(ValueError, match=re.escape(f"{name} must be")):
+                config.validate("thrust_rates")
+    # Numpy integers are integers, numpy floats are numbers.
+    QuadConfig(
+        control_hz=np.int64(50), physics_hz=np.int32(200), episode_s=np.float32(2.0)
+    ).validate("thrust_rates")
+    QuadConfig(control_hz=np.int64(50), window=np.int16(3)).validate("thrust_torque")
 
 
 def test_bad_reset_task_and_actions(make):

@@ -103,7 +103,7 @@ def test_critic_warmup_holds_the_actor_and_entropy_then_releases_them(algo):
 
 
 def test_negative_critic_warmup_is_an_error():
-    with pytest.raises(ValueError, match="critic_warmup_updates must be a non-negative"):
+    with pytest.raises(ValueError, match="critic_warmup_updates must be an integer >= 0, got -1"):
         fine_tune(make_sac(), None, total_timesteps=10, freeze=False, critic_warmup_updates=-1)
 
 

@@ -5,6 +5,7 @@ fine-tuning, the training-step options and the logged values.
 """
 
 import os
+import re
 
 import numpy as np
 import pytest
@@ -142,12 +143,149 @@ def test_logged_values(algo, tmp_path):
         assert key in header
 
 
+NAN, INF = float("nan"), float("inf")
+
+# (hyperparameter, a value it refuses): every class of bad input of the constructor.
+BAD_HYPERPARAMETERS = [
+    # finite floats, in range
+    ("temperature", NAN),
+    ("temperature", INF),
+    ("temperature", 0.0),
+    ("temperature", -1.0),
+    ("feature_coef", NAN),
+    ("feature_coef", INF),
+    ("feature_coef", -0.5),
+    ("awac_temperature", NAN),
+    ("awac_temperature", 0.0),
+    ("tau", -0.1),
+    ("tau", 1.5),
+    ("tau", NAN),
+    ("gamma", 1.01),
+    ("gamma", NAN),
+    ("learning_rate", -1e-3),
+    ("learning_rate", INF),
+    ("ent_coef", -0.1),
+    ("ent_coef", NAN),
+    ("ent_coef", "auto_-1"),
+    ("ent_coef", "auto_inf"),
+    ("ent_coef", "fixed"),
+    ("target_entropy", INF),
+    ("target_entropy", "high"),
+    # integers: in range, not float, not bool, not str
+    ("feature_steps", -1),
+    ("feature_steps", 1.5),
+    ("feature_steps", 2.0),
+    ("feature_steps", True),
+    ("feature_steps", "1"),
+    ("batch_size", 0),
+    ("batch_size", 1),  # no negative for the contrastive loss
+    ("batch_size", 32.0),
+    ("buffer_size", 0),
+    ("learning_starts", -1),
+    ("learning_starts", 10.5),
+    ("gradient_steps", 0),
+    ("gradient_steps", -2),
+    ("train_freq", 0),
+    ("train_freq", 1.5),
+    ("train_freq", (0, "step")),
+    ("train_freq", (1, "epoch")),
+    ("target_update_interval", 0),
+    ("sde_sample_freq", -2),
+    ("stats_window_size", 0),
+    # choices and ranges
+    ("actor_loss", "ppo"),
+    ("q_target_bounds", (1.0, 0.0)),
+    ("q_target_bounds", (NAN, 1.0)),
+    ("q_target_bounds", "tight"),
+]
+
+
 @pytest.mark.parametrize("algo", ALGOS)
-def test_invalid_arguments(algo):
-    with pytest.raises(ValueError, match="feature_steps"):
-        make_model(algo, feature_steps=-1)
-    with pytest.raises(ValueError, match="temperature"):
-        make_model(algo, temperature=0.0)
+@pytest.mark.parametrize("name, value", BAD_HYPERPARAMETERS)
+def test_bad_hyperparameters_are_refused_at_construction(algo, name, value):
+    with pytest.raises(ValueError, match=re.escape(name)) as error:
+        make_model(algo, **{name: value})
+    message = str(error.value)
+    assert "must" in message and "got" in message  # the accepted range and the value
+
+
+def test_bad_hyperparameter_messages_name_the_value_and_the_range():
+    cases = [
+        (
+            {"temperature": NAN},
+            "temperature must be a finite number > 0, got nan",
+        ),
+        ({"feature_coef": INF}, "feature_coef must be a finite number >= 0, got inf"),
+        ({"feature_steps": 1.5}, "feature_steps must be an integer >= 0, got 1.5"),
+        ({"batch_size": 0}, "batch_size must be an integer >= 1, got 0"),
+        ({"tau": 2.0}, "tau must be a finite number in [0, 1], got 2.0"),
+        ({"gradient_steps": 0}, "gradient_steps must be an integer >= 1 or -1, got 0"),
+    ]
+    for kwargs, expected in cases:
+        with pytest.raises(ValueError, match=re.escape(expected)):
+            make_model(RepMTSAC, **kwargs)
+
+
+def test_auto_q_target_bounds_need_gamma_below_one():
+    with pytest.raises(ValueError, match=r"q_target_bounds='auto'.*gamma < 1, got gamma=1.0"):
+        make_model(RepMTSAC, q_target_bounds="auto", gamma=1.0)
+
+
+BAD_POLICY_KWARGS = [
+    ("feature_dim", 0),
+    ("feature_dim", -4),
+    ("feature_dim", 16.5),
+    ("feature_dim", 16.0),
+    ("feature_dim", True),
+    ("n_critics", 0),
+    ("net_arch", [32, 0]),
+    ("net_arch", [32.5]),
+    ("net_arch", "big"),
+    ("net_arch", {"pi": [32]}),
+    ("net_arch", {"pi": [32], "qf": [-1]}),
+    ("mu_arch", [0]),
+    ("log_std_init", NAN),
+    ("clip_mean", INF),
+]
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("name, value", BAD_POLICY_KWARGS)
+def test_bad_policy_kwargs_are_refused_at_construction(algo, name, value):
+    policy = algo.default_policy
+    with pytest.raises(ValueError, match=rf"{policy}: policy_kwargs\['{name}'\].* must .*got"):
+        make_model(algo, policy_kwargs={**SMALL, name: value})
+
+
+def test_bad_w_arch_is_refused():
+    with pytest.raises(ValueError, match=r"RepMTPolicy: policy_kwargs\['w_arch'\] must"):
+        make_model(RepMTSAC, policy_kwargs={**SMALL, "w_arch": [16, 0]})
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_numpy_and_edge_values_are_accepted(algo):
+    model = make_model(
+        algo,
+        batch_size=np.int64(32),
+        buffer_size=np.int32(5_000),
+        learning_starts=np.int64(50),
+        feature_steps=np.int64(2),
+        feature_coef=np.float32(0.5),
+        temperature=np.float64(0.5),
+        tau=1.0,
+        gamma=0.0,
+        train_freq=[np.int64(2), "step"],  # a yaml list
+        gradient_steps=-1,
+        ent_coef="auto_0.5",
+        target_entropy=np.float32(-1.0),
+        q_target_bounds=(-INF, 1e6),
+        policy_kwargs={**SMALL, "feature_dim": np.int64(8), "net_arch": (16,), "n_critics": 3},
+    )
+    assert type(model.batch_size) is int and model.feature_steps == 2
+    assert model.train_freq.frequency == 2 and type(model.train_freq.frequency) is int
+    assert model.critic.feature_dim == 8 and len(model.critic.w_heads) == 3
+    model.learn(total_timesteps=70)
+    assert model._n_updates > 0
 
 
 # ----------------------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from multitask_quad.trajectories import (
+    MAX_ABS_COEFF,
     NUM_COEFFS,
     OOD_DEGREES,
     evaluation_suite,
@@ -80,11 +81,24 @@ def test_reference_is_clamped_after_the_end():
         ([1.0, 0.0], "7 Legendre coefficients"),
         ([0.0] * 6 + [np.nan], "finite"),
         ([[0.0] * 7], "shape"),
+        ([0.0] * 6 + [1e39], r"finite with \|c_i\| <= 1000"),  # float32 overflow
+        ([-1000.001] + [0.0] * 6, r"\|c_i\| <= 1000"),
+        (["x"] * 7, "7 Legendre coefficients"),
+        (None, "7 Legendre coefficients"),
     ],
 )
 def test_bad_tasks_raise(task, match):
     with pytest.raises(ValueError, match=match):
         validate_task(task)
+
+
+def test_largest_accepted_coefficients_give_a_float32_reference():
+    c = validate_task([MAX_ABS_COEFF, -MAX_ABS_COEFF] * 3 + [MAX_ABS_COEFF])
+    ref = reference_trajectory(
+        c, speed_m_s=0.5, duration_s=0.02, height_m=1.0, dt_s=0.02, n_samples=50
+    )
+    for part in (ref.position_m, ref.velocity_m_s, ref.acceleration_m_s2):
+        assert np.all(np.isfinite(part.astype(np.float32)))
 
 
 def test_unknown_task_set_raises():

@@ -29,6 +29,8 @@ OOD_DEGREES = (3, 4, 5, 6)
 # Half-width of the coefficients of random OOD vectors; the degree-6 one is at least 0.2 in size.
 OOD_RANDOM_SCALE = 0.4
 OOD_MIN_TOP_COEFF = 0.2
+# Largest accepted |c_i|: a reference up to ~14 km off the x axis, still far inside float32.
+MAX_ABS_COEFF = 1000.0
 SUITE_SEED = 2024
 SUITE_SIZES = {"source": 3, "id": 10, "ood": 10}
 
@@ -41,15 +43,27 @@ def one_hot(degree: int) -> np.ndarray:
 
 
 def validate_task(task: Sequence[float] | np.ndarray) -> np.ndarray:
-    """Return ``task`` as a float64 array of ``NUM_COEFFS`` finite coefficients, or raise."""
-    c = np.asarray(task, dtype=np.float64)
+    """Return ``task`` as a float64 array of ``NUM_COEFFS`` coefficients, or raise ``ValueError``.
+
+    Each coefficient must be finite with ``|c_i| <= MAX_ABS_COEFF``: beyond that the reference
+    (and so the float32 observation) is far outside anything a quadrotor can fly.
+    """
+    try:
+        c = np.asarray(task, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"a task is a vector of {NUM_COEFFS} Legendre coefficients c_0..c_6 (numbers), "
+            f"got {task!r}"
+        ) from None
     if c.shape != (NUM_COEFFS,):
         raise ValueError(
             f"a task is a vector of {NUM_COEFFS} Legendre coefficients c_0..c_6, "
             f"got shape {c.shape}"
         )
-    if not np.all(np.isfinite(c)):
-        raise ValueError(f"task coefficients must be finite, got {c.tolist()}")
+    if not np.all(np.isfinite(c)) or np.any(np.abs(c) > MAX_ABS_COEFF):
+        raise ValueError(
+            f"task coefficients must be finite with |c_i| <= {MAX_ABS_COEFF:g}, got {c.tolist()}"
+        )
     return c
 
 

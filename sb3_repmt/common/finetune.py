@@ -16,6 +16,8 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
+from sb3_repmt.common.utils import check_int
+
 ModelT = TypeVar("ModelT", bound=OffPolicyAlgorithm)
 
 
@@ -134,10 +136,9 @@ def fine_tune(
     """
     if warmup not in ("policy", "random"):
         raise ValueError(f"warmup must be 'policy' or 'random', not {warmup!r}")
-    if critic_warmup_updates < 0:
-        raise ValueError(
-            f"critic_warmup_updates must be a non-negative int, got {critic_warmup_updates!r}"
-        )
+    critic_warmup_updates = check_int("critic_warmup_updates", critic_warmup_updates, 0)
+    if learning_starts is not None:
+        learning_starts = check_int("learning_starts", learning_starts, 0)
     defaults = getattr(model, "fine_tune_defaults", {})
     if actor_loss is None:
         actor_loss = defaults.get("actor_loss")

@@ -25,6 +25,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
 from sb3_repmt.common.networks import ObsKeys, ensemble_mlp, last_linear, mlp
+from sb3_repmt.common.utils import check_float, check_int, check_net_arch, check_widths
 
 # Scale of mu's output layer at initialisation: logits <phi, mu> start near 0, so the contrastive
 # loss starts near log(B) instead of saturating on random features.
@@ -233,11 +234,19 @@ class RepresentationSACPolicy(SACPolicy):
         independent_phi: bool = False,
     ):
         # Set before SACPolicy.__init__, which builds the networks (make_critic, _build).
+        owner = type(self).__name__
+        feature_dim = check_int(f"{owner}: policy_kwargs['feature_dim']", feature_dim, 1)
+        n_critics = check_int(f"{owner}: policy_kwargs['n_critics']", n_critics, 1)
+        log_std_init = check_float(f"{owner}: policy_kwargs['log_std_init']", log_std_init)
+        clip_mean = check_float(f"{owner}: policy_kwargs['clip_mean']", clip_mean)
+        net_arch = check_net_arch(
+            f"{owner}: policy_kwargs['net_arch']", [256, 256] if net_arch is None else net_arch
+        )
+        if mu_arch is not None:
+            mu_arch = check_widths(f"{owner}: policy_kwargs['mu_arch']", mu_arch)
         self.state_keys = self._check_observation_space(observation_space, state_keys)
         self.feature_dim = feature_dim
         self.independent_phi = bool(independent_phi)
-        if net_arch is None:
-            net_arch = [256, 256]
         self.phi_arch = list(get_actor_critic_arch(net_arch)[1])
         self.mu_arch = list(self.phi_arch if mu_arch is None else mu_arch)
         if features_extractor_class is None:

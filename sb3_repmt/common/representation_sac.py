@@ -5,6 +5,7 @@ constructor live here; the two algorithms differ only in their policy (what phi,
 """
 
 from collections import defaultdict
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -13,14 +14,14 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, Schedule, TrainFrequencyUnit
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
 from sb3_repmt.common.finetune import fine_tune
 from sb3_repmt.common.policies import MuNetwork, RepresentationCritic, RepresentationSACPolicy
-from sb3_repmt.common.utils import resolve_policy_and_env
+from sb3_repmt.common.utils import check_float, check_int, resolve_policy_and_env
 
 SelfRepresentationSAC = TypeVar("SelfRepresentationSAC", bound="RepresentationSAC")
 
@@ -99,12 +100,109 @@ PARAMETERS_DOC = """
 """
 
 
-def check_actor_loss(actor_loss: str, awac_temperature: float) -> None:
-    """Raise ``ValueError`` for an unknown actor loss or a non-positive AWAC temperature."""
+def _check_actor_loss_name(actor_loss: Any) -> str:
     if actor_loss not in ACTOR_LOSSES:
-        raise ValueError(f"actor_loss must be one of {list(ACTOR_LOSSES)}, not {actor_loss!r}")
-    if not (np.isfinite(awac_temperature) and awac_temperature > 0):
-        raise ValueError(f"awac_temperature must be a finite number > 0, got {awac_temperature!r}")
+        raise ValueError(f"actor_loss must be one of {list(ACTOR_LOSSES)}, got {actor_loss!r}")
+    return str(actor_loss)
+
+
+def check_actor_loss(actor_loss: str, awac_temperature: float) -> None:
+    """Raise ``ValueError`` for an unknown actor loss or an AWAC temperature that is not a
+    finite number > 0."""
+    _check_actor_loss_name(actor_loss)
+    check_float("awac_temperature", awac_temperature, 0.0, low_open=True)
+
+
+def _check_train_freq(train_freq: Any) -> int | tuple[int, str]:
+    """``train_freq``: an integer >= 1, or ``(n, "step" | "episode")`` with n >= 1."""
+    if isinstance(train_freq, tuple | list):
+        # (a TrainFreq of a saved model is a tuple too; SB3 converts the rest)
+        units = [unit.value for unit in TrainFrequencyUnit]
+        if len(train_freq) != 2 or not (
+            train_freq[1] in units or isinstance(train_freq[1], TrainFrequencyUnit)
+        ):
+            raise ValueError(
+                f"train_freq must be an integer >= 1 or a tuple (n, unit) with unit in {units}, "
+                f"got {train_freq!r}"
+            )
+        unit = train_freq[1]
+        return (check_int("train_freq[0]", train_freq[0], 1), unit)
+    return check_int("train_freq", train_freq, 1)
+
+
+def _check_ent_coef(ent_coef: Any) -> str | float:
+    """``ent_coef``: a finite number >= 0, ``"auto"`` or ``"auto_<initial value > 0>"``."""
+    if isinstance(ent_coef, str):
+        if ent_coef == "auto":
+            return ent_coef
+        if ent_coef.startswith("auto_"):
+            try:
+                initial = float(ent_coef.split("_", 1)[1])
+            except ValueError:
+                initial = np.nan
+            if np.isfinite(initial) and initial > 0:
+                return ent_coef
+        raise ValueError(
+            "ent_coef must be a finite number >= 0, 'auto' or 'auto_<initial value>' with a "
+            f"finite initial value > 0 (e.g. 'auto_0.1'), got {ent_coef!r}"
+        )
+    return check_float("ent_coef", ent_coef, 0.0)
+
+
+# The checks of the constructor's numeric hyperparameters (RepresentationSAC's own and SAC's
+# that SB3 does not check), by name; each returns the value to use.
+_HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
+    "learning_rate": lambda v: v if callable(v) else check_float("learning_rate", v, 0.0),
+    "buffer_size": lambda v: check_int("buffer_size", v, 1),
+    "learning_starts": lambda v: check_int("learning_starts", v, 0),
+    "batch_size": lambda v: check_int("batch_size", v, 1),
+    "tau": lambda v: check_float("tau", v, 0.0, 1.0),
+    "gamma": lambda v: check_float("gamma", v, 0.0, 1.0),
+    "train_freq": _check_train_freq,
+    "gradient_steps": lambda v: check_int("gradient_steps", v, 1, also=(-1,)),
+    "ent_coef": _check_ent_coef,
+    "target_update_interval": lambda v: check_int("target_update_interval", v, 1),
+    "target_entropy": lambda v: v if v == "auto" else check_float("target_entropy", v),
+    "sde_sample_freq": lambda v: check_int("sde_sample_freq", v, -1),
+    "stats_window_size": lambda v: check_int("stats_window_size", v, 1),
+    "feature_coef": lambda v: check_float("feature_coef", v, 0.0),
+    "feature_steps": lambda v: check_int("feature_steps", v, 0),
+    "temperature": lambda v: check_float("temperature", v, 0.0, low_open=True),
+    "q_target_bounds": lambda v: check_q_target_bounds(v),
+    "actor_loss": lambda v: _check_actor_loss_name(v),
+    "awac_temperature": lambda v: check_float("awac_temperature", v, 0.0, low_open=True),
+}
+CHECKED_HYPERPARAMETERS = tuple(_HYPERPARAMETER_CHECKS)
+
+
+def check_hyperparameters(values: dict[str, Any]) -> dict[str, Any]:
+    """
+    Validate constructor hyperparameters of :class:`RepresentationSAC` (any subset of
+    ``CHECKED_HYPERPARAMETERS``; other keys are returned unchanged).
+
+    Integers must be integers (Python or numpy, not bool, not float), numbers finite; the
+    ``ValueError`` names the parameter, the value and the accepted range. Two checks need two
+    values and apply when both are given: the contrastive loss needs ``batch_size >= 2`` (one
+    negative per positive) when ``feature_steps > 0``, and ``q_target_bounds="auto"`` needs
+    ``gamma < 1`` (its bound is ``... / (1 - gamma)``).
+
+    :return: the values to use (integers as Python ints, numbers as floats)
+    """
+    checked = {
+        name: _HYPERPARAMETER_CHECKS[name](value) if name in _HYPERPARAMETER_CHECKS else value
+        for name, value in values.items()
+    }
+    if checked.get("feature_steps", 0) > 0 and checked.get("batch_size", 2) < 2:
+        raise ValueError(
+            f"batch_size must be an integer >= 2 when feature_steps > 0 (the contrastive loss "
+            f"needs at least one negative per positive), got {checked['batch_size']!r}"
+        )
+    if checked.get("q_target_bounds") == "auto" and checked.get("gamma", 0.0) >= 1.0:
+        raise ValueError(
+            "q_target_bounds='auto' bounds the TD target by r_max / (1 - gamma): it needs "
+            f"gamma < 1, got gamma={checked['gamma']!r}"
+        )
+    return checked
 
 
 def check_q_target_bounds(
@@ -113,7 +211,7 @@ def check_q_target_bounds(
     """Validate ``q_target_bounds``: None, ``"auto"`` or ``(low, high)`` with low < high."""
     if bounds is None or bounds == "auto":
         return bounds
-    message = f"q_target_bounds must be None, 'auto' or (low, high) with low < high, not {bounds!r}"
+    message = f"q_target_bounds must be None, 'auto' or (low, high) with low < high, got {bounds!r}"
     if isinstance(bounds, str):
         raise ValueError(message)
     try:
@@ -203,47 +301,55 @@ class RepresentationSAC(SAC):
             raise ValueError(
                 f"{name} needs an environment: {name}('EnvId-v0') or {name}(policy, env)"
             )
-        if feature_coef < 0 or feature_steps < 0 or temperature <= 0:
-            raise ValueError("feature_coef and feature_steps must be >= 0 and temperature > 0")
-        check_actor_loss(actor_loss, awac_temperature)
-        self.q_target_bounds = check_q_target_bounds(q_target_bounds)
-        self.actor_loss = actor_loss
-        self.awac_temperature = float(awac_temperature)
+        hp = check_hyperparameters(
+            dict(
+                learning_rate=learning_rate,
+                buffer_size=buffer_size,
+                learning_starts=learning_starts,
+                batch_size=batch_size,
+                tau=tau,
+                gamma=gamma,
+                train_freq=train_freq,
+                gradient_steps=gradient_steps,
+                ent_coef=ent_coef,
+                target_update_interval=target_update_interval,
+                target_entropy=target_entropy,
+                sde_sample_freq=sde_sample_freq,
+                stats_window_size=stats_window_size,
+                feature_coef=feature_coef,
+                feature_steps=feature_steps,
+                temperature=temperature,
+                q_target_bounds=q_target_bounds,
+                actor_loss=actor_loss,
+                awac_temperature=awac_temperature,
+            )
+        )
+        self.q_target_bounds = hp.pop("q_target_bounds")
+        self.actor_loss = hp.pop("actor_loss")
+        self.awac_temperature = hp.pop("awac_temperature")
         self._reward_bounds: tuple[float, float] | None = None
         # Set before SAC.__init__, which calls _setup_model().
-        self.feature_coef = feature_coef
-        self.feature_steps = int(feature_steps)
+        self.feature_coef = hp.pop("feature_coef")
+        self.feature_steps = hp.pop("feature_steps")
         self.td_updates_phi = td_updates_phi
-        self.temperature = temperature
+        self.temperature = hp.pop("temperature")
         self._representation_frozen = False
         super().__init__(
             policy,  # type: ignore[arg-type]
             env,  # type: ignore[arg-type]
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
             action_noise=action_noise,
             replay_buffer_class=replay_buffer_class,
             replay_buffer_kwargs=replay_buffer_kwargs,
             optimize_memory_usage=optimize_memory_usage,
-            ent_coef=ent_coef,
-            target_update_interval=target_update_interval,
-            target_entropy=target_entropy,
             use_sde=use_sde,
-            sde_sample_freq=sde_sample_freq,
             use_sde_at_warmup=use_sde_at_warmup,
-            stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             policy_kwargs=policy_kwargs,
             verbose=verbose,
             seed=seed,
             device=device,
             _init_setup_model=_init_setup_model,
+            **hp,  # SAC's checked hyperparameters
         )
 
     def _setup_model(self) -> None:

@@ -1,8 +1,11 @@
 """Helpers shared by the algorithms."""
 
+import numbers
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
 
@@ -42,3 +45,110 @@ def resolve_policy_and_env(
     if isinstance(policy, gym.Env | VecEnv):
         return default_policy, policy
     return policy, env
+
+
+# ----------------------------------------------------------------------------------------------
+# Hyperparameter checks: one ValueError naming the parameter, the value and the accepted range.
+# ----------------------------------------------------------------------------------------------
+
+
+def _is_bool(value: Any) -> bool:
+    return isinstance(value, bool | np.bool_)
+
+
+def is_integer(value: Any) -> bool:
+    """Whether ``value`` is an integer (Python or numpy), a bool not counting as one."""
+    return isinstance(value, numbers.Integral) and not _is_bool(value)
+
+
+def check_int(
+    name: str, value: Any, minimum: int | None = None, *, also: Sequence[int] = ()
+) -> int:
+    """
+    Check that ``value`` is an integer (Python or numpy, not a bool, not a float) ``>= minimum``
+    or one of the special values ``also``; return it as a Python int.
+
+    :param name: the parameter, as the error message names it
+    :param value: the value given
+    :param minimum: the smallest accepted value (None: no bound)
+    :param also: values accepted outside the range (e.g. -1 for "as many as ...")
+    :raises ValueError: otherwise, naming the parameter, the value and the accepted range
+    """
+    if is_integer(value) and (int(value) in also or minimum is None or value >= minimum):
+        return int(value)
+    accepted = "an integer" if minimum is None else f"an integer >= {minimum}"
+    if also:
+        accepted += " or " + " or ".join(str(v) for v in also)
+    raise ValueError(f"{name} must be {accepted}, got {value!r}")
+
+
+def _range_text(low: float, high: float, low_open: bool, high_open: bool) -> str:
+    if low == -np.inf and high == np.inf:
+        return ""
+    if high == np.inf:
+        return f" {'>' if low_open else '>='} {low:g}"
+    if low == -np.inf:
+        return f" {'<' if high_open else '<='} {high:g}"
+    return f" in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+
+
+def check_float(
+    name: str,
+    value: Any,
+    low: float = -np.inf,
+    high: float = np.inf,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> float:
+    """
+    Check that ``value`` is a finite real number (not NaN or inf, not a bool) in the range
+    from ``low`` to ``high``; return it as a Python float.
+
+    :param name: the parameter, as the error message names it
+    :param value: the value given
+    :param low: lower bound
+    :param high: upper bound
+    :param low_open: whether ``low`` itself is excluded
+    :param high_open: whether ``high`` itself is excluded
+    :raises ValueError: otherwise, naming the parameter, the value and the accepted range
+    """
+    if isinstance(value, numbers.Real) and not _is_bool(value):
+        x = float(value)
+        if (
+            np.isfinite(x)
+            and (x > low if low_open else x >= low)
+            and (x < high if high_open else x <= high)
+        ):
+            return x
+    accepted = "a finite number" + _range_text(low, high, low_open, high_open)
+    raise ValueError(f"{name} must be {accepted}, got {value!r}")
+
+
+def check_widths(name: str, value: Any) -> list[int]:
+    """
+    Check a list of hidden-layer widths (a list or tuple of integers >= 1, possibly empty).
+
+    :raises ValueError: otherwise, naming the parameter and the value
+    """
+    if isinstance(value, list | tuple) and all(is_integer(v) and v >= 1 for v in value):
+        return [int(v) for v in value]
+    raise ValueError(
+        f"{name} must be a list of layer widths (integers >= 1, possibly empty), got {value!r}"
+    )
+
+
+def check_net_arch(name: str, value: Any) -> list[int] | dict[str, list[int]]:
+    """
+    Check an SB3 ``net_arch``: a list of widths (for the actor and the critic), or
+    ``dict(pi=[...], qf=[...])``.
+
+    :raises ValueError: otherwise, naming the parameter and the value
+    """
+    if isinstance(value, dict):
+        if set(value) != {"pi", "qf"}:
+            raise ValueError(
+                f"{name} must be a list of layer widths or dict(pi=[...], qf=[...]), got {value!r}"
+            )
+        return {key: check_widths(f"{name}[{key!r}]", widths) for key, widths in value.items()}
+    return check_widths(name, value)

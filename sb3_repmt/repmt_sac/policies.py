@@ -11,6 +11,7 @@ from torch import nn
 
 from sb3_repmt.common.networks import ObsKeys, check_observation_keys, last_linear, mlp
 from sb3_repmt.common.policies import RepresentationCritic, RepresentationSACPolicy, TaskWeights
+from sb3_repmt.common.utils import check_widths
 
 DEFAULT_STATE_KEYS = ("state",)
 DEFAULT_TASK_KEYS = ("task", "reference")
@@ -184,6 +185,8 @@ class RepMTPolicy(RepresentationSACPolicy):
     ):
         # Set before the base class builds the networks.
         self.task_keys = tuple(task_keys)
+        if w_arch is not None:
+            w_arch = check_widths(f"{type(self).__name__}: policy_kwargs['w_arch']", w_arch)
         self.w_arch = w_arch
         self.task_bias = task_bias
         super().__init__(
