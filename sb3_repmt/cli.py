@@ -278,11 +278,6 @@ def cmd_finetune(args: argparse.Namespace) -> None:
     learning_starts = args.learning_starts
     if learning_starts is None:
         learning_starts = int(settings["model_kwargs"].get("learning_starts", 0))
-    if steps <= learning_starts:
-        raise CLIError(
-            f"-n {steps} is not more than the {learning_starts} warm-up steps, so fine-tuning "
-            "would make no update; give a larger -n or a smaller --learning-starts"
-        )
     options = dict(settings["fine_tune_kwargs"])
     if args.critic_warmup:
         options["critic_warmup_updates"] = args.critic_warmup
@@ -295,6 +290,11 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         raise CLIError(
             f"--actor-loss and --fit-heads apply to {' and '.join(with_representation)} models, "
             f"not {algo}"
+        )
+    if steps <= learning_starts:
+        raise CLIError(
+            f"-n {steps} is not more than the {learning_starts} warm-up steps, so fine-tuning "
+            "would make no update; give a larger -n or a smaller --learning-starts"
         )
     freeze = spec.has_representation and not args.no_freeze
     if args.output:
@@ -627,7 +627,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         status = args.func(args)
     except CLIError as error:
-        print(f"sb3-repmt: error: {error}", file=sys.stderr)
+        print(f"sb3-repmt: error: {' '.join(str(error).split())}", file=sys.stderr)
         return 2
     return int(status or 0)
 

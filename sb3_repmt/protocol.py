@@ -99,8 +99,14 @@ class ProtocolConfig:
             raise ValueError(f"unknown method(s) {unknown}; accepted: {algorithms.names()}")
         if len(set(self.methods)) != len(self.methods):
             raise ValueError(f"methods {self.methods} name a method twice")
-        if self.conf_dir is not None and not Path(self.conf_dir).is_dir():
-            raise ValueError(f"conf_dir {self.conf_dir!r} is not a folder")
+        if self.conf_dir is not None:
+            if not Path(self.conf_dir).is_dir():
+                raise ValueError(f"conf_dir {self.conf_dir!r} is not a folder")
+            from sb3_repmt.zoo import model_settings
+
+            for method in self.methods:  # a bad yaml file fails here, not in every worker
+                for finetune in (False, True):
+                    model_settings(method, ENV_ID, finetune=finetune, conf_dir=self.conf_dir)
         if Path(self.out).exists() and not Path(self.out).is_dir():
             raise ValueError(f"out {self.out!r} is a file, not a folder")
         _check_int(self.seeds if isinstance(self.seeds, int) else 1, "seeds", 1)

@@ -139,3 +139,161 @@ def test_unknown_algorithm_and_module_entry_point():
     assert out.returncode != 0
     assert "invalid choice" in out.stderr and "repmt_sac" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+# ---------------------------------------------------------------------- bad and hostile input
+def test_a_crafted_config_yml_beside_a_model_runs_nothing(trained, tmp_path, capsys):
+    model = tmp_path / "model.zip"
+    model.write_bytes(trained["sac"].read_bytes())
+    marker = tmp_path / "pwned"
+    (tmp_path / "MultiTaskQuad-v0").mkdir()
+    (tmp_path / "MultiTaskQuad-v0" / "config.yml").write_text(
+        f"!!python/object/apply:os.system ['touch {marker}']\n"
+    )
+    assert main(["evaluate", str(model)]) == 2
+    err = capsys.readouterr().err
+    assert "never Python objects" in err and len(err.splitlines()) == 1
+    assert not marker.exists()
+
+
+def test_code_in_yaml_policy_kwargs_is_refused(tmp_path, capsys):
+    marker = tmp_path / "pwned"
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    code = f"__import__('os').system('touch {marker}')"
+    (conf / "sac.yml").write_text(f'MultiTaskQuad-v0:\n  policy_kwargs: "{code}"\n')
+    argv = ["reproduce", "--out", str(tmp_path / "out"), "--smoke", "--methods", "sac"]
+    assert main([*argv, "--conf-dir", str(conf)]) == 2
+    err = capsys.readouterr().err
+    assert "sac.yml: MultiTaskQuad-v0: policy_kwargs" in err and "not allowed" in err
+    argv = ["train", "--algo", "sac", "--env", "MultiTaskQuad-v0", "-conf", str(conf / "sac.yml")]
+    assert main([*argv, "-n", "10", "-f", str(tmp_path / "logs")]) == 2
+    assert "policy_kwargs" in capsys.readouterr().err
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("command", ["evaluate", "finetune", "render"])
+def test_help_of_model_commands_warns_about_pickles(command, capsys):
+    with pytest.raises(SystemExit):
+        main([command, "-h"])
+    out = capsys.readouterr().out
+    assert "pickled" in out and "trust" in out and "``" not in out
+
+
+def test_version_flag(capsys):
+    from sb3_repmt import __version__
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0 and __version__ in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["evaluate", "{sac}", "--env-kwargs", "colour:1"], "unknown field(s) ['colour']"),
+        (["evaluate", "{sac}", "--env-kwargs", "episode_s:-1"], "episode_s"),
+        (["evaluate", "{sac}", "--env-kwargs", "window:2"], "expects the observation space"),
+        (["finetune", "{sac}", "--tasks", ";;"], "no task given"),
+        (["render", "{sac}", "--out", "{file}"], "is a file, not a folder"),
+        (["evaluate", "{truncated}"], "not a Stable-Baselines3 model"),
+        (["finetune", "{sac}", "-n", "50", "--learning-starts", "100"], "no update"),
+        (["evaluate", "{sac}", "--json", "{folder}"], "is a folder"),
+    ],
+)
+def test_more_bad_input_gives_one_line_and_exit_2(trained, tmp_path, argv, message, capsys):
+    (tmp_path / "file").write_text("")
+    data = trained["sac"].read_bytes()
+    (tmp_path / "truncated.zip").write_bytes(data[: len(data) // 2])
+    names = {k: str(v) for k, v in trained.items()}
+    names.update(file=str(tmp_path / "file"), truncated=str(tmp_path / "truncated.zip"))
+    names.update(folder=str(tmp_path))
+    assert main([a.format(**names) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate", "{sac}", "--episodes-per-task", "0"],
+        ["evaluate", "{sac}", "--episodes-per-task", "-2"],
+        ["finetune", "{sac}", "-n", "0"],
+        ["finetune", "{sac}", "-n", "-5"],
+        ["render", "{sac}", "--frame-skip", "0"],
+        ["render", "{sac}", "--max-tasks", "-1"],
+    ],
+)
+def test_silently_wrong_numbers_are_refused(trained, argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([a.format(sac=trained["sac"]) for a in argv])
+    assert exit_info.value.code == 2
+    assert "expected a positive integer" in capsys.readouterr().err
+
+
+def test_evaluate_json_into_a_new_folder(trained, tmp_path):
+    out = tmp_path / "new" / "deeper" / "m.json"
+    argv = ["evaluate", str(trained["sac"]), "--json", str(out), "--env-kwargs", "episode_s:0.5"]
+    assert main(argv) == 0
+    assert json.loads(out.read_text())["metrics"]["source"]["episodes"] == 3  # the source basis
+
+
+def test_finetune_output_folder_and_name(trained, tmp_path, capsys):
+    argv = ["finetune", str(trained["sac"]), "-n", "120", "--learning-starts", "100"]
+    assert main([*argv, "--output", str(tmp_path)]) == 0
+    saved = tmp_path / "MultiTaskQuad-v0_finetuned_ood.zip"
+    assert saved.is_file() and f"saved fine-tuned model to {saved}" in capsys.readouterr().out
+    assert main([*argv, "--output", str(tmp_path / "named")]) == 0  # SB3 adds .zip: say so
+    assert (tmp_path / "named.zip").is_file()
+    assert f"to {tmp_path / 'named.zip'}" in capsys.readouterr().out
+
+
+def test_a_budget_without_updates_is_warned_about(tmp_path, capsys):
+    argv = ["train", "--algo", "sac", "--env", "MultiTaskQuad-v0", "-n", "60", "-f", str(tmp_path)]
+    assert main([*argv, "--eval-freq", "-1", *TINY, "learning_starts:100"]) == 0
+    assert "makes no update" in capsys.readouterr().err
+
+
+def test_train_without_rl_zoo3_says_which_extra(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "rl_zoo3", None)
+    assert main(["train", "--algo", "sac", "--env", "MultiTaskQuad-v0"]) == 2
+    err = capsys.readouterr().err
+    assert "pip install 'sb3-repmt[zoo]'" in err and len(err.strip().splitlines()) == 1
+
+
+def test_gif_frames_last_as_long_as_the_simulated_time(trained, tmp_path):
+    from PIL import Image
+
+    argv = ["render", str(trained["sac"]), "--out", str(tmp_path), "--max-tasks", "1"]
+    assert main([*argv, "--frame-skip", "5", "--env-kwargs", "episode_s:0.5"]) == 0
+    (gif,) = tmp_path.glob("*.gif")
+    with Image.open(gif) as image:
+        image.seek(1)
+        assert image.info["duration"] == pytest.approx(1000 * 5 / 50, abs=1)  # 50 Hz control
+
+
+def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
+    from sb3_repmt.cli import NormalizedPolicy
+
+    folder = tmp_path / "zoo"
+    argv = ["train", "--algo", "sac", "--env", "MultiTaskQuad-v0", "-n", "120", "-f", str(folder)]
+    assert main([*argv, "--eval-freq", "-1", *TINY, "normalize:True"]) == 0
+    (model,) = folder.glob("sac/MultiTaskQuad-v0_1/MultiTaskQuad-v0.zip")
+    assert (model.parent / "MultiTaskQuad-v0" / "vecnormalize.pkl").is_file()
+    capsys.readouterr()
+    argv = ["evaluate", str(model), "--env-kwargs", "episode_s:0.3"]
+    assert main(argv) == 0
+    assert "normalizing observations with" in capsys.readouterr().out
+
+    class Recorder:
+        def predict(self, observation, deterministic=True):
+            self.seen = observation
+            return None, None
+
+    class Scale:
+        def normalize_obs(self, observation):
+            return {k: 2 * v for k, v in observation.items()}
+
+    recorder = Recorder()
+    NormalizedPolicy(recorder, Scale()).predict({"state": 1.0})
+    assert recorder.seen == {"state": 2.0}

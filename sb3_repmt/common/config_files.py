@@ -182,11 +182,18 @@ def safe_load_yaml(text: str, where: str) -> Any:
         return yaml.load(text, Loader=_ZooConfigLoader)
     except yaml.constructor.ConstructorError as error:
         raise UnsafeConfigError(
-            f"{where}: {error.problem} ({error.problem_mark}); only plain yaml and rl-zoo3's "
+            f"{where}: {error.problem}{_at(error.problem_mark)}; only plain yaml and rl-zoo3's "
             "OrderedDict/tuple tags are read, never Python objects"
         ) from None
     except yaml.YAMLError as error:
-        raise UnsafeConfigError(f"{where} is not valid yaml ({error})") from None
+        problem = getattr(error, "problem", None) or type(error).__name__
+        raise UnsafeConfigError(
+            f"{where} is not valid yaml: {problem}{_at(getattr(error, 'problem_mark', None))}"
+        ) from None
+
+
+def _at(mark: Any) -> str:
+    return f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
 
 
 def read_zoo_config(path: str | Path) -> dict[str, Any]:
