@@ -1,6 +1,9 @@
 """Physics invariants of the PyBullet quadrotor against hand-derived expectations."""
 
+import gc
+
 import numpy as np
+import pybullet as pb
 import pytest
 
 from multitask_quad.config import GRAVITY_M_S2, QuadrotorParams
@@ -85,3 +88,17 @@ def test_separate_sims_do_not_interfere():
     finally:
         a.close()
         b.close()
+
+
+def test_close_is_idempotent_and_a_dropped_sim_releases_its_client():
+    sim = QuadrotorSim(QuadrotorParams(), HZ)
+    cid = sim.client
+    sim.close()
+    sim.close()
+    assert sim.client == -1 and not pb.isConnected(physicsClientId=cid)
+    sim = QuadrotorSim(QuadrotorParams(), HZ)
+    cid = sim.client
+    assert pb.isConnected(physicsClientId=cid)
+    del sim
+    gc.collect()
+    assert not pb.isConnected(physicsClientId=cid)

@@ -47,7 +47,20 @@ class QuadrotorSim:
     def __init__(self, params: QuadrotorParams, physics_hz: int, gui: bool = False) -> None:
         self.params = params
         self.physics_dt = 1.0 / physics_hz
-        self.client = pb.connect(pb.GUI if gui else pb.DIRECT)
+        self.client = -1
+        client = pb.connect(pb.GUI if gui else pb.DIRECT)
+        if client < 0:
+            raise RuntimeError(
+                f"could not connect to a PyBullet {'GUI' if gui else 'DIRECT'} physics server"
+            )
+        self.client = client
+        try:
+            self._build(params)
+        except BaseException:
+            self.close()
+            raise
+
+    def _build(self, params: QuadrotorParams) -> None:
         cid = self.client
         pb.setGravity(0.0, 0.0, -GRAVITY_M_S2, physicsClientId=cid)
         pb.setTimeStep(self.physics_dt, physicsClientId=cid)
@@ -129,7 +142,16 @@ class QuadrotorSim:
 
     def close(self) -> None:
         """Disconnect the physics client (idempotent)."""
-        if self.client >= 0:
-            with contextlib.suppress(pb.error):  # already disconnected by PyBullet
-                pb.disconnect(physicsClientId=self.client)
+        client = getattr(self, "client", -1)  # -1 if __init__ failed before connecting
+        if client >= 0:
             self.client = -1
+            with contextlib.suppress(pb.error):  # already disconnected by PyBullet
+                pb.disconnect(physicsClientId=client)
+
+    def __del__(self) -> None:
+        # A sim dropped without close() still holds its client (about 27 MiB). Errors are
+        # swallowed: at interpreter shutdown pybullet may already be torn down.
+        try:  # noqa: SIM105
+            self.close()
+        except Exception:
+            pass
