@@ -318,6 +318,76 @@ def test_save_load(algo, tmp_path):
     assert loaded._n_updates > model._n_updates
 
 
+@pytest.fixture(scope="module")
+def saved_models(tmp_path_factory):
+    """One small saved model file of each algorithm, learned for a few updates."""
+    folder = tmp_path_factory.mktemp("models")
+    paths = {}
+    for name, model in [
+        ("repmt_sac", make_model(RepMTSAC)),
+        ("ctrl_sac", make_model(CTRLSAC)),
+        (
+            "sac",
+            SAC(
+                "MultiInputPolicy",
+                PointMassTasks(),
+                buffer_size=1_000,
+                seed=0,
+                policy_kwargs=dict(net_arch=[32, 32]),
+            ),
+        ),
+    ]:
+        model.learn(total_timesteps=60)
+        model.save(folder / f"{name}.zip")
+        paths[name] = folder / f"{name}.zip"
+    return paths
+
+
+@pytest.mark.parametrize(
+    "algo, held, load_with",
+    [
+        (RepMTSAC, "ctrl_sac", "sb3_repmt.CTRLSAC.load"),
+        (CTRLSAC, "repmt_sac", "sb3_repmt.RepMTSAC.load"),
+        (RepMTSAC, "sac", "stable_baselines3.SAC.load"),
+        (CTRLSAC, "sac", "stable_baselines3.SAC.load"),
+    ],
+)
+@pytest.mark.parametrize("suffix", [True, False])
+def test_load_of_another_algorithm_names_the_class_to_use(
+    algo, held, load_with, suffix, saved_models
+):
+    path = saved_models[held] if suffix else saved_models[held].with_suffix("")  # SB3 adds .zip
+    with pytest.raises(
+        ValueError, match=re.escape(f"holds a {held} model; load it with {load_with}")
+    ):
+        algo.load(path if suffix else str(path))
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_load_of_its_own_files_and_file_objects(algo, saved_models):
+    name = {RepMTSAC: "repmt_sac", CTRLSAC: "ctrl_sac"}[algo]
+    path = saved_models[name]
+    for source in (path, str(path), str(path.with_suffix(""))):
+        assert type(algo.load(source)) is algo
+    with open(path, "rb") as file:  # a file object: SB3's load, unchecked
+        assert type(algo.load(file)) is algo
+
+    class Subclass(algo):
+        pass
+
+    assert type(Subclass.load(path)) is Subclass  # a subclass loads its base's files
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_load_validates_the_hyperparameters_it_replaces(algo, saved_models):
+    name = {RepMTSAC: "repmt_sac", CTRLSAC: "ctrl_sac"}[algo]
+    with pytest.raises(ValueError, match="batch_size must be an integer >= 1, got 0"):
+        algo.load(saved_models[name], batch_size=0)
+    with pytest.raises(ValueError, match="temperature must be a finite number > 0"):
+        algo.load(saved_models[name], temperature=NAN)
+    assert algo.load(saved_models[name], batch_size=np.int64(8)).batch_size == 8
+
+
 @pytest.mark.parametrize("algo", ALGOS)
 def test_get_set_parameters(algo):
     model = make_model(algo)

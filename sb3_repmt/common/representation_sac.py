@@ -4,8 +4,11 @@ The training step, ``freeze_representation()``, ``fine_tune()``, saving and the 
 constructor live here; the two algorithms differ only in their policy (what phi, mu and w see).
 """
 
+import io
+import os
 from collections import defaultdict
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -350,6 +353,80 @@ class RepresentationSAC(SAC):
             device=device,
             _init_setup_model=_init_setup_model,
             **hp,  # SAC's checked hyperparameters
+        )
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfRepresentationSAC],
+        path: str | os.PathLike[str] | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfRepresentationSAC:
+        """
+        Load a model saved by this class (SB3's ``load``, whose arguments these are).
+
+        Before anything is unpickled, the algorithm recorded in the file's metadata is checked:
+        a file of another algorithm (CTRL-SAC, RepMT-SAC, SB3's SAC) raises ``ValueError``
+        naming the class to load it with. Keyword arguments ``kwargs`` replace saved
+        attributes, as in SB3; the checked hyperparameters among them are validated as by the
+        constructor.
+        """
+        cls._check_saved_algorithm(path)
+        kwargs.update(
+            check_hyperparameters({k: v for k, v in kwargs.items() if k in CHECKED_HYPERPARAMETERS})
+        )
+        return super().load(
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+
+    @classmethod
+    def _check_saved_algorithm(cls, path: Any) -> None:
+        """Raise ``ValueError`` if the model file at ``path`` holds another of the package's
+        algorithms (read from the zip's metadata, nothing unpickled).
+
+        Only paths that resolve to a file are checked (as SB3, with ``.zip`` added when
+        missing); file-like objects, and files that hold none of the package's algorithms (a
+        custom policy class, or not a model at all), are left to SB3's ``load``.
+        """
+        if not isinstance(path, str | os.PathLike):
+            return
+        file = next((p for p in (Path(path), Path(f"{os.fspath(path)}.zip")) if p.is_file()), None)
+        if file is None:
+            return
+        from sb3_repmt.evaluation import algorithm_classes, detect_algorithm
+
+        try:
+            found = detect_algorithm(file)
+        except ValueError:
+            return
+        classes = algorithm_classes()
+        # This class's algorithm: the most derived of the registered classes it inherits from.
+        bases = {name: klass for name, klass in classes.items() if issubclass(cls, klass)}
+        own = next(
+            (
+                name
+                for name, klass in bases.items()
+                if all(issubclass(klass, b) for b in bases.values())
+            ),
+            None,
+        )
+        if found == own or found not in classes:
+            return
+        target = classes[found]
+        where = f"{target.__module__.split('.')[0]}.{target.__name__}"
+        raise ValueError(
+            f"{str(file)!r} holds a {found} model; load it with {where}.load "
+            f"(or sb3_repmt.load_model), not {cls.__name__}.load"
         )
 
     def _setup_model(self) -> None:
