@@ -11,7 +11,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import SubprocVecEnv
 
+import multitask_quad
 import sb3_repmt  # noqa: F401
 from multitask_quad.config import QuadConfig, QuadrotorParams, RewardWeights
 from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv
@@ -311,3 +313,48 @@ def test_config_is_typed_and_overridable():
     assert cfg.physics_rate("thrust_rates") == 200
     assert cfg.physics_rate("thrust_torque") == 100
     assert cfg.quad.max_thrust_n == pytest.approx(2.25 * cfg.quad.weight_n)
+
+
+@pytest.mark.parametrize(
+    "env_id",
+    ["multitask_quad:MultiTaskQuad-v0", multitask_quad.ENV_ID, MultiTaskQuadEnv],
+    ids=["module-id", "ENV_ID", "class"],
+)
+def test_subproc_vec_env_with_spawn(env_id):
+    # Spawned workers start without this package imported; each id form must still find it.
+    vec = make_vec_env(
+        env_id,
+        n_envs=2,
+        vec_env_cls=SubprocVecEnv,
+        vec_env_kwargs={"start_method": "spawn"},
+        env_kwargs={"episode_s": 0.06, "tasks": [[1.0] + [0.0] * 6]},
+    )
+    try:
+        obs = vec.reset()
+        assert obs["state"].shape == (2, 13)
+        for _ in range(4):  # past the 3-step episode end: SB3 resets the workers itself
+            obs, _, dones, _ = vec.step(np.zeros((2, 4), np.float32))
+        assert obs["reference"].shape == (2, 60) and dones.shape == (2,)
+    finally:
+        vec.close()
+
+
+def test_env_id_constant_is_the_plain_id():
+    import pickle
+
+    assert multitask_quad.ENV_ID == "MultiTaskQuad-v0"
+    assert gym.spec(multitask_quad.ENV_ID).id == "MultiTaskQuad-v0"
+    assert type(gym.spec(multitask_quad.ENV_ID).id) is str
+    assert pickle.loads(pickle.dumps(multitask_quad.ENV_ID)) == "MultiTaskQuad-v0"
+    # Unpickled in a fresh interpreter, the constant registers the env there.
+    code = (
+        "import pickle, sys, gymnasium as g; pickle.loads(sys.stdin.buffer.read()); "
+        "print(g.spec('MultiTaskQuad-v0').id)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        input=pickle.dumps(multitask_quad.ENV_ID),
+        capture_output=True,
+        check=True,
+    )
+    assert out.stdout.decode().strip() == "MultiTaskQuad-v0"

@@ -3,6 +3,24 @@
 Importing this package only registers ``MultiTaskQuad-v0`` with gymnasium; PyBullet is imported
 when an environment is created (or when one of the names below is first used), so the import is
 cheap.
+
+Which id each client needs (a process finds ``"MultiTaskQuad-v0"`` in gymnasium's registry only
+after it imported this package; ``"multitask_quad:MultiTaskQuad-v0"`` makes ``gym.make`` import
+it first):
+
+- ``gym.make``: ``"MultiTaskQuad-v0"`` after ``import multitask_quad`` (or ``import sb3_repmt``),
+  or ``"multitask_quad:MultiTaskQuad-v0"`` with no import.
+- SB3 ``make_vec_env`` with ``DummyVecEnv`` (the default): the same ids as ``gym.make``, the
+  constant :data:`ENV_ID`, or the class ``MultiTaskQuadEnv`` (a callable env id).
+- SB3 ``make_vec_env`` with ``SubprocVecEnv``: ``"multitask_quad:MultiTaskQuad-v0"``,
+  ``multitask_quad.ENV_ID`` (the constant: a ``str`` whose unpickling in the worker imports this
+  package) or ``MultiTaskQuadEnv``, under every start method. The literal string
+  ``"MultiTaskQuad-v0"`` works only where the worker imports the package itself: with
+  ``start_method="fork"``, or from a script that imports it at module level (spawn and
+  forkserver workers re-import the main script); not from ``python -c``, notebooks or pytest.
+- rl-zoo3: ``--gym-packages multitask_quad --env MultiTaskQuad-v0`` (rl-zoo3 checks the id in
+  the main process and pickles the env spec, so ``--vec-env subproc`` works too). The
+  ``sb3-repmt`` command imports the package itself.
 """
 
 from __future__ import annotations
@@ -12,10 +30,25 @@ from typing import Any
 
 from gymnasium.envs.registration import register, registry
 
-ENV_ID = "MultiTaskQuad-v0"
+
+class _EnvId(str):
+    """An env id that, unpickled in a fresh process, imports ``multitask_quad`` (registering it).
+
+    SB3's ``make_vec_env`` sends a closure holding the env id to each ``SubprocVecEnv`` worker;
+    with this ``str`` subclass as the id, the worker imports this package while unpickling it,
+    before it calls ``gym.make``. In every other respect it is the plain string.
+    """
+
+    __slots__ = ()
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_EnvId, (str(self),))
+
+
+ENV_ID: str = _EnvId("MultiTaskQuad-v0")
 
 if ENV_ID not in registry:
-    register(id=ENV_ID, entry_point="multitask_quad.env:MultiTaskQuadEnv")
+    register(id=str(ENV_ID), entry_point="multitask_quad.env:MultiTaskQuadEnv")
 
 _LAZY = {
     "MultiTaskQuadEnv": "multitask_quad.env",
