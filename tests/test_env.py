@@ -1,12 +1,14 @@
 """The MultiTaskQuad-v0 gymnasium environment."""
 
 import dataclasses
+import gc
 import re
 import subprocess
 import sys
 
 import gymnasium as gym
 import numpy as np
+import pybullet as pb
 import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -15,9 +17,9 @@ from stable_baselines3.common.vec_env import SubprocVecEnv
 
 import multitask_quad
 import sb3_repmt  # noqa: F401
-from multitask_quad.config import QuadConfig, QuadrotorParams, RewardWeights
-from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv
-from multitask_quad.trajectories import one_hot
+from multitask_quad.config import ObservationScale, QuadConfig, QuadrotorParams, RewardWeights
+from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv, NoDisplayError, ResetNeeded
+from multitask_quad.trajectories import MAX_ABS_COEFF, one_hot
 
 QUIET = {"init_position_noise_m": 0.0, "init_velocity_noise_m_s": 0.0}
 
@@ -207,6 +209,7 @@ def test_reset_rebuilds_nothing(make):
         ({"episode_len": 3}, "unknown QuadConfig field"),
         ({"tasks": [[1e39] + [0.0] * 6]}, r"\|c_i\| <= 1000"),
         ({"tasks": [["a"] * 7]}, "7 Legendre coefficients"),
+        ({"tasks": 3}, "sequence of 7-coefficient vectors"),
         # Fewer than one control step per episode.
         ({"episode_s": 0.01}, r"episode_s=0.01 gives fewer than 1 control step.*>= .*0.02 s"),
         ({"episode_s": 1e9}, r"at most 1000000.*episode_s <= 20000 s"),
@@ -222,9 +225,14 @@ def test_reset_rebuilds_nothing(make):
         ({"window": True}, "window must be an integer >= 1 .*not a bool"),
         ({"control_hz": np.float64(50.0)}, "control_hz must be an integer >= 1"),
         ({"episode_s": "10"}, "episode_s must be a finite number > 0"),
+        ({"speed_m_s": 1e37}, "beyond float32.*speed_m_s=1e\\+37"),
         ({"quad": {"mass_kg": 1.0}}, "quad must be a QuadrotorParams"),
         ({"config": QuadConfig(quad=QuadrotorParams(mass_kg=-1.0))}, "quad.mass_kg must be"),
         ({"config": QuadConfig(reward=RewardWeights(rate=np.nan))}, "reward.rate must be"),
+        (
+            {"config": QuadConfig(obs_scale=ObservationScale(position_m=1e-40))},
+            r"beyond float32.*obs_scale.position_m",
+        ),
         (
             {"config": QuadConfig(quad=QuadrotorParams(inertia_kg_m2=(1e-5, 1e-5)))},
             "quad.inertia_kg_m2 must be a sequence of 3 finite numbers > 0",
@@ -277,42 +285,111 @@ def test_every_numeric_config_field_is_validated():
     QuadConfig(control_hz=np.int64(50), window=np.int16(3)).validate("thrust_torque")
 
 
-def test_bad_reset_task_and_actions(make):
+def test_largest_task_coefficients_keep_observations_finite(make):
+    env = make(tasks=[np.full(7, MAX_ABS_COEFF)], episode_s=1.0)
+    obs, _ = env.reset(seed=0)
+    obs2, *_ = env.step(np.zeros(4))
+    assert all(np.all(np.isfinite(v)) for o in (obs, obs2) for v in o.values())
+    with pytest.raises(ValueError, match=r"\|c_i\| <= 1000"):
+        env.reset(options={"task": [0.0] * 6 + [1e39]})
+
+
+def test_step_after_the_episode_ended_needs_reset(make):
+    env = make(episode_s=0.04, tasks=[one_hot(0)], **QUIET)  # 2 control steps
+    with pytest.raises(ResetNeeded, match=r"call reset\(\) before step\(\)"):
+        env.step(np.zeros(4))
+    env.reset(seed=0)
+    assert env.step(np.zeros(4))[3] is False
+    assert env.step(np.zeros(4))[3] is True  # truncated
+    for _ in range(2):
+        with pytest.raises(RuntimeError, match=r"episode has ended.*call reset\(\)"):
+            env.step(np.zeros(4))
+    env.reset(seed=1)
+    assert env.step(np.zeros(4))[3] is False
+    # The same after a crash (terminated); the error is gymnasium's ResetNeeded too.
     env = make()
-    with pytest.raises(ValueError, match="7 Legendre"):
-        env.reset(options={"task": [1.0]})
     env.reset(seed=0)
-    with pytest.raises(ValueError, match=r"shape \(4,\)"):
-        env.step(np.zeros(3))
-    with pytest.raises(ValueError, match="finite"):
-        env.step(np.array([0.0, np.nan, 0.0, 0.0]))
+    while not env.step(np.array([-1.0, 0.0, 0.0, 0.0]))[2]:
+        pass
+    with pytest.raises(gym.error.ResetNeeded, match=r"call reset\(\)"):
+        env.step(np.zeros(4))
 
 
-def test_out_of_range_actions_are_clipped(make):
-    a, b = make(**QUIET), make(**QUIET)
-    a.reset(seed=0)
-    b.reset(seed=0)
-    obs_a, *_ = a.step(np.array([5.0, -3.0, 2.0, 1.5]))
-    obs_b, *_ = b.step(np.array([1.0, -1.0, 1.0, 1.0]))
-    np.testing.assert_array_equal(obs_a["state"], obs_b["state"])
-
-
-def test_rgb_array_render(make):
-    env = make(render_mode="rgb_array", task_set="ood")
+def test_one_control_step_episode(make):
+    env = make(episode_s=0.02, tasks=[one_hot(0)])
     env.reset(seed=0)
-    env.step(np.zeros(4))
-    image = env.render()
-    assert image.shape == (240, 320, 3) and image.dtype == np.uint8
-    assert image.std() > 1.0  # not a blank frame
-    assert make().render() is None
+    _, _, terminated, truncated, info = env.step(np.zeros(4))
+    assert truncated and not terminated and info["episode_steps"] == 1
 
 
-def test_config_is_typed_and_overridable():
-    cfg = QuadConfig().with_overrides(episode_s=4.0)
-    assert cfg.episode_steps == 200
-    assert cfg.physics_rate("thrust_rates") == 200
-    assert cfg.physics_rate("thrust_torque") == 100
-    assert cfg.quad.max_thrust_n == pytest.approx(2.25 * cfg.quad.weight_n)
+def test_reset_options_must_be_a_dict_with_known_keys(make):
+    env = make()
+    with pytest.raises(ValueError, match=r"dict or None, got list .*accepted keys: \['task'\]"):
+        env.reset(options=[one_hot(1)])
+    with pytest.raises(ValueError, match=r"unknown reset option\(s\) \['tasks'\].*\['task'\]"):
+        env.reset(options={"tasks": one_hot(1)})
+    assert env.reset(options={})[0]["task"].shape == (7,)
+    assert env.reset(options={"task": None})[0]["task"].shape == (7,)
+
+
+@pytest.mark.parametrize("platform", ["linux", "freebsd14"])
+def test_human_render_without_display_fails_fast(monkeypatch, platform):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", platform)
+    match = r"no display was found.*render_mode=\"rgb_array\""
+    with pytest.raises(NoDisplayError, match=match) as caught:
+        MultiTaskQuadEnv(render_mode="human")
+    assert isinstance(caught.value, RuntimeError) and isinstance(caught.value, gym.error.Error)
+    with pytest.raises(NoDisplayError, match=match):
+        gym.make("MultiTaskQuad-v0", render_mode="human")
+    # gymnasium's full check_env makes one env per declared render mode: it now stops at once
+    # on "human" instead of hanging in PyBullet's GUI.
+    env = gym.make("MultiTaskQuad-v0", render_mode="rgb_array")
+    with pytest.raises(NoDisplayError):
+        gym_check_env(env.unwrapped)
+    env.close()
+
+
+@pytest.mark.parametrize("render_mode", [None, "rgb_array"])
+def test_full_gymnasium_check_env_with_render_check(make, render_mode):
+    # Without a registry spec check_env renders only the env's own mode (no GUI is opened).
+    gym_check_env(make(render_mode=render_mode, episode_s=1.0))
+
+
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
+def test_garbage_collected_env_releases_its_pybullet_client():
+    env = MultiTaskQuadEnv()
+    cid = env.sim.client
+    assert pb.isConnected(physicsClientId=cid)
+    del env
+    gc.collect()
+    assert not pb.isConnected(physicsClientId=cid)
+    # Also through gym.make's wrappers.
+    env = gym.make("MultiTaskQuad-v0")
+    cid = env.unwrapped.sim.client
+    del env
+    gc.collect()
+    assert not pb.isConnected(physicsClientId=cid)
+    # close() twice, then garbage collection, is fine; so is a half-constructed env.
+    env = MultiTaskQuadEnv()
+    env.close()
+    env.close()
+    del env
+    with pytest.raises(ValueError):
+        MultiTaskQuadEnv(action_mode="rpm")
+    with pytest.raises(ValueError):
+        MultiTaskQuadEnv(window=0)
+    gc.collect()
+
+
+def test_unclosed_env_at_interpreter_exit_is_quiet():
+    code = (
+        "from multitask_quad.env import MultiTaskQuadEnv; "
+        "env = MultiTaskQuadEnv(); env.reset(seed=0); other = MultiTaskQuadEnv()"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "Exception ignored" not in out.stderr and "Traceback" not in out.stderr
 
 
 @pytest.mark.parametrize(
@@ -358,3 +435,73 @@ def test_env_id_constant_is_the_plain_id():
         check=True,
     )
     assert out.stdout.decode().strip() == "MultiTaskQuad-v0"
+
+
+def test_decoding_an_observation_gives_the_internal_state_back(make):
+    env = make(task_set="ood", window=4, window_spacing_steps=3)
+    layout = env.observation_layout
+    assert layout.space() == env.observation_space
+    obs, _ = env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        obs, *_ = env.step(rng.uniform(-0.3, 0.3, 4))
+    decoded = layout.decode(obs)
+    state = env.sim.state()
+    q = state.quaternion if state.quaternion[3] >= 0 else -state.quaternion
+    idx = env._step + 1 + np.arange(4) * 3
+    close = {"rtol": 1e-6, "atol": 1e-7}
+    np.testing.assert_allclose(decoded.position_m, state.position - [0, 0, 1.0], **close)
+    np.testing.assert_allclose(decoded.velocity_m_s, state.velocity, **close)
+    np.testing.assert_allclose(decoded.quaternion, q, **close)
+    np.testing.assert_allclose(decoded.body_rates_rad_s, state.body_rates, **close)
+    np.testing.assert_allclose(decoded.task, env.task, **close)
+    offsets = env.reference.position_m[idx] - state.position
+    np.testing.assert_allclose(decoded.waypoint_offsets_m, offsets, **close)
+    np.testing.assert_allclose(decoded.reference_velocities_m_s, env.reference.velocity_m_s[idx])
+    # Encoding the decoded values gives the observation back; a batch decodes part-wise.
+    again = layout.encode(**dataclasses.asdict(decoded))
+    for key in obs:
+        np.testing.assert_allclose(again[key], obs[key], rtol=1e-6)
+    batch = layout.decode({k: np.stack([v, v]) for k, v in obs.items()})
+    assert batch.waypoint_offsets_m.shape == (2, 4, 3)
+    np.testing.assert_array_equal(batch.waypoint_offsets_m[1], decoded.waypoint_offsets_m)
+    with pytest.raises(ValueError, match="window=10"):
+        make().observation_layout.decode(obs)
+
+
+def test_bad_reset_task_and_actions(make):
+    env = make()
+    with pytest.raises(ValueError, match="7 Legendre"):
+        env.reset(options={"task": [1.0]})
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([0.0, np.nan, 0.0, 0.0]))
+
+
+def test_out_of_range_actions_are_clipped(make):
+    a, b = make(**QUIET), make(**QUIET)
+    a.reset(seed=0)
+    b.reset(seed=0)
+    obs_a, *_ = a.step(np.array([5.0, -3.0, 2.0, 1.5]))
+    obs_b, *_ = b.step(np.array([1.0, -1.0, 1.0, 1.0]))
+    np.testing.assert_array_equal(obs_a["state"], obs_b["state"])
+
+
+def test_rgb_array_render(make):
+    env = make(render_mode="rgb_array", task_set="ood")
+    env.reset(seed=0)
+    env.step(np.zeros(4))
+    image = env.render()
+    assert image.shape == (240, 320, 3) and image.dtype == np.uint8
+    assert image.std() > 1.0  # not a blank frame
+    assert make().render() is None
+
+
+def test_config_is_typed_and_overridable():
+    cfg = QuadConfig().with_overrides(episode_s=4.0)
+    assert cfg.episode_steps == 200
+    assert cfg.physics_rate("thrust_rates") == 200
+    assert cfg.physics_rate("thrust_torque") == 100
+    assert cfg.quad.max_thrust_n == pytest.approx(2.25 * cfg.quad.weight_n)

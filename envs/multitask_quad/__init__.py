@@ -53,6 +53,7 @@ if ENV_ID not in registry:
 _LAZY = {
     "MultiTaskQuadEnv": "multitask_quad.env",
     "QuadConfig": "multitask_quad.config",
+    "ObservationLayout": "multitask_quad.observation",
     "CascadedController": "multitask_quad.controller",
     "evaluation_suite": "multitask_quad.trajectories",
     "sample_task": "multitask_quad.trajectories",

@@ -1,7 +1,8 @@
 """``MultiTaskQuad-v0``: quadrotor trajectory following with Legendre-polynomial tasks.
 
 Observation, a ``spaces.Dict`` (all float32, each part divided by a fixed constant of
-:class:`~multitask_quad.config.ObservationScale`):
+:class:`~multitask_quad.config.ObservationScale`; the layout is written and read back by
+:class:`~multitask_quad.observation.ObservationLayout`, ``env.observation_layout``):
 
 - ``"state"`` (13): the task-invariant state [p, v, q, omega] of the paper.
   p: position in the world frame (z up), relative to the start of the reference
@@ -28,13 +29,23 @@ every surviving step earns something in (0, 1]. A crash (position error > 1 m, b
 below the horizon, body-rate norm > 28 rad/s, non-finite state) sets ``terminated``; the end of
 the episode (500 steps = 10 s) sets ``truncated``. At the last step ``info`` holds
 ``is_success`` (no crash and RMS position error < 0.15 m), ``rms_error``, ``max_error``,
-``task``, ``crashed`` and ``crash_reason``.
+``task``, ``crashed`` and ``crash_reason``. ``step()`` after that raises :class:`ResetNeeded`
+until ``reset()`` is called.
+
+Bad arguments fail at construction with a ``ValueError`` that names the argument and its
+accepted values (every numeric config field is checked, see
+:meth:`~multitask_quad.config.QuadConfig.validate`); ``render_mode="human"`` without a display
+raises :class:`NoDisplayError` instead of hanging in PyBullet's GUI. ``close()`` releases the
+PyBullet client (about 27 MiB); an environment that is garbage-collected unclosed releases it
+too.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import os
+import sys
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -43,7 +54,9 @@ from gymnasium import spaces
 
 from multitask_quad.config import QuadConfig
 from multitask_quad.dynamics import QuadrotorSim
+from multitask_quad.observation import ObservationLayout
 from multitask_quad.trajectories import (
+    MAX_ABS_COEFF,
     NUM_COEFFS,
     Reference,
     reference_trajectory,
@@ -54,7 +67,25 @@ from multitask_quad.trajectories import (
 
 ACTION_MODES = ("thrust_rates", "thrust_torque")
 TASK_SAMPLING = ("random", "cycle")
-_UNBOUNDED = np.float32(np.inf)
+RESET_OPTIONS = ("task",)
+# Observation bounds that the worst-case task may reach must stay this far below float32's max.
+_FLOAT32_HEADROOM = 1e3
+
+
+class ResetNeeded(gym.error.ResetNeeded, RuntimeError):
+    """``step()`` before the first ``reset()`` or after the episode ended."""
+
+
+class NoDisplayError(gym.error.Error, RuntimeError):
+    """``render_mode="human"`` (PyBullet's GUI) on a machine without a display."""
+
+
+def display_available() -> bool:
+    """Whether PyBullet's GUI can open a window: on Linux and other X11/Wayland systems, whether
+    ``DISPLAY`` or ``WAYLAND_DISPLAY`` is set; always true on macOS and Windows."""
+    if sys.platform in ("darwin", "win32", "cygwin"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
@@ -67,12 +98,13 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         ``"cycle"`` walks through ``tasks`` in order (for fixed evaluation suites).
     :param action_mode: ``"thrust_rates"`` or ``"thrust_torque"``.
     :param render_mode: ``None``, ``"rgb_array"`` (camera image, headless) or ``"human"``
-        (PyBullet GUI).
+        (PyBullet GUI; needs a display, else :class:`NoDisplayError`).
     :param config: the simulation, reward and scaling constants.
     :param config_overrides: top-level :class:`QuadConfig` fields to replace, e.g.
         ``episode_s=4.0`` or ``speed_m_s=0.3``.
 
-    ``reset(options={"task": c})`` runs one episode on the task ``c`` whatever the task source.
+    ``reset(options={"task": c})`` runs one episode on the task ``c`` whatever the task source;
+    ``options`` must be ``None`` or a dict with keys among :data:`RESET_OPTIONS`.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
@@ -100,10 +132,20 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 f"unknown render_mode {render_mode!r}; accepted: None, "
                 f"{self.metadata['render_modes']}"
             )
+        if render_mode == "human" and not display_available():
+            raise NoDisplayError(
+                'render_mode="human" opens PyBullet\'s GUI, which needs a display, but no display '
+                "was found (neither DISPLAY nor WAYLAND_DISPLAY is set); use "
+                'render_mode="rgb_array" for camera images without a display, or render_mode=None'
+            )
         if tasks is not None and task_set is not None:
             raise ValueError("give either task_set or tasks, not both")
         self.task_set = None if tasks is not None else validate_task_set(task_set or "source")
         if tasks is not None:
+            if isinstance(tasks, (str, bytes)) or not hasattr(tasks, "__iter__"):
+                raise ValueError(
+                    f"tasks must be a sequence of {NUM_COEFFS}-coefficient vectors, got {tasks!r}"
+                )
             task_list = [validate_task(t) for t in tasks]
             if not task_list:
                 raise ValueError("tasks must hold at least one 7-coefficient vector")
@@ -129,15 +171,10 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._max_torque = np.asarray(quad.max_torque_n_m)
         self._max_rate = np.asarray(cfg.rate_controller.max_rate_rad_s)
         self._rate_gain = np.asarray(quad.inertia_kg_m2) * cfg.rate_controller.gain_1_s
+        self._check_observation_range()
 
-        window = cfg.window
-        self.observation_space = spaces.Dict(
-            {
-                "state": spaces.Box(-_UNBOUNDED, _UNBOUNDED, (13,), np.float32),
-                "task": spaces.Box(-_UNBOUNDED, _UNBOUNDED, (NUM_COEFFS,), np.float32),
-                "reference": spaces.Box(-_UNBOUNDED, _UNBOUNDED, (6 * window,), np.float32),
-            }
-        )
+        self.observation_layout = ObservationLayout.from_config(cfg)
+        self.observation_space = self.observation_layout.space()
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
 
         self.sim = QuadrotorSim(quad, cfg.physics_rate(action_mode), gui=render_mode == "human")
@@ -146,14 +183,68 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self.task = np.zeros(NUM_COEFFS)
         self.reference: Reference | None = None
         self._step = 0
+        self._episode_over = False
         self._prev_action = np.zeros(4)
         self._sq_error_sum = 0.0
         self._max_error = 0.0
         self.position = np.zeros(3)  # vehicle position in m (world frame), kept for rollouts
 
+    def _check_observation_range(self) -> None:
+        """Raise ``ValueError`` if the largest tasks could overflow the float32 observation.
+
+        With ``|c_i| <= MAX_ABS_COEFF`` this only happens for extreme config values (speeds,
+        durations, tiny ``obs_scale`` divisors), so they fail here rather than as inf later.
+        """
+        cfg, scale = self.config, self.config.obs_scale
+        worst = reference_trajectory(
+            np.full(NUM_COEFFS, MAX_ABS_COEFF),
+            speed_m_s=cfg.speed_m_s,
+            duration_s=cfg.episode_s,
+            height_m=cfg.start_height_m,
+            dt_s=cfg.control_dt,
+            n_samples=self._n_ref,
+        )
+        with np.errstate(over="ignore", invalid="ignore"):
+            extent = float(np.max(np.abs(worst.position_m - self._origin))) + cfg.crash_distance_m
+            speed = float(np.max(np.abs(worst.velocity_m_s)))
+            bounds = {  # the largest observation value, by the obs_scale divisor it has
+                "position_m": extent / scale.position_m,
+                "waypoint_offset_m": 2.0 * extent / scale.waypoint_offset_m,
+                "reference_velocity_m_s": speed / scale.reference_velocity_m_s,
+                "rate_rad_s": cfg.max_rate_rad_s / scale.rate_rad_s,
+            }
+        limit = float(np.finfo(np.float32).max) / _FLOAT32_HEADROOM
+        for divisor, bound in bounds.items():
+            if not bound <= limit:
+                raise ValueError(
+                    f"observations could reach {bound:.3g} (tasks with |c_i| <= "
+                    f"{MAX_ABS_COEFF:g}), beyond float32; accepted: at most {limit:.3g}. Lower "
+                    f"speed_m_s={cfg.speed_m_s!r}, episode_s={cfg.episode_s!r}, "
+                    f"start_height_m={cfg.start_height_m!r}, "
+                    f"crash_distance_m={cfg.crash_distance_m!r} or max_rate_rad_s="
+                    f"{cfg.max_rate_rad_s!r}, or raise "
+                    f"obs_scale.{divisor}={getattr(scale, divisor)!r}"
+                )
+
     # ----------------------------------------------------------------- tasks
-    def _next_task(self, options: dict[str, Any] | None) -> np.ndarray:
-        if options and options.get("task") is not None:
+    @staticmethod
+    def _check_options(options: Any) -> Mapping[str, Any]:
+        if options is None:
+            return {}
+        if not isinstance(options, Mapping):
+            raise ValueError(
+                f"reset options must be a dict or None, got {type(options).__name__} "
+                f"{options!r}; accepted keys: {list(RESET_OPTIONS)}"
+            )
+        unknown = [key for key in options if key not in RESET_OPTIONS]
+        if unknown:
+            raise ValueError(
+                f"unknown reset option(s) {unknown}; accepted keys: {list(RESET_OPTIONS)}"
+            )
+        return options
+
+    def _next_task(self, options: Mapping[str, Any]) -> np.ndarray:
+        if options.get("task") is not None:
             return validate_task(options["task"])
         if self.tasks is None:
             assert self.task_set is not None
@@ -169,6 +260,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Start an episode on a new task; the simulation is reused, only the body is reset."""
+        options = self._check_options(options)
         super().reset(seed=seed)
         cfg = self.config
         self.task = self._next_task(options)
@@ -187,6 +279,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         velocity = rng.uniform(-cfg.init_velocity_noise_m_s, cfg.init_velocity_noise_m_s, 3)
         self.sim.reset(position, velocity)
         self._step = 0
+        self._episode_over = False
         self._prev_action = np.zeros(4)
         self._sq_error_sum = 0.0
         self._max_error = 0.0
@@ -201,7 +294,12 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Apply one action for one control period (``physics_hz / control_hz`` substeps)."""
         if self.reference is None:
-            raise RuntimeError("call reset() before step()")
+            raise ResetNeeded("call reset() before step()")
+        if self._episode_over:
+            raise ResetNeeded(
+                "the episode has ended (step() returned terminated or truncated = True); "
+                "call reset() before step()"
+            )
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (4,):
             raise ValueError(
@@ -244,6 +342,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         crash_reason = self._crash_reason(state.as_vector(), state.rotation, distance)
         terminated = crash_reason is not None
         truncated = not terminated and self._step >= self._n_steps
+        self._episode_over = terminated or truncated
         info: dict[str, Any] = {"position_error": distance, **costs}
         if terminated or truncated:
             rms = math.sqrt(self._sq_error_sum / self._step)
@@ -279,24 +378,17 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         return None
 
     def _observation(self, state: Any) -> dict[str, np.ndarray]:
-        scale = self.config.obs_scale
-        q = state.quaternion if state.quaternion[3] >= 0.0 else -state.quaternion
         idx = self._step + 1 + self._window_offsets
         assert self.reference is not None
-        offsets = (self.reference.position_m[idx] - state.position) / scale.waypoint_offset_m
-        velocities = self.reference.velocity_m_s[idx] / scale.reference_velocity_m_s
-        return {
-            "state": np.concatenate(
-                [
-                    (state.position - self._origin) / scale.position_m,
-                    state.velocity / scale.velocity_m_s,
-                    q,
-                    state.body_rates / scale.rate_rad_s,
-                ]
-            ).astype(np.float32),
-            "task": self.task.astype(np.float32),
-            "reference": np.concatenate([offsets.ravel(), velocities.ravel()]).astype(np.float32),
-        }
+        return self.observation_layout.encode(
+            position_m=state.position - self._origin,
+            velocity_m_s=state.velocity,
+            quaternion=state.quaternion,
+            body_rates_rad_s=state.body_rates,
+            task=self.task,
+            waypoint_offsets_m=self.reference.position_m[idx] - state.position,
+            reference_velocities_m_s=self.reference.velocity_m_s[idx],
+        )
 
     # ------------------------------------------------------------ rendering
     def _place_markers(self, n_markers: int = 40) -> None:
@@ -355,5 +447,16 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
 
     def close(self) -> None:
-        """Disconnect the physics client."""
-        self.sim.close()
+        """Disconnect the physics client (idempotent)."""
+        sim = getattr(self, "sim", None)  # None if __init__ failed before creating it
+        if sim is not None:
+            sim.close()
+
+    def __del__(self) -> None:
+        # Release the PyBullet client of an environment dropped without close(). Errors are
+        # swallowed (no module globals used here): at interpreter shutdown the modules close()
+        # needs may already be gone.
+        try:  # noqa: SIM105
+            self.close()
+        except Exception:
+            pass
