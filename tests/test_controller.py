@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from multitask_quad.config import QuadConfig
 from multitask_quad.controller import CascadedController
 from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv
 from multitask_quad.rollout import evaluate_suite
@@ -25,4 +26,15 @@ def test_controller_batched_predict_matches_single():
     batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
     actions, _ = controller.predict(batch)
     np.testing.assert_allclose(actions, np.stack([controller.act(o) for o in obs]), rtol=1e-6)
+    env.close()
+
+
+def test_controller_reads_observations_through_the_env_layout():
+    env = MultiTaskQuadEnv(window=3, window_spacing_steps=2)
+    controller = CascadedController.for_env(env)
+    assert controller.layout == env.observation_layout
+    obs, _ = env.reset(seed=0)
+    assert controller.act(obs).shape == (4,)
+    with pytest.raises(ValueError, match="window=10"):
+        CascadedController(QuadConfig()).act(obs)  # built for another window
     env.close()

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from multitask_quad.config import GRAVITY_M_S2, QuadConfig
+from multitask_quad.observation import ObservationLayout
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ class CascadedController:
         self.config = config or QuadConfig()
         self.action_mode = action_mode
         self.gains = gains or ControllerGains()
+        self.layout = ObservationLayout.from_config(self.config)
 
     @classmethod
     def for_env(cls, env: Any, gains: ControllerGains | None = None) -> CascadedController:
@@ -53,16 +55,14 @@ class CascadedController:
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """The action for one (unbatched) observation."""
         cfg, g = self.config, self.gains
-        scale, quad = cfg.obs_scale, cfg.quad
-        s = np.asarray(obs["state"], dtype=np.float64)
-        ref = np.asarray(obs["reference"], dtype=np.float64)
-        n = cfg.window
-        velocity = s[3:6] * scale.velocity_m_s
-        qx, qy, qz, qw = s[6:10]
-        rates = s[10:13] * scale.rate_rad_s
-        offsets = ref[: 3 * n].reshape(n, 3) * scale.waypoint_offset_m
-        ref_velocity = ref[3 * n :].reshape(n, 3) * scale.reference_velocity_m_s
-        if n > 1:
+        quad = cfg.quad
+        decoded = self.layout.decode(obs)
+        velocity = decoded.velocity_m_s
+        qx, qy, qz, qw = decoded.quaternion
+        rates = decoded.body_rates_rad_s
+        offsets = decoded.waypoint_offsets_m
+        ref_velocity = decoded.reference_velocities_m_s
+        if cfg.window > 1:
             spacing_s = cfg.window_spacing_steps * cfg.control_dt
             ref_accel = (ref_velocity[1] - ref_velocity[0]) / spacing_s
         else:
