@@ -41,7 +41,7 @@ def test_one_liner_with_a_registered_env_id():
 
 def test_same_hyperparameter_names_as_repmt_sac():
     assert inspect.signature(CTRLSAC.__init__) == inspect.signature(RepMTSAC.__init__)
-    for name in ("feature_coef", "feature_steps", "td_updates_phi", "temperature"):
+    for name in ("feature_coef", "feature_steps", "td_updates_phi", "contrastive_temperature"):
         assert f":param {name}:" in CTRLSAC.__doc__
     assert set(inspect.signature(CTRLPolicy.__init__).parameters) < set(
         inspect.signature(

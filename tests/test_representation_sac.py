@@ -4,8 +4,10 @@ Mirrors SB3's own algorithm tests (run, save/load, determinism), plus the frozen
 fine-tuning, the training-step options and the logged values.
 """
 
+import json
 import os
 import re
+import zipfile
 
 import numpy as np
 import pytest
@@ -148,10 +150,10 @@ NAN, INF = float("nan"), float("inf")
 # (hyperparameter, a value it refuses): every class of bad input of the constructor.
 BAD_HYPERPARAMETERS = [
     # finite floats, in range
-    ("temperature", NAN),
-    ("temperature", INF),
-    ("temperature", 0.0),
-    ("temperature", -1.0),
+    ("contrastive_temperature", NAN),
+    ("contrastive_temperature", INF),
+    ("contrastive_temperature", 0.0),
+    ("contrastive_temperature", -1.0),
     ("feature_coef", NAN),
     ("feature_coef", INF),
     ("feature_coef", -0.5),
@@ -212,8 +214,8 @@ def test_bad_hyperparameters_are_refused_at_construction(algo, name, value):
 def test_bad_hyperparameter_messages_name_the_value_and_the_range():
     cases = [
         (
-            {"temperature": NAN},
-            "temperature must be a finite number > 0, got nan",
+            {"contrastive_temperature": NAN},
+            "contrastive_temperature must be a finite number > 0, got nan",
         ),
         ({"feature_coef": INF}, "feature_coef must be a finite number >= 0, got inf"),
         ({"feature_steps": 1.5}, "feature_steps must be an integer >= 0, got 1.5"),
@@ -271,7 +273,7 @@ def test_numpy_and_edge_values_are_accepted(algo):
         learning_starts=np.int64(50),
         feature_steps=np.int64(2),
         feature_coef=np.float32(0.5),
-        temperature=np.float64(0.5),
+        contrastive_temperature=np.float64(0.5),
         tau=1.0,
         gamma=0.0,
         train_freq=[np.int64(2), "step"],  # a yaml list
@@ -383,9 +385,72 @@ def test_load_validates_the_hyperparameters_it_replaces(algo, saved_models):
     name = {RepMTSAC: "repmt_sac", CTRLSAC: "ctrl_sac"}[algo]
     with pytest.raises(ValueError, match="batch_size must be an integer >= 1, got 0"):
         algo.load(saved_models[name], batch_size=0)
-    with pytest.raises(ValueError, match="temperature must be a finite number > 0"):
-        algo.load(saved_models[name], temperature=NAN)
+    with pytest.raises(ValueError, match="contrastive_temperature must be a finite number > 0"):
+        algo.load(saved_models[name], contrastive_temperature=NAN)
     assert algo.load(saved_models[name], batch_size=np.int64(8)).batch_size == 8
+
+
+# ----------------------------------------------------------------------------------------------
+# temperature -> contrastive_temperature (the deprecated name)
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_deprecated_temperature_argument(algo):
+    with pytest.warns(DeprecationWarning, match="use contrastive_temperature"):
+        model = make_model(algo, temperature=0.5)
+    assert model.contrastive_temperature == 0.5
+    with pytest.warns(DeprecationWarning, match="use contrastive_temperature"):
+        assert model.temperature == 0.5
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="give contrastive_te"):
+        make_model(algo, temperature=0.5, contrastive_temperature=0.2)
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="contrastive_temp"):
+        make_model(algo, temperature=NAN)
+
+
+def saved_data(path) -> dict:
+    with zipfile.ZipFile(path) as archive:
+        return json.loads(archive.read("data"))
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_model_saved_before_the_rename_loads_and_trains(algo, tmp_path, monkeypatch):
+    from sb3_repmt.common import representation_sac
+
+    model = make_model(algo, contrastive_temperature=0.5)
+    model.learn(total_timesteps=60)
+    model.save(tmp_path / "new.zip")
+    assert "contrastive_temperature" in saved_data(tmp_path / "new.zip")
+    assert "temperature" not in saved_data(tmp_path / "new.zip")
+    # A file written before the rename: its attributes hold "temperature".
+    model.__dict__["temperature"] = model.__dict__.pop("contrastive_temperature")
+    model.save(tmp_path / "old.zip")
+    assert saved_data(tmp_path / "old.zip")["temperature"] == 0.5
+    assert "contrastive_temperature" not in saved_data(tmp_path / "old.zip")
+
+    loaded = algo.load(tmp_path / "old.zip", env=PointMassTasks())
+    assert loaded.contrastive_temperature == 0.5
+    assert "temperature" not in loaded.__dict__
+    used = []
+    original = representation_sac.contrastive_loss
+    monkeypatch.setattr(
+        representation_sac,
+        "contrastive_loss",
+        lambda phi, mu, temperature: used.append(temperature) or original(phi, mu, temperature),
+    )
+    updates = loaded._n_updates
+    loaded.learn(total_timesteps=20, reset_num_timesteps=False)
+    assert loaded._n_updates > updates and set(used) == {0.5}
+    loaded.save(tmp_path / "resaved.zip")
+    assert saved_data(tmp_path / "resaved.zip")["contrastive_temperature"] == 0.5
+    assert "temperature" not in saved_data(tmp_path / "resaved.zip")
+
+    # load(..., temperature=...) is the deprecated name too; the given value wins.
+    with pytest.warns(DeprecationWarning, match="use contrastive_temperature"):
+        assert algo.load(tmp_path / "old.zip", temperature=0.25).contrastive_temperature == 0.25
+    assert (
+        algo.load(tmp_path / "old.zip", contrastive_temperature=0.2).contrastive_temperature == 0.2
+    )
 
 
 @pytest.mark.parametrize("algo", ALGOS)

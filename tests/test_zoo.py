@@ -40,9 +40,41 @@ def test_sampler_samples_representation_hyperparameters():
     assert params["policy_kwargs"]["feature_dim"] in (64, 128, 256)
     assert "net_arch" in params["policy_kwargs"]
     assert 0.1 <= params["feature_coef"] <= 10.0
-    assert params["feature_steps"] in (1, 2) and 0.1 <= params["temperature"] <= 1.0
+    assert params["feature_steps"] in (1, 2) and 0.1 <= params["contrastive_temperature"] <= 1.0
     assert 0.97 <= params["gamma"] < 1.0  # SAC's own part is there too
     assert convert_representation_sac_params(trial.params) == params
+
+
+def test_converter_reads_trials_sampled_before_the_rename():
+    old_trial = {
+        "one_minus_gamma": 0.01,
+        "batch_size_pow": 6,
+        "learning_rate": 1e-3,
+        "train_freq": 2,
+        "tau": 0.01,
+        "net_arch": "small",
+        "feature_dim": 64,
+        "feature_coef": 1.0,
+        "feature_steps": 1,
+        "temperature": 0.3,
+    }
+    params = convert_representation_sac_params(old_trial)
+    assert params["contrastive_temperature"] == 0.3 and "temperature" not in params
+    assert old_trial["temperature"] == 0.3  # the trial's parameters are not changed
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sampled_hyperparameters_build_a_model(seed):
+    from toy_envs import PointMassTasks
+
+    from sb3_repmt import RepMTSAC
+
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=seed))
+    trial = study.ask()
+    args = {"using_her_replay_buffer": False}
+    params = sample_representation_sac_params(trial, n_actions=2, n_envs=1, additional_args=args)
+    model = RepMTSAC("RepMTPolicy", PointMassTasks(), buffer_size=1_000, **params)
+    assert model.contrastive_temperature == params["contrastive_temperature"]
 
 
 @pytest.mark.parametrize("algo", ["repmt_sac", "ctrl_sac", "sac"])

@@ -6,6 +6,7 @@ constructor live here; the two algorithms differ only in their policy (what phi,
 
 import io
 import os
+import warnings
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
@@ -84,7 +85,9 @@ PARAMETERS_DOC = """
     :param td_updates_phi: whether the TD loss also trains phi (the paper: phi "is learned jointly
         with the TD loss"); False stops the TD gradient at phi, so only the contrastive loss
         shapes it
-    :param temperature: temperature of the contrastive loss (the logits are divided by it)
+    :param contrastive_temperature: temperature of the contrastive loss (its logits
+        ``<phi, mu>`` are divided by it); not to be confused with SAC's entropy coefficient
+        ``ent_coef``
     :param q_target_bounds: bounds of the TD target. None (default): no bound. ``(low, high)``:
         targets are clipped to this range. ``"auto"``: the upper bound implied by the reward
         range of the env (its ``reward_bounds`` attribute, ``(r_min, r_max)``):
@@ -99,6 +102,7 @@ PARAMETERS_DOC = """
         frozen features, see :meth:`fine_tune`)
     :param awac_temperature: temperature of the advantage weights of ``actor_loss="awac"``
         (the weights are clipped at ``AWAC_MAX_WEIGHT``)
+    :param temperature: deprecated name of ``contrastive_temperature`` (a ``DeprecationWarning``)
     :param _init_setup_model: whether or not to build the network at the creation of the instance
 """
 
@@ -170,7 +174,9 @@ _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
     "stats_window_size": lambda v: check_int("stats_window_size", v, 1),
     "feature_coef": lambda v: check_float("feature_coef", v, 0.0),
     "feature_steps": lambda v: check_int("feature_steps", v, 0),
-    "temperature": lambda v: check_float("temperature", v, 0.0, low_open=True),
+    "contrastive_temperature": lambda v: check_float(
+        "contrastive_temperature", v, 0.0, low_open=True
+    ),
     "q_target_bounds": lambda v: check_q_target_bounds(v),
     "actor_loss": lambda v: _check_actor_loss_name(v),
     "awac_temperature": lambda v: check_float("awac_temperature", v, 0.0, low_open=True),
@@ -224,6 +230,24 @@ def check_q_target_bounds(
     if np.isnan(low) or np.isnan(high) or not low < high:
         raise ValueError(message)
     return (low, high)
+
+
+def _renamed_temperature(temperature: Any, contrastive_temperature: Any) -> Any:
+    """The value of the deprecated ``temperature`` argument, with a ``DeprecationWarning``
+    (a ``ValueError`` if ``contrastive_temperature`` is also given, with another value)."""
+    warnings.warn(
+        "temperature is the old name of contrastive_temperature (the temperature of the "
+        "contrastive loss, not SAC's entropy coefficient); use contrastive_temperature",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    if contrastive_temperature is not None and contrastive_temperature != temperature:
+        raise ValueError(
+            f"temperature={temperature!r} and contrastive_temperature="
+            f"{contrastive_temperature!r} given: temperature is the deprecated name of "
+            "contrastive_temperature; give contrastive_temperature only"
+        )
+    return temperature
 
 
 def env_reward_bounds(env: Any) -> tuple[float, float]:
@@ -290,10 +314,11 @@ class RepresentationSAC(SAC):
         feature_coef: float = 1.0,
         feature_steps: int = 1,
         td_updates_phi: bool = True,
-        temperature: float = 1.0,
+        contrastive_temperature: float = 1.0,
         q_target_bounds: tuple[float, float] | str | None = None,
         actor_loss: str = "sac",
         awac_temperature: float = 1.0,
+        temperature: float | None = None,
         _init_setup_model: bool = True,
     ):
         name = type(self).__name__
@@ -303,6 +328,10 @@ class RepresentationSAC(SAC):
         if env is None and _init_setup_model:
             raise ValueError(
                 f"{name} needs an environment: {name}('EnvId-v0') or {name}(policy, env)"
+            )
+        if temperature is not None:  # the deprecated name (the default 1.0 yields to it)
+            contrastive_temperature = _renamed_temperature(
+                temperature, None if contrastive_temperature == 1.0 else contrastive_temperature
             )
         hp = check_hyperparameters(
             dict(
@@ -321,7 +350,7 @@ class RepresentationSAC(SAC):
                 stats_window_size=stats_window_size,
                 feature_coef=feature_coef,
                 feature_steps=feature_steps,
-                temperature=temperature,
+                contrastive_temperature=contrastive_temperature,
                 q_target_bounds=q_target_bounds,
                 actor_loss=actor_loss,
                 awac_temperature=awac_temperature,
@@ -335,7 +364,7 @@ class RepresentationSAC(SAC):
         self.feature_coef = hp.pop("feature_coef")
         self.feature_steps = hp.pop("feature_steps")
         self.td_updates_phi = td_updates_phi
-        self.temperature = hp.pop("temperature")
+        self.contrastive_temperature = hp.pop("contrastive_temperature")
         self._representation_frozen = False
         super().__init__(
             policy,  # type: ignore[arg-type]
@@ -373,13 +402,18 @@ class RepresentationSAC(SAC):
         a file of another algorithm (CTRL-SAC, RepMT-SAC, SB3's SAC) raises ``ValueError``
         naming the class to load it with. Keyword arguments ``kwargs`` replace saved
         attributes, as in SB3; the checked hyperparameters among them are validated as by the
-        constructor.
+        constructor. A model saved before ``temperature`` was renamed
+        ``contrastive_temperature`` loads with its saved value.
         """
         cls._check_saved_algorithm(path)
+        if "temperature" in kwargs:
+            kwargs["contrastive_temperature"] = _renamed_temperature(
+                kwargs.pop("temperature"), kwargs.get("contrastive_temperature")
+            )
         kwargs.update(
             check_hyperparameters({k: v for k, v in kwargs.items() if k in CHECKED_HYPERPARAMETERS})
         )
-        return super().load(
+        model = super().load(
             path,
             env=env,
             device=device,
@@ -388,6 +422,11 @@ class RepresentationSAC(SAC):
             force_reset=force_reset,
             **kwargs,
         )
+        # A model saved before the rename holds "temperature" (SB3 put it in __dict__).
+        legacy_temperature = model.__dict__.pop("temperature", None)
+        if legacy_temperature is not None and "contrastive_temperature" not in kwargs:
+            model.contrastive_temperature = float(legacy_temperature)
+        return model
 
     @classmethod
     def _check_saved_algorithm(cls, path: Any) -> None:
@@ -428,6 +467,27 @@ class RepresentationSAC(SAC):
             f"{str(file)!r} holds a {found} model; load it with {where}.load "
             f"(or sb3_repmt.load_model), not {cls.__name__}.load"
         )
+
+    @property
+    def temperature(self) -> float:
+        """Deprecated name of :attr:`contrastive_temperature`."""
+        warnings.warn(
+            "RepresentationSAC.temperature is deprecated: use contrastive_temperature",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return self.contrastive_temperature
+
+    @temperature.setter
+    def temperature(self, value: float) -> None:
+        warnings.warn(
+            "RepresentationSAC.temperature is deprecated: use contrastive_temperature",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        self.contrastive_temperature = check_hyperparameters({"contrastive_temperature": value})[
+            "contrastive_temperature"
+        ]
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -481,7 +541,9 @@ class RepresentationSAC(SAC):
             feature_loss = th.zeros((), device=self.device)
             if learn_features:
                 mu = self.mu(next_obs)
-                feature_loss, feature_accuracy = contrastive_loss(phi, mu, self.temperature)
+                feature_loss, feature_accuracy = contrastive_loss(
+                    phi, mu, self.contrastive_temperature
+                )
                 logs["feature_loss"].append(feature_loss.item())
                 logs["feature_accuracy"].append(feature_accuracy.item())
             logs["phi_spread"].append(feature_spread(phi).item())
@@ -599,7 +661,7 @@ class RepresentationSAC(SAC):
     def _feature_step(self, obs: Any, actions: th.Tensor, next_obs: Any) -> None:
         """A contrastive-only update of phi and mu (the extra steps when ``feature_steps > 1``)."""
         feature_loss, _ = contrastive_loss(
-            self.critic.phi(obs, actions), self.mu(next_obs), self.temperature
+            self.critic.phi(obs, actions), self.mu(next_obs), self.contrastive_temperature
         )
         self.representation_optimizer.zero_grad()
         (self.feature_coef * feature_loss).backward()
