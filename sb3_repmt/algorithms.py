@@ -36,6 +36,10 @@ class AlgorithmSpec:
     :param zoo_custom: whether rl-zoo3 lacks it, so :func:`sb3_repmt.zoo.register_with_zoo` adds
         it (with the representation Optuna sampler).
     :param color: its matplotlib colour, the same in every figure.
+    :param flatten_observation: whether it learns on flat observations (its policy takes no
+        Dict): its envs are wrapped in gymnasium's ``FlattenObservation`` (its yaml names the
+        same ``env_wrapper`` for rl-zoo3), and its models are evaluated through
+        :class:`sb3_repmt.evaluation.FlattenedObservationPolicy`.
     """
 
     name: str
@@ -45,11 +49,21 @@ class AlgorithmSpec:
     has_representation: bool
     zoo_custom: bool
     color: str
+    flatten_observation: bool = False
 
     def algorithm_class(self) -> type[BaseAlgorithm]:
         """The SB3 algorithm class (imports its module)."""
         module, _, attribute = self.class_path.partition(":")
         return getattr(importlib.import_module(module), attribute)  # type: ignore[no-any-return]
+
+    def env_wrapper(self) -> type[Any] | None:
+        """The gymnasium wrapper its training envs need (``wrapper_class`` of SB3's
+        ``make_vec_env``), or None."""
+        if not self.flatten_observation:
+            return None
+        from gymnasium.wrappers import FlattenObservation
+
+        return FlattenObservation
 
 
 ALGORITHMS: dict[str, AlgorithmSpec] = {
@@ -81,6 +95,25 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
             has_representation=False,
             zoo_custom=False,
             color="tab:green",
+        ),
+        AlgorithmSpec(
+            name="tqc",
+            label="TQC",
+            class_path="sb3_contrib:TQC",
+            policy_modules=("sb3_contrib.tqc.policies",),
+            has_representation=False,
+            zoo_custom=False,
+            color="tab:red",
+        ),
+        AlgorithmSpec(
+            name="crossq",
+            label="CrossQ",
+            class_path="sb3_contrib:CrossQ",
+            policy_modules=("sb3_contrib.crossq.policies",),
+            has_representation=False,
+            zoo_custom=False,
+            color="tab:purple",
+            flatten_observation=True,  # sb3-contrib 2.9's CrossQ has only MlpPolicy
         ),
     )
 }

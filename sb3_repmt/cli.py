@@ -120,14 +120,21 @@ def _make_env(env_kwargs: dict[str, Any], **extra: Any) -> Any:
         raise CLIError(f"--env-kwargs {env_kwargs}: {error}") from None
 
 
-def _check_spaces(model: Any, env: Any, model_path: Path, env_kwargs: dict[str, Any]) -> None:
-    """Refuse a model whose observation or action space is not the env's."""
-    for name in ("observation_space", "action_space"):
-        if getattr(model, name) != getattr(env, name):
+def _check_spaces(
+    algo: str, model: Any, env: Any, model_path: Path, env_kwargs: dict[str, Any]
+) -> None:
+    """Refuse a model whose observation or action space is not the env's (flattened for the
+    algorithms that learn on flat observations)."""
+    wrapper = algorithms.get(algo).env_wrapper()
+    spaces = {"observation_space": env.observation_space, "action_space": env.action_space}
+    if wrapper is not None:
+        spaces["observation_space"] = wrapper(env).observation_space
+    for name, expected in spaces.items():
+        if getattr(model, name) != expected:
             raise CLIError(
                 f"{model_path} expects the {name.replace('_', ' ')} {getattr(model, name)}, but "
-                f"{ENV_ID} with env kwargs {env_kwargs} gives {getattr(env, name)}; pass "
-                "the env kwargs the model was trained with (--env-kwargs KEY:VALUE)"
+                f"{ENV_ID} with env kwargs {env_kwargs} gives {expected}; pass the env kwargs "
+                "the model was trained with (--env-kwargs KEY:VALUE)"
             )
 
 
@@ -150,7 +157,7 @@ def _model_and_env(args: argparse.Namespace) -> tuple[str, Any, dict[str, Any]]:
     probe = _make_env(env_kwargs)
     try:
         algo, model = _load(args.model, device=args.device)
-        _check_spaces(model, probe, model_path, env_kwargs)
+        _check_spaces(algo, model, probe, model_path, env_kwargs)
     finally:
         probe.close()
     return algo, model, env_kwargs
@@ -192,6 +199,8 @@ class NormalizedPolicy:
     def __init__(self, model: Any, normalizer: Any) -> None:
         self.model = model
         self.normalizer = normalizer
+        self.observation_space = getattr(model, "observation_space", None)
+        self.policy = getattr(model, "policy", None)
 
     def predict(self, observation: Any, deterministic: bool = True) -> Any:
         """SB3's ``predict`` on the normalized observation."""
@@ -201,11 +210,13 @@ class NormalizedPolicy:
 
 
 def _policy_for_rollouts(model: Any, model_path: Path, env_kwargs: dict[str, Any]) -> Any:
+    from sb3_repmt.evaluation import as_dict_observation_policy
+
     path = vecnormalize_path(model_path)
-    if path is None:
-        return model
-    print(f"normalizing observations with {path}")
-    return NormalizedPolicy(model, _load_vecnormalize(path, env_kwargs, training=False))
+    if path is not None:
+        print(f"normalizing observations with {path}")
+        model = NormalizedPolicy(model, _load_vecnormalize(path, env_kwargs, training=False))
+    return as_dict_observation_policy(model)  # flattens for models trained on flat observations
 
 
 def _positive_int(text: str) -> int:
@@ -306,7 +317,13 @@ def cmd_finetune(args: argparse.Namespace) -> None:
     if output.suffix != ".zip":  # what SB3's save does; say the real name
         output = output.with_name(output.name + ".zip")
     output.parent.mkdir(parents=True, exist_ok=True)
-    env = make_vec_env(ENV_ID, n_envs=settings["n_envs"], seed=args.seed, env_kwargs=env_kwargs)
+    env = make_vec_env(
+        ENV_ID,
+        n_envs=settings["n_envs"],
+        seed=args.seed,
+        env_kwargs=env_kwargs,
+        wrapper_class=spec.env_wrapper(),
+    )
     normalizer_file = vecnormalize_path(model_path)
     if normalizer_file is not None:
         print(f"normalizing observations with {normalizer_file} (statistics keep updating)")

@@ -17,12 +17,71 @@ from multitask_quad.trajectories import TASK_SETS, validate_task_set
 from sb3_repmt.algorithms import algorithm_classes, detect_algorithm, load_model
 
 __all__ = [
+    "FlattenedObservationPolicy",
     "algorithm_classes",
+    "as_dict_observation_policy",
     "detect_algorithm",
     "evaluate",
     "load_model",
     "value_estimates",
 ]
+
+
+def _dict_space(observation: dict[str, Any], batched: bool) -> Any:
+    """The Dict space of an observation, keys in gymnasium's order (sorted, as the env's)."""
+    from gymnasium import spaces
+
+    return spaces.Dict(
+        {
+            key: spaces.Box(-np.inf, np.inf, np.shape(value)[1:] if batched else np.shape(value))
+            for key, value in observation.items()
+        }
+    )
+
+
+def flatten_observation(observation: dict[str, Any], batched: bool = False) -> np.ndarray:
+    """A Dict observation (or a batch of them) flattened as gymnasium's ``FlattenObservation``
+    flattens the env's: the keys in the Dict space's order, each flattened, concatenated."""
+    space = _dict_space(observation, batched)
+    if not batched:
+        from gymnasium import spaces
+
+        return np.asarray(spaces.flatten(space, observation), dtype=np.float32)
+    n = len(next(iter(observation.values())))
+    parts = [np.asarray(observation[key], dtype=np.float32).reshape(n, -1) for key in space]
+    return np.concatenate(parts, axis=1)
+
+
+class FlattenedObservationPolicy:
+    """A model trained on flattened observations (behind ``FlattenObservation``, e.g. CrossQ),
+    made to act on the env's Dict observations: ``predict`` flattens them first."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+
+    def predict(self, observation: Any, deterministic: bool = True, **kwargs: Any) -> Any:
+        """SB3's ``predict`` on the flattened observation (single or batched)."""
+        if isinstance(observation, dict):
+            space = self.model.observation_space
+            batched = _is_batched(observation, space)
+            observation = flatten_observation(observation, batched)
+        return self.model.predict(observation, deterministic=deterministic, **kwargs)
+
+
+def _is_batched(observation: dict[str, Any], flat_space: Any) -> bool:
+    total = sum(int(np.prod(np.shape(v))) for v in observation.values())
+    return total != int(np.prod(flat_space.shape))
+
+
+def as_dict_observation_policy(model: Any) -> Any:
+    """``model`` itself when it takes Dict observations (or is not an SB3 model); wrapped in
+    :class:`FlattenedObservationPolicy` when it was trained on flat Box observations."""
+    from gymnasium import spaces
+
+    space = getattr(model, "observation_space", None)
+    if isinstance(space, spaces.Box) and hasattr(model, "policy"):
+        return FlattenedObservationPolicy(model)
+    return model
 
 
 def evaluate(
@@ -55,9 +114,10 @@ def evaluate(
     kwargs = dict(env_kwargs or {})
     kwargs.pop("task_set", None)
     kwargs.pop("tasks", None)
+    policy = as_dict_observation_policy(model)
     for name in names:
         metrics[name], episodes[name] = evaluate_suite(
-            model, name, episodes_per_task=episodes_per_task, seed=seed, **kwargs
+            policy, name, episodes_per_task=episodes_per_task, seed=seed, **kwargs
         )
     return (metrics, episodes) if return_episodes else metrics
 
@@ -66,7 +126,8 @@ def value_estimates(model: Any, episodes: Sequence[Episode]) -> dict[str, float]
     """The critic's value of the episodes' first states against what the episodes earned.
 
     ``q_s0`` is the mean over episodes of ``min_i Q_i(s_0, pi(s_0))`` (the deterministic action,
-    the one the evaluation flew), ``mc_return_s0`` the mean Monte-Carlo discounted return
+    the one the evaluation flew; for TQC the mean of every critic's quantiles, TQC's own Q),
+    ``mc_return_s0`` the mean Monte-Carlo discounted return
     ``sum_t gamma^t r_t`` of the same episodes. A critic that runs away shows ``q_s0`` far above
     ``mc_return_s0`` while the TD loss stays small (its targets come from the same critic). The
     soft critic's Q also holds the entropy bonus, so expect it slightly above the return. An
@@ -83,14 +144,19 @@ def value_estimates(model: Any, episodes: Sequence[Episode]) -> dict[str, float]
     if not observations or any(o is None for o in observations):
         raise ValueError("value_estimates needs episodes that kept their first observation")
     if isinstance(observations[0], dict):
-        batch = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+        batch: Any = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+        if not hasattr(model.observation_space, "spaces"):  # trained on flat observations
+            batch = flatten_observation(batch, batched=True)
     else:
         batch = np.stack(observations)
     actions, _ = model.predict(batch, deterministic=True)
     obs_tensor, _ = model.policy.obs_to_tensor(batch)
     with th.no_grad():
         action_tensor = th.as_tensor(model.policy.scale_action(actions), device=model.device)
-        q_values = th.cat(model.critic(obs_tensor, action_tensor.float()), dim=1)
-        q_s0 = q_values.min(dim=1).values.mean().item()
+        output = model.critic(obs_tensor, action_tensor.float())
+        if isinstance(output, th.Tensor):  # TQC: (batch, critics, quantiles)
+            q_s0 = output.mean(dim=(1, 2)).mean().item()
+        else:  # one (batch, 1) tensor per critic
+            q_s0 = th.cat(output, dim=1).min(dim=1).values.mean().item()
     returns = [e.discounted_return(model.gamma) for e in episodes]
     return {"q_s0": float(q_s0), "mc_return_s0": float(np.mean(returns))}

@@ -159,7 +159,11 @@ def fine_tune_stage(
         learning_starts = int(ft["model_kwargs"].get("learning_starts", 0))
     model.set_random_seed(FINETUNE_SEED_OFFSET + seed)
     ood_env = make_vec_env(
-        ENV_ID, n_envs=ft["n_envs"], seed=1000 + seed, env_kwargs=ft["env_kwargs"]
+        ENV_ID,
+        n_envs=ft["n_envs"],
+        seed=1000 + seed,
+        env_kwargs=ft["env_kwargs"],
+        wrapper_class=algorithms.get(method).env_wrapper(),
     )
     if config.finetune_critic_warmup:  # the command line's, over the yaml's
         overrides = {"critic_warmup_updates": config.finetune_critic_warmup, **overrides}
@@ -221,7 +225,13 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         kwargs = dict(pre["model_kwargs"])
         if config.pretrain_learning_starts is not None:
             kwargs["learning_starts"] = config.pretrain_learning_starts
-        env = make_vec_env(ENV_ID, n_envs=pre["n_envs"], seed=seed, env_kwargs=pre["env_kwargs"])
+        env = make_vec_env(
+            ENV_ID,
+            n_envs=pre["n_envs"],
+            seed=seed,
+            env_kwargs=pre["env_kwargs"],
+            wrapper_class=algorithms.get(method).env_wrapper(),
+        )
         model = algo_class(pre["policy"], env, seed=seed, device="cpu", **kwargs)
         model.set_logger(_logger(folder / "log_pretrain"))
         start = time.time()

@@ -297,3 +297,18 @@ def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
     recorder = Recorder()
     NormalizedPolicy(recorder, Scale()).predict({"state": 1.0})
     assert recorder.seen == {"state": 2.0}
+
+
+@pytest.mark.parametrize("algo", ["tqc", "crossq"])
+def test_sb3_contrib_baselines_through_every_command(algo, tmp_path):
+    argv = ["train", "--algo", algo, "--env", "MultiTaskQuad-v0", "-n", "200", "-f", str(tmp_path)]
+    assert main([*argv, "--seed", "1", "--eval-freq", "-1", *TINY]) == 0
+    (model,) = tmp_path.glob(f"{algo}/MultiTaskQuad-v0_1/MultiTaskQuad-v0.zip")
+    assert detect_algorithm(model) == algo
+    tuned = tmp_path / "ft.zip"
+    argv = ["finetune", str(model), "-n", "120", "--learning-starts", "100"]
+    assert main([*argv, "--output", str(tuned)]) == 0
+    assert main(["evaluate", str(tuned), "--env-kwargs", "episode_s:0.3"]) == 0
+    assert json.loads((tmp_path / "ft_eval.json").read_text())["algo"] == algo
+    argv = ["render", str(tuned), "--out", str(tmp_path / "r"), "--max-tasks", "1"]
+    assert main([*argv, "--frame-skip", "10", "--env-kwargs", "episode_s:0.3"]) == 0

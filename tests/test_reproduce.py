@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 
+from sb3_repmt import algorithms
 from sb3_repmt.cli import main
 from sb3_repmt.protocol import ProtocolConfig, run_dir
 from sb3_repmt.report import first_reaching, load_run, read_curve, table_markdown
@@ -36,7 +37,7 @@ def test_smoke_protocol_writes_every_report_file(smoke):
     ):
         assert (smoke / name).is_file(), name
     results = json.loads((smoke / "results.json").read_text())
-    assert {r["method"] for r in results["runs"]} == {"repmt_sac", "ctrl_sac", "sac"}
+    assert [r["method"] for r in results["runs"]] == algorithms.names()  # every registered one
     assert results["versions"]["torch"] and results["config"]["pretrain_steps"] == 800
     run = results["runs"][0]
     assert set(run) >= {

@@ -442,7 +442,7 @@ class RepresentationSAC(SAC):
         file = next((p for p in (Path(path), Path(f"{os.fspath(path)}.zip")) if p.is_file()), None)
         if file is None:
             return
-        from sb3_repmt.evaluation import algorithm_classes, detect_algorithm
+        from sb3_repmt.algorithms import algorithm_classes, detect_algorithm
 
         try:
             found = detect_algorithm(file)
