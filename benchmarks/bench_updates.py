@@ -1,4 +1,4 @@
-"""Gradient updates per second of RepMTSAC, CTRLSAC and SB3's SAC, in one run.
+"""Gradient updates per second of RepMTSAC, CTRLSAC, SB3's SAC, TQC and CrossQ, in one run.
 
 The three algorithms get the same hidden widths and batch size, and a replay buffer of random
 transitions on a Dict space of the sizes of MultiTaskQuad-v0 (state 13, task 7, reference 60,
@@ -6,10 +6,14 @@ action 4), so the environment is not needed. Each repeat times ``model.train(gra
 for every algorithm in turn (interleaved, so drifts of a shared machine hit all alike); the table
 gives the median over repeats of the wall time per update and its ratio to SAC, and the same for
 the process CPU time (less sensitive to other processes on a shared machine). "SAC-fused" is SB3's
-SAC with the fused Adam that RepMTSAC and CTRLSAC use by default (PyTorch >= 2.4).
+SAC with the fused Adam that RepMTSAC and CTRLSAC use by default (PyTorch >= 2.4). TQC and
+CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation (as the
+package trains it) and is also timed with each critic width of ``--crossq-qf`` (its library
+default is 1024, its paper's 2048).
 
     python benchmarks/bench_updates.py                  # default sizes, 1 thread
     python benchmarks/bench_updates.py --net-arch 64 64 --feature-dim 64
+    python benchmarks/bench_updates.py --net-arch 128 128 --crossq-qf 256 1024 2048
 """
 
 import argparse
@@ -21,6 +25,8 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from gymnasium.wrappers import FlattenObservation
+from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
@@ -48,14 +54,17 @@ class QuadSizedEnv(gym.Env):
 
 def fill_buffer(model: BaseAlgorithm, n: int, rng: np.random.Generator) -> None:
     obs_space = model.observation_space
-    assert isinstance(obs_space, spaces.Dict)
+
+    def sample() -> Any:
+        if isinstance(obs_space, spaces.Dict):
+            return {
+                k: rng.standard_normal((1, *s.shape)).astype(np.float32)
+                for k, s in obs_space.items()
+            }
+        return rng.standard_normal((1, *obs_space.shape)).astype(np.float32)
+
     for _ in range(n):
-        obs = {
-            k: rng.standard_normal((1, *s.shape)).astype(np.float32) for k, s in obs_space.items()
-        }
-        next_obs = {
-            k: rng.standard_normal((1, *s.shape)).astype(np.float32) for k, s in obs_space.items()
-        }
+        obs, next_obs = sample(), sample()
         action = rng.uniform(-1, 1, (1, 4)).astype(np.float32)
         model.replay_buffer.add(obs, next_obs, action, rng.uniform(0, 1, 1), np.zeros(1), [{}])  # type: ignore[union-attr]
 
@@ -71,6 +80,9 @@ def main() -> None:
         "--feature-dim", type=int, default=None, help="phi dimension (default: the policy's)"
     )
     parser.add_argument("--w-arch", type=int, nargs="*", default=None, help="RepMT w hidden widths")
+    parser.add_argument(
+        "--crossq-qf", type=int, nargs="*", default=[], help="more CrossQ critic widths to time"
+    )
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--steps", type=int, default=50, help="gradient steps per timing")
     parser.add_argument("--repeats", type=int, default=7)
@@ -96,7 +108,19 @@ def main() -> None:
             "RepMTPolicy", env, policy_kwargs={**repmt_kwargs, "independent_phi": False}, **common
         ),
         "CTRLSAC": CTRLSAC("CTRLPolicy", env, policy_kwargs=representation_kwargs, **common),
+        "TQC": TQC("MultiInputPolicy", env, policy_kwargs=dict(net_arch=args.net_arch), **common),
+        "CrossQ": CrossQ(
+            "MlpPolicy",
+            FlattenObservation(env),
+            policy_kwargs=dict(net_arch=args.net_arch),
+            **common,
+        ),
     }
+    for width in args.crossq_qf:
+        arch = dict(pi=args.net_arch, qf=[width, width])
+        models[f"CrossQ-qf{width}"] = CrossQ(
+            "MlpPolicy", FlattenObservation(env), policy_kwargs=dict(net_arch=arch), **common
+        )
     rng = np.random.default_rng(0)
     for model in models.values():
         model.set_logger(Logger(folder=None, output_formats=[]))
@@ -119,14 +143,14 @@ def main() -> None:
         f"steps={args.steps} repeats={args.repeats}"
     )
     print(
-        f"{'algorithm':<12} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
+        f"{'algorithm':<14} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
         f"{'cpu ms':>7} {'x SAC':>7}"
     )
     sac_ms, sac_cpu = statistics.median(wall["SAC"]), statistics.median(cpu["SAC"])
     for name in models:
         ms, cpu_ms = statistics.median(wall[name]), statistics.median(cpu[name])
         print(
-            f"{name:<12} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
+            f"{name:<14} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
             f"{cpu_ms:>7.2f} {cpu_ms / sac_cpu:>7.2f}"
         )
 
