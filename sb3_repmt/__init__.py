@@ -8,13 +8,17 @@ need the simulator.
 from __future__ import annotations
 
 import importlib
+from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
 import multitask_quad  # noqa: F401  (registers MultiTaskQuad-v0)
 from sb3_repmt.ctrl_sac import CTRLSAC, CTRLPolicy
 from sb3_repmt.repmt_sac import RepMTPolicy, RepMTSAC
 
-__version__ = "0.1.0"
+try:
+    __version__ = version("sb3-repmt")  # the one version number is setup.cfg's
+except PackageNotFoundError:  # imported from a source tree that was never installed
+    __version__ = "0+unknown"
 
 _LAZY = {
     "evaluate": "sb3_repmt.evaluation",

@@ -511,6 +511,22 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> None:
+    """Build one table and one set of figures from protocol folders (merged)."""
+    from sb3_repmt.report import merge_reports
+
+    if len(args.folders) > 1 and args.out is None:
+        raise CLIError("give --out MERGED to merge several protocol folders")
+    out = args.out or args.folders[0]
+    _output_folder(out, "--out")
+    try:
+        results = merge_reports(args.folders, out)
+    except ValueError as error:
+        raise CLIError(str(error)) from None
+    methods = sorted({r["method"] for r in results["runs"]})
+    print(f"{len(results['runs'])} runs of {methods} in {out}/ (table.md, results.json, *.png)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every command but ``train`` (which is rl-zoo3's)."""
     parser = argparse.ArgumentParser(
@@ -626,6 +642,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="first N fine-tuning updates train only the critic (default 0)",
     )
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser(
+        "report",
+        help="one table and set of figures from protocol folders (merges machines' runs)",
+        description=(
+            "Rebuild the report of a protocol folder, or merge several folders run on different "
+            "machines (same budgets) into one table and one set of figures. Trains nothing."
+        ),
+    )
+    p.add_argument("folders", nargs="+", metavar="DIR", help="protocol (--out) folders")
+    p.add_argument("--out", help="where the merged report goes (default: the one DIR)")
+    p.set_defaults(func=cmd_report)
     return parser
 
 

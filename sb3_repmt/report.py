@@ -185,6 +185,7 @@ def write_report(
     unfinished: Sequence[str] = (),
     runs: Sequence[dict[str, Any]] | None = None,
     folders: dict[str, Path] | None = None,
+    merged_from: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Write ``results.json``, ``table.md`` and the figures from the finished runs.
 
@@ -195,6 +196,7 @@ def write_report(
     :param runs: the finished runs (default: read from ``config.out``).
     :param folders: per method, the run folder whose OOD paths are drawn (default: seed 0's, or
         the method's first seed, under ``config.out``).
+    :param merged_from: the protocol folders a merged report was built from (recorded).
     """
     from sb3_repmt.zoo import model_settings
 
@@ -218,6 +220,7 @@ def write_report(
         "versions": _versions(),
         "wall_s_last_call": wall_s,
         "unfinished": list(unfinished),
+        **({"merged_from": list(merged_from)} if merged_from else {}),
         "runs": runs,
     }
     write_json(out / "results.json", results)
@@ -245,3 +248,94 @@ def write_report(
         report_figures.training_diagnostics(runs, config.methods, out / "training_log.png")
     report_figures.task_family(out / "task_family.png")
     return results
+
+
+# Config fields that must agree for runs of several protocol folders to share one table.
+_BUDGET_FIELDS = (
+    "pretrain_steps",
+    "finetune_steps",
+    "eval_every",
+    "finetune_eval_every",
+    "episodes_per_task",
+    "pretrain_learning_starts",
+    "finetune_learning_starts",
+    "finetune_critic_warmup",
+)
+
+
+def folder_runs(folder: Path) -> dict[tuple[str, int], tuple[Path, dict[str, Any]]]:
+    """The finished runs in a protocol folder, by (method, seed), with their run folders."""
+    runs = {}
+    for run_folder in sorted((folder / "runs").glob("*_seed*")):
+        method, _, seed = run_folder.name.rpartition("_seed")
+        if method not in algorithms.ALGORITHMS or not seed.isdigit():
+            continue
+        run = load_run(run_folder)
+        if run is not None:
+            runs[(method, int(seed))] = (run_folder, run)
+    return runs
+
+
+def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
+    """One table and one set of figures from protocol folders run on different machines.
+
+    The folders must have run the same budgets (``_BUDGET_FIELDS``) and hyperparameter files;
+    a (method, seed) found in two folders must have the same metrics there (then it is counted
+    once). ``out`` may be one of the sources (a report rebuilt in place).
+
+    :return: the merged results (also written to ``<out>/results.json``).
+    :raises ValueError: for a folder that is not a protocol folder, budgets that differ, or a
+        run whose metrics differ between two folders.
+    """
+    folders = [Path(f) for f in sources]
+    if not folders:
+        raise ValueError("give at least one protocol folder")
+    configs = []
+    for folder in folders:
+        config = read_json(folder / "config.json")
+        if config is None:
+            raise ValueError(f"{folder} has no readable config.json: not a protocol folder")
+        configs.append(config)
+    first = configs[0]
+    for folder, config in zip(folders[1:], configs[1:], strict=True):
+        differ = [k for k in (*_BUDGET_FIELDS, "conf_dir") if config.get(k) != first.get(k)]
+        if differ:
+            raise ValueError(
+                f"{folder} ran other settings than {folders[0]} ({differ}): its runs cannot "
+                "share a table"
+            )
+    merged: dict[tuple[str, int], tuple[Path, dict[str, Any]]] = {}
+    for folder in folders:
+        for key, (run_folder, run) in folder_runs(folder).items():
+            if key in merged:
+                other = merged[key][1]
+                if any(run[k] != other[k] for k in ("source", "id", "ood_before", "ood_after")):
+                    raise ValueError(
+                        f"{key[0]} seed {key[1]} is in {merged[key][0]} and {run_folder} with "
+                        "different metrics; remove one"
+                    )
+                continue
+            merged[key] = (run_folder, run)
+    methods = [m for m in algorithms.names() if any(k[0] == m for k in merged)]
+    seeds = sorted({seed for _, seed in merged})
+    if not merged:
+        raise ValueError(f"no finished run in {[str(f) for f in folders]}")
+    config = ProtocolConfig(
+        out=str(out),
+        methods=methods,
+        seeds=seeds,
+        workers=1,
+        conf_dir=first.get("conf_dir"),
+        **{k: first[k] for k in _BUDGET_FIELDS if k in first},
+    )
+    ordered = sorted(merged, key=lambda k: (methods.index(k[0]), k[1]))
+    figures: dict[str, Path] = {}
+    for method, seed in ordered:
+        figures.setdefault(method, merged[(method, seed)][0])
+    Path(out).mkdir(parents=True, exist_ok=True)
+    return write_report(
+        config,
+        runs=[merged[k][1] for k in ordered],
+        folders=figures,
+        merged_from=[str(f) for f in folders],
+    )

@@ -18,13 +18,6 @@ from sb3_repmt.report import first_reaching, load_run, read_curve, table_markdow
 from sb3_repmt.reproduce import run_protocol
 
 
-@pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    out = tmp_path_factory.mktemp("protocol")
-    assert main(["reproduce", "--out", str(out), "--smoke", "--workers", "2"]) == 0
-    return out
-
-
 def test_smoke_protocol_writes_every_report_file(smoke):
     for name in (
         "results.json",
