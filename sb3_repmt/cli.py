@@ -498,8 +498,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         config = ProtocolConfig(out=args.out, **overrides)
     try:
         config.validate()
-        run_protocol(config)
-    except (ValueError, ProtocolBusy) as error:
+        run_protocol(config, backend=args.backend, address=args.address)
+    except (ValueError, ProtocolBusy, ImportError) as error:
         raise CLIError(str(error)) from None
     except ProtocolInterrupted as interrupt:
         print(f"sb3-repmt: {interrupt}", file=sys.stderr)
@@ -632,6 +632,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes-per-task", type=int, help="final evaluations (default 2)")
     p.add_argument("--workers", type=int, help="parallel runs (default: one per core)")
     p.add_argument("--smoke", action="store_true", help="a budget of a couple of minutes")
+    p.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help="local: worker processes here (default); ray: one Ray task per run (the ray extra)",
+    )
+    p.add_argument(
+        "--address", help="the Ray cluster to use (default: a local Ray instance of --workers CPUs)"
+    )
     p.add_argument(
         "--conf-dir", help="folder of <method>[_finetune].yml files replacing the shipped ones"
     )

@@ -24,10 +24,14 @@ What the runner guarantees:
 
 from __future__ import annotations
 
+import io
 import json
 import multiprocessing
 import os
+import shutil
 import signal
+import tarfile
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -49,7 +53,10 @@ from sb3_repmt.protocol import (
     write_json,
 )
 
+BACKENDS = ("local", "ray")
+
 __all__ = [
+    "BACKENDS",
     "ENV_ID",
     "ProtocolBusy",
     "ProtocolConfig",
@@ -347,9 +354,20 @@ def _folder_lock(out: Path) -> Iterator[None]:
         lock.release()
 
 
-def run_protocol(config: ProtocolConfig, log: Callable[[str], Any] = print) -> dict[str, Any]:
+def run_protocol(
+    config: ProtocolConfig,
+    log: Callable[[str], Any] = print,
+    backend: str = "local",
+    address: str | None = None,
+) -> dict[str, Any]:
     """Run every unfinished run in parallel worker processes, then write the report files.
 
+    :param backend: ``"local"``: ``config.workers`` spawned processes on this machine;
+        ``"ray"``: one Ray task per run, reserving one CPU, on the Ray cluster at ``address``
+        (None: a local Ray instance with ``config.workers`` CPUs). A Ray task gets the run's
+        folder as it stands on this machine and sends it back when the run ends, so results,
+        resume and the report are the same as with the local backend.
+    :param address: the Ray cluster (``ray.init(address=...)``), for ``backend="ray"``.
     :return: the results (also written to ``<out>/results.json``).
     :raises ProtocolBusy: if another runner works in ``config.out``.
     :raises ProtocolInterrupted: on SIGTERM or SIGINT, after the workers ended and the report
@@ -358,6 +376,10 @@ def run_protocol(config: ProtocolConfig, log: Callable[[str], Any] = print) -> d
     """
     from sb3_repmt.report import write_report
 
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; accepted: {list(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ValueError("address is for backend='ray'")
     config.validate()
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -384,7 +406,9 @@ def run_protocol(config: ProtocolConfig, log: Callable[[str], Any] = print) -> d
         started = time.time()
         failures: dict[tuple[str, int], str] = {}
         try:
-            if todo:
+            if todo and backend == "ray":
+                _run_on_ray(config, todo, failures, log, address)
+            elif todo:
                 _run_in_pool(config, todo, len(runs) - len(todo), len(runs), failures, log)
         except ProtocolInterrupted as interrupt:
             unfinished = [
@@ -429,20 +453,11 @@ def _run_in_pool(
             for run in [r for r, result in pending.items() if result.ready()]:
                 result = pending.pop(run)
                 done_count += 1
-                method, seed = run
                 try:
-                    m = result.get()
+                    _log_done(run, result.get(), log)
                 except Exception as error:  # one failed run must not lose the others
                     failures[run] = repr(error)
-                    log(f"FAILED {method} seed {seed}: {error!r}")
-                    continue
-                for note in m["notes"]:
-                    log(f"{method} seed {seed}: {note}")
-                log(
-                    f"done {method} seed {seed}: source success "
-                    f"{m['source']['success_rate']:.0%}, OOD after "
-                    f"{m['ood_after']['success_rate']:.0%}"
-                )
+                    log(f"FAILED {run[0]} seed {run[1]}: {error!r}")
             if pending and time.time() - last_line >= 30:
                 last_line = time.time()
                 running = [
@@ -457,3 +472,98 @@ def _run_in_pool(
         raise
     finally:
         pool.join()
+
+
+def _log_done(run: tuple[str, int], metrics: dict[str, Any], log: Callable[[str], Any]) -> None:
+    method, seed = run
+    for note in metrics["notes"]:
+        log(f"{method} seed {seed}: {note}")
+    log(
+        f"done {method} seed {seed}: source success {metrics['source']['success_rate']:.0%}, "
+        f"OOD after {metrics['ood_after']['success_rate']:.0%}"
+    )
+
+
+def _pack(folder: Path) -> bytes:
+    """A run folder as a gzipped tar (empty when the folder does not exist)."""
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w:gz") as archive:
+        if folder.is_dir():
+            for path in sorted(folder.iterdir()):
+                archive.add(path, arcname=path.name)
+    return buffer.getvalue()
+
+
+def _unpack(data: bytes, folder: Path) -> None:
+    """Replace ``folder``'s files by those of a :func:`_pack` archive: extracted beside, then
+    each moved in with a rename (every file atomic, as the runner writes them)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".incoming-", dir=folder.parent))
+    try:
+        with tarfile.open(fileobj=io.BytesIO(data), mode="r:gz") as archive:
+            archive.extractall(staging, filter="data")
+        for path in sorted(staging.iterdir()):
+            target = folder / path.name
+            if path.is_dir():
+                shutil.rmtree(target, ignore_errors=True)
+            os.replace(path, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _ray_run_one(
+    config: ProtocolConfig, method: str, seed: int, folder_archive: bytes
+) -> tuple[dict[str, Any], bytes]:
+    """One run in a Ray worker, in a scratch copy of its folder; returns the metrics and the
+    run folder as it ends."""
+    with tempfile.TemporaryDirectory(prefix="sb3-repmt-") as scratch:
+        local = ProtocolConfig(**{**config.__dict__, "out": scratch})
+        folder = run_dir(local, method, seed)
+        _unpack(folder_archive, folder)
+        metrics = run_one(local, method, seed)
+        return metrics, _pack(folder)
+
+
+def _run_on_ray(
+    config: ProtocolConfig,
+    todo: Sequence[tuple[str, int]],
+    failures: dict[tuple[str, int], str],
+    log: Callable[[str], Any],
+    address: str | None,
+) -> None:
+    """Run ``todo`` as Ray tasks (one CPU each, a fresh worker process per run)."""
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("the ray backend needs ray: pip install 'sb3-repmt[ray]'") from None
+    started_here = not ray.is_initialized()
+    if started_here:
+        kwargs: dict[str, Any] = {"address": address, "include_dashboard": False}
+        if address is None:  # a local instance: its workers at normal priority (Ray's is 15)
+            kwargs["num_cpus"] = config.workers
+            kwargs["_system_config"] = {"worker_niceness": 0}
+        ray.init(**kwargs, log_to_driver=False, configure_logging=False)
+    task = ray.remote(num_cpus=1, max_calls=1)(_ray_run_one)
+    pending = {task.remote(config, m, s, _pack(run_dir(config, m, s))): (m, s) for m, s in todo}
+    cpus = ray.cluster_resources().get("CPU", 0)
+    log(f"running {len(pending)} runs as Ray tasks on a cluster of {cpus:.0f} CPUs")
+    try:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            for ref in ready:
+                run = pending.pop(ref)
+                try:
+                    metrics, archive = ray.get(ref)
+                except Exception as error:  # one failed run must not lose the others
+                    failures[run] = repr(error)
+                    log(f"FAILED {run[0]} seed {run[1]}: {error!r}")
+                    continue
+                _unpack(archive, run_dir(config, *run))
+                _log_done(run, metrics, log)
+    except BaseException:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started_here:
+            ray.shutdown()

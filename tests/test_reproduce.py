@@ -282,3 +282,25 @@ def test_value_estimates_compare_the_critic_with_the_episodes_returns():
     with pytest.raises(ValueError, match="first observation"):
         e.first_observation = None
         value_estimates(model, [e])
+
+
+def test_ray_backend_gives_the_process_pool_metrics(smoke, tmp_path):
+    """Each run as a Ray task on a local instance (2 CPUs): the same --out layout and the same
+    metrics as the process pool, and resume works across the backends."""
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    argv = ["reproduce", "--out", str(out), "--smoke", "--methods", "sac", "tqc", "--workers", "2"]
+    # tqc seed 0's pretraining came from the process pool: the Ray task resumes it.
+    (out / "runs").mkdir(parents=True)
+    source = run_dir(smoke, "tqc", 0)
+    target = run_dir(out, "tqc", 0)
+    target.mkdir()
+    for name in ("pretrained.zip", "eval_pretrained.json", "curve_pretrain.jsonl"):
+        (target / name).write_bytes((source / name).read_bytes())
+    assert main([*argv, "--backend", "ray"]) == 0
+    for method in ("sac", "tqc"):
+        same_metrics(load_run(run_dir(out, method, 0)), load_run(run_dir(smoke, method, 0)))
+        assert (run_dir(out, method, 0) / "finetuned.zip").is_file()
+    results = json.loads((out / "results.json").read_text())
+    assert [r["method"] for r in results["runs"]] == ["sac", "tqc"]
+    assert main([*argv, "--address", "auto"]) == 2  # an address is for the ray backend
