@@ -89,3 +89,24 @@ def test_shipped_settings_build_a_model(algo):
     model = algorithm_classes()[algo](settings["policy"], env, **settings["model_kwargs"])
     assert model.batch_size == 256 and model.policy.net_arch == [128, 128]
     assert model_settings(algo, finetune=True)["env_kwargs"] == {"task_set": "ood"}
+
+
+def test_optimize_shares_one_study_through_an_rdb_storage(tmp_path, monkeypatch):
+    """Two `train -optimize` calls (as two machines would) on one Optuna RDB storage add their
+    trials to the same study, with the representation hyperparameters sampled."""
+    import optuna
+
+    from sb3_repmt.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    argv = ["train", "--algo", "repmt_sac", "--env", "MultiTaskQuad-v0", "-n", "300"]
+    argv += ["-optimize", "--n-trials", "1", "--n-jobs", "1", "--sampler", "random"]
+    argv += ["--pruner", "none", "--n-evaluations", "1", "--eval-episodes", "1"]
+    argv += ["--storage", storage, "--study-name", "shared", "--env-kwargs", "episode_s:0.3"]
+    argv += ["-params", "learning_starts:100", "buffer_size:1000", "n_envs:1"]
+    for seed in ("1", "2"):
+        assert main([*argv, "--seed", seed, "-f", str(tmp_path / f"logs{seed}")]) == 0
+    study = optuna.load_study(study_name="shared", storage=storage)
+    assert [t.state for t in study.trials] == [optuna.trial.TrialState.COMPLETE] * 2
+    assert all("contrastive_temperature" in t.params for t in study.trials)
