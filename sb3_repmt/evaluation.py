@@ -102,7 +102,8 @@ def evaluate(
     :param env_kwargs: MultiTaskQuad keyword arguments (``action_mode`` must match training).
     :param return_episodes: also return the episodes (paths, rewards) per task set.
     :return: per task set: ``mean_reward``, ``std_reward``, ``success_rate``,
-        ``mean_rms_error``, ``mean_max_error``, ``crash_rate``, ``episodes``.
+        ``mean_rms_error``, ``mean_max_error``, ``crash_rate``, ``episodes``, and per suite task
+        ``task_success`` and ``task_reward`` (lists in the suite's order).
     """
     names = [task_set] if isinstance(task_set, str) else list(task_set)
     if not names:
@@ -116,10 +117,23 @@ def evaluate(
     kwargs.pop("tasks", None)
     policy = as_dict_observation_policy(model)
     for name in names:
-        metrics[name], episodes[name] = evaluate_suite(
+        summary, episodes[name] = evaluate_suite(
             policy, name, episodes_per_task=episodes_per_task, seed=seed, **kwargs
         )
+        metrics[name] = {**summary, **per_task_scores(episodes[name], episodes_per_task)}
     return (metrics, episodes) if return_episodes else metrics
+
+
+def per_task_scores(episodes: Sequence[Episode], episodes_per_task: int) -> dict[str, Any]:
+    """Per suite task (the episodes come task by task), the success rate and mean reward:
+    ``task_success``, ``task_reward`` (what the report's stratified bootstrap resamples)."""
+    groups = [
+        episodes[i : i + episodes_per_task] for i in range(0, len(episodes), episodes_per_task)
+    ]
+    return {
+        "task_success": [float(np.mean([e.success for e in g])) for g in groups],
+        "task_reward": [float(np.mean([e.episode_return for e in g])) for g in groups],
+    }
 
 
 def value_estimates(model: Any, episodes: Sequence[Episode]) -> dict[str, float]:

@@ -108,7 +108,114 @@ def read_train_log(path: Path) -> dict[str, list[float | None]]:
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
-    return float(np.mean(values)), float(np.std(values))
+    """Mean and sample standard deviation (ddof 1; 0 for a single value)."""
+    std = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    return float(np.mean(values)), std
+
+
+def iqm_interval(
+    scores: np.ndarray, confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0
+) -> dict[str, float | None]:
+    """The interquartile mean of a (runs, tasks) score matrix, with a stratified-bootstrap
+    confidence interval (Agarwal et al. 2021, the rliable recipe).
+
+    The IQM is the mean of the middle 50% of all run x task scores. The bootstrap resamples
+    the runs independently within each task (scipy's multi-sample bootstrap, one sample per
+    task), percentile interval. rliable itself is not used: its 1.2 release pins ``arch < 8``,
+    which fails to import with pandas 3.
+
+    :return: ``iqm``, ``low``, ``high`` (the interval is None with a single run).
+    """
+    from scipy import stats
+
+    scores = np.asarray(scores, dtype=float)
+    iqm = float(stats.trim_mean(scores.ravel(), 0.25))
+    if scores.shape[0] < 2:
+        return {"iqm": iqm, "low": None, "high": None}
+    if np.ptp(scores) == 0:  # every resample gives the same value
+        return {"iqm": iqm, "low": iqm, "high": iqm}
+
+    def statistic(*columns: np.ndarray, axis: int = -1) -> np.ndarray:
+        matrix = np.stack(columns, axis=-1)  # (..., runs, tasks)
+        return stats.trim_mean(matrix.reshape(*matrix.shape[:-2], -1), 0.25, axis=-1)
+
+    result = stats.bootstrap(
+        tuple(scores[:, j] for j in range(scores.shape[1])),
+        statistic,
+        n_resamples=n_resamples,
+        confidence_level=confidence,
+        vectorized=True,
+        paired=False,
+        method="percentile",
+        rng=np.random.default_rng(seed),
+    )
+    interval = result.confidence_interval
+    return {"iqm": iqm, "low": float(interval.low), "high": float(interval.high)}
+
+
+TABLE_COLUMNS = (
+    ("source", "Source"),
+    ("id", "ID"),
+    ("ood_before", "OOD (before)"),
+    ("ood_after", "OOD (after)"),
+)
+
+
+def intervals(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
+    """Per method and column, the IQM of success (%) and reward over runs x suite tasks, with
+    95% stratified-bootstrap intervals (:func:`iqm_interval`); runs evaluated before per-task
+    scores were kept are left out."""
+    out: dict[str, Any] = {}
+    for method in methods:
+        mine = [r for r in runs if r["method"] == method]
+        for key, _ in TABLE_COLUMNS:
+            rows = [r[key] for r in mine if "task_success" in r[key]]
+            if not rows or len({len(row["task_success"]) for row in rows}) != 1:
+                continue
+            out.setdefault(method, {})[key] = {
+                "runs": len(rows),
+                "success": iqm_interval(100 * np.array([row["task_success"] for row in rows])),
+                "reward": iqm_interval(np.array([row["task_reward"] for row in rows])),
+            }
+    return out
+
+
+def interval_markdown(estimates: dict[str, Any], methods: Sequence[str]) -> str:
+    """The IQM table: success (%) IQM [95% CI] per column."""
+
+    def cell(e: dict[str, float | None]) -> str:
+        if e["low"] is None:
+            return f"{e['iqm']:.1f}"
+        return f"{e['iqm']:.1f} [{e['low']:.1f}, {e['high']:.1f}]"
+
+    header = "| Method | runs | " + " | ".join(f"{t} S (%)" for _, t in TABLE_COLUMNS) + " |"
+    lines = [header, "|" + "---|" * (2 + len(TABLE_COLUMNS))]
+    for method in methods:
+        if method not in estimates:
+            continue
+        mine = estimates[method]
+        runs = max(v["runs"] for v in mine.values())
+        cells = [algorithms.label(method), str(runs)]
+        cells += [cell(mine[k]["success"]) if k in mine else "-" for k, _ in TABLE_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def controller_reference() -> dict[str, dict[str, float]]:
+    """The classical cascaded controller on every suite (one episode per task): the reference
+    line of the figures and the last row of the table."""
+    from multitask_quad.controller import CascadedController
+    from multitask_quad.env import MultiTaskQuadEnv
+    from multitask_quad.rollout import evaluate_suite
+
+    env = MultiTaskQuadEnv()
+    try:
+        controller = CascadedController.for_env(env)
+        return {
+            name: evaluate_suite(controller, name, env=env)[0] for name in ("source", "id", "ood")
+        }
+    finally:
+        env.close()
 
 
 def first_reaching(curve: Sequence[dict[str, Any]], success: float = 0.9) -> dict[str, Any] | None:
@@ -120,13 +227,8 @@ def first_reaching(curve: Sequence[dict[str, Any]], success: float = 0.9) -> dic
 
 
 def table_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
-    """Table 1's layout: mean +- std over seeds of reward R and success S (%)."""
-    columns = [
-        ("source", "Source"),
-        ("id", "ID"),
-        ("ood_before", "OOD (before)"),
-        ("ood_after", "OOD (after)"),
-    ]
+    """Table 1's layout: mean +- sample std over seeds of reward R and success S (%)."""
+    columns = TABLE_COLUMNS
     header = "| Method | seeds | " + " | ".join(f"{t} R | {t} S (%)" for _, t in columns) + " |"
     lines = [header, "|" + "---|" * (2 + 2 * len(columns))]
     for method in methods:
@@ -208,6 +310,8 @@ def write_report(
             seeds = sorted(r["seed"] for r in runs if r["method"] == method)
             if seeds:
                 folders[method] = run_dir(config, method, seeds[0])
+    estimates = intervals(runs, config.methods)
+    controller = controller_reference()
     results = {
         "config": asdict(config),
         "hyperparameters": {
@@ -221,14 +325,24 @@ def write_report(
         "wall_s_last_call": wall_s,
         "unfinished": list(unfinished),
         **({"merged_from": list(merged_from)} if merged_from else {}),
+        "intervals": estimates,
+        "controller": controller,
         "runs": runs,
     }
     write_json(out / "results.json", results)
     table = table_markdown(runs, config.methods)
     speed = speed_markdown(runs, config.methods)
+    reference = " | ".join(
+        f"{controller[k]['mean_reward']:.1f} | {100 * controller[k]['success_rate']:.1f}"
+        for k in ("source", "id", "ood", "ood")
+    )
     text = (
-        "## Table 1 layout (mean ± std over seeds; R = episode reward, S = success %)\n\n"
+        "## Table 1 layout (mean ± sample std over seeds; R = episode reward, S = success %)\n\n"
         + table
+        + f"| *classical controller (reference)* | - | {reference} |\n"
+        + "\n## Success (%), interquartile mean over seeds x suite tasks, [95% stratified "
+        "bootstrap interval]\n\n"
+        + interval_markdown(estimates, config.methods)
         + "\n## Time to 90% success on the source suite (pretraining curves)\n\n"
         + speed
         + (
@@ -242,8 +356,12 @@ def write_report(
     from sb3_repmt import report_figures
 
     if runs:
-        report_figures.learning_curves(runs, config.methods, out / "learning_curves.png")
-        report_figures.finetune_curves(runs, config.methods, out / "finetune_curves.png")
+        report_figures.learning_curves(
+            runs, config.methods, out / "learning_curves.png", reference=controller["source"]
+        )
+        report_figures.finetune_curves(
+            runs, config.methods, out / "finetune_curves.png", reference=controller["ood"]
+        )
         report_figures.ood_trajectories(folders, out / "ood_trajectories.png")
         report_figures.training_diagnostics(runs, config.methods, out / "training_log.png")
     report_figures.task_family(out / "task_family.png")

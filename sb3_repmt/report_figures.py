@@ -32,13 +32,33 @@ def _plot_mean_spread(
     n = min(len(c) for c in curves)
     steps = np.array([row["steps"] for row in curves[0][:n]])
     values = np.array([[row[metric] for row in c[:n]] for c in curves])
-    label = f"{spec.label} ({len(curves)} seeds)"
-    ax.plot(steps, values.mean(axis=0), label=label, color=spec.color)
-    ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.2, color=spec.color)
+    label = f"{spec.label} ({len(curves)} seed{'s' if len(curves) > 1 else ''})"
+    mean = values.mean(axis=0)
+    std = values.std(axis=0, ddof=1) if len(curves) > 1 else np.zeros_like(mean)
+    ax.plot(steps, mean, label=label, color=spec.color)
+    ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=spec.color)
+
+
+def _steps_axis(ax: Any) -> None:
+    """Env steps as readable ticks (50k, 1.5M)."""
+    from matplotlib.ticker import FuncFormatter
+
+    def short(x: float, _: Any) -> str:
+        if abs(x) >= 1e6:
+            return f"{x / 1e6:g}M"
+        return f"{x / 1e3:g}k" if abs(x) >= 1e3 else f"{x:g}"
+
+    ax.xaxis.set_major_formatter(FuncFormatter(short))
+    ax.set_xlabel("env steps")
 
 
 def _two_panel_curves(
-    runs: Sequence[dict[str, Any]], methods: Sequence[str], key: str, title: str, path: Path
+    runs: Sequence[dict[str, Any]],
+    methods: Sequence[str],
+    key: str,
+    title: str,
+    path: Path,
+    reference: dict[str, float] | None = None,
 ) -> None:
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
@@ -47,27 +67,44 @@ def _two_panel_curves(
         if curves:
             _plot_mean_spread(axes[0], curves, "success_rate", method)
             _plot_mean_spread(axes[1], curves, "mean_reward", method)
+    if reference is not None:
+        for ax, metric in zip(axes, ("success_rate", "mean_reward"), strict=True):
+            ax.axhline(reference[metric], color="k", ls="--", lw=1, label="classical controller")
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(-0.05, 1.05)
     axes[1].set_ylabel("episode reward")
+    axes[1].set_ylim(bottom=0)
     for ax in axes:
-        ax.set_xlabel("env steps")
+        _steps_axis(ax)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(title + " (line: mean over seeds, band: min-max)")
+    fig.suptitle(title + " (line: mean over seeds, band: ± sample std)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def learning_curves(runs: Sequence[dict[str, Any]], methods: Sequence[str], path: Path) -> None:
-    """Source-suite success and reward during pretraining."""
-    _two_panel_curves(runs, methods, "curve_pretrain", "Pretraining on source tasks", path)
+def learning_curves(
+    runs: Sequence[dict[str, Any]],
+    methods: Sequence[str],
+    path: Path,
+    reference: dict[str, float] | None = None,
+) -> None:
+    """Source-suite success and reward during pretraining (``reference``: the classical
+    controller's source-suite metrics, drawn dashed)."""
+    title = "Pretraining on source tasks"
+    _two_panel_curves(runs, methods, "curve_pretrain", title, path, reference)
 
 
-def finetune_curves(runs: Sequence[dict[str, Any]], methods: Sequence[str], path: Path) -> None:
-    """OOD-suite success and reward during fine-tuning."""
-    _two_panel_curves(runs, methods, "curve_finetune", "Fine-tuning on OOD tasks", path)
+def finetune_curves(
+    runs: Sequence[dict[str, Any]],
+    methods: Sequence[str],
+    path: Path,
+    reference: dict[str, float] | None = None,
+) -> None:
+    """OOD-suite success and reward during fine-tuning (``reference``: the classical
+    controller's OOD-suite metrics, drawn dashed)."""
+    _two_panel_curves(runs, methods, "curve_finetune", "Fine-tuning on OOD tasks", path, reference)
 
 
 def ood_trajectories(folders: dict[str, Path], path: Path) -> None:
@@ -168,7 +205,7 @@ def training_diagnostics(
             first = False
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_title("Q(s0) - Monte-Carlo return (evaluations)", fontsize=10)
-    ax.set_xlabel("env steps")
+    _steps_axis(ax)
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)
@@ -187,7 +224,7 @@ def training_diagnostics(
                     first = False
         ax.set_title(title, fontsize=10)
         ax.set_yscale(scale)
-        ax.set_xlabel("env steps")
+        _steps_axis(ax)
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)

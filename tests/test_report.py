@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from sb3_repmt.cli import main
@@ -71,3 +72,35 @@ def test_report_reads_finished_runs_only_and_tolerates_a_torn_curve(smoke, tmp_p
     assert read_curve(curve) == rows
     config = ProtocolConfig.smoke(str(folders["a"]), methods=["sac", "tqc"])
     assert [r["method"] for r in load_runs(config)] == ["sac"]
+
+
+def test_iqm_interval_is_the_rliable_recipe():
+    from scipy import stats
+
+    from sb3_repmt.report import iqm_interval
+
+    rng = np.random.default_rng(0)
+    scores = rng.random((5, 10))
+    estimate = iqm_interval(scores)
+    assert estimate["iqm"] == pytest.approx(stats.trim_mean(scores.ravel(), 0.25))
+    assert estimate["low"] < estimate["iqm"] < estimate["high"]
+    assert iqm_interval(scores) == estimate  # seeded: the report is reproducible
+    # Stratified: every resample draws runs within each task's column, so tasks where all runs
+    # agree add no spread.
+    constant = np.column_stack([scores[:, :5], np.full((5, 5), 0.5)])
+    wide = iqm_interval(scores)["high"] - iqm_interval(scores)["low"]
+    narrow = iqm_interval(constant)["high"] - iqm_interval(constant)["low"]
+    assert narrow < wide
+    one = iqm_interval(scores[:1])  # one run: the IQM, no interval
+    assert one["iqm"] == pytest.approx(np.mean(np.sort(scores[0])[2:8])) and one["low"] is None
+    assert iqm_interval(np.ones((3, 4))) == {"iqm": 1.0, "low": 1.0, "high": 1.0}
+
+
+def test_report_has_intervals_and_the_controller_reference(smoke):
+    results = json.loads((smoke / "results.json").read_text())
+    assert results["controller"]["source"]["success_rate"] == 1.0  # the PD controller flies
+    entry = results["intervals"]["repmt_sac"]["ood_after"]
+    assert entry["runs"] == 1 and entry["success"]["low"] is None  # one seed: no interval
+    assert len(results["runs"][0]["ood_after"]["task_success"]) == 10  # per suite task
+    table = (smoke / "table.md").read_text()
+    assert "classical controller (reference)" in table and "stratified bootstrap" in table

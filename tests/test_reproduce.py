@@ -205,7 +205,7 @@ def test_table_and_time_to_success_helpers():
         {"method": "sac", **run, "source": {"mean_reward": 20.0, "success_rate": 1.0}},
     ]
     table = table_markdown(runs, ["sac"])
-    assert "| SAC | 2 | 15.0 ± 5.0 | 75.0 ± 25.0 |" in table
+    assert "| SAC | 2 | 15.0 ± 7.1 | 75.0 ± 35.4 |" in table  # sample std (ddof 1)
     curve = [
         {"steps": 10, "success_rate": 0.3},
         {"steps": 20, "success_rate": 0.95},
