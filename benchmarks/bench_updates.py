@@ -1,15 +1,19 @@
 """Gradient updates per second of RepMTSAC, CTRLSAC, SB3's SAC, TQC and CrossQ, in one run.
 
-The three algorithms get the same hidden widths and batch size, and a replay buffer of random
+The algorithms get the same hidden widths and batch size, and a replay buffer of random
 transitions on a Dict space of the sizes of MultiTaskQuad-v0 (state 13, task 7, reference 60,
 action 4), so the environment is not needed. Each repeat times ``model.train(gradient_steps=K)``
 for every algorithm in turn (interleaved, so drifts of a shared machine hit all alike); the table
 gives the median over repeats of the wall time per update and its ratio to SAC, and the same for
-the process CPU time (less sensitive to other processes on a shared machine). "SAC-fused" is SB3's
-SAC with the fused Adam that RepMTSAC and CTRLSAC use by default (PyTorch >= 2.4). TQC and
-CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation (as the
-package trains it) and is also timed with each critic width of ``--crossq-qf`` (its library
-default is 1024, its paper's 2048).
+the process CPU time (less sensitive to other processes on a shared machine).
+
+- "SAC-fused": SB3's SAC with the fused Adam that RepMTSAC and CTRLSAC use by default.
+- "RepMT-shared": RepMTSAC with one phi shared by the twin critics.
+- "RepMT-lastlayer": RepMTSAC whose twin phis share every hidden layer
+  (``shared_phi_layers``); only the output layer and its LayerNorm are per critic.
+- TQC and CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation
+  (as the package trains it) and is also timed with each critic width of ``--crossq-qf`` (its
+  library default is 1024, its paper's 2048).
 
     python benchmarks/bench_updates.py                  # default sizes, 1 thread
     python benchmarks/bench_updates.py --net-arch 64 64 --feature-dim 64
@@ -107,6 +111,12 @@ def main() -> None:
         "RepMT-shared": RepMTSAC(
             "RepMTPolicy", env, policy_kwargs={**repmt_kwargs, "independent_phi": False}, **common
         ),
+        "RepMT-lastlayer": RepMTSAC(
+            "RepMTPolicy",
+            env,
+            policy_kwargs={**repmt_kwargs, "shared_phi_layers": len(args.net_arch)},
+            **common,
+        ),
         "CTRLSAC": CTRLSAC("CTRLPolicy", env, policy_kwargs=representation_kwargs, **common),
         "TQC": TQC("MultiInputPolicy", env, policy_kwargs=dict(net_arch=args.net_arch), **common),
         "CrossQ": CrossQ(
@@ -143,14 +153,14 @@ def main() -> None:
         f"steps={args.steps} repeats={args.repeats}"
     )
     print(
-        f"{'algorithm':<14} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
+        f"{'algorithm':<16} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
         f"{'cpu ms':>7} {'x SAC':>7}"
     )
     sac_ms, sac_cpu = statistics.median(wall["SAC"]), statistics.median(cpu["SAC"])
     for name in models:
         ms, cpu_ms = statistics.median(wall[name]), statistics.median(cpu[name])
         print(
-            f"{name:<14} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
+            f"{name:<16} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
             f"{cpu_ms:>7.2f} {cpu_ms / sac_cpu:>7.2f}"
         )
 

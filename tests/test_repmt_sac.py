@@ -182,6 +182,33 @@ def test_shared_phi_option(tmp_path):
     assert not RepMTSAC.load(tmp_path / "shared.zip").critic.independent_phi
 
 
+def test_phis_sharing_their_hidden_layers(tmp_path):
+    """``shared_phi_layers``: the twins' phis share their first layers, differ after them."""
+    layers = len(SMALL["net_arch"])
+    model = small_model(policy_kwargs={**SMALL, "shared_phi_layers": layers})
+    obs = batch_of_observations()
+    actions = th.rand(8, 2) * 2 - 1
+    critic = model.critic
+    shared = [m for m in critic.phi_net if isinstance(m, th.nn.Linear)]
+    assert len(shared) == layers  # every hidden layer is one network for both phis
+    q = critic(obs, actions)
+    q[1].sum().backward()  # critic 1 reaches the shared layers and only its own output member
+    assert all(m.weight.grad.abs().sum() > 0 for m in shared)
+    (member,) = [m for m in critic.phi_net if type(m).__name__ == "EnsembleLinear"]
+    assert member.weight.grad[0].abs().sum() == 0 and member.weight.grad[1].abs().sum() > 0
+    with th.no_grad():
+        phi = critic.phi(obs, actions)
+    assert phi.shape == (2, 8, SMALL["feature_dim"]) and not th.allclose(phi[0], phi[1])
+    model.learn(80)
+    model.save(tmp_path / "m.zip")
+    assert RepMTSAC.load(tmp_path / "m.zip").policy.shared_phi_layers == layers
+    for bad in (layers + 1, -1, 1.0):
+        with pytest.raises(ValueError, match="shared_phi_layers"):
+            small_model(policy_kwargs={**SMALL, "shared_phi_layers": bad})
+    with pytest.raises(ValueError, match="needs independent_phi=True"):
+        small_model(policy_kwargs={**SMALL, "shared_phi_layers": 1, "independent_phi": False})
+
+
 def test_without_task_bias():
     model = small_model(policy_kwargs=dict(SMALL, task_bias=False, w_arch=[8]))
     head = model.critic.w_heads[0]

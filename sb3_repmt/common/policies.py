@@ -6,6 +6,7 @@ what phi and mu see and in the head: RepMT-SAC's w_i is an MLP of the task descr
 is a learned constant vector (see ``repmt_sac/policies.py`` and ``ctrl_sac/policies.py``).
 """
 
+import itertools
 from abc import abstractmethod
 from collections.abc import Sequence
 from typing import Any
@@ -59,6 +60,9 @@ class RepresentationCritic(BaseModel):
     :param activation_fn: activation function
     :param n_critics: number of critics (task heads)
     :param independent_phi: one phi per critic (True) or one phi shared by all (False)
+    :param shared_phi_layers: with ``independent_phi``, the number of phi's first hidden layers
+        that the critics share (0: fully independent phis; ``len(phi_arch)``: only the output
+        layer and its LayerNorm are per critic), a cheaper middle ground
     """
 
     w_heads: nn.ModuleList
@@ -73,19 +77,31 @@ class RepresentationCritic(BaseModel):
         activation_fn: type[nn.Module] = nn.ReLU,
         n_critics: int = 2,
         independent_phi: bool = False,
+        shared_phi_layers: int = 0,
     ):
         super().__init__(observation_space, action_space)
         self.feature_dim = feature_dim
         self.n_critics = n_critics
         self.independent_phi = independent_phi
+        self.shared_phi_layers = shared_phi_layers
         self.n_phi = n_critics if independent_phi else 1
         self.phi_input = ObsKeys(observation_space, phi_keys)
         phi_in = self.phi_input.output_dim + get_action_dim(action_space)
         self.phi_net: nn.Sequential
         if independent_phi:
-            self.phi_net = ensemble_mlp(
-                n_critics, phi_in, feature_dim, phi_arch, activation_fn, layer_norm_output=True
+            widths = [phi_in, *phi_arch]
+            trunk: list[nn.Module] = []  # the shared first layers, if any
+            for width_in, width_out in itertools.pairwise(widths[: shared_phi_layers + 1]):
+                trunk += [nn.Linear(width_in, width_out), activation_fn()]
+            members = ensemble_mlp(
+                n_critics,
+                widths[shared_phi_layers],
+                feature_dim,
+                phi_arch[shared_phi_layers:],
+                activation_fn,
+                layer_norm_output=True,
             )
+            self.phi_net = nn.Sequential(*trunk, *members)
         else:
             self.phi_net = mlp(
                 phi_in, feature_dim, phi_arch, activation_fn, nn.LayerNorm(feature_dim)
@@ -204,6 +220,8 @@ class RepresentationSACPolicy(SACPolicy):
     :param feature_dim: dimension d of phi and mu
     :param mu_arch: hidden widths of mu (None: the same as phi's)
     :param independent_phi: one phi per critic (a batched ensemble) instead of one shared phi
+    :param shared_phi_layers: with ``independent_phi``, how many of phi's first hidden layers
+        the critics share (0, the default: none)
     """
 
     critic: RepresentationCritic
@@ -232,6 +250,7 @@ class RepresentationSACPolicy(SACPolicy):
         feature_dim: int = 128,
         mu_arch: list[int] | None = None,
         independent_phi: bool = False,
+        shared_phi_layers: int = 0,
     ):
         # Set before SACPolicy.__init__, which builds the networks (make_critic, _build).
         owner = type(self).__name__
@@ -248,6 +267,17 @@ class RepresentationSACPolicy(SACPolicy):
         self.feature_dim = feature_dim
         self.independent_phi = bool(independent_phi)
         self.phi_arch = list(get_actor_critic_arch(net_arch)[1])
+        self.shared_phi_layers = check_int(
+            f"{owner}: policy_kwargs['shared_phi_layers']", shared_phi_layers, 0
+        )
+        if self.shared_phi_layers > len(self.phi_arch) or (
+            self.shared_phi_layers and not self.independent_phi
+        ):
+            raise ValueError(
+                f"{owner}: policy_kwargs['shared_phi_layers'] must be between 0 and the number "
+                f"of phi's hidden layers ({len(self.phi_arch)}), and needs independent_phi=True; "
+                f"got {shared_phi_layers}"
+            )
         self.mu_arch = list(self.phi_arch if mu_arch is None else mu_arch)
         if features_extractor_class is None:
             is_dict = isinstance(observation_space, spaces.Dict)
@@ -333,6 +363,7 @@ class RepresentationSACPolicy(SACPolicy):
             feature_dim=self.feature_dim,
             mu_arch=self.mu_arch,
             independent_phi=self.independent_phi,
+            shared_phi_layers=self.shared_phi_layers,
         )
         return data
 
@@ -347,6 +378,7 @@ class RepresentationSACPolicy(SACPolicy):
             activation_fn=self.activation_fn,
             n_critics=self.critic_kwargs["n_critics"],
             independent_phi=self.independent_phi,
+            shared_phi_layers=self.shared_phi_layers,
         )
 
     def representation_modules(self) -> list[nn.Module]:

@@ -29,6 +29,7 @@ class CTRLCritic(RepresentationCritic):
     :param activation_fn: activation function
     :param n_critics: number of critics
     :param independent_phi: one phi per critic instead of one shared phi
+    :param shared_phi_layers: with ``independent_phi``, phi's first hidden layers the critics share
     """
 
     def __init__(
@@ -41,6 +42,7 @@ class CTRLCritic(RepresentationCritic):
         activation_fn: type[nn.Module] = nn.ReLU,
         n_critics: int = 2,
         independent_phi: bool = False,
+        shared_phi_layers: int = 0,
     ):
         super().__init__(
             observation_space,
@@ -51,6 +53,7 @@ class CTRLCritic(RepresentationCritic):
             activation_fn,
             n_critics,
             independent_phi,
+            shared_phi_layers,
         )
         self.w_heads = nn.ModuleList(nn.Linear(feature_dim, 1) for _ in range(n_critics))
 

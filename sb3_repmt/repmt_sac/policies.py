@@ -63,6 +63,7 @@ class RepMTCritic(RepresentationCritic):
     :param n_critics: number of critics
     :param task_bias: add a task-dependent bias b_i(tau)
     :param independent_phi: one phi per critic instead of one shared phi
+    :param shared_phi_layers: with ``independent_phi``, phi's first hidden layers the critics share
     """
 
     def __init__(
@@ -78,6 +79,7 @@ class RepMTCritic(RepresentationCritic):
         n_critics: int = 2,
         task_bias: bool = True,
         independent_phi: bool = False,
+        shared_phi_layers: int = 0,
     ):
         super().__init__(
             observation_space,
@@ -88,6 +90,7 @@ class RepMTCritic(RepresentationCritic):
             activation_fn,
             n_critics,
             independent_phi,
+            shared_phi_layers,
         )
         self.task_input = ObsKeys(observation_space, task_keys)
         self.w_heads = nn.ModuleList(
@@ -153,6 +156,9 @@ class RepMTPolicy(RepresentationSACPolicy):
     :param independent_phi: give each critic its own phi_i (one batched ensemble), so that the
         twin minimum hedges phi's extrapolation error too (True, the default); False shares one
         phi between the critics, as the paper writes the critic
+    :param shared_phi_layers: with ``independent_phi``, how many of phi's first hidden layers the
+        critics share (0, the default: none; ``len(net_arch)``: only phi's output layer is per
+        critic)
     """
 
     critic: RepMTCritic
@@ -182,6 +188,7 @@ class RepMTPolicy(RepresentationSACPolicy):
         w_arch: list[int] | None = None,
         task_bias: bool = True,
         independent_phi: bool = True,
+        shared_phi_layers: int = 0,
     ):
         # Set before the base class builds the networks.
         self.task_keys = tuple(task_keys)
@@ -209,6 +216,7 @@ class RepMTPolicy(RepresentationSACPolicy):
             feature_dim=feature_dim,
             mu_arch=mu_arch,
             independent_phi=independent_phi,
+            shared_phi_layers=shared_phi_layers,
         )
 
     def _check_observation_space(
