@@ -505,3 +505,29 @@ def test_config_is_typed_and_overridable():
     assert cfg.physics_rate("thrust_rates") == 200
     assert cfg.physics_rate("thrust_torque") == 100
     assert cfg.quad.max_thrust_n == pytest.approx(2.25 * cfg.quad.weight_n)
+
+
+def test_render_draws_scenery_without_touching_the_physics():
+    """rgb_array frames show the trail and the overlay; the rendered episode is the same episode
+    (the ground and the dots are visual only)."""
+    task = [0, 0, 0, 1, 0, 0, 0]
+    plain = MultiTaskQuadEnv(episode_s=1.0)
+    shown = MultiTaskQuadEnv(episode_s=1.0, render_mode="rgb_array")
+    obs_plain, _ = plain.reset(seed=4, options={"task": task})
+    obs_shown, _ = shown.reset(seed=4, options={"task": task})
+    first = shown.render()
+    action = np.array([-1.0, 0.0, 0.0, 0.0])  # no thrust: it falls towards the ground
+    for _ in range(50):
+        obs_plain, r_plain, t_plain, tr_plain, _ = plain.step(action)
+        obs_shown, r_shown, t_shown, tr_shown, _ = shown.step(action)
+        assert (r_plain, t_plain, tr_plain) == (r_shown, t_shown, tr_shown)
+        for key in obs_plain:
+            np.testing.assert_array_equal(obs_plain[key], obs_shown[key])
+        if t_plain or tr_plain:
+            break
+        frame = shown.render()
+    assert frame.shape == first.shape == (240, 320, 3) and frame.dtype == np.uint8
+    assert (frame[:14] != first[:14]).any()  # the overlay's time and error changed
+    assert (frame[:14] < 100).any()  # dark text on the white overlay band
+    plain.close()
+    shown.close()

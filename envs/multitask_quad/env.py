@@ -179,6 +179,8 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
 
         self.sim = QuadrotorSim(quad, cfg.physics_rate(action_mode), gui=render_mode == "human")
         self._markers: list[int] = []
+        self._trail_markers: list[int] = []
+        self._trail: list[np.ndarray] = []
         self._cycle_index = 0
         self.task = np.zeros(NUM_COEFFS)
         self.reference: Reference | None = None
@@ -391,19 +393,21 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         )
 
     # ------------------------------------------------------------ rendering
-    def _place_markers(self, n_markers: int = 40) -> None:
-        """Small spheres along the reference, visible in camera images."""
+    def _place_markers(self, n_markers: int = 40, n_trail: int = 60) -> None:
+        """Render-only scenery (visible in camera images, no collision): a textured ground, small
+        red spheres along the reference, and a pool of green spheres for the flown trail."""
+        import os
+
         import pybullet as pb
+        import pybullet_data
 
         cid = self.sim.client
         if not self._markers:
-            ground = pb.createVisualShape(
-                pb.GEOM_BOX,
-                halfExtents=[20.0, 20.0, 0.001],
-                rgbaColor=[0.85, 0.87, 0.85, 1.0],
-                physicsClientId=cid,
+            ground = pb.loadURDF(
+                os.path.join(pybullet_data.getDataPath(), "plane.urdf"), physicsClientId=cid
             )
-            pb.createMultiBody(baseMass=0.0, baseVisualShapeIndex=ground, physicsClientId=cid)
+            # Seen by the camera, felt by nothing: the physics is the same with rendering on.
+            pb.setCollisionFilterGroupMask(ground, -1, 0, 0, physicsClientId=cid)
             shape = pb.createVisualShape(
                 pb.GEOM_SPHERE, radius=0.015, rgbaColor=[0.9, 0.2, 0.1, 1.0], physicsClientId=cid
             )
@@ -411,18 +415,63 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 pb.createMultiBody(baseMass=0.0, baseVisualShapeIndex=shape, physicsClientId=cid)
                 for _ in range(n_markers)
             ]
+            trail = pb.createVisualShape(
+                pb.GEOM_SPHERE, radius=0.012, rgbaColor=[0.1, 0.7, 0.2, 1.0], physicsClientId=cid
+            )
+            self._trail_markers = [
+                pb.createMultiBody(baseMass=0.0, baseVisualShapeIndex=trail, physicsClientId=cid)
+                for _ in range(n_trail)
+            ]
         assert self.reference is not None
         idx = np.linspace(0, self._n_steps, len(self._markers)).astype(int)
         for body, point in zip(self._markers, self.reference.position_m[idx], strict=True):
             pb.resetBasePositionAndOrientation(body, list(point), [0, 0, 0, 1], physicsClientId=cid)
+        self._trail: list[np.ndarray] = []
+        for body in self._trail_markers:  # out of sight until the trail reaches them
+            pb.resetBasePositionAndOrientation(body, [0, 0, -50], [0, 0, 0, 1], physicsClientId=cid)
+
+    def _draw_trail(self) -> None:
+        """Move the trail spheres onto the positions flown so far (evenly spread over them)."""
+        import pybullet as pb
+
+        self._trail.append(np.array(self.position, dtype=float))
+        n = min(len(self._trail), len(self._trail_markers))
+        idx = np.linspace(0, len(self._trail) - 1, n).astype(int)
+        for body, i in zip(self._trail_markers, idx, strict=False):
+            pb.resetBasePositionAndOrientation(
+                body, list(self._trail[i]), [0, 0, 0, 1], physicsClientId=self.sim.client
+            )
+
+    def _overlay(self, image: np.ndarray) -> np.ndarray:
+        """Time, tracking error and task written in the image's top-left corner."""
+        from PIL import Image, ImageDraw
+
+        assert self.reference is not None
+        error = float(np.linalg.norm(self.position - self.reference.position_m[self._step]))
+        task = " ".join(f"{c:+.2f}" for c in self.task)
+        lines = [
+            f"t {self._step * self.config.control_dt:4.1f} s   error {error:.3f} m",
+            f"task {task}",
+        ]
+        picture = Image.fromarray(image)
+        draw = ImageDraw.Draw(picture)
+        draw.rectangle([0, 0, image.shape[1], 12 * len(lines) + 4], fill=(255, 255, 255))
+        for row, text in enumerate(lines):
+            draw.text((4, 2 + 12 * row), text, fill=(0, 0, 0))
+        return np.asarray(picture)
 
     def render(self) -> np.ndarray | None:
-        """``"rgb_array"``: a 320x240 chase-camera image of the vehicle and the reference."""
+        """``"rgb_array"``: a 320x240 chase-camera image of the vehicle over a checkered ground,
+        the reference (red dots), the path flown so far (green dots) and a text overlay (time,
+        tracking error, task coefficients)."""
         if self.render_mode != "rgb_array":
             return None
         import pybullet as pb
 
+        if self.reference is None:
+            raise ResetNeeded("call reset() before render()")
         cid = self.sim.client
+        self._draw_trail()
         width, height = 320, 240
         view = pb.computeViewMatrixFromYawPitchRoll(
             cameraTargetPosition=list(self.position),
@@ -444,7 +493,8 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             renderer=pb.ER_TINY_RENDERER,
             physicsClientId=cid,
         )
-        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+        image = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+        return self._overlay(image)
 
     def close(self) -> None:
         """Disconnect the physics client (idempotent)."""
