@@ -6,8 +6,11 @@
     sb3-repmt render MODEL.zip --task-set ood --out renders
     sb3-repmt reproduce --out results --seeds 3 --pretrain-steps 150000
 
-train is rl-zoo3's trainer with this package's algorithms added and its yaml files as the
-default -conf; every rl-zoo3 flag passes through (sb3-repmt train -h).
+train and enjoy are rl-zoo3's scripts with this package's algorithms added (train with its yaml
+files as the default -conf); every rl-zoo3 flag passes through (sb3-repmt train -h).
+
+    sb3-repmt enjoy --algo repmt_sac --env MultiTaskQuad-v0 -f logs --exp-id 1 -n 1000
+    sb3-repmt push-to-hub MODEL.zip --repo-id ME/repmt_sac-MultiTaskQuad-v0
 
 Model files are SB3 zips, which hold pickled Python objects: loading one runs code from it.
 Only load model files you trust.
@@ -31,6 +34,10 @@ PICKLE_WARNING = (
     "MODEL is an SB3 zip, which holds pickled Python objects: loading it runs code from the "
     "file. Only load model files you trust."
 )
+
+
+# Commands that are rl-zoo3's own scripts with this package's algorithms (all their flags).
+ZOO_COMMANDS = {"train": "train", "enjoy": "enjoy"}
 
 
 class CLIError(Exception):
@@ -449,6 +456,49 @@ def cmd_render(args: argparse.Namespace) -> None:
     print(f"plot written to {plot}")
 
 
+def cmd_push_to_hub(args: argparse.Namespace) -> int:
+    """Evaluate a model, write its model card and a replay video, upload it to the Hub."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    try:
+        from huggingface_sb3 import package_to_hub
+    except ImportError:
+        raise CLIError("push-to-hub needs huggingface_sb3: pip install 'sb3-repmt[zoo]'") from None
+    if args.repo_id.count("/") != 1 or not all(args.repo_id.split("/")):
+        raise CLIError(f"--repo-id {args.repo_id!r}: expected ORGANIZATION/NAME")
+    task_set = _task_sets([args.task_set])[0]
+    model_path = Path(args.model)
+    algo, model, env_kwargs = _model_and_env(args)
+    env = make_vec_env(
+        ENV_ID,
+        n_envs=1,
+        seed=args.seed,
+        env_kwargs={**env_kwargs, "task_set": task_set, "render_mode": "rgb_array"},
+        wrapper_class=algorithms.get(algo).env_wrapper(),
+    )
+    normalizer_file = vecnormalize_path(model_path)
+    if normalizer_file is not None:
+        env = _load_vecnormalize(normalizer_file, env_kwargs, training=False, venv=env)
+    try:
+        package_to_hub(
+            model=model,
+            model_name=f"{algo}-{ENV_ID}",
+            model_architecture=type(model).__name__,
+            env_id=str(ENV_ID),
+            eval_env=env,
+            repo_id=args.repo_id,
+            commit_message=args.commit_message,
+            n_eval_episodes=args.n_eval_episodes,
+            video_length=args.video_length,
+            logs=args.logs,
+        )
+    except OSError as error:  # no network, no login, a refused upload
+        print(f"sb3-repmt: push-to-hub failed: {error}", file=sys.stderr)
+        return 1
+    print(f"pushed {model_path} to https://huggingface.co/{args.repo_id}")
+    return 0
+
+
 def _parse_seeds(values: Sequence[str] | None) -> int | list[int] | None:
     """``--seeds 5`` (a number of seeds) or ``--seeds 0 3 7`` / ``--seeds 3,4`` (a list)."""
     if not values:
@@ -535,6 +585,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sb3-repmt {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("train", help="rl-zoo3's trainer with this package's algorithms (all its flags)")
+    sub.add_parser("enjoy", help="rl-zoo3's enjoy script with this package's algorithms")
     names = algorithms.names()
 
     def model_command(name: str, help_text: str) -> argparse.ArgumentParser:
@@ -605,6 +656,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["gif", "mp4"], default="gif")
     p.set_defaults(func=cmd_render)
 
+    p = model_command(
+        "push-to-hub",
+        "Evaluate a model on a task set, write its model card and a replay video, and upload "
+        "them to the Hugging Face Hub (log in first: huggingface-cli login)",
+    )
+    p.add_argument("--repo-id", required=True, help="ORGANIZATION/NAME of the Hub repository")
+    p.add_argument("--task-set", default="source", help=f"one of {list(TASK_SETS)}")
+    p.add_argument("--n-eval-episodes", type=_positive_int, default=10)
+    p.add_argument("--video-length", type=_positive_int, default=500, help="env steps")
+    p.add_argument("--commit-message", default="Upload a sb3-repmt model")
+    p.add_argument("--logs", metavar="DIR", help="a TensorBoard log folder to upload too")
+    p.set_defaults(func=cmd_push_to_hub)
+
     p = sub.add_parser(
         "reproduce",
         help="the paper's protocol (Table 1, curves), resumable",
@@ -670,11 +734,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``sb3-repmt``; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        if argv and argv[0] == "train":
-            from sb3_repmt.zoo import train
+        if argv and argv[0] in ZOO_COMMANDS:
+            from sb3_repmt import zoo
 
             try:
-                train(argv[1:])
+                getattr(zoo, ZOO_COMMANDS[argv[0]])(argv[1:])
             except (ValueError, FileNotFoundError, ImportError) as error:
                 raise CLIError(str(error)) from None
             return 0

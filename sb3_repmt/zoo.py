@@ -20,6 +20,7 @@ from sb3_repmt.common.config_files import read_zoo_config, safe_load_yaml, safe_
 __all__ = [
     "FINE_TUNE_KEYS",
     "ZOO_ALGOS",
+    "enjoy",
     "hyperparams_path",
     "model_settings",
     "read_hyperparams",
@@ -211,6 +212,24 @@ def train(argv: Sequence[str]) -> None:
         zoo_train()
     finally:
         sys.argv = saved
+
+
+def _run_zoo_script(prog: str, argv: Sequence[str], run: Any) -> None:
+    saved = sys.argv
+    sys.argv = [prog, *argv]
+    try:
+        run()
+    finally:
+        sys.argv = saved
+
+
+def enjoy(argv: Sequence[str]) -> None:
+    """Run rl-zoo3's enjoy script (``python -m rl_zoo3.enjoy`` flags: ``--algo``, ``--env``,
+    ``-f``, ``--exp-id``, ``-n``, ``--no-render``, ...) with our algorithms registered."""
+    register_with_zoo()
+    from rl_zoo3.enjoy import enjoy as zoo_enjoy
+
+    _run_zoo_script("sb3-repmt enjoy", argv, zoo_enjoy)
 
 
 # Keys of an rl-zoo entry that are not constructor arguments of the model.

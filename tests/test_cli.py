@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -312,3 +313,46 @@ def test_sb3_contrib_baselines_through_every_command(algo, tmp_path):
     assert json.loads((tmp_path / "ft_eval.json").read_text())["algo"] == algo
     argv = ["render", str(tuned), "--out", str(tmp_path / "r"), "--max-tasks", "1"]
     assert main([*argv, "--frame-skip", "10", "--env-kwargs", "episode_s:0.3"]) == 0
+
+
+def test_enjoy_runs_our_algorithms_with_rl_zoo3s_script(trained, capsys):
+    folder = trained["repmt_sac"].parents[2]  # the -f folder of the zoo run
+    argv = ["enjoy", "--algo", "repmt_sac", "--env", "MultiTaskQuad-v0", "-f", str(folder)]
+    assert main([*argv, "--exp-id", "1", "-n", "60", "--no-render", "--deterministic"]) == 0
+    assert "Loading" in capsys.readouterr().out
+
+
+def test_push_to_hub_packages_the_model_card_and_upload(trained, monkeypatch, tmp_path, capsys):
+    """Offline: the Hub client is replaced; everything it would upload is built (model zip,
+    config, model card with the evaluation, through huggingface_sb3's own pipeline)."""
+    import types
+
+    import huggingface_hub
+
+    uploaded = {}
+
+    def create_repo(self, repo_id, exist_ok=False, **kwargs):
+        return types.SimpleNamespace(repo_id=repo_id)
+
+    def upload_folder(self, repo_id, folder_path, commit_message=None, **kwargs):
+        uploaded.update(repo_id=repo_id, files=sorted(p.name for p in Path(folder_path).iterdir()))
+        uploaded["card"] = (Path(folder_path) / "README.md").read_text()
+
+    monkeypatch.setattr(huggingface_hub.HfApi, "create_repo", create_repo)
+    monkeypatch.setattr(huggingface_hub.HfApi, "upload_folder", upload_folder)
+    monkeypatch.chdir(tmp_path)
+    argv = ["push-to-hub", str(trained["ctrl_sac"]), "--repo-id", "me/ctrl"]
+    assert main([*argv, "--n-eval-episodes", "1", "--video-length", "5"]) == 0
+    assert uploaded["repo_id"] == "me/ctrl"
+    assert "ctrl_sac-MultiTaskQuad-v0.zip" in uploaded["files"] and "README.md" in uploaded["files"]
+    assert "CTRLSAC" in uploaded["card"] and "MultiTaskQuad-v0" in uploaded["card"]
+    assert "pushed" in capsys.readouterr().out
+
+    def offline(self, *args, **kwargs):
+        raise OSError("no network in this test")
+
+    monkeypatch.setattr(huggingface_hub.HfApi, "create_repo", offline)
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "push-to-hub failed: no network in this test" in err and "Traceback" not in err
+    assert main(["push-to-hub", str(trained["sac"]), "--repo-id", "nope"]) == 2
