@@ -615,7 +615,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-freeze", action="store_true", help="also train the representation")
     p.add_argument(
+        "--critic-warmup-updates",
         "--critic-warmup",
+        dest="critic_warmup",
         type=_non_negative_int,
         default=0,
         metavar="N",
@@ -709,7 +711,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--conf-dir", help="folder of <method>[_finetune].yml files replacing the shipped ones"
     )
     p.add_argument(
+        "--finetune-critic-warmup-updates",
         "--finetune-critic-warmup",
+        dest="finetune_critic_warmup",
         type=_non_negative_int,
         metavar="N",
         help="first N fine-tuning updates train only the critic (default 0)",

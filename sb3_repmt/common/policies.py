@@ -54,7 +54,7 @@ class RepresentationCritic(BaseModel):
 
     :param observation_space: observation space
     :param action_space: action space
-    :param phi_keys: observation keys phi sees (None: the whole observation)
+    :param state_keys: observation keys phi sees, with the action (None: the whole observation)
     :param feature_dim: dimension d of phi
     :param phi_arch: hidden widths of phi
     :param activation_fn: activation function
@@ -71,7 +71,7 @@ class RepresentationCritic(BaseModel):
         self,
         observation_space: spaces.Space,
         action_space: spaces.Box,
-        phi_keys: Sequence[str] | None,
+        state_keys: Sequence[str] | None,
         feature_dim: int,
         phi_arch: Sequence[int],
         activation_fn: type[nn.Module] = nn.ReLU,
@@ -85,7 +85,7 @@ class RepresentationCritic(BaseModel):
         self.independent_phi = independent_phi
         self.shared_phi_layers = shared_phi_layers
         self.n_phi = n_critics if independent_phi else 1
-        self.phi_input = ObsKeys(observation_space, phi_keys)
+        self.phi_input = ObsKeys(observation_space, state_keys)
         phi_in = self.phi_input.output_dim + get_action_dim(action_space)
         self.phi_net: nn.Sequential
         if independent_phi:
@@ -372,7 +372,7 @@ class RepresentationSACPolicy(SACPolicy):
         return dict(
             observation_space=self.observation_space,
             action_space=self.action_space,
-            phi_keys=self.state_keys,
+            state_keys=self.state_keys,
             feature_dim=self.feature_dim,
             phi_arch=self.phi_arch,
             activation_fn=self.activation_fn,

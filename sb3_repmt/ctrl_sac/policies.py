@@ -23,7 +23,7 @@ class CTRLCritic(RepresentationCritic):
 
     :param observation_space: observation space
     :param action_space: action space
-    :param phi_keys: observation keys phi sees (None: the whole observation)
+    :param state_keys: observation keys phi sees, with the action (None: the whole observation)
     :param feature_dim: dimension d of phi
     :param phi_arch: hidden widths of phi
     :param activation_fn: activation function
@@ -36,7 +36,7 @@ class CTRLCritic(RepresentationCritic):
         self,
         observation_space: spaces.Space,
         action_space: spaces.Box,
-        phi_keys: Sequence[str] | None,
+        state_keys: Sequence[str] | None,
         feature_dim: int,
         phi_arch: Sequence[int],
         activation_fn: type[nn.Module] = nn.ReLU,
@@ -47,7 +47,7 @@ class CTRLCritic(RepresentationCritic):
         super().__init__(
             observation_space,
             action_space,
-            phi_keys,
+            state_keys,
             feature_dim,
             phi_arch,
             activation_fn,

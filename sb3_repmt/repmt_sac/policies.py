@@ -54,7 +54,7 @@ class RepMTCritic(RepresentationCritic):
 
     :param observation_space: observation space (Dict)
     :param action_space: action space
-    :param phi_keys: the state keys phi sees
+    :param state_keys: the state keys phi sees, with the action
     :param task_keys: the task-descriptor keys the heads w_i see
     :param feature_dim: dimension d of phi
     :param phi_arch: hidden widths of phi
@@ -70,7 +70,7 @@ class RepMTCritic(RepresentationCritic):
         self,
         observation_space: spaces.Dict,
         action_space: spaces.Box,
-        phi_keys: Sequence[str],
+        state_keys: Sequence[str],
         task_keys: Sequence[str],
         feature_dim: int,
         phi_arch: Sequence[int],
@@ -84,7 +84,7 @@ class RepMTCritic(RepresentationCritic):
         super().__init__(
             observation_space,
             action_space,
-            phi_keys,
+            state_keys,
             feature_dim,
             phi_arch,
             activation_fn,
