@@ -380,6 +380,8 @@ def run_protocol(
         raise ValueError(f"unknown backend {backend!r}; accepted: {list(BACKENDS)}")
     if address is not None and backend != "ray":
         raise ValueError("address is for backend='ray'")
+    if backend == "ray":
+        _import_ray()  # before anything is written
     config.validate()
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -511,6 +513,14 @@ def _unpack(data: bytes, folder: Path) -> None:
         shutil.rmtree(staging, ignore_errors=True)
 
 
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("the ray backend needs ray: pip install 'sb3-repmt[ray]'") from None
+    return ray
+
+
 def _ray_run_one(
     config: ProtocolConfig, method: str, seed: int, folder_archive: bytes
 ) -> tuple[dict[str, Any], bytes]:
@@ -532,10 +542,7 @@ def _run_on_ray(
     address: str | None,
 ) -> None:
     """Run ``todo`` as Ray tasks (one CPU each, a fresh worker process per run)."""
-    try:
-        import ray
-    except ImportError:
-        raise ImportError("the ray backend needs ray: pip install 'sb3-repmt[ray]'") from None
+    ray = _import_ray()
     started_here = not ray.is_initialized()
     if started_here:
         kwargs: dict[str, Any] = {"address": address, "include_dashboard": False}
