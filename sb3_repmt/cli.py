@@ -589,7 +589,10 @@ def build_parser() -> argparse.ArgumentParser:
     names = algorithms.names()
 
     def model_command(name: str, help_text: str) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, help=help_text, description=f"{help_text}. {PICKLE_WARNING}")
+        short = help_text.split(" (")[0]
+        p = sub.add_parser(
+            name, help=short[0].lower() + short[1:], description=f"{help_text}. {PICKLE_WARNING}"
+        )
         p.add_argument("model", help=f"an SB3 model zip of {', '.join(names)}")
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--device", default="auto", help="torch device (auto, cpu, cuda)")
@@ -660,8 +663,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = model_command(
         "push-to-hub",
-        "Evaluate a model on a task set, write its model card and a replay video, and upload "
-        "them to the Hugging Face Hub (log in first: huggingface-cli login)",
+        "Upload a model to the Hugging Face Hub with its evaluation, model card and replay video "
+        "(log in first: huggingface-cli login)",
     )
     p.add_argument("--repo-id", required=True, help="ORGANIZATION/NAME of the Hub repository")
     p.add_argument("--task-set", default="source", help=f"one of {list(TASK_SETS)}")
