@@ -129,6 +129,31 @@ class ProtocolConfig:
             if getattr(self, name) is not None:
                 _check_int(getattr(self, name), name, 0)
         _check_int(self.finetune_critic_warmup, "finetune_critic_warmup", 0)
+        self._check_budgets_make_updates()
+
+    def _check_budgets_make_updates(self) -> None:
+        """A stage whose steps do not pass its warm-up makes no update at all: refuse it."""
+        from sb3_repmt.zoo import model_settings
+
+        for method in self.methods:
+            for stage, steps, given in (
+                ("pretrain", self.pretrain_steps, self.pretrain_learning_starts),
+                ("finetune", self.finetune_steps, self.finetune_learning_starts),
+            ):
+                settings = model_settings(
+                    method, ENV_ID, finetune=stage == "finetune", conf_dir=self.conf_dir
+                )
+                warmup = (
+                    given
+                    if given is not None
+                    else settings["model_kwargs"].get("learning_starts", 100)
+                )
+                if steps <= int(warmup):
+                    raise ValueError(
+                        f"{stage}_steps {steps} is not more than {method}'s {stage} warm-up "
+                        f"(learning_starts {warmup}), so that stage would make no update; give "
+                        "more steps"
+                    )
 
 
 def _check_int(value: Any, name: str, minimum: int) -> None:

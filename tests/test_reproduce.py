@@ -232,6 +232,11 @@ def test_bad_protocol_arguments(tmp_path, capsys):
     ]:
         with pytest.raises(ValueError, match=f"{name} must be an integer of at least"):
             ProtocolConfig(out=str(tmp_path), **{name: value}).validate()
+    # A stage that does not pass its warm-up would make no update: refused, not run.
+    with pytest.raises(ValueError, match=r"pretrain_steps 3000 .* would make no update"):
+        ProtocolConfig(out=str(tmp_path), methods=["sac"], pretrain_steps=3000).validate()
+    with pytest.raises(ValueError, match=r"finetune_steps 100 .*\(learning_starts 100\)"):
+        ProtocolConfig.smoke(str(tmp_path), finetune_steps=100).validate()
 
 
 def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
