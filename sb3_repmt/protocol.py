@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_repmt import algorithms
+from sb3_repmt.common.utils import check_int
 
 ENV_ID = "MultiTaskQuad-v0"
 
@@ -99,23 +100,17 @@ class ProtocolConfig:
             raise ValueError(f"unknown method(s) {unknown}; accepted: {algorithms.names()}")
         if len(set(self.methods)) != len(self.methods):
             raise ValueError(f"methods {self.methods} name a method twice")
-        if self.conf_dir is not None:
-            if not Path(self.conf_dir).is_dir():
-                raise ValueError(f"conf_dir {self.conf_dir!r} is not a folder")
-            from sb3_repmt.zoo import model_settings
-
-            for method in self.methods:  # a bad yaml file fails here, not in every worker
-                for finetune in (False, True):
-                    model_settings(method, ENV_ID, finetune=finetune, conf_dir=self.conf_dir)
+        if self.conf_dir is not None and not Path(self.conf_dir).is_dir():
+            raise ValueError(f"conf_dir {self.conf_dir!r} is not a folder")
         if Path(self.out).exists() and not Path(self.out).is_dir():
             raise ValueError(f"out {self.out!r} is a file, not a folder")
-        _check_int(self.seeds if isinstance(self.seeds, int) else 1, "seeds", 1)
-        if not isinstance(self.seeds, int):
-            seeds = list(self.seeds)
-            for seed in seeds:
-                _check_int(seed, "every seed", 0)
-            if not seeds or len(set(seeds)) != len(seeds):
-                raise ValueError(f"seeds {seeds} must be a non-empty list of distinct seeds")
+        if isinstance(self.seeds, list | tuple):
+            for seed in self.seeds:
+                check_int("every seed", seed, 0)
+            if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+                raise ValueError(f"seeds {self.seeds} must be a non-empty list of distinct seeds")
+        else:
+            check_int("seeds", self.seeds, 1)
         for name in (
             "pretrain_steps",
             "finetune_steps",
@@ -124,15 +119,17 @@ class ProtocolConfig:
             "episodes_per_task",
             "workers",
         ):
-            _check_int(getattr(self, name), name, 1)
+            check_int(name, getattr(self, name), 1)
         for name in ("pretrain_learning_starts", "finetune_learning_starts"):
             if getattr(self, name) is not None:
-                _check_int(getattr(self, name), name, 0)
-        _check_int(self.finetune_critic_warmup, "finetune_critic_warmup", 0)
+                check_int(name, getattr(self, name), 0)
+        check_int("finetune_critic_warmup", self.finetune_critic_warmup, 0)
         self._check_budgets_make_updates()
 
     def _check_budgets_make_updates(self) -> None:
-        """A stage whose steps do not pass its warm-up makes no update at all: refuse it."""
+        """A stage whose steps do not pass its warm-up makes no update at all: refuse it. This
+        reads every method's yaml (``conf_dir``'s too), so a bad file fails here, not in every
+        worker."""
         from sb3_repmt.zoo import model_settings
 
         for method in self.methods:
@@ -154,11 +151,6 @@ class ProtocolConfig:
                         f"(learning_starts {warmup}), so that stage would make no update; give "
                         "more steps"
                     )
-
-
-def _check_int(value: Any, name: str, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer of at least {minimum}, got {value!r}")
 
 
 def run_dir(config: ProtocolConfig | str | Path, method: str, seed: int) -> Path:

@@ -228,15 +228,15 @@ def first_reaching(curve: Sequence[dict[str, Any]], success: float = 0.9) -> dic
 
 def table_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
     """Table 1's layout: mean +- sample std over seeds of reward R and success S (%)."""
-    columns = TABLE_COLUMNS
-    header = "| Method | seeds | " + " | ".join(f"{t} R | {t} S (%)" for _, t in columns) + " |"
-    lines = [header, "|" + "---|" * (2 + 2 * len(columns))]
+    titles = " | ".join(f"{t} R | {t} S (%)" for _, t in TABLE_COLUMNS)
+    header = f"| Method | seeds | {titles} |"
+    lines = [header, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))]
     for method in methods:
         mine = [r for r in runs if r["method"] == method]
         if not mine:
             continue
         cells = [algorithms.label(method), str(len(mine))]
-        for key, _ in columns:
+        for key, _ in TABLE_COLUMNS:
             r_mean, r_std = _mean_std([r[key]["mean_reward"] for r in mine])
             s_mean, s_std = _mean_std([100 * r[key]["success_rate"] for r in mine])
             cells += [f"{r_mean:.1f} ± {r_std:.1f}", f"{s_mean:.1f} ± {s_std:.1f}"]

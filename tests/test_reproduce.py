@@ -219,7 +219,7 @@ def test_bad_protocol_arguments(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path), "--methods", "ppo"]) == 2
     assert "unknown method" in capsys.readouterr().err
     assert main(["reproduce", "--out", str(tmp_path), "--seeds", "0"]) == 2
-    assert "seeds must be an integer of at least 1" in capsys.readouterr().err
+    assert "seeds must be an integer >= 1, got 0" in capsys.readouterr().err
     (tmp_path / "file").write_text("")
     assert main(["reproduce", "--out", str(tmp_path / "file"), "--smoke"]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
@@ -230,7 +230,7 @@ def test_bad_protocol_arguments(tmp_path, capsys):
         ("finetune_eval_every", 0),
         ("workers", True),
     ]:
-        with pytest.raises(ValueError, match=f"{name} must be an integer of at least"):
+        with pytest.raises(ValueError, match=f"{name} must be an integer >= "):
             ProtocolConfig(out=str(tmp_path), **{name: value}).validate()
     # A stage that does not pass its warm-up would make no update: refused, not run.
     with pytest.raises(ValueError, match=r"pretrain_steps 3000 .* would make no update"):
