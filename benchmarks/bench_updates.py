@@ -11,6 +11,8 @@ the process CPU time (less sensitive to other processes on a shared machine).
 - "RepMT-shared": RepMTSAC with one phi shared by the twin critics.
 - "RepMT-lastlayer": RepMTSAC whose twin phis share every hidden layer
   (``shared_phi_layers``); only the output layer and its LayerNorm are per critic.
+- "RepMT-one" / "RepMT-all": RepMTSAC whose contrastive loss fits one of the twin phis per
+  update, in turn, or both at every update (``contrastive_members``).
 - TQC and CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation
   (as the package trains it) and is also timed with each critic width of ``--crossq-qf`` (its
   library default is 1024, its paper's 2048).
@@ -108,6 +110,12 @@ def main() -> None:
         "SAC": SAC("MultiInputPolicy", env, policy_kwargs=dict(net_arch=args.net_arch), **common),
         "SAC-fused": SAC("MultiInputPolicy", env, policy_kwargs=sac_fused, **common),
         "RepMTSAC": RepMTSAC("RepMTPolicy", env, policy_kwargs=repmt_kwargs, **common),
+        "RepMT-one": RepMTSAC(
+            "RepMTPolicy", env, contrastive_members="one", policy_kwargs=repmt_kwargs, **common
+        ),
+        "RepMT-all": RepMTSAC(
+            "RepMTPolicy", env, contrastive_members="all", policy_kwargs=repmt_kwargs, **common
+        ),
         "RepMT-shared": RepMTSAC(
             "RepMTPolicy", env, policy_kwargs={**repmt_kwargs, "independent_phi": False}, **common
         ),

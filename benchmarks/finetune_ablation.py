@@ -24,7 +24,9 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   (``fit_heads=True``), then the SAC step;
 - ``fit_awac``: both: closed-form head fit, then the AWAC actor (temperature 1.0);
 - ``awac_t01``, ``fit_awac_t01``: ``awac`` and ``fit_awac`` at temperature
-  ``--awac-temperature-low`` (default 0.1).
+  ``--awac-temperature-low`` (default 0.1);
+- ``critic_warmup_awac_t01``: ``awac_t01``, but the first ``--critic-warmup`` updates train only
+  the critic (so that the first advantages come from heads fitted to the new tasks).
 
 Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_TASKS`` tasks drawn
 from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
@@ -58,6 +60,7 @@ VARIANTS = (
     "fit_awac",
     "awac_t01",
     "fit_awac_t01",
+    "critic_warmup_awac_t01",
 )
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
@@ -125,17 +128,17 @@ def run_variant(
     overrides: dict[str, Any] = {}
     if variant in ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac"):
         overrides.update(actor_loss="sac", fit_heads=False)
-    if variant in ("awac", "fit_awac", "awac_t01", "fit_awac_t01"):
+    if variant in ("awac", "fit_awac", "awac_t01", "fit_awac_t01", "critic_warmup_awac_t01"):
         overrides.update(actor_loss="awac", awac_temperature=1.0, fit_heads=False)
     if variant in ("fit_sac", "fit_awac", "fit_awac_t01"):
         overrides["fit_heads"] = True
-    if variant in ("awac_t01", "fit_awac_t01"):
+    if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01"):
         overrides["awac_temperature"] = awac_temperature_low
     if variant == "no_freeze":
         overrides["freeze"] = False
     if variant == "random_warmup":
         overrides["warmup"] = "random"
-    if variant == "critic_warmup":
+    if variant in ("critic_warmup", "critic_warmup_awac_t01"):
         overrides["critic_warmup_updates"] = critic_warmup
     if method == "sac":  # plain SAC has no representation options
         for key in ("actor_loss", "awac_temperature", "fit_heads"):

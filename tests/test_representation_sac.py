@@ -196,6 +196,7 @@ BAD_HYPERPARAMETERS = [
     ("stats_window_size", 0),
     # choices and ranges
     ("actor_loss", "ppo"),
+    ("contrastive_members", "two"),
     ("q_target_bounds", (1.0, 0.0)),
     ("q_target_bounds", (NAN, 1.0)),
     ("q_target_bounds", "tight"),
@@ -663,6 +664,27 @@ def test_feature_steps_per_gradient_step(feature_steps):
     model.train(gradient_steps=4, batch_size=32)
     mu_weight = next(model.mu.parameters())
     assert model.representation_optimizer.state[mu_weight]["step"].item() == 4 * feature_steps
+
+
+@pytest.mark.parametrize("members", ["all", "one"])
+def test_contrastive_members(members):
+    """With one phi per critic, "all" fits every phi at each step, "one" one phi per step in
+    turn (the TD loss is kept out of phi so that only the contrastive loss moves it)."""
+    model = make_model(RepMTSAC, td_updates_phi=False, contrastive_members=members)
+    assert model.critic.n_phi == 2
+    model.learn(total_timesteps=50)  # fill the buffer, no update yet
+    weight = model.critic.phi_net[0].weight  # (members, in, out)
+    moved = []
+    for _ in range(2):
+        before = weight.detach().clone()
+        model.train(gradient_steps=1, batch_size=32)
+        moved.append([not th.equal(weight[k], before[k]) for k in range(2)])
+    if members == "all":
+        assert moved == [[True, True], [True, True]]
+    else:
+        # step 1: only phi_0 (its Adam state of phi_1 is still zero); step 2: phi_1 moves, and
+        # phi_0 too, by Adam's momentum from step 1
+        assert moved[0] == [True, False] and moved[1][1]
 
 
 def test_learning_rate_schedule_reaches_every_optimizer():

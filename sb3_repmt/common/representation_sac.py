@@ -30,6 +30,7 @@ from sb3_repmt.common.utils import check_float, check_int, resolve_policy_and_en
 SelfRepresentationSAC = TypeVar("SelfRepresentationSAC", bound="RepresentationSAC")
 
 ACTOR_LOSSES = ("sac", "awac")
+CONTRASTIVE_MEMBERS = ("all", "one")
 # Largest advantage weight of the AWAC actor loss (as in AWAC and IQL: keeps one lucky
 # transition from dominating the batch).
 AWAC_MAX_WEIGHT = 100.0
@@ -82,6 +83,10 @@ PARAMETERS_DOC = """
     :param feature_steps: contrastive updates of (phi, mu) per gradient step, on the same batch;
         the last one shares phi's forward pass with the TD loss, the others come before it.
         0 turns the feature loss off.
+    :param contrastive_members: with one phi per critic (``independent_phi``), which phis the
+        contrastive loss fits at each gradient step: ``"all"`` (the mean of every phi's loss) or
+        ``"one"`` (one phi per step, in turn: the same expected gradient per phi at 1/n of the
+        cost of the B x B logits); no effect with a shared phi
     :param td_updates_phi: whether the TD loss also trains phi (the paper: phi "is learned jointly
         with the TD loss"); False stops the TD gradient at phi, so only the contrastive loss
         shapes it
@@ -118,6 +123,14 @@ def check_actor_loss(actor_loss: str, awac_temperature: float) -> None:
     finite number > 0."""
     _check_actor_loss_name(actor_loss)
     check_float("awac_temperature", awac_temperature, 0.0, low_open=True)
+
+
+def _check_contrastive_members(value: Any) -> str:
+    if value not in CONTRASTIVE_MEMBERS:
+        raise ValueError(
+            f"contrastive_members must be one of {list(CONTRASTIVE_MEMBERS)}, got {value!r}"
+        )
+    return str(value)
 
 
 def _check_train_freq(train_freq: Any) -> int | tuple[int, str]:
@@ -177,6 +190,7 @@ _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
     "contrastive_temperature": lambda v: check_float(
         "contrastive_temperature", v, 0.0, low_open=True
     ),
+    "contrastive_members": _check_contrastive_members,
     "q_target_bounds": lambda v: check_q_target_bounds(v),
     "actor_loss": lambda v: _check_actor_loss_name(v),
     "awac_temperature": lambda v: check_float("awac_temperature", v, 0.0, low_open=True),
@@ -313,6 +327,7 @@ class RepresentationSAC(SAC):
         device: th.device | str = "auto",
         feature_coef: float = 1.0,
         feature_steps: int = 1,
+        contrastive_members: str = "all",
         td_updates_phi: bool = True,
         contrastive_temperature: float = 1.0,
         q_target_bounds: tuple[float, float] | str | None = None,
@@ -350,6 +365,7 @@ class RepresentationSAC(SAC):
                 stats_window_size=stats_window_size,
                 feature_coef=feature_coef,
                 feature_steps=feature_steps,
+                contrastive_members=contrastive_members,
                 contrastive_temperature=contrastive_temperature,
                 q_target_bounds=q_target_bounds,
                 actor_loss=actor_loss,
@@ -363,6 +379,7 @@ class RepresentationSAC(SAC):
         # Set before SAC.__init__, which calls _setup_model().
         self.feature_coef = hp.pop("feature_coef")
         self.feature_steps = hp.pop("feature_steps")
+        self.contrastive_members = hp.pop("contrastive_members")
         self.td_updates_phi = td_updates_phi
         self.contrastive_temperature = hp.pop("contrastive_temperature")
         self._representation_frozen = False
@@ -533,16 +550,18 @@ class RepresentationSAC(SAC):
             else:
                 ent_coef = self.ent_coef_tensor
 
-            # 1. Feature loss: contrastive fit of P(s'|s,a) ~ <phi(s,a), mu(s')> over the batch.
+            # 1. Feature loss: contrastive fit of P(s'|s,a) ~ <phi(s,a), mu(s')> over the batch
+            # (of every phi, or of one phi per step in turn: contrastive_members).
+            member = self._contrastive_member(self._n_updates + gradient_step)
             if learn_features:
                 for _ in range(self.feature_steps - 1):
-                    self._feature_step(obs, actions, next_obs)
+                    self._feature_step(obs, actions, next_obs, member)
             phi = self.critic.phi(obs, actions)
             feature_loss = th.zeros((), device=self.device)
             if learn_features:
                 mu = self.mu(next_obs)
                 feature_loss, feature_accuracy = contrastive_loss(
-                    phi, mu, self.contrastive_temperature
+                    phi if member is None else phi[member], mu, self.contrastive_temperature
                 )
                 logs["feature_loss"].append(feature_loss.item())
                 logs["feature_accuracy"].append(feature_accuracy.item())
@@ -658,10 +677,20 @@ class RepresentationSAC(SAC):
         low = r_min * horizon if fixed_zero_alpha else -np.inf
         return low, high
 
-    def _feature_step(self, obs: Any, actions: th.Tensor, next_obs: Any) -> None:
+    def _contrastive_member(self, update: int) -> int | None:
+        """The phi the contrastive loss fits at gradient update ``update`` (None: every phi)."""
+        n_phi = self.critic.n_phi
+        if self.contrastive_members == "all" or n_phi == 1:
+            return None
+        return update % n_phi
+
+    def _feature_step(
+        self, obs: Any, actions: th.Tensor, next_obs: Any, member: int | None = None
+    ) -> None:
         """A contrastive-only update of phi and mu (the extra steps when ``feature_steps > 1``)."""
+        phi = self.critic.phi(obs, actions)
         feature_loss, _ = contrastive_loss(
-            self.critic.phi(obs, actions), self.mu(next_obs), self.contrastive_temperature
+            phi if member is None else phi[member], self.mu(next_obs), self.contrastive_temperature
         )
         self.representation_optimizer.zero_grad()
         (self.feature_coef * feature_loss).backward()
