@@ -32,9 +32,16 @@ Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_T
 from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
 choice between variants is made on it, so that the evaluation suite is not tuned on.
 
-Results go to ``<out>/results.jsonl`` (one line per method, seed and variant, with the OOD
-curve and SB3's training log) and ``<out>/table.md``; a rerun skips the lines already there.
-Each variant run keeps its curve and SB3's CSV log in ``<out>/runs/``.
+Fine-tuning is itself random (exploration, minibatches, the OOD envs' tasks and starts), and one
+fine-tuning run per pretrained model swings the OOD result by tens of reward units:
+``--replicates N`` fine-tunes every (method, seed, variant) N times with other random seeds
+(replicate r shifts the protocol's fine-tuning seeds by ``REPLICATE_SEED_STRIDE * r``; r = 0 is
+the protocol's own draw).
+
+Results go to ``<out>/results.jsonl`` (one line per method, seed, variant and replicate, with
+the OOD curve and SB3's training log) and ``<out>/table.md`` (statistics over every seed and
+replicate); a rerun skips the lines already there. Each variant run keeps its curve and SB3's
+CSV log in ``<out>/runs/``.
 """
 
 from __future__ import annotations
@@ -109,6 +116,7 @@ def run_variant(
     critic_warmup: int,
     low_lr: float,
     awac_temperature_low: float = 0.1,
+    replicate: int = 0,
 ) -> dict[str, Any]:
     """Fine-tune one pretrained model with one variant; return its OOD curve and result."""
     import torch as th
@@ -143,11 +151,14 @@ def run_variant(
     if method == "sac":  # plain SAC has no representation options
         for key in ("actor_loss", "awac_temperature", "fit_heads"):
             overrides.pop(key, None)
-    folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}"
+    suffix = f"_r{replicate}" if replicate else ""
+    folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}{suffix}"
     folder.mkdir(parents=True, exist_ok=True)
     wall_s = 0.0
     if variant != "pretrained":
-        wall_s = fine_tune_stage(config, method, seed, model, folder, **overrides)
+        wall_s = fine_tune_stage(
+            config, method, seed, model, folder, replicate=replicate, **overrides
+        )
     curve_file = folder / "curve_finetune.jsonl"
     after = evaluate(model, "ood", episodes_per_task=config.episodes_per_task)["ood"]
     validation = evaluate_validation(model)
@@ -155,6 +166,7 @@ def run_variant(
         "method": method,
         "seed": seed,
         "variant": variant,
+        "replicate": replicate,
         "fine_tune_options": overrides,
         "critic_warmup_updates": overrides.get("critic_warmup_updates", 0),
         "learning_rate": model.lr_schedule(1.0),
@@ -168,8 +180,10 @@ def run_variant(
 
 
 def table(rows: list[dict[str, Any]], protocol: str) -> str:
-    """Markdown: OOD reward and success after fine-tuning, mean and std over seeds, beside the
-    protocol's own "OOD before" and "OOD after" of the same pretrained models."""
+    """Markdown: OOD reward and success after fine-tuning, mean and sample std over every seed
+    and replicate, beside the protocol's own "OOD before" and "OOD after" of the same pretrained
+    models; "improved" counts the fine-tuning runs whose validation reward (and success) beat
+    the pretrained policy's on the same validation tasks."""
     from sb3_repmt.reproduce import run_dir
 
     config = load_config(protocol)
@@ -186,20 +200,36 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
     for row in rows:
         groups.setdefault((row["method"], row["variant"]), []).append(row["ood_after"])
 
-    def stat(values: list[float]) -> str:
-        spread = statistics.pstdev(values) if len(values) > 1 else 0.0
-        return f"{statistics.fmean(values):.1f} ± {spread:.1f}"
+    def stat(values: list[float], digits: int = 1) -> str:
+        spread = statistics.stdev(values) if len(values) > 1 else 0.0
+        return f"{statistics.fmean(values):.{digits}f} ± {spread:.{digits}f}"
 
+    before = {
+        (r["method"], r["seed"]): r["ood_validation_after"]
+        for r in rows
+        if r["variant"] == "pretrained" and r.get("ood_validation_after")
+    }
     validation: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    improved: dict[tuple[str, str], list[tuple[bool, bool]]] = {}
     for row in rows:
         if row.get("ood_validation_after"):
             key = (row["method"], row["variant"])
-            validation.setdefault(key, []).append(row["ood_validation_after"])
+            after = row["ood_validation_after"]
+            validation.setdefault(key, []).append(after)
+            base = before.get((row["method"], row["seed"]))
+            if base is not None and row["variant"] != "pretrained":
+                improved.setdefault(key, []).append(
+                    (
+                        after["mean_reward"] > base["mean_reward"],
+                        after["success_rate"] > base["success_rate"],
+                    )
+                )
 
     lines = [
-        "| method | fine-tuning | seeds | validation R | validation S (%) "
-        "| OOD suite R | OOD suite S (%) | OOD suite RMS error (m) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| method | fine-tuning | runs | validation R | validation S (%) "
+        "| improved R / S (validation) | OOD suite R | OOD suite S (%) "
+        "| OOD suite RMS error (m) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for (method, variant), group in sorted(groups.items()):
         val = validation.get((method, variant))
@@ -209,11 +239,17 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
             if val
             else "- | -"
         )
+        gains = improved.get((method, variant))
+        gain_cell = (
+            f"{sum(r for r, _ in gains)}/{len(gains)} / {sum(s for _, s in gains)}/{len(gains)}"
+            if gains
+            else "-"
+        )
         lines.append(
-            f"| {method} | {variant} | {len(group)} | {val_cells} "
+            f"| {method} | {variant} | {len(group)} | {val_cells} | {gain_cell} "
             f"| {stat([g['mean_reward'] for g in group])} "
             f"| {stat([100 * g['success_rate'] for g in group])} "
-            f"| {stat([g['mean_rms_error'] for g in group])} |"
+            f"| {stat([g['mean_rms_error'] for g in group], 3)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -232,8 +268,13 @@ def main() -> None:
     parser.add_argument(
         "--seeds", type=int, nargs="+", default=None, help="seeds to run (default: the protocol's)"
     )
+    parser.add_argument(
+        "--replicates", type=int, default=1, help="fine-tuning runs per pretrained model"
+    )
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
+    if args.replicates < 1:
+        parser.error(f"--replicates must be >= 1, got {args.replicates}")
     unknown = sorted(set(args.variants) - set(VARIANTS))
     if unknown:
         parser.error(f"unknown variant(s) {unknown}; accepted: {list(VARIANTS)}")
@@ -260,13 +301,14 @@ def main() -> None:
         if (results_file.is_file())
         else []
     )
-    done = {(r["method"], r["seed"], r["variant"]) for r in rows}
+    done = {(r["method"], r["seed"], r["variant"], r.get("replicate", 0)) for r in rows}
     todo = [
-        (m, s, v)
+        (m, s, v, k)
         for v in args.variants
+        for k in range(1 if v == "pretrained" else args.replicates)
         for m in args.methods
         for s in seeds
-        if (m, s, v) not in done
+        if (m, s, v, k) not in done
     ]
     print(f"{len(done)} done, {len(todo)} to run with {args.workers} worker(s)", flush=True)
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
@@ -281,8 +323,9 @@ def main() -> None:
                 args.critic_warmup,
                 args.low_lr,
                 args.awac_temperature_low,
+                k,
             )
-            for m, s, v in todo
+            for m, s, v, k in todo
         ]
         for future in futures:
             row = future.result()
@@ -291,7 +334,8 @@ def main() -> None:
                 f.write(json.dumps(row) + "\n")
             after = row["ood_after"]
             print(
-                f"{row['method']} seed {row['seed']} {row['variant']}: OOD reward "
+                f"{row['method']} seed {row['seed']} {row['variant']} "
+                f"replicate {row['replicate']}: OOD reward "
                 f"{after['mean_reward']:.1f}, success {after['success_rate']:.0%}",
                 flush=True,
             )

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from sb3_repmt import algorithms
+from sb3_repmt.common.utils import check_int
 from sb3_repmt.protocol import (
     ENV_ID,
     METRICS_KEYS,
@@ -70,6 +71,8 @@ __all__ = [
 # Fine-tuning reseeds every random generator with this offset plus the run's seed (and the OOD
 # envs use 1000 + seed), so that it does not depend on what ran before it in the process.
 FINETUNE_SEED_OFFSET = 2000
+# Seed shift of each further fine-tuning replicate of one pretrained model (fine_tune_stage).
+REPLICATE_SEED_STRIDE = 10_000
 LOCK_NAME = ".protocol.lock"
 
 
@@ -143,17 +146,24 @@ def _logger(folder: Path) -> Any:
 
 
 def fine_tune_stage(
-    config: ProtocolConfig, method: str, seed: int, model: Any, folder: Path, **overrides: Any
+    config: ProtocolConfig,
+    method: str,
+    seed: int,
+    model: Any,
+    folder: Path,
+    replicate: int = 0,
+    **overrides: Any,
 ) -> float:
     """The protocol's fine-tuning of ``model`` on the OOD set; returns its wall time in s.
 
     Every random generator is seeded with ``FINETUNE_SEED_OFFSET + seed`` first, the OOD envs
-    with ``1000 + seed``; the fine-tuning yaml's envs, warm-up and options (``actor_loss``,
-    ``fit_heads``); SB3's logs in ``folder/log_finetune`` and the OOD curve in
-    ``folder/curve_finetune.jsonl``. ``overrides`` replace arguments of
-    :func:`sb3_repmt.common.finetune.fine_tune` (``freeze``, ``warmup``,
-    ``critic_warmup_updates``, ...), which is how the fine-tuning ablation varies this stage and
-    nothing else.
+    with ``1000 + seed`` (``replicate`` > 0, for repeated fine-tuning of one pretrained model,
+    adds ``REPLICATE_SEED_STRIDE * replicate`` to both; the protocol uses 0); the fine-tuning
+    yaml's envs, warm-up and options (``actor_loss``, ``fit_heads``); SB3's logs in
+    ``folder/log_finetune`` and the OOD curve in ``folder/curve_finetune.jsonl``.
+    ``overrides`` replace arguments of :func:`sb3_repmt.common.finetune.fine_tune` (``freeze``,
+    ``warmup``, ``critic_warmup_updates``, ...), which is how the fine-tuning ablation varies
+    this stage and nothing else.
     """
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -164,11 +174,12 @@ def fine_tune_stage(
     learning_starts = config.finetune_learning_starts
     if learning_starts is None:
         learning_starts = int(ft["model_kwargs"].get("learning_starts", 0))
-    model.set_random_seed(FINETUNE_SEED_OFFSET + seed)
+    shift = REPLICATE_SEED_STRIDE * check_int("replicate", replicate, 0)
+    model.set_random_seed(FINETUNE_SEED_OFFSET + seed + shift)
     ood_env = make_vec_env(
         ENV_ID,
         n_envs=ft["n_envs"],
-        seed=1000 + seed,
+        seed=1000 + seed + shift,
         env_kwargs=ft["env_kwargs"],
         wrapper_class=algorithms.get(method).env_wrapper(),
     )
