@@ -34,9 +34,9 @@ choice between variants is made on it, so that the evaluation suite is not tuned
 
 Fine-tuning is itself random (exploration, minibatches, the OOD envs' tasks and starts), and one
 fine-tuning run per pretrained model swings the OOD result by tens of reward units:
-``--replicates N`` fine-tunes every (method, seed, variant) N times with other random seeds
-(replicate r shifts the protocol's fine-tuning seeds by ``REPLICATE_SEED_STRIDE * r``; r = 0 is
-the protocol's own draw).
+``--replicates 0 1 2`` fine-tunes every (method, seed, variant) once per replicate index r, with
+the protocol's fine-tuning seeds shifted by ``REPLICATE_SEED_STRIDE * r`` (r = 0, the default,
+is the protocol's own draw: for ``shipped`` it repeats the protocol's "OOD after").
 
 Results go to ``<out>/results.jsonl`` (one line per method, seed, variant and replicate, with
 the OOD curve and SB3's training log) and ``<out>/table.md`` (statistics over every seed and
@@ -269,12 +269,16 @@ def main() -> None:
         "--seeds", type=int, nargs="+", default=None, help="seeds to run (default: the protocol's)"
     )
     parser.add_argument(
-        "--replicates", type=int, default=1, help="fine-tuning runs per pretrained model"
+        "--replicates",
+        type=int,
+        nargs="+",
+        default=[0],
+        help="replicate indices r: fine-tuning runs per pretrained model, seeds shifted by r",
     )
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
-    if args.replicates < 1:
-        parser.error(f"--replicates must be >= 1, got {args.replicates}")
+    if min(args.replicates) < 0:
+        parser.error(f"--replicates must be integers >= 0, got {args.replicates}")
     unknown = sorted(set(args.variants) - set(VARIANTS))
     if unknown:
         parser.error(f"unknown variant(s) {unknown}; accepted: {list(VARIANTS)}")
@@ -305,7 +309,7 @@ def main() -> None:
     todo = [
         (m, s, v, k)
         for v in args.variants
-        for k in range(1 if v == "pretrained" else args.replicates)
+        for k in ([0] if v == "pretrained" else sorted(set(args.replicates)))
         for m in args.methods
         for s in seeds
         if (m, s, v, k) not in done

@@ -454,6 +454,24 @@ def test_model_saved_before_the_rename_loads_and_trains(algo, tmp_path, monkeypa
     )
 
 
+def test_model_saved_before_contrastive_members_keeps_fitting_every_phi(tmp_path):
+    """A file without the attribute was trained with the contrastive loss on every phi: it
+    loads with "all", whatever the constructor's default; a file with it keeps its value."""
+    model = make_model(RepMTSAC, contrastive_members="one")
+    model.learn(total_timesteps=60)
+    model.save(tmp_path / "new.zip")
+    assert RepMTSAC.load(tmp_path / "new.zip").contrastive_members == "one"
+    del model.__dict__["contrastive_members"]
+    model.save(tmp_path / "old.zip")
+    assert "contrastive_members" not in saved_data(tmp_path / "old.zip")
+    loaded = RepMTSAC.load(tmp_path / "old.zip", env=PointMassTasks())
+    assert loaded.contrastive_members == "all"
+    loaded.learn(total_timesteps=20, reset_num_timesteps=False)
+    assert RepMTSAC.load(tmp_path / "old.zip", contrastive_members="one").contrastive_members == (
+        "one"
+    )
+
+
 @pytest.mark.parametrize("algo", ALGOS)
 def test_get_set_parameters(algo):
     model = make_model(algo)

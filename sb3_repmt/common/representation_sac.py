@@ -5,8 +5,10 @@ constructor live here; the two algorithms differ only in their policy (what phi,
 """
 
 import io
+import json
 import os
 import warnings
+import zipfile
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
@@ -110,6 +112,26 @@ PARAMETERS_DOC = """
     :param temperature: deprecated name of ``contrastive_temperature`` (a ``DeprecationWarning``)
     :param _init_setup_model: whether or not to build the network at the creation of the instance
 """
+
+
+# Attributes added after model files were first saved, with the behaviour those files were
+# trained with (load() applies it when the file does not hold the attribute).
+LEGACY_DEFAULTS: dict[str, Any] = {"contrastive_members": "all"}
+
+
+def _saved_attribute_names(path: Any) -> set[str] | None:
+    """The attribute names saved in the model zip at ``path`` (its ``data`` entry, read as
+    JSON, nothing unpickled), or None when ``path`` is not a readable model file."""
+    if not isinstance(path, str | os.PathLike):
+        return None
+    file = next((p for p in (Path(path), Path(f"{os.fspath(path)}.zip")) if p.is_file()), None)
+    if file is None:
+        return None
+    try:
+        with zipfile.ZipFile(file) as archive:
+            return set(json.loads(archive.read("data")))
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError):
+        return None
 
 
 def _check_actor_loss_name(actor_loss: Any) -> str:
@@ -423,6 +445,7 @@ class RepresentationSAC(SAC):
         ``contrastive_temperature`` loads with its saved value.
         """
         cls._check_saved_algorithm(path)
+        saved = _saved_attribute_names(path)
         if "temperature" in kwargs:
             kwargs["contrastive_temperature"] = _renamed_temperature(
                 kwargs.pop("temperature"), kwargs.get("contrastive_temperature")
@@ -443,6 +466,11 @@ class RepresentationSAC(SAC):
         legacy_temperature = model.__dict__.pop("temperature", None)
         if legacy_temperature is not None and "contrastive_temperature" not in kwargs:
             model.contrastive_temperature = float(legacy_temperature)
+        # Files saved before an attribute existed trained with its old behaviour, not today's
+        # default.
+        for name, value in LEGACY_DEFAULTS.items():
+            if saved is not None and name not in saved and name not in kwargs:
+                setattr(model, name, value)
         return model
 
     @classmethod
