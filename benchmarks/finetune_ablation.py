@@ -183,7 +183,8 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
     """Markdown: OOD reward and success after fine-tuning, mean and sample std over every seed
     and replicate, beside the protocol's own "OOD before" and "OOD after" of the same pretrained
     models; "improved" counts the fine-tuning runs whose validation reward (and success) beat
-    the pretrained policy's on the same validation tasks."""
+    the pretrained policy's on the same validation tasks, and on the OOD suite (against the
+    protocol's "OOD before" of the same seed)."""
     from sb3_repmt.reproduce import run_dir
 
     config = load_config(protocol)
@@ -211,7 +212,16 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
     }
     validation: dict[tuple[str, str], list[dict[str, Any]]] = {}
     improved: dict[tuple[str, str], list[tuple[bool, bool]]] = {}
+    improved_suite: dict[tuple[str, str], list[tuple[bool, bool]]] = {}
     for row in rows:
+        suite_before = metrics.get((row["method"], row["seed"]), {}).get("ood_before")
+        if suite_before is not None and row["variant"] != "pretrained":
+            improved_suite.setdefault((row["method"], row["variant"]), []).append(
+                (
+                    row["ood_after"]["mean_reward"] > suite_before["mean_reward"],
+                    row["ood_after"]["success_rate"] > suite_before["success_rate"],
+                )
+            )
         if row.get("ood_validation_after"):
             key = (row["method"], row["variant"])
             after = row["ood_validation_after"]
@@ -228,9 +238,16 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
     lines = [
         "| method | fine-tuning | runs | validation R | validation S (%) "
         "| improved R / S (validation) | OOD suite R | OOD suite S (%) "
-        "| OOD suite RMS error (m) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| OOD suite RMS error (m) | improved R / S (suite) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def gain_cell(gains: list[tuple[bool, bool]] | None) -> str:
+        if not gains:
+            return "-"
+        n = len(gains)
+        return f"{sum(r for r, _ in gains)}/{n} / {sum(s for _, s in gains)}/{n}"
+
     for (method, variant), group in sorted(groups.items()):
         val = validation.get((method, variant))
         val_cells = (
@@ -239,17 +256,13 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
             if val
             else "- | -"
         )
-        gains = improved.get((method, variant))
-        gain_cell = (
-            f"{sum(r for r, _ in gains)}/{len(gains)} / {sum(s for _, s in gains)}/{len(gains)}"
-            if gains
-            else "-"
-        )
         lines.append(
-            f"| {method} | {variant} | {len(group)} | {val_cells} | {gain_cell} "
+            f"| {method} | {variant} | {len(group)} | {val_cells} "
+            f"| {gain_cell(improved.get((method, variant)))} "
             f"| {stat([g['mean_reward'] for g in group])} "
             f"| {stat([100 * g['success_rate'] for g in group])} "
-            f"| {stat([g['mean_rms_error'] for g in group], 3)} |"
+            f"| {stat([g['mean_rms_error'] for g in group], 3)} "
+            f"| {gain_cell(improved_suite.get((method, variant)))} |"
         )
     return "\n".join(lines) + "\n"
 
