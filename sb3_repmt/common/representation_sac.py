@@ -86,9 +86,10 @@ PARAMETERS_DOC = """
         the last one shares phi's forward pass with the TD loss, the others come before it.
         0 turns the feature loss off.
     :param contrastive_members: with one phi per critic (``independent_phi``), which phis the
-        contrastive loss fits at each gradient step: ``"all"`` (the mean of every phi's loss) or
-        ``"one"`` (one phi per step, in turn: the same expected gradient per phi at 1/n of the
-        cost of the B x B logits); no effect with a shared phi
+        contrastive loss fits at each gradient step: ``"one"`` (default: one phi per step, in
+        turn; the same expected gradient per phi as ``"all"``, at 1/n of the cost of the B x B
+        logits) or ``"all"`` (the mean of every phi's loss, every step: how models saved before
+        this option were trained); no effect with a shared phi
     :param td_updates_phi: whether the TD loss also trains phi (the paper: phi "is learned jointly
         with the TD loss"); False stops the TD gradient at phi, so only the contrastive loss
         shapes it
@@ -349,7 +350,7 @@ class RepresentationSAC(SAC):
         device: th.device | str = "auto",
         feature_coef: float = 1.0,
         feature_steps: int = 1,
-        contrastive_members: str = "all",
+        contrastive_members: str = "one",
         td_updates_phi: bool = True,
         contrastive_temperature: float = 1.0,
         q_target_bounds: tuple[float, float] | str | None = None,

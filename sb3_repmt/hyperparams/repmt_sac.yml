@@ -18,4 +18,5 @@ MultiTaskQuad-v0:
   ent_coef: 'auto'
   feature_coef: 1.0
   feature_steps: 1
+  contrastive_members: one
   policy_kwargs: "dict(net_arch=[128, 128], feature_dim=128)"
