@@ -443,7 +443,9 @@ class RepresentationSAC(SAC):
         naming the class to load it with. Keyword arguments ``kwargs`` replace saved
         attributes, as in SB3; the checked hyperparameters among them are validated as by the
         constructor. A model saved before ``temperature`` was renamed
-        ``contrastive_temperature`` loads with its saved value.
+        ``contrastive_temperature`` loads with its saved value. A model file saved before
+        ``contrastive_members`` existed loads with ``"all"``, the way it was trained (read from the
+        file's metadata; a file-like object gets today's default unless ``kwargs`` says).
         """
         cls._check_saved_algorithm(path)
         saved = _saved_attribute_names(path)
