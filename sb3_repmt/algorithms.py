@@ -153,11 +153,12 @@ def _model_path(path: str | Path) -> Path:
     return path
 
 
-def detect_algorithm(path: str | Path) -> str:
-    """The algorithm name of a model file, read from its metadata (nothing is unpickled).
+def read_saved_data(path: str | Path) -> dict[str, Any]:
+    """The ``data`` entry of an SB3 model zip (its saved attributes, as JSON; nothing is
+    unpickled). ``path`` may omit ``.zip``, as for SB3's ``load``.
 
     :raises FileNotFoundError: if there is no such file.
-    :raises ValueError: if the file is not an SB3 model of one of these algorithms.
+    :raises ValueError: if the file is not an SB3 model file.
     """
     path = _model_path(path)
     if not path.is_file():
@@ -165,8 +166,24 @@ def detect_algorithm(path: str | Path) -> str:
     try:
         with zipfile.ZipFile(path) as archive:
             data = json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError) as error:
+        raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model file ({error})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model file (no attributes)")
+    return data
+
+
+def detect_algorithm(path: str | Path) -> str:
+    """The algorithm name of a model file, read from its metadata (nothing is unpickled).
+
+    :raises FileNotFoundError: if there is no such file.
+    :raises ValueError: if the file is not an SB3 model of one of these algorithms.
+    """
+    data = read_saved_data(path)
+    path = _model_path(path)
+    try:
         module = data["policy_class"]["__module__"]
-    except (zipfile.BadZipFile, KeyError, ValueError, TypeError, OSError) as error:
+    except (KeyError, TypeError) as error:
         raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model file ({error})") from None
     for spec in ALGORITHMS.values():
         if module in spec.policy_modules:

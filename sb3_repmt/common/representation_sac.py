@@ -5,10 +5,8 @@ constructor live here; the two algorithms differ only in their policy (what phi,
 """
 
 import io
-import json
 import os
 import warnings
-import zipfile
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
@@ -121,17 +119,15 @@ LEGACY_DEFAULTS: dict[str, Any] = {"contrastive_members": "all"}
 
 
 def _saved_attribute_names(path: Any) -> set[str] | None:
-    """The attribute names saved in the model zip at ``path`` (its ``data`` entry, read as
-    JSON, nothing unpickled), or None when ``path`` is not a readable model file."""
+    """The attribute names saved in the model zip at ``path`` (nothing unpickled), or None when
+    ``path`` is not a readable model file (or a file-like object)."""
     if not isinstance(path, str | os.PathLike):
         return None
-    file = next((p for p in (Path(path), Path(f"{os.fspath(path)}.zip")) if p.is_file()), None)
-    if file is None:
-        return None
+    from sb3_repmt.algorithms import read_saved_data
+
     try:
-        with zipfile.ZipFile(file) as archive:
-            return set(json.loads(archive.read("data")))
-    except (zipfile.BadZipFile, KeyError, ValueError, OSError):
+        return set(read_saved_data(path))
+    except (FileNotFoundError, ValueError):
         return None
 
 
