@@ -19,6 +19,8 @@ the process CPU time (less sensitive to other processes on a shared machine).
 
     python benchmarks/bench_updates.py                  # default sizes, 1 thread
     python benchmarks/bench_updates.py --net-arch 64 64 --feature-dim 64
+    python benchmarks/bench_updates.py --net-arch 128 128 --feature-dim 64 --mu-arch 128 \
+        --only RepMTSAC CTRLSAC
     python benchmarks/bench_updates.py --net-arch 128 128 --crossq-qf 256 1024 2048
 """
 
@@ -87,7 +89,13 @@ def main() -> None:
     )
     parser.add_argument("--w-arch", type=int, nargs="*", default=None, help="RepMT w hidden widths")
     parser.add_argument(
+        "--mu-arch", type=int, nargs="*", default=None, help="RepMT mu hidden widths"
+    )
+    parser.add_argument(
         "--crossq-qf", type=int, nargs="*", default=[], help="more CrossQ critic widths to time"
+    )
+    parser.add_argument(
+        "--only", nargs="+", default=None, help="time only these rows (SAC is always timed)"
     )
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--steps", type=int, default=50, help="gradient steps per timing")
@@ -103,6 +111,8 @@ def main() -> None:
     repmt_kwargs = dict(representation_kwargs)
     if args.w_arch is not None:
         repmt_kwargs["w_arch"] = args.w_arch
+    if args.mu_arch is not None:
+        repmt_kwargs["mu_arch"] = args.mu_arch
     env = QuadSizedEnv()
     common = dict(buffer_size=10_000, batch_size=args.batch_size, seed=0, device=args.device)
     sac_fused = dict(net_arch=args.net_arch, optimizer_kwargs=dict(fused=True))
@@ -139,6 +149,11 @@ def main() -> None:
         models[f"CrossQ-qf{width}"] = CrossQ(
             "MlpPolicy", FlattenObservation(env), policy_kwargs=dict(net_arch=arch), **common
         )
+    if args.only is not None:
+        unknown = sorted(set(args.only) - set(models))
+        if unknown:
+            parser.error(f"--only: unknown rows {unknown}; accepted: {sorted(models)}")
+        models = {name: m for name, m in models.items() if name == "SAC" or name in args.only}
     rng = np.random.default_rng(0)
     for model in models.values():
         model.set_logger(Logger(folder=None, output_formats=[]))
@@ -156,7 +171,7 @@ def main() -> None:
 
     print(
         f"net_arch={args.net_arch} feature_dim={args.feature_dim or 'default'} "
-        f"w_arch={args.w_arch or 'default'} "
+        f"w_arch={args.w_arch or 'default'} mu_arch={args.mu_arch or 'default'} "
         f"batch_size={args.batch_size} threads={args.threads} device={args.device} "
         f"steps={args.steps} repeats={args.repeats}"
     )
