@@ -75,6 +75,7 @@ def main() -> None:
         total_timesteps=args.finetune_steps,
         learning_starts=ft["model_kwargs"].get("learning_starts"),
         progress_bar=args.progress,
+        **ft["fine_tune_kwargs"],  # the fine-tuning yaml's options (actor_loss, ...)
     )
     model.save(out / "finetuned_ood.zip")
     after, after_episodes = evaluate(model, "ood", return_episodes=True)
