@@ -50,7 +50,8 @@ class TaskHead(nn.Module):
 
 class RepMTCritic(RepresentationCritic):
     """
-    Twin critics ``Q_i(s, a; tau) = <phi(s, a), w_i(tau)> + b_i(tau)`` sharing a task-invariant phi.
+    Twin critics ``Q_i(s, a; tau) = <phi_i(s, a), w_i(tau)> + b_i(tau)`` on task-invariant features
+    (``phi_i = phi`` for every critic when they share one phi).
 
     :param observation_space: observation space (Dict)
     :param action_space: action space

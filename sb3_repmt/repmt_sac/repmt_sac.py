@@ -17,8 +17,10 @@ class RepMTSAC(RepresentationSAC):
 
     Paper: "Learning to Adapt: Representation-Based Reinforcement Learning for Multi-Task Skill
     Transfer", Naveen, Ma, Balim and Li. SAC whose twin critics are
-    ``Q_i(s, a; tau) = <phi(s, a), w_i(tau)> (+ b_i(tau))``: a task-invariant feature map phi of the
-    state and action, shared by both critics, and per-critic task heads w_i of the task descriptor.
+    ``Q_i(s, a; tau) = <phi_i(s, a), w_i(tau)> (+ b_i(tau))``: a task-invariant feature map of the
+    state and action (one phi_i per critic, batched as one ensemble, by default; one phi shared by
+    both critics, as the paper writes it, with ``policy_kwargs=dict(independent_phi=False)``),
+    and per-critic task heads w_i of the task descriptor.
     phi and mu(s') are learned by the contrastive loss of CTRL (Zhang et al., 2022) and phi also by
     the TD loss; w by the TD loss; the actor is SAC's, over the whole observation.
     Downstream (Algorithm 2): :meth:`freeze_representation` then train w and the actor on the new
