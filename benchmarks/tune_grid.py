@@ -195,12 +195,15 @@ def load_results(out: Path) -> list[dict[str, Any]]:
 
 
 def report(results: list[dict[str, Any]]) -> str:
-    """A markdown table: per method and setting, the scores, marking each method's best."""
+    """A markdown table: per method and setting, the scores, marking each method's best grid
+    setting (``--variant`` settings are listed, not ranked: they are not part of the grid)."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in results:
         groups.setdefault((r["method"], r["setting"]), []).append(r)
-    best: dict[str, tuple[float, str]] = {}
+    best: dict[str, tuple[float, str]] = {}  # among the grid's settings (not the variants)
     for (method, setting), runs in groups.items():
+        if setting not in GRID:
+            continue
         mean = statistics.fmean(r["score"] for r in runs)
         if method not in best or mean > best[method][0]:
             best[method] = (mean, setting)
@@ -218,8 +221,8 @@ def report(results: list[dict[str, Any]]) -> str:
         per_seed = ", ".join(f"{r['score']:.0f}" for r in runs)
         success = statistics.fmean(100 * r["final_success"] for r in runs)
         first = ", ".join(str(r["first_90"] or "-") for r in runs)
-        several = sum(1 for m, _ in groups if m == method) > 1
-        mark = " **best**" if several and best[method][1] == setting else ""
+        several = sum(1 for m, g in groups if m == method and g in GRID) > 1
+        mark = " **best**" if several and best.get(method, (0, ""))[1] == setting else ""
         lines.append(
             f"| {method} | {setting}{mark} | {len(runs)} | {per_seed} | {mean:.1f} "
             f"| {success:.0f} | {first} |"
