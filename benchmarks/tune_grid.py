@@ -48,11 +48,11 @@ def run_path(out: Path, method: str, setting: str, seed: int) -> Path:
     return out / method / setting / f"seed{seed}.json"
 
 
-def model_settings_of(method: str) -> dict[str, Any]:
-    """The model arguments of the method's shipped yaml."""
+def model_kwargs(method: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The model arguments of the method's shipped yaml, with ``overrides`` applied."""
     from sb3_repmt.zoo import model_settings
 
-    return dict(model_settings(method)["model_kwargs"])
+    return apply_overrides(model_settings(method)["model_kwargs"], overrides)
 
 
 def make_model(method: str, overrides: dict[str, Any], seed: int, n_envs: int | None = None) -> Any:
@@ -72,7 +72,7 @@ def make_model(method: str, overrides: dict[str, Any], seed: int, n_envs: int | 
         env_kwargs=settings["env_kwargs"],
         wrapper_class=spec.env_wrapper(),
     )
-    kwargs = apply_overrides(model_settings_of(method), overrides)
+    kwargs = apply_overrides(settings["model_kwargs"], overrides)
     return spec.algorithm_class()(settings["policy"], env, seed=seed, device="cpu", **kwargs)
 
 
@@ -102,11 +102,12 @@ def train_and_score(
     start = time.time()
 
     class SourceScore(BaseCallback):
+        next_eval = eval_every
+
         def _on_step(self) -> bool:
             steps_now = self.num_timesteps
-            if steps_now % eval_every < env.num_envs or steps_now >= steps:
-                if curve and curve[-1]["steps"] >= steps_now:
-                    return True
+            if steps_now >= self.next_eval or steps_now >= steps:
+                self.next_eval += eval_every
                 source = evaluate(
                     self.model, "source", episodes_per_task=EPISODES_PER_TASK, seed=EVAL_SEED
                 )["source"]
@@ -129,7 +130,7 @@ def train_and_score(
         "overrides": overrides,
         "hyperparameters": {
             key: repr(value) if key == "policy_kwargs" else value
-            for key, value in apply_overrides(model_settings_of(method), overrides).items()
+            for key, value in model_kwargs(method, overrides).items()
         },
         "seed": seed,
         "steps": steps,
