@@ -5,7 +5,10 @@ transitions on a Dict space of the sizes of MultiTaskQuad-v0 (state 13, task 7, 
 action 4), so the environment is not needed. Each repeat times ``model.train(gradient_steps=K)``
 for every algorithm in turn (interleaved, so drifts of a shared machine hit all alike); the table
 gives the median over repeats of the wall time per update and its ratio to SAC, and the same for
-the process CPU time (less sensitive to other processes on a shared machine).
+the process CPU time (less sensitive to other processes on a shared machine), and the floating
+point operations of one update counted by ``torch.utils.flop_counter`` (matrix products, which
+are most of the work at these widths; the same on every machine, so it tells what a ratio of
+times owes to the arithmetic of the networks and what to the per-operation overhead).
 
 - "SAC-fused": SB3's SAC with the fused Adam that RepMTSAC and CTRLSAC use by default.
 - "RepMT-shared": RepMTSAC with one phi shared by the twin critics.
@@ -75,6 +78,16 @@ def fill_buffer(model: BaseAlgorithm, n: int, rng: np.random.Generator) -> None:
         obs, next_obs = sample(), sample()
         action = rng.uniform(-1, 1, (1, 4)).astype(np.float32)
         model.replay_buffer.add(obs, next_obs, action, rng.uniform(0, 1, 1), np.zeros(1), [{}])  # type: ignore[union-attr]
+
+
+def update_flops(model: BaseAlgorithm, batch_size: int) -> int:
+    """Floating point operations of one gradient update (forward, backward, optimizer)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model.train(gradient_steps=1, batch_size=batch_size)  # type: ignore[attr-defined]
+    return counter.get_total_flops()
 
 
 def main() -> None:
@@ -160,6 +173,7 @@ def main() -> None:
         fill_buffer(model, 5_000, rng)
         model.train(gradient_steps=5, batch_size=args.batch_size)  # warm-up
 
+    flops = {name: update_flops(model, args.batch_size) for name, model in models.items()}
     wall: dict[str, list[float]] = {name: [] for name in models}
     cpu: dict[str, list[float]] = {name: [] for name in models}
     for _ in range(args.repeats):
@@ -177,14 +191,15 @@ def main() -> None:
     )
     print(
         f"{'algorithm':<16} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
-        f"{'cpu ms':>7} {'x SAC':>7}"
+        f"{'cpu ms':>7} {'x SAC':>7} {'MFLOP':>7} {'x SAC':>7}"
     )
     sac_ms, sac_cpu = statistics.median(wall["SAC"]), statistics.median(cpu["SAC"])
     for name in models:
         ms, cpu_ms = statistics.median(wall[name]), statistics.median(cpu[name])
         print(
             f"{name:<16} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
-            f"{cpu_ms:>7.2f} {cpu_ms / sac_cpu:>7.2f}"
+            f"{cpu_ms:>7.2f} {cpu_ms / sac_cpu:>7.2f} "
+            f"{flops[name] / 1e6:>7.1f} {flops[name] / flops['SAC']:>7.2f}"
         )
 
 

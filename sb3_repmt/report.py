@@ -261,6 +261,40 @@ def speed_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> st
     return "\n".join(lines) + "\n"
 
 
+def fill_settings(run: dict[str, Any], conf_dir: str | None) -> None:
+    """Give a run that predates recorded settings (no ``settings`` in its ``metrics.json``) the
+    settings of its yaml files as they are now, marked ``"resolved_at_report": True``."""
+    from sb3_repmt.zoo import model_settings, settings_record
+
+    if "settings" in run:
+        return
+    method = run["method"]
+    run["settings"] = {
+        "pretrain": settings_record(model_settings(method, conf_dir=conf_dir)),
+        "finetune": settings_record(model_settings(method, finetune=True, conf_dir=conf_dir)),
+        "resolved_at_report": True,
+    }
+
+
+def _same_settings(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return all(a.get(k) == b.get(k) for k in ("pretrain", "finetune"))
+
+
+def method_settings(runs: Sequence[dict[str, Any]], method: str) -> dict[str, Any]:
+    """The settings the runs of ``method`` ran with (see :func:`fill_settings`): one record
+    when every seed ran the same, else ``{"per_seed": {seed: record}}``; ``{}`` without runs."""
+    mine = [r for r in runs if r["method"] == method]
+    if not mine:
+        return {}
+    first = mine[0]["settings"]
+    if all(_same_settings(r["settings"], first) for r in mine):
+        return {
+            **first,
+            "resolved_at_report": any(r["settings"].get("resolved_at_report") for r in mine),
+        }
+    return {"per_seed": {str(r["seed"]): r["settings"] for r in mine}}
+
+
 def _versions() -> dict[str, str]:
     import gymnasium
     import pybullet  # noqa: F401
@@ -300,8 +334,6 @@ def write_report(
         the method's first seed, under ``config.out``).
     :param merged_from: the protocol folders a merged report was built from (recorded).
     """
-    from sb3_repmt.zoo import model_settings
-
     out = Path(config.out)
     runs = load_runs(config) if runs is None else list(runs)
     if folders is None:
@@ -312,15 +344,11 @@ def write_report(
                 folders[method] = run_dir(config, method, seeds[0])
     estimates = intervals(runs, config.methods)
     controller = controller_reference()
+    for run in runs:
+        fill_settings(run, config.conf_dir)
     results = {
         "config": asdict(config),
-        "hyperparameters": {
-            m: {
-                "pretrain": model_settings(m, conf_dir=config.conf_dir),
-                "finetune": model_settings(m, finetune=True, conf_dir=config.conf_dir),
-            }
-            for m in config.methods
-        },
+        "hyperparameters": {m: method_settings(runs, m) for m in config.methods},
         "versions": _versions(),
         "wall_s_last_call": wall_s,
         "unfinished": list(unfinished),
@@ -397,9 +425,11 @@ def folder_runs(folder: Path) -> dict[tuple[str, int], tuple[Path, dict[str, Any
 def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
     """One table and one set of figures from protocol folders run on different machines.
 
-    The folders must have run the same budgets (``_BUDGET_FIELDS``) and hyperparameter files;
-    a (method, seed) found in two folders must have the same metrics there (then it is counted
-    once). ``out`` may be one of the sources (a report rebuilt in place).
+    The folders must have run the same budgets (``_BUDGET_FIELDS``), and every run of a method
+    the same settings (its ``conf_dir`` may differ between folders: the runs' recorded settings
+    are compared, see :func:`fill_settings`); a (method, seed) found in two folders must have the
+    same metrics there (then it is counted once). ``out`` may be one of the sources (a report
+    rebuilt in place).
 
     :return: the merged results (also written to ``<out>/results.json``).
     :raises ValueError: for a folder that is not a protocol folder, budgets that differ, or a
@@ -416,15 +446,23 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
         configs.append(config)
     first = configs[0]
     for folder, config in zip(folders[1:], configs[1:], strict=True):
-        differ = [k for k in (*_BUDGET_FIELDS, "conf_dir") if config.get(k) != first.get(k)]
+        differ = [k for k in _BUDGET_FIELDS if config.get(k) != first.get(k)]
         if differ:
             raise ValueError(
                 f"{folder} ran other settings than {folders[0]} ({differ}): its runs cannot "
                 "share a table"
             )
     merged: dict[tuple[str, int], tuple[Path, dict[str, Any]]] = {}
-    for folder in folders:
+    settings_from: dict[str, tuple[Path, dict[str, Any]]] = {}
+    for folder, folder_config in zip(folders, configs, strict=True):
         for key, (run_folder, run) in folder_runs(folder).items():
+            fill_settings(run, folder_config.get("conf_dir"))
+            known = settings_from.setdefault(key[0], (run_folder, run["settings"]))
+            if not _same_settings(run["settings"], known[1]):
+                raise ValueError(
+                    f"{key[0]} ran other settings in {run_folder} than in {known[0]}: its runs "
+                    "cannot share a table (compare the settings in their metrics.json)"
+                )
             if key in merged:
                 other = merged[key][1]
                 if any(run[k] != other[k] for k in ("source", "id", "ood_before", "ood_after")):
@@ -443,7 +481,8 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
         methods=methods,
         seeds=seeds,
         workers=1,
-        conf_dir=first.get("conf_dir"),
+        # Every run has its settings by now; conf_dir is only recorded.
+        conf_dir=first.get("conf_dir") if len({c.get("conf_dir") for c in configs}) == 1 else None,
         **{k: first[k] for k in _BUDGET_FIELDS if k in first},
     )
     ordered = sorted(merged, key=lambda k: (methods.index(k[0]), k[1]))

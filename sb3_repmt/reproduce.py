@@ -226,7 +226,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt.evaluation import evaluate
-    from sb3_repmt.zoo import model_settings
+    from sb3_repmt.zoo import model_settings, settings_record
 
     th.set_num_threads(1)
     folder = run_dir(config, method, seed)
@@ -237,9 +237,13 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
 
     pretrained = folder / "pretrained.zip"
     before_file = folder / "eval_pretrained.json"
+    settings_file = folder / "settings.json"
     model = _load_saved(algo_class, pretrained, notes.append)
     if model is None:
         pre = model_settings(method, conf_dir=config.conf_dir)
+        # What this run trains with, written before it starts, so that the report can say which
+        # settings each run had even after the yaml files changed.
+        write_json(settings_file, {"pretrain": settings_record(pre)})
         kwargs = dict(pre["model_kwargs"])
         if config.pretrain_learning_starts is not None:
             kwargs["learning_starts"] = config.pretrain_learning_starts
@@ -287,6 +291,10 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         "success": np.array([e.success for e in episodes["ood"]]),
     }
     atomic_write(folder / "ood_after_paths.npz", lambda tmp: np.savez_compressed(tmp, **paths))
+    recorded = read_json(settings_file, ("pretrain",))
+    if recorded is None:  # pretrained before settings were recorded
+        notes.append(f"{settings_file.name} is missing; recording the pretraining settings of now")
+        recorded = {"pretrain": settings_record(model_settings(method, conf_dir=config.conf_dir))}
     metrics = {
         "method": method,
         "seed": seed,
@@ -295,6 +303,12 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         "ood_before": before["ood"],
         "ood_after": after["ood"],
         "timings": timings,
+        "settings": {
+            "pretrain": recorded["pretrain"],
+            "finetune": settings_record(
+                model_settings(method, finetune=True, conf_dir=config.conf_dir)
+            ),
+        },
     }
     write_json(folder / "metrics.json", metrics)
     return {**metrics, "notes": notes}

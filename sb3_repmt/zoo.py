@@ -26,6 +26,7 @@ __all__ = [
     "read_hyperparams",
     "read_zoo_config",
     "register_with_zoo",
+    "settings_record",
     "train",
     "zoo_argv",
 ]
@@ -267,3 +268,25 @@ def model_settings(
         "model_kwargs": model_kwargs,
         "fine_tune_kwargs": {k: entry[k] for k in FINE_TUNE_KEYS if finetune and k in entry},
     }
+
+
+def settings_record(settings: Any) -> Any:
+    """:func:`model_settings` (or any nest of them) as JSON-ready data, for the protocol's files.
+
+    Classes (``activation_fn=nn.Tanh``) become their dotted names, non-finite floats None, tuples
+    lists, and any other object its ``repr``, so that two records compare equal exactly when the
+    settings are the same.
+    """
+    import math
+
+    if isinstance(settings, dict):
+        return {str(key): settings_record(value) for key, value in settings.items()}
+    if isinstance(settings, list | tuple):
+        return [settings_record(value) for value in settings]
+    if isinstance(settings, float):
+        return settings if math.isfinite(settings) else None
+    if settings is None or isinstance(settings, bool | int | str):
+        return settings
+    if isinstance(settings, type):
+        return f"{settings.__module__}.{settings.__qualname__}"
+    return repr(settings)

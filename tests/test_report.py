@@ -104,3 +104,25 @@ def test_report_has_intervals_and_the_controller_reference(smoke):
     assert len(results["runs"][0]["ood_after"]["task_success"]) == 10  # per suite task
     table = (smoke / "table.md").read_text()
     assert "classical controller (reference)" in table and "stratified bootstrap" in table
+
+
+def test_merge_compares_the_settings_each_run_recorded(smoke, tmp_path):
+    folders = split_copy(smoke, tmp_path, {"a": ["sac"], "b": ["tqc"], "c": ["sac"]})
+    # Another conf_dir is no obstacle when the runs recorded the same settings ...
+    config = json.loads((folders["b"] / "config.json").read_text())
+    (folders["b"] / "config.json").write_text(json.dumps({**config, "conf_dir": str(tmp_path)}))
+    merged = merge_reports([folders["a"], folders["b"]], tmp_path / "ab")
+    assert merged["hyperparameters"]["tqc"]["pretrain"]["model_kwargs"]["batch_size"] == 256
+    # ... but one method run with two settings cannot share a table.
+    metrics = run_dir(folders["c"], "sac", 0) / "metrics.json"
+    data = json.loads(metrics.read_text())
+    data["settings"]["pretrain"]["model_kwargs"]["batch_size"] = 64
+    metrics.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=r"sac ran other settings in .*seed0 than in"):
+        merge_reports([folders["a"], folders["c"]], tmp_path / "ac")
+    # A run from before settings were recorded gets the yaml's of now, marked as such.
+    del data["settings"]
+    metrics.write_text(json.dumps(data))
+    merged = merge_reports([folders["c"]], tmp_path / "c")
+    assert merged["hyperparameters"]["sac"]["resolved_at_report"] is True
+    assert merged["hyperparameters"]["sac"]["pretrain"]["model_kwargs"]["batch_size"] == 256

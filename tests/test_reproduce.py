@@ -63,6 +63,10 @@ def test_smoke_protocol_writes_every_report_file(smoke):
     # The fine-tuning yaml's options reach fine_tune and are recorded with the hyperparameters.
     options = results["hyperparameters"]["repmt_sac"]["finetune"]["fine_tune_kwargs"]
     assert options == {"actor_loss": "awac", "awac_temperature": 0.1, "fit_heads": False}
+    # ... as each run recorded them when it ran (not read again from the yaml files).
+    settings = json.loads((run_dir(smoke, "repmt_sac", 0) / "metrics.json").read_text())["settings"]
+    assert settings["finetune"]["fine_tune_kwargs"] == options
+    assert not results["hyperparameters"]["repmt_sac"]["resolved_at_report"]
 
 
 METRIC_KEYS = ("source", "id", "ood_before", "ood_after")
@@ -254,6 +258,11 @@ def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
     run_one(config, "sac", 0)
     _, model = load_model(run_dir(config, "sac", 0) / "finetuned.zip")
     assert model.batch_size == 64 and model.gradient_steps == 3
+    # The run records the settings it pretrained with, before pretraining starts.
+    recorded = json.loads((run_dir(config, "sac", 0) / "settings.json").read_text())
+    assert recorded["pretrain"]["model_kwargs"]["batch_size"] == 64
+    metrics = json.loads((run_dir(config, "sac", 0) / "metrics.json").read_text())
+    assert metrics["settings"]["pretrain"] == recorded["pretrain"]
     # every fine-tuning update was a critic warm-up update: the actor is the pretrained one
     _, pretrained = load_model(run_dir(config, "sac", 0) / "pretrained.zip")
     actors = zip(pretrained.actor.parameters(), model.actor.parameters(), strict=True)

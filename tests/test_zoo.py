@@ -110,3 +110,23 @@ def test_optimize_shares_one_study_through_an_rdb_storage(tmp_path, monkeypatch)
     study = optuna.load_study(study_name="shared", storage=storage)
     assert [t.state for t in study.trials] == [optuna.trial.TrialState.COMPLETE] * 2
     assert all("contrastive_temperature" in t.params for t in study.trials)
+
+
+def test_settings_record_is_json_that_compares_by_value():
+    import json
+
+    from torch import nn
+
+    from sb3_repmt.zoo import settings_record
+
+    record = settings_record(
+        {"policy_kwargs": {"activation_fn": nn.Tanh, "net_arch": (64, 64)}, "x": float("nan")}
+    )
+    assert record == {
+        "policy_kwargs": {
+            "activation_fn": "torch.nn.modules.activation.Tanh",
+            "net_arch": [64, 64],
+        },
+        "x": None,
+    }
+    assert json.loads(json.dumps(record)) == record
