@@ -1,0 +1,18 @@
+MultiTaskQuad-v0:
+  n_timesteps: !!float 1.5e5
+  policy: 'CTRLPolicy'
+  env_kwargs:
+    task_set: source
+  n_envs: 4
+  learning_starts: 5000
+  buffer_size: 300000
+  batch_size: 256
+  learning_rate: !!float 3e-4
+  train_freq: 1
+  gradient_steps: 2
+  gamma: 0.98
+  tau: 0.005
+  ent_coef: 'auto'
+  feature_coef: 1.0
+  feature_steps: 1
+  policy_kwargs: "dict(net_arch=[128, 128], feature_dim=128)"
