@@ -159,6 +159,9 @@ BAD_HYPERPARAMETERS = [
     ("feature_coef", -0.5),
     ("awac_temperature", NAN),
     ("awac_temperature", 0.0),
+    ("max_grad_norm", 0.0),
+    ("max_grad_norm", -1.0),
+    ("max_grad_norm", NAN),
     ("tau", -0.1),
     ("tau", 1.5),
     ("tau", NAN),
@@ -201,6 +204,47 @@ BAD_HYPERPARAMETERS = [
     ("q_target_bounds", (NAN, 1.0)),
     ("q_target_bounds", "tight"),
 ]
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_max_grad_norm_clips_what_each_optimizer_steps_with(algo):
+    """Every optimizer steps with gradients of norm <= max_grad_norm, and the norms before
+    clipping (above it here: the bound is tiny) are logged; without the option they are larger."""
+
+    def step_norms(model):
+        norms = {}
+        for name, optimizer in (
+            ("critic", model.critic.optimizer),
+            ("representation", model.representation_optimizer),
+            ("actor", model.actor.optimizer),
+        ):
+            original = optimizer.step
+
+            def step(*args, _name=name, _opt=optimizer, _original=original, **kwargs):
+                grads = [
+                    p.grad for g in _opt.param_groups for p in g["params"] if p.grad is not None
+                ]
+                norms.setdefault(_name, []).append(
+                    th.linalg.vector_norm(
+                        th.stack([th.linalg.vector_norm(g) for g in grads])
+                    ).item()
+                )
+                return _original(*args, **kwargs)
+
+            optimizer.step = step
+        model.learn(120)
+        return norms
+
+    bound = 1e-3
+    clipped_model = make_model(algo, max_grad_norm=bound)
+    clipped = step_norms(clipped_model)
+    free = step_norms(make_model(algo))
+    for name in ("critic", "representation", "actor"):
+        assert clipped[name] and max(clipped[name]) <= bound * (1 + 1e-4), name
+        assert max(free[name]) > 10 * bound, name
+    clipped_model.train(gradient_steps=1, batch_size=32)
+    for name in ("critic", "representation", "actor"):
+        assert clipped_model.logger.name_to_value[f"train/grad_norm_{name}"] > bound, name
 
 
 @pytest.mark.parametrize("algo", ALGOS)

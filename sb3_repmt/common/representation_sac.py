@@ -108,6 +108,11 @@ PARAMETERS_DOC = """
         frozen features, see :meth:`fine_tune`)
     :param awac_temperature: temperature of the advantage weights of ``actor_loss="awac"``
         (the weights are clipped at ``AWAC_MAX_WEIGHT``)
+    :param max_grad_norm: clip the gradient norm of each optimizer's parameters (the heads w,
+        the representation phi and mu, the actor) to this value before its step, as the paper
+        authors' code does (at 1.0); the norms before clipping are logged
+        (``train/grad_norm_critic``, ``train/grad_norm_representation``,
+        ``train/grad_norm_actor``). None (default): no clipping
     :param temperature: deprecated name of ``contrastive_temperature`` (a ``DeprecationWarning``)
     :param _init_setup_model: whether or not to build the network at the creation of the instance
 """
@@ -213,6 +218,9 @@ _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
     "q_target_bounds": lambda v: check_q_target_bounds(v),
     "actor_loss": lambda v: _check_actor_loss_name(v),
     "awac_temperature": lambda v: check_float("awac_temperature", v, 0.0, low_open=True),
+    "max_grad_norm": lambda v: (
+        None if v is None else check_float("max_grad_norm", v, 0.0, low_open=True)
+    ),
 }
 CHECKED_HYPERPARAMETERS = tuple(_HYPERPARAMETER_CHECKS)
 
@@ -352,6 +360,7 @@ class RepresentationSAC(SAC):
         q_target_bounds: tuple[float, float] | str | None = None,
         actor_loss: str = "sac",
         awac_temperature: float = 1.0,
+        max_grad_norm: float | None = None,
         temperature: float | None = None,
         _init_setup_model: bool = True,
     ):
@@ -389,11 +398,13 @@ class RepresentationSAC(SAC):
                 q_target_bounds=q_target_bounds,
                 actor_loss=actor_loss,
                 awac_temperature=awac_temperature,
+                max_grad_norm=max_grad_norm,
             )
         )
         self.q_target_bounds = hp.pop("q_target_bounds")
         self.actor_loss = hp.pop("actor_loss")
         self.awac_temperature = hp.pop("awac_temperature")
+        self.max_grad_norm = hp.pop("max_grad_norm")
         self._reward_bounds: tuple[float, float] | None = None
         # Set before SAC.__init__, which calls _setup_model().
         self.feature_coef = hp.pop("feature_coef")
@@ -621,8 +632,10 @@ class RepresentationSAC(SAC):
             self.critic.optimizer.zero_grad()
             self.representation_optimizer.zero_grad()
             (td_loss + self.feature_coef * feature_loss).backward()
+            self._clip_gradients(self.critic.optimizer, "critic", logs)
             self.critic.optimizer.step()
             if not frozen:
+                self._clip_gradients(self.representation_optimizer, "representation", logs)
                 self.representation_optimizer.step()
 
             # 3. Actor loss. SAC: alpha * log pi(a|s, tau) - min_i Q_i(s, a; tau), a ~ pi
@@ -660,6 +673,7 @@ class RepresentationSAC(SAC):
             logs["actor_loss"].append(actor_loss.item())
             self.actor.optimizer.zero_grad()
             actor_loss.backward()
+            self._clip_gradients(self.actor.optimizer, "actor", logs)
             self.actor.optimizer.step()
             for param in phi_parameters:
                 param.requires_grad_(not frozen)
@@ -684,6 +698,17 @@ class RepresentationSAC(SAC):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, values in logs.items():
             self.logger.record(f"train/{key}", np.mean(values))
+
+    def _clip_gradients(
+        self, optimizer: th.optim.Optimizer, name: str, logs: dict[str, list[float]]
+    ) -> None:
+        """Clip the gradient norm of ``optimizer``'s parameters to ``max_grad_norm`` (if set),
+        logging the norm before clipping as ``grad_norm_<name>``."""
+        if self.max_grad_norm is None:
+            return
+        params = [p for group in optimizer.param_groups for p in group["params"]]
+        norm = th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+        logs[f"grad_norm_{name}"].append(norm.item())
 
     def _q_target_range(self, ent_coef: th.Tensor) -> tuple[float, float] | None:
         """The (low, high) clip of this gradient step's TD targets, or None without bounds."""
