@@ -30,11 +30,14 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-# name -> overrides of the shipped yaml ("shipped": the common setting every method runs).
+# name -> overrides of the shipped yaml. Every setting gives both values, so that the grid does
+# not move with the yaml files: "shipped" is the common setting every method's yaml had when the
+# grid ran (rl-zoo3's SAC values, still SAC's), before RepMT-SAC and CTRL-SAC moved to their
+# best of this grid (lr3e-4_tau0.005); the name is kept so that earlier results folders resume.
 GRID: dict[str, dict[str, float]] = {
-    "shipped": {},
-    "lr3e-4": {"learning_rate": 3e-4},
-    "tau0.005": {"tau": 0.005},
+    "shipped": {"learning_rate": 7.3e-4, "tau": 0.02},
+    "lr3e-4": {"learning_rate": 3e-4, "tau": 0.02},
+    "tau0.005": {"learning_rate": 7.3e-4, "tau": 0.005},
     "lr3e-4_tau0.005": {"learning_rate": 3e-4, "tau": 0.005},
 }
 DEFAULT_METHODS = ("repmt_sac", "sac", "ctrl_sac")
@@ -48,15 +51,11 @@ def run_path(out: Path, method: str, setting: str, seed: int) -> Path:
     return out / method / setting / f"seed{seed}.json"
 
 
-def model_kwargs(method: str, overrides: dict[str, Any]) -> dict[str, Any]:
-    """The model arguments of the method's shipped yaml, with ``overrides`` applied."""
-    from sb3_repmt.zoo import model_settings
-
-    return apply_overrides(model_settings(method)["model_kwargs"], overrides)
-
-
-def make_model(method: str, overrides: dict[str, Any], seed: int, n_envs: int | None = None) -> Any:
-    """The method's model from its shipped yaml with ``overrides``, on the source tasks."""
+def make_model(
+    method: str, overrides: dict[str, Any], seed: int, n_envs: int | None = None
+) -> tuple[Any, dict[str, Any]]:
+    """The method's model from its shipped yaml with ``overrides``, on the source tasks, and the
+    model arguments it was built with."""
     from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt import algorithms
@@ -73,7 +72,8 @@ def make_model(method: str, overrides: dict[str, Any], seed: int, n_envs: int | 
         wrapper_class=spec.env_wrapper(),
     )
     kwargs = apply_overrides(settings["model_kwargs"], overrides)
-    return spec.algorithm_class()(settings["policy"], env, seed=seed, device="cpu", **kwargs)
+    model = spec.algorithm_class()(settings["policy"], env, seed=seed, device="cpu", **kwargs)
+    return model, kwargs
 
 
 def train_and_score(
@@ -96,7 +96,7 @@ def train_and_score(
     th.set_num_threads(1)
     if learning_starts is not None:
         overrides = {**overrides, "learning_starts": learning_starts}
-    model = make_model(method, overrides, seed)
+    model, kwargs = make_model(method, overrides, seed)
     env = model.get_env()
     curve: list[dict[str, float]] = []
     start = time.time()
@@ -129,8 +129,7 @@ def train_and_score(
         "setting": setting,
         "overrides": overrides,
         "hyperparameters": {
-            key: repr(value) if key == "policy_kwargs" else value
-            for key, value in model_kwargs(method, overrides).items()
+            key: repr(value) if key == "policy_kwargs" else value for key, value in kwargs.items()
         },
         "seed": seed,
         "steps": steps,
@@ -282,7 +281,7 @@ def main() -> None:
     for method in args.methods:  # a setting a method does not accept fails here, not in a run
         for name in chosen:
             try:
-                make_model(method, settings[name], seed=0, n_envs=1).get_env().close()
+                make_model(method, settings[name], seed=0, n_envs=1)[0].get_env().close()
             except (TypeError, ValueError) as error:
                 parser.error(
                     f"{method} does not accept the setting {name} {settings[name]}: {error}"

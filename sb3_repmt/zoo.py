@@ -277,16 +277,13 @@ def settings_record(settings: Any) -> Any:
     lists, and any other object its ``repr``, so that two records compare equal exactly when the
     settings are the same.
     """
-    import math
+    import json
 
-    if isinstance(settings, dict):
-        return {str(key): settings_record(value) for key, value in settings.items()}
-    if isinstance(settings, list | tuple):
-        return [settings_record(value) for value in settings]
-    if isinstance(settings, float):
-        return settings if math.isfinite(settings) else None
-    if settings is None or isinstance(settings, bool | int | str):
-        return settings
-    if isinstance(settings, type):
-        return f"{settings.__module__}.{settings.__qualname__}"
-    return repr(settings)
+    from sb3_repmt.protocol import json_safe
+
+    def name(value: Any) -> str:
+        if isinstance(value, type):
+            return f"{value.__module__}.{value.__qualname__}"
+        return repr(value)
+
+    return json_safe(json.loads(json.dumps(settings, default=name)))
