@@ -226,6 +226,86 @@ def first_reaching(curve: Sequence[dict[str, Any]], success: float = 0.9) -> dic
     return None
 
 
+# The paper's Table 1 (mean +- std over 5 seeds; its rewards are on its own simulator's scale,
+# so only success rates and the ordering of the methods compare): per method and column,
+# (reward mean, reward std, success %).
+PAPER_TABLE1: dict[str, dict[str, tuple[float, float, float]]] = {
+    "ctrl_sac": {
+        "source": (377.9, 35.4, 0.0),
+        "id": (432.1, 128.4, 0.0),
+        "ood_before": (300.8, 114.2, 0.0),
+        "ood_after": (481.1, 183.6, 0.0),
+    },
+    "sac": {
+        "source": (857.1, 277.9, 60.0),
+        "id": (876.1, 294.4, 60.0),
+        "ood_before": (524.4, 180.4, 26.7),
+        "ood_after": (775.6, 155.6, 40.0),
+    },
+    "repmt_sac": {
+        "source": (1094.2, 17.9, 100.0),
+        "id": (1100.7, 16.1, 100.0),
+        "ood_before": (577.8, 388.1, 53.3),
+        "ood_after": (1034.8, 23.3, 100.0),
+    },
+}
+
+
+def ordering(
+    values: dict[str, float], tiebreak: dict[str, float] | None = None, tol: float = 1e-9
+) -> str:
+    """Methods from best to worst by ``values``, labels joined by ``>``; methods with equal
+    values are joined by ``=`` and, within that, ordered by ``tiebreak`` when given."""
+    second = tiebreak or {}
+    ranked = sorted(values, key=lambda m: (-values[m], -second.get(m, 0.0)))
+    text = ""
+    for i, method in enumerate(ranked):
+        if i:
+            text += " = " if abs(values[ranked[i - 1]] - values[method]) <= tol else " > "
+        text += algorithms.label(method)
+    return text
+
+
+def paper_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
+    """Success (%) beside the paper's Table 1, column by column, and the ordering of the
+    methods in each column, ours (methods the paper has; by mean success, equal success ordered
+    by mean reward) and the paper's. Methods the paper did not run show ``-`` for the paper."""
+    titles = " | ".join(f"{t} S ours | {t} S paper" for _, t in TABLE_COLUMNS)
+    lines = [f"| Method | seeds | {titles} |", "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))]
+    ours: dict[str, dict[str, tuple[float, float]]] = {}
+    for method in methods:
+        mine = [r for r in runs if r["method"] == method]
+        if not mine:
+            continue
+        paper = PAPER_TABLE1.get(method)
+        cells = [algorithms.label(method), str(len(mine))]
+        for key, _ in TABLE_COLUMNS:
+            s_mean, s_std = _mean_std([100 * r[key]["success_rate"] for r in mine])
+            r_mean = float(np.mean([r[key]["mean_reward"] for r in mine]))
+            ours.setdefault(method, {})[key] = (s_mean, r_mean)
+            cells += [f"{s_mean:.1f} ± {s_std:.1f}", f"{paper[key][2]:.1f}" if paper else "-"]
+        lines.append("| " + " | ".join(cells) + " |")
+    common = [m for m in ours if m in PAPER_TABLE1]
+    if len(common) >= 2:
+        lines += [
+            "",
+            "Ordering by mean success (methods both tables have; `=` is equal success, ordered "
+            "by mean reward):",
+            "",
+            "| Column | ours | paper |",
+            "|---|---|---|",
+        ]
+        for key, title in TABLE_COLUMNS:
+            success = {m: ours[m][key][0] for m in common}
+            reward = {m: ours[m][key][1] for m in common}
+            paper = {m: PAPER_TABLE1[m][key][2] for m in common}
+            paper_reward = {m: PAPER_TABLE1[m][key][0] for m in common}
+            lines.append(
+                f"| {title} | {ordering(success, reward)} | {ordering(paper, paper_reward)} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def table_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
     """Table 1's layout: mean +- sample std over seeds of reward R and success S (%)."""
     titles = " | ".join(f"{t} R | {t} S (%)" for _, t in TABLE_COLUMNS)
@@ -244,20 +324,33 @@ def table_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> st
     return "\n".join(lines) + "\n"
 
 
+# ``metrics.json``'s ``timings`` keys, one per stage, as the speed table shows them.
+_STAGES = ("pretrain_s", "finetune_s")
+
+
 def speed_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
-    """Env steps and wall time to first reach 90% source success, per method (median)."""
+    """Env steps and wall time to first reach 90% source success, and the wall time of each
+    stage (pretraining, fine-tuning), per method (medians over its runs)."""
     lines = [
-        "| Method | runs reaching 90% | median env steps | median wall time (s) |",
-        "|---|---|---|---|",
+        "| Method | runs reaching 90% | median env steps | median wall time (s) "
+        "| median pretraining wall time (s) | median fine-tuning wall time (s) |",
+        "|---|---|---|---|---|---|",
     ]
+
+    def median_of(values: Sequence[float | None]) -> str:
+        known = [v for v in values if v is not None]
+        return f"{np.median(known):.0f}" if known else "-"
+
     for method in methods:
         mine = [r for r in runs if r["method"] == method]
         if not mine:
             continue
         hits = [h for h in (first_reaching(r["curve_pretrain"]) for r in mine) if h]
-        steps = f"{np.median([h['steps'] for h in hits]):.0f}" if hits else "-"
-        wall = f"{np.median([h['wall_s'] for h in hits]):.0f}" if hits else "-"
-        lines.append(f"| {algorithms.label(method)} | {len(hits)}/{len(mine)} | {steps} | {wall} |")
+        steps = median_of([h["steps"] for h in hits])
+        wall = median_of([h["wall_s"] for h in hits])
+        stages = [median_of([r.get("timings", {}).get(k) for r in mine]) for k in _STAGES]
+        cells = [algorithms.label(method), f"{len(hits)}/{len(mine)}", steps, wall, *stages]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -371,7 +464,10 @@ def write_report(
         + "\n## Success (%), interquartile mean over seeds x suite tasks, [95% stratified "
         "bootstrap interval]\n\n"
         + interval_markdown(estimates, config.methods)
-        + "\n## Time to 90% success on the source suite (pretraining curves)\n\n"
+        + "\n## Beside the paper's Table 1 (success %; ours: mean ± sample std over seeds)\n\n"
+        + paper_markdown(runs, config.methods)
+        + "\n## Time to 90% success on the source suite (pretraining curves), and wall time "
+        "per stage\n\n"
         + speed
         + (
             "\n## Unfinished runs (not in the table; rerun the same command to resume)\n\n"

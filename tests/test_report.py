@@ -8,7 +8,15 @@ import pytest
 
 from sb3_repmt.cli import main
 from sb3_repmt.protocol import ProtocolConfig, run_dir
-from sb3_repmt.report import load_runs, merge_reports, read_curve
+from sb3_repmt.report import (
+    PAPER_TABLE1,
+    load_runs,
+    merge_reports,
+    ordering,
+    paper_markdown,
+    read_curve,
+    speed_markdown,
+)
 
 
 def split_copy(smoke, tmp_path, parts):
@@ -126,3 +134,53 @@ def test_merge_compares_the_settings_each_run_recorded(smoke, tmp_path):
     merged = merge_reports([folders["c"]], tmp_path / "c")
     assert merged["hyperparameters"]["sac"]["resolved_at_report"] is True
     assert merged["hyperparameters"]["sac"]["pretrain"]["model_kwargs"]["batch_size"] == 256
+
+
+def fake_run(method, seed, success, reward=400.0, pretrain_s=None):
+    """A finished run's record with the same success and reward on every suite."""
+    suite = {"success_rate": success, "mean_reward": reward}
+    run = {
+        "method": method,
+        "seed": seed,
+        "curve_pretrain": [{"steps": 10, "wall_s": 1.0, **suite}],
+    }
+    run.update({k: dict(suite) for k in ("source", "id", "ood_before", "ood_after")})
+    if pretrain_s is not None:
+        run["timings"] = {"pretrain_s": pretrain_s, "finetune_s": pretrain_s / 10}
+    return run
+
+
+def test_ordering_names_ties_and_ranks_best_first():
+    assert ordering({"sac": 60.0, "repmt_sac": 100.0, "ctrl_sac": 0.0}) == (
+        "RepMT-SAC > SAC > CTRL-SAC"
+    )
+    tie = {"sac": 100.0, "repmt_sac": 100.0}
+    assert ordering(tie, {"sac": 1.0, "repmt_sac": 2.0}) == "RepMT-SAC = SAC"
+    assert ordering(tie, {"sac": 2.0, "repmt_sac": 1.0}) == "SAC = RepMT-SAC"
+
+
+def test_paper_table_sits_beside_ours_with_the_ordering_of_both():
+    runs = [fake_run("sac", s, 1.0) for s in range(2)] + [
+        fake_run("repmt_sac", 0, 0.5),
+        fake_run("repmt_sac", 1, 0.7),
+        fake_run("tqc", 0, 0.9),
+    ]
+    text = paper_markdown(runs, ["repmt_sac", "sac", "tqc", "ctrl_sac"])
+    rows = {line.split(" | ")[0][2:]: line for line in text.splitlines() if line.startswith("| ")}
+    # ours: mean +- sample std over seeds; the paper's success beside it
+    assert all(line.count("|") == 11 for line in text.splitlines()[:5])  # 10 columns
+    assert "60.0 ± 14.1 | 100.0" in rows["RepMT-SAC"]
+    assert "100.0 ± 0.0 | 60.0" in rows["SAC"] and "100.0 ± 0.0 | 26.7" in rows["SAC"]
+    assert rows["TQC"].count("| -") == 4  # the paper did not run TQC
+    assert "CTRL-SAC" not in rows  # no runs: no row
+    # the ordering compares the methods both tables have: SAC first here, RepMT-SAC in the paper
+    assert "| Source | SAC > RepMT-SAC | RepMT-SAC > SAC |" in text
+    assert PAPER_TABLE1["repmt_sac"]["ood_after"][2] == 100.0
+
+
+def test_speed_table_gives_the_median_wall_time_of_each_stage():
+    runs = [fake_run("sac", s, 1.0, pretrain_s=t) for s, t in enumerate((100.0, 300.0, 200.0))]
+    runs.append(fake_run("tqc", 0, 0.5))  # never reached 90%, no timings recorded
+    lines = speed_markdown(runs, ["sac", "tqc"]).splitlines()
+    assert lines[2] == "| SAC | 3/3 | 10 | 1 | 200 | 20 |"
+    assert lines[3] == "| TQC | 0/1 | - | - | - | - |"
