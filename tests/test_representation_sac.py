@@ -195,6 +195,8 @@ BAD_HYPERPARAMETERS = [
     ("train_freq", (0, "step")),
     ("train_freq", (1, "epoch")),
     ("target_update_interval", 0),
+    ("policy_delay", 0),
+    ("policy_delay", 2.0),
     ("sde_sample_freq", -2),
     ("stats_window_size", 0),
     # choices and ranges
@@ -245,6 +247,43 @@ def test_max_grad_norm_clips_what_each_optimizer_steps_with(algo):
     clipped_model.train(gradient_steps=1, batch_size=32)
     for name in ("critic", "representation", "actor"):
         assert clipped_model.logger.name_to_value[f"train/grad_norm_{name}"] > bound, name
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_policy_delay_updates_the_actor_once_every_k_critic_steps(algo, tmp_path):
+    """policy_delay=3: the critic, phi/mu and the target step at every gradient step, the actor
+    and alpha at every third (counted across train() calls); Q of the policy is logged then."""
+    model = make_model(algo, policy_delay=3)
+    model.learn(60)  # fills the buffer past learning_starts
+    counts = {"critic": 0, "representation": 0, "actor": 0, "ent_coef": 0}
+    optimizers = {
+        "critic": model.critic.optimizer,
+        "representation": model.representation_optimizer,
+        "actor": model.actor.optimizer,
+        "ent_coef": model.ent_coef_optimizer,
+    }
+    for name, optimizer in optimizers.items():
+        original = optimizer.step
+
+        def step(*args, _name=name, _original=original, **kwargs):
+            counts[_name] += 1
+            return _original(*args, **kwargs)
+
+        optimizer.step = step
+    start = model._n_updates
+    for _ in range(4):
+        model.train(gradient_steps=3, batch_size=32)
+    assert counts["critic"] == counts["representation"] == 12
+    assert counts["actor"] == counts["ent_coef"] == 4
+    assert model._n_updates == start + 12
+    actor_before = snapshot(model.actor)
+    # one gradient step off the actor's turn: the actor does not move, the critic does
+    model._n_updates = 3 * (model._n_updates // 3) + 1
+    critic_before = snapshot(model.critic)
+    model.train(gradient_steps=1, batch_size=32)
+    assert unchanged(model.actor, actor_before) and not unchanged(model.critic, critic_before)
+    model.save(tmp_path / "model.zip")
+    assert algo.load(tmp_path / "model.zip").policy_delay == 3
 
 
 @pytest.mark.parametrize("algo", ALGOS)

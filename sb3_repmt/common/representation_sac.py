@@ -8,7 +8,7 @@ import io
 import os
 import warnings
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -113,6 +113,9 @@ PARAMETERS_DOC = """
         authors' code does (at 1.0); the norms before clipping are logged
         (``train/grad_norm_critic``, ``train/grad_norm_representation``,
         ``train/grad_norm_actor``). None (default): no clipping
+    :param policy_delay: the actor (and the entropy coefficient) is updated once every
+        ``policy_delay`` gradient steps, the critic and the representation at every one (as in
+        TD3; the paper authors' code ran 6 critic steps per actor step). 1 (default): every step
     :param temperature: deprecated name of ``contrastive_temperature`` (a ``DeprecationWarning``)
     :param _init_setup_model: whether or not to build the network at the creation of the instance
 """
@@ -221,6 +224,7 @@ _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
     "max_grad_norm": lambda v: (
         None if v is None else check_float("max_grad_norm", v, 0.0, low_open=True)
     ),
+    "policy_delay": lambda v: check_int("policy_delay", v, 1),
 }
 CHECKED_HYPERPARAMETERS = tuple(_HYPERPARAMETER_CHECKS)
 
@@ -361,6 +365,7 @@ class RepresentationSAC(SAC):
         actor_loss: str = "sac",
         awac_temperature: float = 1.0,
         max_grad_norm: float | None = None,
+        policy_delay: int = 1,
         temperature: float | None = None,
         _init_setup_model: bool = True,
     ):
@@ -399,12 +404,14 @@ class RepresentationSAC(SAC):
                 actor_loss=actor_loss,
                 awac_temperature=awac_temperature,
                 max_grad_norm=max_grad_norm,
+                policy_delay=policy_delay,
             )
         )
         self.q_target_bounds = hp.pop("q_target_bounds")
         self.actor_loss = hp.pop("actor_loss")
         self.awac_temperature = hp.pop("awac_temperature")
         self.max_grad_norm = hp.pop("max_grad_norm")
+        self.policy_delay = hp.pop("policy_delay")
         self._reward_bounds: tuple[float, float] | None = None
         # Set before SAC.__init__, which calls _setup_model().
         self.feature_coef = hp.pop("feature_coef")
@@ -638,57 +645,9 @@ class RepresentationSAC(SAC):
                 self._clip_gradients(self.representation_optimizer, "representation", logs)
                 self.representation_optimizer.step()
 
-            # 3. Actor loss. SAC: alpha * log pi(a|s, tau) - min_i Q_i(s, a; tau), a ~ pi
-            # reparametrised. AWAC: the log-likelihood of the replay actions, weighted by
-            # exp(advantage / temperature), so the actor never climbs dQ/da off the data.
-            actions_pi, log_prob = self.actor.action_log_prob(obs)
-            log_prob = log_prob.reshape(-1, 1)
-            with th.no_grad():
-                w_pi = self.critic.w(obs)  # w(tau) does not depend on the action
-            # Only the action's path through phi matters here: no gradient for phi's weights.
-            for param in phi_parameters:
-                param.requires_grad_(False)
-            # (AWAC only weighs the replay actions by Q: no gradient through Q there.)
-            with th.set_grad_enabled(self.actor_loss == "sac"):
-                q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
-                min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
-            if self.actor_loss == "awac":
-                with th.no_grad():
-                    # Q of the replay action from this step's TD forward pass (before the
-                    # critic step, which moves it little), against one policy sample after it.
-                    q_data, _ = th.min(th.cat([q_i.detach() for q_i in q], dim=1), 1, True)
-                    advantage = q_data - min_q_pi
-                    weights = th.exp(advantage / self.awac_temperature).clamp(max=AWAC_MAX_WEIGHT)
-                mean_actions, log_std, kwargs = self.actor.get_action_dist_params(obs)
-                distribution = self.actor.action_dist.proba_distribution(
-                    mean_actions, log_std, **kwargs
-                )
-                data_log_prob = distribution.log_prob(actions).reshape(-1, 1)
-                actor_loss = -(weights * data_log_prob).mean()
-                logs["awac_weight"].append(weights.mean().item())
-                logs["advantage"].append(advantage.mean().item())
-            else:
-                actor_loss = (ent_coef * log_prob - min_q_pi).mean()
-            logs["q_pi"].append(min_q_pi.mean().item())
-            logs["actor_loss"].append(actor_loss.item())
-            self.actor.optimizer.zero_grad()
-            actor_loss.backward()
-            self._clip_gradients(self.actor.optimizer, "actor", logs)
-            self.actor.optimizer.step()
-            for param in phi_parameters:
-                param.requires_grad_(not frozen)
-
-            # 4. Entropy-coefficient loss (alpha above is this step's value, as in SAC).
-            logs["ent_coef"].append(ent_coef.item())
-            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                assert isinstance(self.target_entropy, float)
-                ent_coef_loss = -(
-                    self.log_ent_coef * (log_prob.detach() + self.target_entropy)
-                ).mean()
-                logs["ent_coef_loss"].append(ent_coef_loss.item())
-                self.ent_coef_optimizer.zero_grad()
-                ent_coef_loss.backward()
-                self.ent_coef_optimizer.step()
+            # 3-4. The actor and alpha, once every policy_delay gradient steps.
+            if (self._n_updates + gradient_step) % self.policy_delay == 0:
+                self._actor_step(obs, actions, q, ent_coef, phi_parameters, frozen, logs)
 
             # 5. Target critic: Polyak average of phi and w (of w alone while phi is frozen).
             if gradient_step % self.target_update_interval == 0:
@@ -698,6 +657,69 @@ class RepresentationSAC(SAC):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, values in logs.items():
             self.logger.record(f"train/{key}", np.mean(values))
+
+    def _actor_step(
+        self,
+        obs: Any,
+        actions: th.Tensor,
+        q: Sequence[th.Tensor],
+        ent_coef: th.Tensor,
+        phi_parameters: list[th.nn.Parameter],
+        frozen: bool,
+        logs: dict[str, list[float]],
+    ) -> None:
+        """The actor's step (SAC's or AWAC's) and then the entropy coefficient's, on the batch
+        of this gradient step (``q``: the critics' values of its replay actions, from the TD
+        forward pass)."""
+        # 3. Actor loss. SAC: alpha * log pi(a|s, tau) - min_i Q_i(s, a; tau), a ~ pi
+        # reparametrised. AWAC: the log-likelihood of the replay actions, weighted by
+        # exp(advantage / temperature), so the actor never climbs dQ/da off the data.
+        actions_pi, log_prob = self.actor.action_log_prob(obs)
+        log_prob = log_prob.reshape(-1, 1)
+        with th.no_grad():
+            w_pi = self.critic.w(obs)  # w(tau) does not depend on the action
+        # Only the action's path through phi matters here: no gradient for phi's weights.
+        for param in phi_parameters:
+            param.requires_grad_(False)
+        # (AWAC only weighs the replay actions by Q: no gradient through Q there.)
+        with th.set_grad_enabled(self.actor_loss == "sac"):
+            q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
+            min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
+        if self.actor_loss == "awac":
+            with th.no_grad():
+                # Q of the replay action from this step's TD forward pass (before the
+                # critic step, which moves it little), against one policy sample after it.
+                q_data, _ = th.min(th.cat([q_i.detach() for q_i in q], dim=1), 1, True)
+                advantage = q_data - min_q_pi
+                weights = th.exp(advantage / self.awac_temperature).clamp(max=AWAC_MAX_WEIGHT)
+            mean_actions, log_std, kwargs = self.actor.get_action_dist_params(obs)
+            distribution = self.actor.action_dist.proba_distribution(
+                mean_actions, log_std, **kwargs
+            )
+            data_log_prob = distribution.log_prob(actions).reshape(-1, 1)
+            actor_loss = -(weights * data_log_prob).mean()
+            logs["awac_weight"].append(weights.mean().item())
+            logs["advantage"].append(advantage.mean().item())
+        else:
+            actor_loss = (ent_coef * log_prob - min_q_pi).mean()
+        logs["q_pi"].append(min_q_pi.mean().item())
+        logs["actor_loss"].append(actor_loss.item())
+        self.actor.optimizer.zero_grad()
+        actor_loss.backward()
+        self._clip_gradients(self.actor.optimizer, "actor", logs)
+        self.actor.optimizer.step()
+        for param in phi_parameters:
+            param.requires_grad_(not frozen)
+
+        # 4. Entropy-coefficient loss (alpha above is this step's value, as in SAC).
+        logs["ent_coef"].append(ent_coef.item())
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            assert isinstance(self.target_entropy, float)
+            ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
+            logs["ent_coef_loss"].append(ent_coef_loss.item())
+            self.ent_coef_optimizer.zero_grad()
+            ent_coef_loss.backward()
+            self.ent_coef_optimizer.step()
 
     def _clip_gradients(
         self, optimizer: th.optim.Optimizer, name: str, logs: dict[str, list[float]]
