@@ -251,8 +251,8 @@ def test_max_grad_norm_clips_what_each_optimizer_steps_with(algo):
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_policy_delay_updates_the_actor_once_every_k_critic_steps(algo, tmp_path):
-    """policy_delay=3: the critic, phi/mu and the target step at every gradient step, the actor
-    and alpha at every third (counted across train() calls); Q of the policy is logged then."""
+    """policy_delay=3: the critic and phi/mu step at every gradient step, the actor and alpha at
+    every third (counted across train() calls); the setting survives save and load."""
     model = make_model(algo, policy_delay=3)
     model.learn(60)  # fills the buffer past learning_starts
     counts = {"critic": 0, "representation": 0, "actor": 0, "ent_coef": 0}
