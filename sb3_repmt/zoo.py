@@ -29,6 +29,7 @@ __all__ = [
     "settings_record",
     "train",
     "zoo_argv",
+    "zoo_schedule",
 ]
 
 HYPERPARAMS_DIR = Path(__file__).parent / "hyperparams"
@@ -236,7 +237,38 @@ def enjoy(argv: Sequence[str]) -> None:
 # Keys of an rl-zoo entry that are not constructor arguments of the model.
 _ZOO_ONLY_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "normalize", "env_wrapper")
 # Keys of a *_finetune.yml entry that are arguments of sb3_repmt.fine_tune, not of the model.
-FINE_TUNE_KEYS = ("actor_loss", "awac_temperature", "fit_heads", "critic_warmup_updates", "warmup")
+FINE_TUNE_KEYS = (
+    "actor_loss",
+    "awac_temperature",
+    "fit_heads",
+    "critic_warmup_updates",
+    "warmup",
+    "learning_rate",
+)
+# Entry keys that may hold an rl-zoo schedule string ("lin_<initial value>").
+_SCHEDULE_KEYS = ("learning_rate",)
+
+
+def zoo_schedule(value: Any, where: str) -> Any:
+    """rl-zoo's schedule strings as SB3 schedules: ``"lin_3e-4"`` decays linearly from 3e-4 at
+    the start of a ``learn()`` call to 0 at its end (SB3's ``LinearSchedule``, as rl-zoo's
+    ``linear_schedule``); any other value is returned as it is.
+
+    :param where: the yaml file and key, for the error message.
+    :raises ValueError: for a ``lin_`` string whose rest is not a number.
+    """
+    if not (isinstance(value, str) and value.startswith("lin_")):
+        return value
+    from stable_baselines3.common.utils import LinearSchedule
+
+    try:
+        start = float(value[len("lin_") :])
+    except ValueError:
+        raise ValueError(
+            f"{where}: {value!r} is not a schedule; accepted: a number, or 'lin_<initial value>' "
+            "(for example 'lin_3e-4': linear decay to 0 over the run)"
+        ) from None
+    return LinearSchedule(start, 0.0, 1.0)
 
 
 def model_settings(
@@ -252,13 +284,19 @@ def model_settings(
         "fine_tune_kwargs"}`` where ``model_kwargs`` are constructor arguments (``policy_kwargs``
         evaluated as rl-zoo does, with ``nn``, ``th`` and ``np`` in scope) and
         ``fine_tune_kwargs`` the arguments of :func:`sb3_repmt.fine_tune` that a fine-tuning
-        yaml (``finetune=True``) sets (``FINE_TUNE_KEYS``: ``actor_loss``, ``fit_heads``, ...).
+        yaml (``finetune=True``) sets (``FINE_TUNE_KEYS``: ``actor_loss``, ``fit_heads``,
+        ``learning_rate``, ...). A ``learning_rate`` of the form ``"lin_<value>"`` (rl-zoo's
+        linear schedule) becomes an SB3 schedule (:func:`zoo_schedule`).
     """
     entry = read_hyperparams(algo, env_id, finetune, conf_dir)
+    path = hyperparams_path(algo, finetune, conf_dir)
+    for key in _SCHEDULE_KEYS:
+        if key in entry:
+            entry[key] = zoo_schedule(entry[key], f"{path}: {env_id}: {key}")
     not_model = (*_ZOO_ONLY_KEYS, *(FINE_TUNE_KEYS if finetune else ()))
     model_kwargs = {k: v for k, v in entry.items() if k not in not_model}
     if isinstance(model_kwargs.get("policy_kwargs"), str):
-        where = f"{hyperparams_path(algo, finetune, conf_dir)}: {env_id}: policy_kwargs"
+        where = f"{path}: {env_id}: policy_kwargs"
         model_kwargs["policy_kwargs"] = safe_policy_kwargs(model_kwargs["policy_kwargs"], where)
     return {
         "policy": entry.get("policy"),

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from toy_envs import TOY_REPMT_KWARGS, PointMassTasks, toy_mean_return
 
 from sb3_repmt import RepMTSAC
@@ -129,3 +129,22 @@ def test_default_adaptation_improves_the_return_on_new_toy_tasks():
     assert model.representation_frozen
     assert all(th.equal(a, b) for a, b in zip(phi, model.critic.phi_net.parameters(), strict=True))
     assert after > before + 5.0, (before, after)
+
+
+def test_fine_tuning_learning_rate_applies_during_fine_tuning_only():
+    model = make_repmt()
+    model.learn(100)
+    seen = []
+
+    class Record(BaseCallback):
+        def _on_step(self) -> bool:
+            seen.append(self.model.representation_optimizer.param_groups[0]["lr"])
+            return True
+
+    fine_tune(
+        model, None, total_timesteps=80, learning_starts=20, learning_rate=1e-5, callback=Record()
+    )
+    assert max(seen[-10:]) == pytest.approx(1e-5)  # set on the optimizers by train()
+    assert model.learning_rate == 3e-4 and model.lr_schedule(0.5) == pytest.approx(3e-4)
+    with pytest.raises(ValueError, match="learning_rate must be"):
+        fine_tune(model, None, total_timesteps=10, learning_rate=-1.0)

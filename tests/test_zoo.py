@@ -130,3 +130,39 @@ def test_settings_record_is_json_that_compares_by_value():
         "x": None,
     }
     assert json.loads(json.dumps(record)) == record
+
+
+def test_lin_learning_rate_becomes_a_linear_schedule(tmp_path):
+    """rl-zoo's ``lin_<value>``, in a pretraining and in a fine-tuning yaml, is a schedule from
+    the value at the start of ``learn()`` to 0 at its end, and it trains the model with it."""
+    import shutil
+
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_repmt import RepMTSAC
+
+    for name in ("repmt_sac.yml", "repmt_sac_finetune.yml"):
+        text = hyperparams_path("repmt_sac", name.endswith("finetune.yml")).read_text()
+        shutil.copy(hyperparams_path("repmt_sac", "finetune" in name), tmp_path / name)
+        text += "  learning_rate: lin_4e-4\n" if "finetune" in name else ""
+        (tmp_path / name).write_text(text.replace("!!float 3e-4", "lin_3e-4"))
+    settings = model_settings("repmt_sac", conf_dir=tmp_path)
+    schedule = settings["model_kwargs"]["learning_rate"]
+    assert [schedule(p) for p in (1.0, 0.5, 0.0)] == pytest.approx([3e-4, 1.5e-4, 0.0])
+    ft_schedule = model_settings("repmt_sac", finetune=True, conf_dir=tmp_path)
+    assert ft_schedule["fine_tune_kwargs"]["learning_rate"](1.0) == pytest.approx(4e-4)
+    assert "learning_rate" not in ft_schedule["model_kwargs"]
+
+    env = make_vec_env("MultiTaskQuad-v0", n_envs=1, env_kwargs={"episode_s": 0.3})
+    kwargs = {**settings["model_kwargs"], "learning_starts": 50, "buffer_size": 1000}
+    model = RepMTSAC(settings["policy"], env, **kwargs).learn(100)
+    lrs = [g["lr"] for g in model.actor.optimizer.param_groups]
+    lrs += [g["lr"] for g in model.representation_optimizer.param_groups]
+    assert max(lrs) < 1e-5  # every optimizer decayed from 3e-4 to ~0 at the end of learn()
+
+
+def test_a_schedule_string_that_is_not_lin_is_an_error(tmp_path):
+    text = hyperparams_path("repmt_sac").read_text().replace("!!float 3e-4", "lin_fast")
+    (tmp_path / "repmt_sac.yml").write_text(text)
+    with pytest.raises(ValueError, match=r"learning_rate: 'lin_fast' is not a schedule; accepted"):
+        model_settings("repmt_sac", conf_dir=tmp_path)

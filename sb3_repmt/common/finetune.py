@@ -13,10 +13,10 @@ from typing import Any, Literal, TypeVar
 
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
-from sb3_repmt.common.utils import check_int
+from sb3_repmt.common.utils import check_float, check_int
 
 ModelT = TypeVar("ModelT", bound=OffPolicyAlgorithm)
 
@@ -95,6 +95,7 @@ def fine_tune(
     actor_loss: str | None = None,
     awac_temperature: float | None = None,
     fit_heads: bool | None = None,
+    learning_rate: float | Schedule | None = None,
     callback: MaybeCallback = None,
     log_interval: int = 4,
     tb_log_name: str | None = None,
@@ -128,6 +129,10 @@ def fine_tune(
     :param fit_heads: at the end of the warm-up, fit the critic heads in closed form on the
         warm-up transitions (:meth:`~sb3_repmt.RepMTSAC.fit_task_heads`) before the first update
         (None: ``fine_tune_defaults``; False for RepMTSAC and every other model)
+    :param learning_rate: the learning rate (a number or an SB3 schedule of the fine-tuning's
+        progress) of every optimizer during fine-tuning (None: the model's own; a schedule of
+        pretraining, such as a linear decay, restarts from its first value, since the step
+        counter restarts); the model's is restored afterwards
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
@@ -139,6 +144,8 @@ def fine_tune(
     critic_warmup_updates = check_int("critic_warmup_updates", critic_warmup_updates, 0)
     if learning_starts is not None:
         learning_starts = check_int("learning_starts", learning_starts, 0)
+    if learning_rate is not None and not callable(learning_rate):
+        learning_rate = check_float("learning_rate", learning_rate, 0.0)
     defaults = getattr(model, "fine_tune_defaults", {})
     if actor_loss is None:
         actor_loss = defaults.get("actor_loss")
@@ -186,6 +193,10 @@ def fine_tune(
     saved_learning_starts = model.learning_starts
     if learning_starts is not None:
         model.learning_starts = learning_starts
+    saved_learning_rate = model.learning_rate
+    if learning_rate is not None:
+        model.learning_rate = learning_rate
+        model._setup_lr_schedule()
     algorithm = type(model)
     saved_actor_loss = getattr(model, "actor_loss", None)
     saved_awac_temperature = getattr(model, "awac_temperature", None)
@@ -208,6 +219,9 @@ def fine_tune(
         )
     finally:
         model.learning_starts = saved_learning_starts
+        if learning_rate is not None:
+            model.learning_rate = saved_learning_rate
+            model._setup_lr_schedule()
         if actor_loss is not None:
             model.actor_loss = saved_actor_loss  # type: ignore[attr-defined]
         if awac_temperature is not None:
