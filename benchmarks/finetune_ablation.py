@@ -26,7 +26,13 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 - ``awac_t01``, ``fit_awac_t01``: ``awac`` and ``fit_awac`` at temperature
   ``--awac-temperature-low`` (default 0.1);
 - ``critic_warmup_awac_t01``: ``awac_t01``, but the first ``--critic-warmup`` updates train only
-  the critic (so that the first advantages come from heads fitted to the new tasks).
+  the critic (so that the first advantages come from heads fitted to the new tasks);
+- ``shipped_utd4``: ``shipped`` with 4 gradient steps per env step instead of the pretraining's
+  (more updates of the heads and the actor on the same fine-tuning data; same env steps);
+- ``shipped_high_lr``: ``shipped`` with every learning rate at ``--high-lr`` (default 1e-3)
+  during fine-tuning (``fine_tune(learning_rate=...)``);
+- ``shipped_unfrozen``: ``shipped`` (AWAC at the fine-tuning yaml's temperature) with phi and mu
+  trained too (not the paper's frozen downstream phase; the comparison it needs).
 
 Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_TASKS`` tasks drawn
 from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
@@ -68,6 +74,9 @@ VARIANTS = (
     "awac_t01",
     "fit_awac_t01",
     "critic_warmup_awac_t01",
+    "shipped_utd4",
+    "shipped_high_lr",
+    "shipped_unfrozen",
 )
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
@@ -117,6 +126,7 @@ def run_variant(
     low_lr: float,
     awac_temperature_low: float = 0.1,
     replicate: int = 0,
+    high_lr: float = 1e-3,
 ) -> dict[str, Any]:
     """Fine-tune one pretrained model with one variant; return its OOD curve and result."""
     import torch as th
@@ -142,8 +152,12 @@ def run_variant(
         overrides["fit_heads"] = True
     if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01"):
         overrides["awac_temperature"] = awac_temperature_low
-    if variant == "no_freeze":
+    if variant in ("no_freeze", "shipped_unfrozen"):
         overrides["freeze"] = False
+    if variant == "shipped_utd4":
+        model.gradient_steps = 4
+    if variant == "shipped_high_lr":
+        overrides["learning_rate"] = high_lr
     if variant == "random_warmup":
         overrides["warmup"] = "random"
     if variant in ("critic_warmup", "critic_warmup_awac_t01"):
@@ -169,7 +183,8 @@ def run_variant(
         "replicate": replicate,
         "fine_tune_options": overrides,
         "critic_warmup_updates": overrides.get("critic_warmup_updates", 0),
-        "learning_rate": model.lr_schedule(1.0),
+        "learning_rate": overrides.get("learning_rate", model.lr_schedule(1.0)),
+        "gradient_steps": model.gradient_steps,
         "ood_after": after,
         "ood_validation_after": validation,
         "head_fit": getattr(model, "head_fit_report", None),
@@ -276,6 +291,9 @@ def main() -> None:
     parser.add_argument("--critic-warmup", type=int, default=2500, help="updates (critic_warmup)")
     parser.add_argument("--low-lr", type=float, default=1e-4, help="learning rate (low_lr)")
     parser.add_argument(
+        "--high-lr", type=float, default=1e-3, help="learning rate (shipped_high_lr)"
+    )
+    parser.add_argument(
         "--awac-temperature-low", type=float, default=0.1, help="AWAC temperature (awac_t01)"
     )
     parser.add_argument(
@@ -341,6 +359,7 @@ def main() -> None:
                 args.low_lr,
                 args.awac_temperature_low,
                 k,
+                args.high_lr,
             )
             for m, s, v, k in todo
         ]
