@@ -140,9 +140,6 @@ def run_variant(
     model = algorithm_classes()[method].load(
         run_dir(config, method, seed) / "pretrained.zip", device="cpu"
     )
-    if variant == "low_lr":
-        model.learning_rate = low_lr
-        model._setup_lr_schedule()
     overrides: dict[str, Any] = {}
     if variant in ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac"):
         overrides.update(actor_loss="sac", fit_heads=False)
@@ -156,8 +153,8 @@ def run_variant(
         overrides["freeze"] = False
     if variant == "shipped_utd4":
         model.gradient_steps = 4
-    if variant == "shipped_high_lr":
-        overrides["learning_rate"] = high_lr
+    if variant in ("low_lr", "shipped_high_lr"):
+        overrides["learning_rate"] = low_lr if variant == "low_lr" else high_lr
     if variant == "random_warmup":
         overrides["warmup"] = "random"
     if variant in ("critic_warmup", "critic_warmup_awac_t01"):

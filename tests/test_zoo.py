@@ -135,17 +135,14 @@ def test_settings_record_is_json_that_compares_by_value():
 def test_lin_learning_rate_becomes_a_linear_schedule(tmp_path):
     """rl-zoo's ``lin_<value>``, in a pretraining and in a fine-tuning yaml, is a schedule from
     the value at the start of ``learn()`` to 0 at its end, and it trains the model with it."""
-    import shutil
-
     from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt import RepMTSAC
 
-    for name in ("repmt_sac.yml", "repmt_sac_finetune.yml"):
-        text = hyperparams_path("repmt_sac", name.endswith("finetune.yml")).read_text()
-        shutil.copy(hyperparams_path("repmt_sac", "finetune" in name), tmp_path / name)
-        text += "  learning_rate: lin_4e-4\n" if "finetune" in name else ""
-        (tmp_path / name).write_text(text.replace("!!float 3e-4", "lin_3e-4"))
+    pretrain = hyperparams_path("repmt_sac").read_text().replace("!!float 3e-4", "lin_3e-4")
+    (tmp_path / "repmt_sac.yml").write_text(pretrain)
+    finetune = hyperparams_path("repmt_sac", True).read_text() + "  learning_rate: lin_4e-4\n"
+    (tmp_path / "repmt_sac_finetune.yml").write_text(finetune)
     settings = model_settings("repmt_sac", conf_dir=tmp_path)
     schedule = settings["model_kwargs"]["learning_rate"]
     assert [schedule(p) for p in (1.0, 0.5, 0.0)] == pytest.approx([3e-4, 1.5e-4, 0.0])
