@@ -246,7 +246,7 @@ FINE_TUNE_KEYS = (
     "learning_rate",
 )
 # Entry keys that may hold an rl-zoo schedule string ("lin_<initial value>").
-_SCHEDULE_KEYS = ("learning_rate",)
+_SCHEDULE_KEYS = ("learning_rate", "actor_learning_rate")
 
 
 def zoo_schedule(value: Any, where: str) -> Any:

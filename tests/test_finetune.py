@@ -23,7 +23,7 @@ def make_sac(**kwargs):
     )
 
 
-def make_repmt(learning_starts=50):
+def make_repmt(learning_starts=50, **kwargs):
     return RepMTSAC(
         "RepMTPolicy",
         PointMassTasks(),
@@ -31,6 +31,7 @@ def make_repmt(learning_starts=50):
         batch_size=32,
         learning_starts=learning_starts,
         seed=0,
+        **kwargs,
     )
 
 
@@ -148,3 +149,22 @@ def test_fine_tuning_learning_rate_applies_during_fine_tuning_only():
     assert model.learning_rate == 3e-4 and model.lr_schedule(0.5) == pytest.approx(3e-4)
     with pytest.raises(ValueError, match="learning_rate must be"):
         fine_tune(model, None, total_timesteps=10, learning_rate=-1.0)
+
+
+def test_fine_tuning_learning_rate_replaces_the_actor_learning_rate_until_the_end():
+    model = make_repmt(actor_learning_rate=1e-4)
+    model.learn(100)
+    seen = []
+
+    class Record(BaseCallback):
+        def _on_step(self) -> bool:
+            seen.append(self.model.actor.optimizer.param_groups[0]["lr"])
+            return True
+
+    fine_tune(
+        model, None, total_timesteps=80, learning_starts=20, learning_rate=5e-5, callback=Record()
+    )
+    assert max(seen[-10:]) == pytest.approx(5e-5)
+    assert model.actor_learning_rate == 1e-4
+    fine_tune(model, None, total_timesteps=80, learning_starts=20, callback=Record())
+    assert max(seen[-10:]) == pytest.approx(1e-4)  # without one, the model's actor lr

@@ -209,6 +209,44 @@ def test_phis_sharing_their_hidden_layers(tmp_path):
         small_model(policy_kwargs={**SMALL, "shared_phi_layers": 1, "independent_phi": False})
 
 
+@pytest.mark.parametrize("independent_phi", [True, False])
+def test_phi_hidden_layer_norm_normalises_every_hidden_layer(independent_phi, tmp_path):
+    """``phi_hidden_layer_norm``: what each hidden activation of phi receives is normalised per
+    sample (mean 0, std 1 at initialisation); off (the default), it is not."""
+    obs, actions = batch_of_observations(), th.rand(8, 2) * 2 - 1
+
+    def activation_inputs(model: RepMTSAC) -> list[th.Tensor]:
+        seen: list[th.Tensor] = []
+        hooks = [
+            m.register_forward_hook(lambda _m, args, _out: seen.append(args[0].detach()))
+            for m in model.critic.phi_net
+            if isinstance(m, th.nn.ReLU)
+        ]
+        with th.no_grad():
+            model.critic.phi(obs, actions)
+        for hook in hooks:
+            hook.remove()
+        return seen
+
+    kwargs = {**SMALL, "independent_phi": independent_phi}
+    on = small_model(policy_kwargs={**kwargs, "phi_hidden_layer_norm": True})
+    inputs = activation_inputs(on)
+    assert len(inputs) == len(SMALL["net_arch"])
+    for x in inputs:
+        assert th.allclose(x.mean(-1), th.zeros(()), atol=1e-5)
+        assert th.allclose(x.std(-1, unbiased=False), th.ones(()), atol=1e-3)
+    off = small_model(policy_kwargs=kwargs)
+    assert not any(
+        th.allclose(x.std(-1, unbiased=False), th.ones(())) for x in activation_inputs(off)
+    )
+    on.learn(80)
+    on.save(tmp_path / "ln.zip")
+    loaded = RepMTSAC.load(tmp_path / "ln.zip")
+    assert loaded.policy.phi_hidden_layer_norm
+    with th.no_grad():
+        assert th.equal(loaded.critic.phi(obs, actions), on.critic.phi(obs, actions))
+
+
 def test_without_task_bias():
     model = small_model(policy_kwargs=dict(SMALL, task_bias=False, w_arch=[8]))
     head = model.critic.w_heads[0]

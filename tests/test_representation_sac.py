@@ -799,6 +799,42 @@ def test_learning_rate_schedule_reaches_every_optimizer():
         assert optimizer.param_groups[0]["lr"] < 1e-3
 
 
+def test_actor_learning_rate_reaches_the_actor_only(tmp_path):
+    """``actor_learning_rate`` (a number or a schedule) is the actor's; every other optimizer
+    keeps ``learning_rate``; it is logged, saved, loaded, and checked."""
+    model = make_model(RepMTSAC, actor_learning_rate=lambda progress: 1e-4 * (1 + progress))
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    model.learn(total_timesteps=100)
+    actor_lr = model.actor.optimizer.param_groups[0]["lr"]
+    assert 1e-4 <= actor_lr < 1.1e-4  # the schedule, at the progress of the last update
+    for optimizer in (model.critic.optimizer, model.representation_optimizer):
+        assert optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
+    assert model.ent_coef_optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
+    model.logger.dump(model.num_timesteps)
+    log = (tmp_path / "log" / "progress.csv").read_text()
+    assert "train/actor_learning_rate" in log.splitlines()[0]
+
+    model = make_model(RepMTSAC, actor_learning_rate=2e-5)
+    model.learn(total_timesteps=60)
+    assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(2e-5)
+    model.save(tmp_path / "model.zip")
+    loaded = RepMTSAC.load(tmp_path / "model.zip", env=PointMassTasks())
+    loaded.learn(total_timesteps=60, reset_num_timesteps=False)
+    assert loaded.actor_learning_rate == 2e-5
+    assert loaded.actor.optimizer.param_groups[0]["lr"] == pytest.approx(2e-5)
+    assert loaded.critic.optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
+    with pytest.raises(ValueError, match="actor_learning_rate must be a finite number >= 0"):
+        make_model(RepMTSAC, actor_learning_rate=-1e-4)
+
+
+def test_a_model_without_actor_learning_rate_trains_every_network_at_learning_rate():
+    """Model files saved before the option existed do not hold the attribute."""
+    model = make_model(RepMTSAC)
+    del model.actor_learning_rate
+    model.learn(total_timesteps=60)
+    assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
+
+
 def test_one_batch_per_gradient_step():
     """The feature, TD, actor and temperature losses of a gradient step share one sample."""
     model = make_model(RepMTSAC, feature_steps=2)

@@ -158,6 +158,15 @@ def test_lin_learning_rate_becomes_a_linear_schedule(tmp_path):
     assert max(lrs) < 1e-5  # every optimizer decayed from 3e-4 to ~0 at the end of learn()
 
 
+def test_lin_actor_learning_rate_becomes_a_linear_schedule(tmp_path):
+    text = hyperparams_path("repmt_sac").read_text()
+    text += "  actor_learning_rate: lin_1e-4\n"
+    (tmp_path / "repmt_sac.yml").write_text(text)
+    kwargs = model_settings("repmt_sac", conf_dir=tmp_path)["model_kwargs"]
+    assert kwargs["learning_rate"] == pytest.approx(3e-4)
+    assert [kwargs["actor_learning_rate"](p) for p in (1.0, 0.0)] == pytest.approx([1e-4, 0.0])
+
+
 def test_a_schedule_string_that_is_not_lin_is_an_error(tmp_path):
     text = hyperparams_path("repmt_sac").read_text().replace("!!float 3e-4", "lin_fast")
     (tmp_path / "repmt_sac.yml").write_text(text)

@@ -130,9 +130,10 @@ def fine_tune(
         warm-up transitions (:meth:`~sb3_repmt.RepMTSAC.fit_task_heads`) before the first update
         (None: ``fine_tune_defaults``; False for RepMTSAC and every other model)
     :param learning_rate: the learning rate (a number or an SB3 schedule of the fine-tuning's
-        progress) of every optimizer during fine-tuning (None: the model's own; a schedule of
-        pretraining, such as a linear decay, restarts from its first value, since the step
-        counter restarts); the model's is restored afterwards
+        progress) of every optimizer during fine-tuning, the actor's included when the model has
+        an ``actor_learning_rate`` (None: the model's own; a schedule of pretraining, such as a
+        linear decay, restarts from its first value, since the step counter restarts); the
+        model's are restored afterwards
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
@@ -194,9 +195,12 @@ def fine_tune(
     if learning_starts is not None:
         model.learning_starts = learning_starts
     saved_learning_rate = model.learning_rate
+    saved_actor_learning_rate = getattr(model, "actor_learning_rate", None)
     if learning_rate is not None:
         model.learning_rate = learning_rate
         model._setup_lr_schedule()
+        if saved_actor_learning_rate is not None:  # one lr for every network while fine-tuning
+            model.actor_learning_rate = None  # type: ignore[attr-defined]
     algorithm = type(model)
     saved_actor_loss = getattr(model, "actor_loss", None)
     saved_awac_temperature = getattr(model, "awac_temperature", None)
@@ -222,6 +226,8 @@ def fine_tune(
         if learning_rate is not None:
             model.learning_rate = saved_learning_rate
             model._setup_lr_schedule()
+            if saved_actor_learning_rate is not None:
+                model.actor_learning_rate = saved_actor_learning_rate  # type: ignore[attr-defined]
         if actor_loss is not None:
             model.actor_loss = saved_actor_loss  # type: ignore[attr-defined]
         if awac_temperature is not None:

@@ -94,6 +94,7 @@ def mlp(
     net_arch: Sequence[int],
     activation_fn: type[nn.Module] = nn.ReLU,
     output_module: nn.Module | None = None,
+    hidden_layer_norm: bool = False,
 ) -> nn.Sequential:
     """
     A fully connected network ``input_dim -> net_arch... -> output_dim``.
@@ -103,9 +104,17 @@ def mlp(
     :param net_arch: widths of the hidden layers
     :param activation_fn: activation after each hidden layer
     :param output_module: optional module applied to the output (e.g. LayerNorm, Tanh)
+    :param hidden_layer_norm: LayerNorm each hidden layer before its activation
     :return: the network
     """
-    layers = create_mlp(input_dim, output_dim, list(net_arch), activation_fn)
+    layers: list[nn.Module] = []
+    if hidden_layer_norm:
+        widths = [input_dim, *net_arch]
+        for width_in, width_out in itertools.pairwise(widths):
+            layers += [nn.Linear(width_in, width_out), nn.LayerNorm(width_out), activation_fn()]
+        layers.append(nn.Linear(widths[-1], output_dim))
+    else:
+        layers = create_mlp(input_dim, output_dim, list(net_arch), activation_fn)
     if output_module is not None:
         layers.append(output_module)
     return nn.Sequential(*layers)
@@ -175,6 +184,7 @@ def ensemble_mlp(
     net_arch: Sequence[int],
     activation_fn: type[nn.Module] = nn.ReLU,
     layer_norm_output: bool = False,
+    hidden_layer_norm: bool = False,
 ) -> nn.Sequential:
     """
     ``n`` independent MLPs ``input_dim -> net_arch... -> output_dim`` as one batched network.
@@ -187,12 +197,17 @@ def ensemble_mlp(
     :param net_arch: widths of the hidden layers
     :param activation_fn: activation after each hidden layer
     :param layer_norm_output: LayerNorm the output (one affine map per member)
+    :param hidden_layer_norm: LayerNorm each hidden layer before its activation (one affine map
+        per member)
     :return: the network
     """
     widths = [input_dim, *net_arch]
     layers: list[nn.Module] = []
     for width_in, width_out in itertools.pairwise(widths):
-        layers += [EnsembleLinear(n, width_in, width_out), activation_fn()]
+        layers.append(EnsembleLinear(n, width_in, width_out))
+        if hidden_layer_norm:
+            layers.append(EnsembleLayerNorm(n, width_out))
+        layers.append(activation_fn())
     layers.append(EnsembleLinear(n, widths[-1], output_dim))
     if layer_norm_output:
         layers.append(EnsembleLayerNorm(n, output_dim))

@@ -63,6 +63,8 @@ class RepresentationCritic(BaseModel):
     :param shared_phi_layers: with ``independent_phi``, the number of phi's first hidden layers
         that the critics share (0: fully independent phis; ``len(phi_arch)``: only the output
         layer and its LayerNorm are per critic), a cheaper middle ground
+    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi too, before its activation
+        (phi's output is LayerNorm'd in any case)
     """
 
     w_heads: nn.ModuleList
@@ -78,6 +80,7 @@ class RepresentationCritic(BaseModel):
         n_critics: int = 2,
         independent_phi: bool = False,
         shared_phi_layers: int = 0,
+        phi_hidden_layer_norm: bool = False,
     ):
         super().__init__(observation_space, action_space)
         self.feature_dim = feature_dim
@@ -92,7 +95,10 @@ class RepresentationCritic(BaseModel):
             widths = [phi_in, *phi_arch]
             trunk: list[nn.Module] = []  # the shared first layers, if any
             for width_in, width_out in itertools.pairwise(widths[: shared_phi_layers + 1]):
-                trunk += [nn.Linear(width_in, width_out), activation_fn()]
+                trunk.append(nn.Linear(width_in, width_out))
+                if phi_hidden_layer_norm:
+                    trunk.append(nn.LayerNorm(width_out))
+                trunk.append(activation_fn())
             members = ensemble_mlp(
                 n_critics,
                 widths[shared_phi_layers],
@@ -100,11 +106,17 @@ class RepresentationCritic(BaseModel):
                 phi_arch[shared_phi_layers:],
                 activation_fn,
                 layer_norm_output=True,
+                hidden_layer_norm=phi_hidden_layer_norm,
             )
             self.phi_net = nn.Sequential(*trunk, *members)
         else:
             self.phi_net = mlp(
-                phi_in, feature_dim, phi_arch, activation_fn, nn.LayerNorm(feature_dim)
+                phi_in,
+                feature_dim,
+                phi_arch,
+                activation_fn,
+                nn.LayerNorm(feature_dim),
+                hidden_layer_norm=phi_hidden_layer_norm,
             )
 
     def phi(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
@@ -222,6 +234,8 @@ class RepresentationSACPolicy(SACPolicy):
     :param independent_phi: one phi per critic (a batched ensemble) instead of one shared phi
     :param shared_phi_layers: with ``independent_phi``, how many of phi's first hidden layers
         the critics share (0, the default: none)
+    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
+        (False, the default: only phi's output is LayerNorm'd)
     """
 
     critic: RepresentationCritic
@@ -251,6 +265,7 @@ class RepresentationSACPolicy(SACPolicy):
         mu_arch: list[int] | None = None,
         independent_phi: bool = False,
         shared_phi_layers: int = 0,
+        phi_hidden_layer_norm: bool = False,
     ):
         # Set before SACPolicy.__init__, which builds the networks (make_critic, _build).
         owner = type(self).__name__
@@ -266,6 +281,7 @@ class RepresentationSACPolicy(SACPolicy):
         self.state_keys = self._check_observation_space(observation_space, state_keys)
         self.feature_dim = feature_dim
         self.independent_phi = bool(independent_phi)
+        self.phi_hidden_layer_norm = bool(phi_hidden_layer_norm)
         self.phi_arch = list(get_actor_critic_arch(net_arch)[1])
         self.shared_phi_layers = check_int(
             f"{owner}: policy_kwargs['shared_phi_layers']", shared_phi_layers, 0
@@ -364,6 +380,7 @@ class RepresentationSACPolicy(SACPolicy):
             mu_arch=self.mu_arch,
             independent_phi=self.independent_phi,
             shared_phi_layers=self.shared_phi_layers,
+            phi_hidden_layer_norm=self.phi_hidden_layer_norm,
         )
         return data
 
@@ -379,6 +396,7 @@ class RepresentationSACPolicy(SACPolicy):
             n_critics=self.critic_kwargs["n_critics"],
             independent_phi=self.independent_phi,
             shared_phi_layers=self.shared_phi_layers,
+            phi_hidden_layer_norm=self.phi_hidden_layer_norm,
         )
 
     def representation_modules(self) -> list[nn.Module]:

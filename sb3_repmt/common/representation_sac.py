@@ -19,7 +19,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule, TrainFrequencyUnit
-from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from torch.nn import functional as F
 
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
@@ -40,8 +40,9 @@ PARAMETERS_DOC = """
         given, an environment (a registered id or an instance) is accepted here instead and the
         default policy is used: ``{algo}("MultiTaskQuad-v0")``.
     :param env: the environment to learn from (if registered in Gym, can be str)
-    :param learning_rate: learning rate for Adam, the same for every network (actor, w, phi, mu);
-        it can be a function of the current progress remaining (from 1 to 0)
+    :param learning_rate: learning rate for Adam, the same for every network (actor, w, phi, mu,
+        the entropy coefficient) unless ``actor_learning_rate`` is given; it can be a function of
+        the current progress remaining (from 1 to 0)
     :param buffer_size: size of the replay buffer
     :param learning_starts: how many steps of the model to collect transitions for before learning
         starts
@@ -116,6 +117,9 @@ PARAMETERS_DOC = """
     :param policy_delay: the actor (and the entropy coefficient) is updated once every
         ``policy_delay`` gradient steps, the critic and the representation at every one (as in
         TD3; the paper authors' code ran 6 critic steps per actor step). 1 (default): every step
+    :param actor_learning_rate: learning rate of the actor's optimizer (a number or a schedule
+        of the progress remaining); None (default): ``learning_rate``. Logged as
+        ``train/actor_learning_rate`` when set
     :param temperature: deprecated name of ``contrastive_temperature`` (a ``DeprecationWarning``)
     :param _init_setup_model: whether or not to build the network at the creation of the instance
 """
@@ -225,6 +229,9 @@ _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
         None if v is None else check_float("max_grad_norm", v, 0.0, low_open=True)
     ),
     "policy_delay": lambda v: check_int("policy_delay", v, 1),
+    "actor_learning_rate": lambda v: (
+        v if v is None or callable(v) else check_float("actor_learning_rate", v, 0.0)
+    ),
 }
 CHECKED_HYPERPARAMETERS = tuple(_HYPERPARAMETER_CHECKS)
 
@@ -366,6 +373,7 @@ class RepresentationSAC(SAC):
         awac_temperature: float = 1.0,
         max_grad_norm: float | None = None,
         policy_delay: int = 1,
+        actor_learning_rate: float | Schedule | None = None,
         temperature: float | None = None,
         _init_setup_model: bool = True,
     ):
@@ -405,6 +413,7 @@ class RepresentationSAC(SAC):
                 awac_temperature=awac_temperature,
                 max_grad_norm=max_grad_norm,
                 policy_delay=policy_delay,
+                actor_learning_rate=actor_learning_rate,
             )
         )
         self.q_target_bounds = hp.pop("q_target_bounds")
@@ -412,6 +421,7 @@ class RepresentationSAC(SAC):
         self.awac_temperature = hp.pop("awac_temperature")
         self.max_grad_norm = hp.pop("max_grad_norm")
         self.policy_delay = hp.pop("policy_delay")
+        self.actor_learning_rate = hp.pop("actor_learning_rate")
         self._reward_bounds: tuple[float, float] | None = None
         # Set before SAC.__init__, which calls _setup_model().
         self.feature_coef = hp.pop("feature_coef")
@@ -720,6 +730,21 @@ class RepresentationSAC(SAC):
             self.ent_coef_optimizer.zero_grad()
             ent_coef_loss.backward()
             self.ent_coef_optimizer.step()
+
+    def _update_learning_rate(
+        self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer
+    ) -> None:
+        """SB3's update (``learning_rate`` at the current progress for every optimizer), then
+        ``actor_learning_rate`` for the actor's, when set."""
+        super()._update_learning_rate(optimizers)
+        # getattr: model files saved before the option existed do not hold it.
+        value = getattr(self, "actor_learning_rate", None)
+        listed = optimizers if isinstance(optimizers, list) else [optimizers]
+        if value is None or not any(o is self.actor.optimizer for o in listed):
+            return
+        lr = float(value(self._current_progress_remaining) if callable(value) else value)
+        update_learning_rate(self.actor.optimizer, lr)
+        self.logger.record("train/actor_learning_rate", lr)
 
     def _clip_gradients(
         self, optimizer: th.optim.Optimizer, name: str, logs: dict[str, list[float]]

@@ -30,6 +30,7 @@ class CTRLCritic(RepresentationCritic):
     :param n_critics: number of critics
     :param independent_phi: one phi per critic instead of one shared phi
     :param shared_phi_layers: with ``independent_phi``, phi's first hidden layers the critics share
+    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi too
     """
 
     def __init__(
@@ -43,6 +44,7 @@ class CTRLCritic(RepresentationCritic):
         n_critics: int = 2,
         independent_phi: bool = False,
         shared_phi_layers: int = 0,
+        phi_hidden_layer_norm: bool = False,
     ):
         super().__init__(
             observation_space,
@@ -54,6 +56,7 @@ class CTRLCritic(RepresentationCritic):
             n_critics,
             independent_phi,
             shared_phi_layers,
+            phi_hidden_layer_norm,
         )
         self.w_heads = nn.ModuleList(nn.Linear(feature_dim, 1) for _ in range(n_critics))
 
@@ -111,6 +114,7 @@ class CTRLPolicy(RepresentationSACPolicy):
     :param mu_arch: hidden widths of mu (None: the same as phi's)
     :param independent_phi: one phi per critic (a batched ensemble); False (the default, CTRL's
         own form and what the committed CTRL-SAC results ran with) shares one phi
+    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
     """
 
     critic: CTRLCritic

@@ -65,6 +65,7 @@ class RepMTCritic(RepresentationCritic):
     :param task_bias: add a task-dependent bias b_i(tau)
     :param independent_phi: one phi per critic instead of one shared phi
     :param shared_phi_layers: with ``independent_phi``, phi's first hidden layers the critics share
+    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi too
     """
 
     def __init__(
@@ -81,6 +82,7 @@ class RepMTCritic(RepresentationCritic):
         task_bias: bool = True,
         independent_phi: bool = False,
         shared_phi_layers: int = 0,
+        phi_hidden_layer_norm: bool = False,
     ):
         super().__init__(
             observation_space,
@@ -92,6 +94,7 @@ class RepMTCritic(RepresentationCritic):
             n_critics,
             independent_phi,
             shared_phi_layers,
+            phi_hidden_layer_norm,
         )
         self.task_input = ObsKeys(observation_space, task_keys)
         self.w_heads = nn.ModuleList(
@@ -160,6 +163,8 @@ class RepMTPolicy(RepresentationSACPolicy):
     :param shared_phi_layers: with ``independent_phi``, how many of phi's first hidden layers the
         critics share (0, the default: none; ``len(net_arch)``: only phi's output layer is per
         critic)
+    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
+        (False, the default: only phi's output is LayerNorm'd)
     """
 
     critic: RepMTCritic
@@ -190,6 +195,7 @@ class RepMTPolicy(RepresentationSACPolicy):
         task_bias: bool = True,
         independent_phi: bool = True,
         shared_phi_layers: int = 0,
+        phi_hidden_layer_norm: bool = False,
     ):
         # Set before the base class builds the networks.
         self.task_keys = tuple(task_keys)
@@ -218,6 +224,7 @@ class RepMTPolicy(RepresentationSACPolicy):
             mu_arch=mu_arch,
             independent_phi=independent_phi,
             shared_phi_layers=shared_phi_layers,
+            phi_hidden_layer_norm=phi_hidden_layer_norm,
         )
 
     def _check_observation_space(
