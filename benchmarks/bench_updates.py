@@ -14,6 +14,8 @@ times owes to the arithmetic of the networks and what to the per-operation overh
 - "RepMT-shared": RepMTSAC with one phi shared by the twin critics.
 - "RepMT-lastlayer": RepMTSAC whose twin phis share every hidden layer
   (``shared_phi_layers``); only the output layer and its LayerNorm are per critic.
+- "RepMT-hiddenLN": RepMTSAC with a LayerNorm in each hidden layer of phi
+  (``phi_hidden_layer_norm``).
 - "RepMT-one" / "RepMT-all": RepMTSAC whose contrastive loss fits one of the twin phis per
   update, in turn, or both at every update (``contrastive_members``).
 - TQC and CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation
@@ -133,6 +135,12 @@ def main() -> None:
         "SAC": SAC("MultiInputPolicy", env, policy_kwargs=dict(net_arch=args.net_arch), **common),
         "SAC-fused": SAC("MultiInputPolicy", env, policy_kwargs=sac_fused, **common),
         "RepMTSAC": RepMTSAC("RepMTPolicy", env, policy_kwargs=repmt_kwargs, **common),
+        "RepMT-hiddenLN": RepMTSAC(
+            "RepMTPolicy",
+            env,
+            policy_kwargs={**repmt_kwargs, "phi_hidden_layer_norm": True},
+            **common,
+        ),
         "RepMT-one": RepMTSAC(
             "RepMTPolicy", env, contrastive_members="one", policy_kwargs=repmt_kwargs, **common
         ),
