@@ -240,9 +240,13 @@ def test_phi_hidden_layer_norm_normalises_every_hidden_layer(independent_phi, tm
         th.allclose(x.std(-1, unbiased=False), th.ones(())) for x in activation_inputs(off)
     )
     on.learn(80)
+    phi = [p.detach().clone() for p in on.critic.phi_net.parameters()]
+    on.fine_tune(PointMassTasks(), total_timesteps=100, learning_starts=20)
+    # the LayerNorms' affine maps are part of phi: frozen with it
+    assert all(th.equal(a, b) for a, b in zip(phi, on.critic.phi_net.parameters(), strict=True))
     on.save(tmp_path / "ln.zip")
     loaded = RepMTSAC.load(tmp_path / "ln.zip")
-    assert loaded.policy.phi_hidden_layer_norm
+    assert loaded.policy.phi_hidden_layer_norm and loaded.representation_frozen
     with th.no_grad():
         assert th.equal(loaded.critic.phi(obs, actions), on.critic.phi(obs, actions))
 
