@@ -285,8 +285,8 @@ def model_settings(
         evaluated as rl-zoo does, with ``nn``, ``th`` and ``np`` in scope) and
         ``fine_tune_kwargs`` the arguments of :func:`sb3_repmt.fine_tune` that a fine-tuning
         yaml (``finetune=True``) sets (``FINE_TUNE_KEYS``: ``actor_loss``, ``fit_heads``,
-        ``learning_rate``, ...). A ``learning_rate`` of the form ``"lin_<value>"`` (rl-zoo's
-        linear schedule) becomes an SB3 schedule (:func:`zoo_schedule`).
+        ``learning_rate``, ...). A ``learning_rate`` or ``actor_learning_rate`` of the form
+        ``"lin_<value>"`` (rl-zoo's linear schedule) becomes an SB3 schedule (:func:`zoo_schedule`).
     """
     entry = read_hyperparams(algo, env_id, finetune, conf_dir)
     path = hyperparams_path(algo, finetune, conf_dir)
