@@ -11,7 +11,6 @@ from collections.abc import Sequence
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import get_flattened_obs_dim, preprocess_obs
-from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 from torch.nn import functional as F
@@ -88,6 +87,21 @@ class ObsKeys(nn.Module):
         return f"keys={self.keys}, output_dim={self.output_dim}"
 
 
+def hidden_layers(
+    widths: Sequence[int], activation_fn: type[nn.Module], layer_norm: bool = False
+) -> list[nn.Module]:
+    """``Linear(widths[k], widths[k + 1])`` [+ ``LayerNorm``] + activation for each consecutive
+    pair of ``widths`` (SB3's ``create_mlp`` without its output layer, with an optional
+    LayerNorm before each activation)."""
+    layers: list[nn.Module] = []
+    for width_in, width_out in itertools.pairwise(widths):
+        layers.append(nn.Linear(width_in, width_out))
+        if layer_norm:
+            layers.append(nn.LayerNorm(width_out))
+        layers.append(activation_fn())
+    return layers
+
+
 def mlp(
     input_dim: int,
     output_dim: int,
@@ -107,14 +121,9 @@ def mlp(
     :param hidden_layer_norm: LayerNorm each hidden layer before its activation
     :return: the network
     """
-    layers: list[nn.Module] = []
-    if hidden_layer_norm:
-        widths = [input_dim, *net_arch]
-        for width_in, width_out in itertools.pairwise(widths):
-            layers += [nn.Linear(width_in, width_out), nn.LayerNorm(width_out), activation_fn()]
-        layers.append(nn.Linear(widths[-1], output_dim))
-    else:
-        layers = create_mlp(input_dim, output_dim, list(net_arch), activation_fn)
+    widths = [input_dim, *net_arch]
+    layers = hidden_layers(widths, activation_fn, hidden_layer_norm)
+    layers.append(nn.Linear(widths[-1], output_dim))
     if output_module is not None:
         layers.append(output_module)
     return nn.Sequential(*layers)

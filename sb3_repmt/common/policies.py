@@ -6,7 +6,6 @@ what phi and mu see and in the head: RepMT-SAC's w_i is an MLP of the task descr
 is a learned constant vector (see ``repmt_sac/policies.py`` and ``ctrl_sac/policies.py``).
 """
 
-import itertools
 from abc import abstractmethod
 from collections.abc import Sequence
 from typing import Any
@@ -25,7 +24,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
-from sb3_repmt.common.networks import ObsKeys, ensemble_mlp, last_linear, mlp
+from sb3_repmt.common.networks import ObsKeys, ensemble_mlp, hidden_layers, last_linear, mlp
 from sb3_repmt.common.utils import check_float, check_int, check_net_arch, check_widths
 
 # Scale of mu's output layer at initialisation: logits <phi, mu> start near 0, so the contrastive
@@ -93,12 +92,10 @@ class RepresentationCritic(BaseModel):
         self.phi_net: nn.Sequential
         if independent_phi:
             widths = [phi_in, *phi_arch]
-            trunk: list[nn.Module] = []  # the shared first layers, if any
-            for width_in, width_out in itertools.pairwise(widths[: shared_phi_layers + 1]):
-                trunk.append(nn.Linear(width_in, width_out))
-                if phi_hidden_layer_norm:
-                    trunk.append(nn.LayerNorm(width_out))
-                trunk.append(activation_fn())
+            # the shared first layers, if any
+            trunk = hidden_layers(
+                widths[: shared_phi_layers + 1], activation_fn, phi_hidden_layer_norm
+            )
             members = ensemble_mlp(
                 n_critics,
                 widths[shared_phi_layers],
