@@ -55,7 +55,8 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-from concurrent.futures import ProcessPoolExecutor
+import sys
+import time
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -343,35 +344,57 @@ def main() -> None:
         if (m, s, v, k) not in done
     ]
     print(f"{len(done)} done, {len(todo)} to run with {args.workers} worker(s)", flush=True)
-    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        futures = [
-            pool.submit(
-                run_variant,
-                str(protocol),
-                str(out),
-                m,
-                s,
-                v,
-                args.critic_warmup,
-                args.low_lr,
-                args.awac_temperature_low,
-                k,
-                args.high_lr,
-            )
-            for m, s, v, k in todo
-        ]
-        for future in futures:
-            row = future.result()
-            rows.append(row)
-            with results_file.open("a") as f:
-                f.write(json.dumps(row) + "\n")
-            after = row["ood_after"]
-            print(
-                f"{row['method']} seed {row['seed']} {row['variant']} "
-                f"replicate {row['replicate']}: OOD reward "
-                f"{after['mean_reward']:.1f}, success {after['success_rate']:.0%}",
-                flush=True,
-            )
+    from sb3_repmt.reproduce import ProtocolInterrupted, _signals_raise_interrupt, _worker_init
+
+    arguments = [
+        (
+            str(protocol),
+            str(out),
+            m,
+            s,
+            v,
+            args.critic_warmup,
+            args.low_lr,
+            args.awac_temperature_low,
+            k,
+            args.high_lr,
+        )
+        for m, s, v, k in todo
+    ]
+    # As the protocol runner: a fresh spawned process per run, and on SIGTERM / SIGINT every
+    # worker is terminated with the main process (none is left writing into a run folder).
+    pool = get_context("spawn").Pool(args.workers, initializer=_worker_init, maxtasksperchild=1)
+    try:
+        with _signals_raise_interrupt():
+            for finished, result in enumerate(pool.apply_async(run_variant, a) for a in arguments):
+                while not result.ready():
+                    time.sleep(0.2)
+                row = result.get()
+                rows.append(row)
+                with results_file.open("a") as f:
+                    f.write(json.dumps(row) + "\n")
+                after = row["ood_after"]
+                print(
+                    f"{row['method']} seed {row['seed']} {row['variant']} "
+                    f"replicate {row['replicate']}: OOD reward "
+                    f"{after['mean_reward']:.1f}, success {after['success_rate']:.0%}",
+                    flush=True,
+                )
+        pool.close()
+    except ProtocolInterrupted as interrupt:
+        pool.terminate()
+        pool.join()
+        print(
+            f"interrupted by {interrupt}: {finished} of {len(todo)} runs finished "
+            f"and kept in {results_file}; rerun the same command to resume",
+            file=sys.stderr,
+        )
+        raise SystemExit(128 + interrupt.signal_number) from None
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
     (out / "table.md").write_text(table(rows, str(protocol)))
     print((out / "table.md").read_text())
 
