@@ -46,7 +46,8 @@ is the protocol's own draw: for ``shipped`` it repeats the protocol's "OOD after
 
 Results go to ``<out>/results.jsonl`` (one line per method, seed, variant and replicate, with
 the OOD curve and SB3's training log) and ``<out>/table.md`` (statistics over every seed and
-replicate); a rerun skips the lines already there. Each variant run keeps its curve and SB3's
+replicate); a rerun skips the lines already there, so a stopped ablation (Ctrl-C or SIGTERM,
+which end its worker processes with it) resumes with the same command. Each variant run keeps its curve and SB3's
 CSV log in ``<out>/runs/``.
 """
 
