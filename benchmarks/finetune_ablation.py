@@ -47,8 +47,8 @@ is the protocol's own draw: for ``shipped`` it repeats the protocol's "OOD after
 Results go to ``<out>/results.jsonl`` (one line per method, seed, variant and replicate, with
 the OOD curve and SB3's training log) and ``<out>/table.md`` (statistics over every seed and
 replicate); a rerun skips the lines already there, so a stopped ablation (Ctrl-C or SIGTERM,
-which end its worker processes with it) resumes with the same command. Each variant run keeps its curve and SB3's
-CSV log in ``<out>/runs/``.
+which end its worker processes with it) resumes with the same command. Each variant run keeps
+its curve and SB3's CSV log in ``<out>/runs/``.
 """
 
 from __future__ import annotations
@@ -365,12 +365,19 @@ def main() -> None:
     # As the protocol runner: a fresh spawned process per run, and on SIGTERM / SIGINT every
     # worker is terminated with the main process (none is left writing into a run folder).
     pool = get_context("spawn").Pool(args.workers, initializer=_worker_init, maxtasksperchild=1)
+    finished = 0
     try:
         with _signals_raise_interrupt():
-            for finished, result in enumerate(pool.apply_async(run_variant, a) for a in arguments):
-                while not result.ready():
+            # Every run is queued at once, so that the workers run them side by side; each
+            # result is kept as soon as its run ends.
+            pending = [pool.apply_async(run_variant, a) for a in arguments]
+            while pending:
+                ready = next((r for r in pending if r.ready()), None)
+                if ready is None:
                     time.sleep(0.2)
-                row = result.get()
+                    continue
+                pending.remove(ready)
+                row = ready.get()
                 rows.append(row)
                 with results_file.open("a") as f:
                     f.write(json.dumps(row) + "\n")
@@ -381,6 +388,7 @@ def main() -> None:
                     f"{after['mean_reward']:.1f}, success {after['success_rate']:.0%}",
                     flush=True,
                 )
+                finished += 1
         pool.close()
     except ProtocolInterrupted as interrupt:
         pool.terminate()
