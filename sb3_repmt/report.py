@@ -207,15 +207,67 @@ def controller_reference() -> dict[str, dict[str, float]]:
     from multitask_quad.controller import CascadedController
     from multitask_quad.env import MultiTaskQuadEnv
     from multitask_quad.rollout import evaluate_suite
+    from sb3_repmt.evaluation import per_task_scores
 
     env = MultiTaskQuadEnv()
     try:
         controller = CascadedController.for_env(env)
-        return {
-            name: evaluate_suite(controller, name, env=env)[0] for name in ("source", "id", "ood")
-        }
+        reference = {}
+        for name in ("source", "id", "ood"):
+            summary, episodes = evaluate_suite(controller, name, env=env)
+            reference[name] = {**summary, **per_task_scores(episodes, 1)}
+        return reference
     finally:
         env.close()
+
+
+def suite_task_labels(task_set: str) -> list[str]:
+    """Short names of a suite's tasks, in its order: ``P3`` for the pure Legendre polynomial
+    P_3, ``mix 1``, ``mix 2``, ... for the combinations."""
+    from multitask_quad.trajectories import evaluation_suite
+
+    labels, mixes = [], 0
+    for task in evaluation_suite(task_set):
+        nonzero = np.flatnonzero(task)
+        if len(nonzero) == 1 and task[nonzero[0]] == 1.0:
+            labels.append(f"P{nonzero[0]}")
+        else:
+            mixes += 1
+            labels.append(f"mix {mixes}")
+    return labels
+
+
+def per_task_markdown(
+    runs: Sequence[dict[str, Any]],
+    methods: Sequence[str],
+    controller: dict[str, dict[str, Any]] | None = None,
+) -> str:
+    """OOD success per suite task (%), mean over seeds, before -> after fine-tuning: which of
+    the new tasks a method solves, and which fine-tuning adds (the controller's beside them)."""
+    labels = suite_task_labels("ood")
+    lines = [
+        "| Method | seeds | " + " | ".join(labels) + " |",
+        "|" + "---|" * (2 + len(labels)),
+    ]
+
+    def mean_success(mine: Sequence[dict[str, Any]], key: str) -> list[float] | None:
+        rows = [r[key].get("task_success") for r in mine]
+        if not rows or any(row is None or len(row) != len(labels) for row in rows):
+            return None
+        return list(100 * np.mean(rows, axis=0))
+
+    for method in methods:
+        mine = [r for r in runs if r["method"] == method]
+        before, after = mean_success(mine, "ood_before"), mean_success(mine, "ood_after")
+        if before is None or after is None:
+            continue
+        cells = [f"{b:.0f} → {a:.0f}" for b, a in zip(before, after, strict=True)]
+        lines.append(f"| {algorithms.label(method)} | {len(mine)} | " + " | ".join(cells) + " |")
+    known = (controller or {}).get("ood", {}).get("task_success")
+    if known is not None and len(known) == len(labels):
+        cells = [f"{100 * s:.0f}" for s in known]
+        lines.append("| *classical controller (reference)* | - | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def first_reaching(curve: Sequence[dict[str, Any]], success: float = 0.9) -> dict[str, Any] | None:
@@ -466,6 +518,8 @@ def write_report(
         + interval_markdown(estimates, config.methods)
         + "\n## Beside the paper's Table 1 (success %; ours: mean ± sample std over seeds)\n\n"
         + paper_markdown(runs, config.methods)
+        + "\n## OOD success per suite task (%), mean over seeds, before → after fine-tuning\n\n"
+        + per_task_markdown(runs, config.methods, controller)
         + "\n## Time to 90% success on the source suite (pretraining curves), and wall time "
         "per stage\n\n"
         + speed

@@ -14,8 +14,10 @@ from sb3_repmt.report import (
     merge_reports,
     ordering,
     paper_markdown,
+    per_task_markdown,
     read_curve,
     speed_markdown,
+    suite_task_labels,
 )
 
 
@@ -110,8 +112,10 @@ def test_report_has_intervals_and_the_controller_reference(smoke):
     entry = results["intervals"]["repmt_sac"]["ood_after"]
     assert entry["runs"] == 1 and entry["success"]["low"] is None  # one seed: no interval
     assert len(results["runs"][0]["ood_after"]["task_success"]) == 10  # per suite task
+    assert len(results["controller"]["ood"]["task_success"]) == 10
     table = (smoke / "table.md").read_text()
     assert "classical controller (reference)" in table and "stratified bootstrap" in table
+    assert "## OOD success per suite task" in table and "| P3 | P4 | P5 | P6 | mix 1 |" in table
 
 
 def test_merge_compares_the_settings_each_run_recorded(smoke, tmp_path):
@@ -184,3 +188,21 @@ def test_speed_table_gives_the_median_wall_time_of_each_stage():
     lines = speed_markdown(runs, ["sac", "tqc"]).splitlines()
     assert lines[2] == "| SAC | 3/3 | 10 | 1 | 200 | 20 |"
     assert lines[3] == "| TQC | 0/1 | - | - | - | - |"
+
+
+def test_per_task_table_shows_which_ood_tasks_fine_tuning_adds():
+    assert suite_task_labels("ood") == ["P3", "P4", "P5", "P6", *(f"mix {k}" for k in range(1, 7))]
+    assert suite_task_labels("source") == ["P0", "P1", "P2"]
+    runs = []
+    for seed, after_p4 in enumerate((1.0, 0.0)):
+        run = fake_run("sac", seed, 0.5)
+        run["ood_before"]["task_success"] = [1.0, 0.0, *[0.5] * 8]
+        run["ood_after"]["task_success"] = [1.0, after_p4, *[0.5] * 8]
+        runs.append(run)
+    runs.append(fake_run("tqc", 0, 0.5))  # no per-task scores recorded: no row
+    controller = {"ood": {"task_success": [1.0] * 9 + [0.0]}}
+    lines = per_task_markdown(runs, ["sac", "tqc"], controller).splitlines()
+    assert lines[0].startswith("| Method | seeds | P3 | P4 |")
+    assert lines[2].startswith("| SAC | 2 | 100 → 100 | 0 → 50 | 50 → 50 |")
+    assert lines[3].startswith("| *classical controller (reference)* | - | 100 |")
+    assert lines[3].endswith("| 100 | 0 |") and len(lines) == 4
