@@ -68,8 +68,8 @@ def features(model: Any, episode: dict[str, Any]) -> tuple[np.ndarray, float]:
     """phi of critic 0 on every (s, a) of the episode, and min_i Q_i(s_0, a_0)."""
     import torch as th
 
-    first = episode["observations"]
-    batch = {k: np.stack([o[k] for o in first]) for k in first[0]}
+    observations = episode["observations"]
+    batch = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
     obs, _ = model.policy.obs_to_tensor(batch)
     actions = th.as_tensor(episode["actions"], dtype=th.float32, device=model.device)
     with th.no_grad():
@@ -79,13 +79,16 @@ def features(model: Any, episode: dict[str, Any]) -> tuple[np.ndarray, float]:
 
 
 def effective_rank(x: np.ndarray) -> float:
+    """exp(entropy) of the normalised singular values of the centred rows of ``x``."""
     singular = np.linalg.svd(x - x.mean(axis=0), compute_uv=False)
     p = singular / singular.sum()
     p = p[p > 0]
     return float(np.exp(-(p * np.log(p)).sum()))
 
 
-def ridge_r2(train: list[tuple[np.ndarray, np.ndarray]], test: list[tuple[np.ndarray, np.ndarray]]):
+def ridge_r2(
+    train: list[tuple[np.ndarray, np.ndarray]], test: list[tuple[np.ndarray, np.ndarray]]
+) -> float:
     """R^2 on ``test`` of a ridge fit [phi; 1] -> G on ``train`` (lists of (phi, G) pairs)."""
     x = np.concatenate([np.c_[p, np.ones(len(p))] for p, _ in train])
     y = np.concatenate([g for _, g in train])
