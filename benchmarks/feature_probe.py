@@ -33,24 +33,19 @@ import numpy as np
 RIDGE = 1e-3
 
 
-def rollout(model: Any, task: np.ndarray, seed: int) -> dict[str, Any]:
-    """One deterministic episode: the observations, the actions in [-1, 1] and the rewards."""
-    from multitask_quad.env import MultiTaskQuadEnv
-
-    env = MultiTaskQuadEnv(task_set="ood")
-    try:
-        obs, _ = env.reset(seed=seed, options={"task": task})
-        observations, actions, rewards = [], [], []
-        while True:
-            action, _ = model.predict(obs, deterministic=True)
-            observations.append(obs)
-            actions.append(model.policy.scale_action(action))
-            obs, reward, terminated, truncated, _ = env.step(action)
-            rewards.append(float(reward))
-            if terminated or truncated:
-                break
-    finally:
-        env.close()
+def rollout(model: Any, env: Any, task: np.ndarray, seed: int) -> dict[str, Any]:
+    """One deterministic episode of ``env`` (a MultiTaskQuad env): the observations, the actions
+    in [-1, 1] and the rewards."""
+    obs, _ = env.reset(seed=seed, options={"task": task})
+    observations, actions, rewards = [], [], []
+    while True:
+        action, _ = model.predict(obs, deterministic=True)
+        observations.append(obs)
+        actions.append(model.policy.scale_action(action))
+        obs, reward, terminated, truncated, _ = env.step(action)
+        rewards.append(float(reward))
+        if terminated or truncated:
+            break
     return {"observations": observations, "actions": np.asarray(actions), "rewards": rewards}
 
 
@@ -101,17 +96,23 @@ def ridge_r2(
 
 def probe(model: Any, tasks: np.ndarray, episodes: int) -> dict[str, float]:
     """The module docstring's quantities for one model on one task set."""
+    from multitask_quad.env import MultiTaskQuadEnv
+
     per_task = []  # per task: list of (phi, G) per episode
     gaps = []
-    for k, task in enumerate(tasks):
-        runs = []
-        for e in range(episodes):
-            episode = rollout(model, task, seed=100 * k + e)
-            phi, q0 = features(model, episode)
-            g = returns_to_go(episode["rewards"], model.gamma)
-            gaps.append(q0 - g[0])
-            runs.append((phi, g))
-        per_task.append(runs)
+    env = MultiTaskQuadEnv(task_set="ood")  # one simulator for every episode (reset per episode)
+    try:
+        for k, task in enumerate(tasks):
+            runs = []
+            for e in range(episodes):
+                episode = rollout(model, env, task, seed=100 * k + e)
+                phi, q0 = features(model, episode)
+                g = returns_to_go(episode["rewards"], model.gamma)
+                gaps.append(q0 - g[0])
+                runs.append((phi, g))
+            per_task.append(runs)
+    finally:
+        env.close()
     every = np.concatenate([p for runs in per_task for p, _ in runs])
     r2_task = [ridge_r2(runs[:1], runs[1:]) for runs in per_task]
     r2_shared = ridge_r2([runs[0] for runs in per_task], [r for runs in per_task for r in runs[1:]])
