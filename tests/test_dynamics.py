@@ -102,3 +102,29 @@ def test_close_is_idempotent_and_a_dropped_sim_releases_its_client():
     del sim
     gc.collect()
     assert not pb.isConnected(physicsClientId=cid)
+
+
+def _fly(s, steps, seed):
+    rng = np.random.default_rng(seed)
+    states = []
+    for _ in range(steps):
+        s.step(float(rng.uniform(4.0, 6.0)), rng.uniform(-0.01, 0.01, 3))
+        states.append(s.state().as_vector())
+    return np.array(states)
+
+
+def test_save_and_restore_state_continue_bit_for_bit(sim):
+    sim.reset(np.array([0.1, -0.2, 1.0]), np.array([0.3, 0.0, -0.1]))
+    _fly(sim, 37, seed=0)
+    data = sim.save_state()
+    expected = _fly(sim, 50, seed=1)
+    other = QuadrotorSim(QuadrotorParams(), HZ)
+    try:
+        other.reset(np.zeros(3), np.zeros(3))
+        _fly(other, 5, seed=2)  # somewhere else entirely
+        other.restore_state(data)
+        np.testing.assert_array_equal(_fly(other, 50, seed=1), expected)
+    finally:
+        other.close()
+    with pytest.raises(ValueError, match="bytes that save_state returned"):
+        sim.restore_state(b"")

@@ -531,3 +531,53 @@ def test_render_draws_scenery_without_touching_the_physics():
     assert (frame[:14] < 100).any()  # dark text on the white overlay band
     plain.close()
     shown.close()
+
+
+def _run(env, actions):
+    out = []
+    for a in actions:
+        obs, reward, terminated, truncated, info = env.step(a)
+        out.append((obs, reward, terminated, truncated, info.get("is_success")))
+        if terminated or truncated:
+            obs, _ = env.reset()
+            out.append((obs, None, None, None, None))
+    return out
+
+
+def test_get_state_and_set_state_continue_the_episode_bit_for_bit(make):
+    """A fresh env given a mid-episode snapshot continues exactly: observations, rewards, the
+    end of the episode and the next task drawn (what resuming a training run relies on)."""
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.15, 0.15, (400, 4))
+    actions[:, 0] += 0.05
+    env = make(episode_s=2.0)
+    env.reset(seed=4)
+    _run(env, actions[:60])
+    snapshot = env.get_state()
+    expected = _run(env, actions[60:])
+    assert sum(r[1] is None for r in expected) >= 2  # two resets, hence two drawn tasks
+    other = make(episode_s=2.0)
+    other.reset(seed=123)
+    _run(other, actions[:7])
+    other.set_state(snapshot)
+    got = _run(other, actions[60:])
+    assert len(got) == len(expected)
+    for (obs_a, *rest_a), (obs_b, *rest_b) in zip(expected, got, strict=True):
+        for key in obs_a:
+            np.testing.assert_array_equal(obs_a[key], obs_b[key])
+        assert rest_a == rest_b
+    # the snapshot is not consumed: a second restore gives the same again
+    other.set_state(snapshot)
+    assert _run(other, actions[60:65])[-1][1] == expected[4][1]
+
+
+def test_set_state_rejects_what_get_state_did_not_make(make):
+    env = make()
+    env.reset(seed=0)
+    snapshot = env.get_state()
+    with pytest.raises(ValueError, match=r"snapshot of MultiTaskQuadEnv\.get_state"):
+        env.set_state({"step": 3})
+    with pytest.raises(ValueError, match="lacks"):
+        env.set_state({k: v for k, v in snapshot.items() if k != "physics"})
+    with pytest.raises(ValueError, match="another episode length"):
+        make(episode_s=2.0).set_state(snapshot)

@@ -8,6 +8,8 @@ frame. Angular velocity is reported in the body frame (body rates), not in PyBul
 from __future__ import annotations
 
 import contextlib
+import os
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,6 +141,34 @@ class QuadrotorSim:
             self.body, -1, tuple(torque_body_n_m), pb.LINK_FRAME, physicsClientId=cid
         )
         pb.stepSimulation(physicsClientId=cid)
+
+    def save_state(self) -> bytes:
+        """The whole physics state, as PyBullet's ``.bullet`` file bytes.
+
+        Unlike reading the pose and velocities and writing them back with ``resetBase*``, which
+        continues within 1e-16 but not bit for bit, :meth:`restore_state` of these bytes continues
+        exactly as this simulation would (what resuming a training run needs).
+        """
+        fd, name = tempfile.mkstemp(suffix=".bullet")
+        os.close(fd)
+        try:
+            pb.saveBullet(name, physicsClientId=self.client)
+            with open(name, "rb") as f:
+                return f.read()
+        finally:
+            os.unlink(name)
+
+    def restore_state(self, data: bytes) -> None:
+        """Restore a state of :meth:`save_state` (of a simulation built with the same params)."""
+        if not isinstance(data, bytes) or not data:
+            raise ValueError("restore_state needs the non-empty bytes that save_state returned")
+        fd, name = tempfile.mkstemp(suffix=".bullet")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            pb.restoreState(fileName=name, physicsClientId=self.client)
+        finally:
+            os.unlink(name)
 
     def close(self) -> None:
         """Disconnect the physics client (idempotent)."""

@@ -42,6 +42,7 @@ too.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import sys
@@ -70,6 +71,24 @@ TASK_SAMPLING = ("random", "cycle")
 RESET_OPTIONS = ("task",)
 # Observation bounds that the worst-case task may reach must stay this far below float32's max.
 _FLOAT32_HEADROOM = 1e3
+# The layout of get_state()'s snapshot.
+_STATE_VERSION = 1
+_STATE_KEYS = frozenset(
+    (
+        "physics",
+        "task",
+        "reference",
+        "step",
+        "episode_over",
+        "prev_action",
+        "sq_error_sum",
+        "max_error",
+        "position",
+        "cycle_index",
+        "np_random",
+        "np_random_seed",
+    )
+)
 
 
 class ResetNeeded(gym.error.ResetNeeded, RuntimeError):
@@ -360,6 +379,67 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         if self.render_mode == "human":
             self.render()
         return self._observation(state), reward, terminated, truncated, info
+
+    # ------------------------------------------------------------- snapshots
+    def get_state(self) -> dict[str, Any]:
+        """A snapshot of the episode in progress, for :meth:`set_state`.
+
+        It holds the physics state (bit for bit), the task and its reference, the step counter
+        and the running episode statistics, and the random generator, so that an env of the same
+        arguments given this snapshot continues exactly as this one would: the same
+        observations, rewards and next tasks for the same actions. Picklable; what training
+        checkpoints (:mod:`sb3_repmt.common.checkpoint`) save. Markers drawn for rendering are
+        not part of it.
+        """
+        return {
+            "version": _STATE_VERSION,
+            "physics": self.sim.save_state(),
+            "task": self.task.copy(),
+            "reference": self.reference,
+            "step": self._step,
+            "episode_over": self._episode_over,
+            "prev_action": self._prev_action.copy(),
+            "sq_error_sum": self._sq_error_sum,
+            "max_error": self._max_error,
+            "position": self.position.copy(),
+            "cycle_index": self._cycle_index,
+            "np_random": copy.deepcopy(self._np_random),
+            "np_random_seed": getattr(self, "_np_random_seed", None),
+        }
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        """Continue from a snapshot of :meth:`get_state` (taken from an env of the same
+        arguments); raises ``ValueError`` for anything else."""
+        if not isinstance(state, Mapping) or state.get("version") != _STATE_VERSION:
+            raise ValueError(
+                "set_state needs a snapshot of MultiTaskQuadEnv.get_state() (a dict with "
+                f"version {_STATE_VERSION}), got {type(state).__name__}"
+            )
+        missing = sorted(_STATE_KEYS - set(state))
+        if missing:
+            raise ValueError(f"the snapshot lacks {missing}; it must come from get_state()")
+        reference = state["reference"]
+        if reference is not None and len(reference.position_m) != self._n_ref:
+            raise ValueError(
+                f"the snapshot's reference has {len(reference.position_m)} samples, this env's "
+                f"has {self._n_ref}: it was taken from an env with another episode length or "
+                "window"
+            )
+        self.task = np.array(state["task"], dtype=float)
+        self.reference = reference
+        if self.render_mode is not None and not self._markers and reference is not None:
+            self._place_markers()  # the snapshot's world has them (restore needs the same bodies)
+        self.sim.restore_state(state["physics"])
+        self._step = int(state["step"])
+        self._episode_over = bool(state["episode_over"])
+        self._prev_action = np.array(state["prev_action"], dtype=float)
+        self._sq_error_sum = float(state["sq_error_sum"])
+        self._max_error = float(state["max_error"])
+        self.position = np.array(state["position"], dtype=float)
+        self._cycle_index = int(state["cycle_index"])
+        self._np_random = copy.deepcopy(state["np_random"])
+        if hasattr(self, "_np_random_seed"):
+            self._np_random_seed = state["np_random_seed"]
 
     # ------------------------------------------------------------- helpers
     def _thrust(self, a0: float) -> float:

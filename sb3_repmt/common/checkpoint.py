@@ -1,0 +1,277 @@
+"""Training checkpoints that resume bit for bit: the model, its replay buffer, the envs and every
+random generator, so that a long run stopped half-way (a crash, a kill, the end of a session)
+continues from its last checkpoint instead of from the beginning.
+
+``model.save()`` alone is not enough to resume an off-policy run as if it had not stopped: SB3
+saves the networks and optimizers but neither the replay buffer's transitions (its
+``save_replay_buffer`` pickles the whole preallocated buffer) nor the training envs' episodes in
+progress nor the global random generators (action sampling, minibatch sampling). A checkpoint
+here holds all of it:
+
+- ``model.zip``: :meth:`model.save` (networks, optimizers, entropy coefficient, step counters,
+  the last observation);
+- ``replay.npz``: the filled part of the replay buffer (``ReplayBuffer`` or ``DictReplayBuffer``);
+- ``state.pkl``: every training env's state (each wrapper's attributes, and the base env's
+  ``get_state()`` snapshot, which :class:`~multitask_quad.env.MultiTaskQuadEnv` provides), the
+  ``DummyVecEnv``'s buffers, the python / numpy / torch random generators, and ``extra``, what
+  the caller wants back (a callback's state, a wall-clock offset).
+
+Resuming is :func:`load_checkpoint` then ``model.learn(remaining, reset_num_timesteps=False)``;
+the continuation is the uninterrupted run's, bit for bit, when the training is deterministic on
+the device (CPU is; see ``tests/test_checkpoint.py``). Save from inside a callback is not
+supported: call :func:`save_checkpoint` between two ``learn()`` calls, when the last step's
+transition is stored and its gradient steps are done.
+
+    model.learn(25_000)
+    save_checkpoint(model, "ckpt")
+    ...  # later, in a new process, with the env built as before
+    model, extra = load_checkpoint(SAC, "ckpt", make_env())
+    model.learn(75_000, reset_num_timesteps=False)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import random
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+__all__ = ["CHECKPOINT_VERSION", "has_checkpoint", "load_checkpoint", "save_checkpoint"]
+
+CHECKPOINT_VERSION = 1
+_FILES = ("model.zip", "replay.npz", "state.pkl", "meta.json")
+# DummyVecEnv's attributes that change while it runs (the rest is set at construction).
+_VEC_ENV_ATTRIBUTES = (
+    "buf_obs",
+    "buf_dones",
+    "buf_rews",
+    "buf_infos",
+    "reset_infos",
+    "_seeds",
+    "_options",
+)
+# Replay buffer arrays, one row per buffer position.
+_BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+def _dummy_vec_env(env: Any) -> DummyVecEnv:
+    if not isinstance(env, VecEnv):
+        raise TypeError(f"a checkpoint needs the model's VecEnv, got {type(env).__name__}")
+    inner = env
+    while not isinstance(inner, DummyVecEnv):
+        if not hasattr(inner, "venv"):
+            raise TypeError(
+                f"checkpoints support a DummyVecEnv (what make_vec_env builds by default), not "
+                f"{type(inner).__name__}: its envs live in other processes, where their state "
+                "cannot be read"
+            )
+        inner = inner.venv
+    return inner
+
+
+def _layers(env: Any) -> list[Any]:
+    """The wrapper chain of one env, outermost first, ending with the base env."""
+    layers = [env]
+    while hasattr(layers[-1], "env") and layers[-1].env is not layers[-1]:
+        layers.append(layers[-1].env)
+    return layers
+
+
+def _env_state(env: Any) -> list[dict[str, Any]]:
+    layers = _layers(env)
+    base = layers[-1]
+    if not all(callable(getattr(base, name, None)) for name in ("get_state", "set_state")):
+        raise TypeError(
+            f"{type(base).__name__} has no get_state() / set_state(); a checkpoint needs them to "
+            "save the episodes in progress (MultiTaskQuadEnv has them)"
+        )
+    states = [_picklable(vars(layer)) for layer in layers[:-1]]
+    return [*states, {"base": base.get_state()}]
+
+
+def _picklable(attributes: dict[str, Any]) -> dict[str, Any]:
+    """A wrapper's attributes but its inner env and what cannot be pickled: functions made in
+    its constructor (FlattenObservation's), which the rebuilt wrapper has already."""
+    kept = {}
+    for key, value in attributes.items():
+        if key == "env":
+            continue
+        try:
+            pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+        except (pickle.PicklingError, AttributeError, TypeError):
+            continue
+        kept[key] = value
+    return kept
+
+
+def _set_env_state(env: Any, states: list[dict[str, Any]]) -> None:
+    layers = _layers(env)
+    kinds = [type(layer).__name__ for layer in layers]
+    if len(states) != len(layers):
+        raise ValueError(
+            f"the checkpoint's env has {len(states)} layers, this one {len(layers)} ({kinds}): "
+            "build the env as the checkpointed run did"
+        )
+    for layer, state in zip(layers[:-1], states[:-1], strict=True):
+        layer.__dict__.update(state)
+    layers[-1].set_state(states[-1]["base"])
+
+
+def _buffer_arrays(buffer: ReplayBuffer) -> dict[str, np.ndarray]:
+    """The buffer's arrays, flattened to ``name`` or ``name/key`` (dict observations)."""
+    arrays: dict[str, np.ndarray] = {}
+    for name in _BUFFER_ARRAYS:
+        value = getattr(buffer, name, None)
+        if isinstance(value, dict):
+            arrays.update({f"{name}/{key}": array for key, array in value.items()})
+        elif isinstance(value, np.ndarray):
+            arrays[name] = value
+    return arrays
+
+
+def _check_buffer(buffer: Any) -> ReplayBuffer:
+    if type(buffer) not in (ReplayBuffer, DictReplayBuffer):
+        raise TypeError(
+            f"checkpoints save SB3's ReplayBuffer or DictReplayBuffer, not {type(buffer).__name__}"
+        )
+    return buffer
+
+
+def has_checkpoint(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` holds a complete checkpoint (or one left by a save that was killed)."""
+    return _complete(Path(path)) or _complete(_old(Path(path)))
+
+
+def _complete(path: Path) -> bool:
+    return all((path / name).is_file() for name in _FILES)
+
+
+def _old(path: Path) -> Path:
+    return path.with_name(f".{path.name}.old")
+
+
+def save_checkpoint(
+    model: Any, path: str | os.PathLike[str], extra: dict[str, Any] | None = None
+) -> None:
+    """Write a checkpoint of ``model`` (an off-policy SB3 algorithm) into the folder ``path``.
+
+    The folder is replaced atomically: a kill at any moment leaves the previous checkpoint or
+    this one. ``extra`` (picklable) comes back from :func:`load_checkpoint`.
+
+    :raises TypeError: for an env that is not a ``DummyVecEnv`` of envs with ``get_state()`` /
+        ``set_state()``, or a replay buffer other than SB3's plain ones.
+    """
+    path = Path(path)
+    vec_env = _dummy_vec_env(model.get_env())
+    buffer = _check_buffer(model.replay_buffer)
+    filled = buffer.buffer_size if buffer.full else buffer.pos
+    state = {
+        "envs": [_env_state(env) for env in vec_env.envs],
+        "vec_env": {name: getattr(vec_env, name) for name in _VEC_ENV_ATTRIBUTES},
+        "buffer": {"pos": buffer.pos, "full": buffer.full},
+        "rng": {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": th.get_rng_state(),
+            "cuda": th.cuda.get_rng_state_all() if th.cuda.is_initialized() else None,
+        },
+        "extra": extra or {},
+    }
+    partial = path.with_name(f".{path.name}.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    try:
+        model.save(partial / "model.zip")
+        arrays = {name: array[:filled] for name, array in _buffer_arrays(buffer).items()}
+        with open(partial / "replay.npz", "wb") as f:
+            np.savez(f, **arrays)
+        with open(partial / "state.pkl", "wb") as f:
+            pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+        meta = {
+            "version": CHECKPOINT_VERSION,
+            "algorithm": type(model).__name__,
+            "num_timesteps": int(model.num_timesteps),
+            "replay_transitions": int(filled * buffer.n_envs),
+        }
+        (partial / "meta.json").write_text(json.dumps(meta, indent=2))
+        old = _old(path)
+        shutil.rmtree(old, ignore_errors=True)
+        if path.exists():
+            os.replace(path, old)
+        os.replace(partial, path)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+
+
+def load_checkpoint(
+    algo_class: Any, path: str | os.PathLike[str], env: VecEnv, device: str | th.device = "cpu"
+) -> tuple[Any, dict[str, Any]]:
+    """The model of a checkpoint, on ``env`` (built as the checkpointed run built its env), with
+    its replay buffer, the envs' episodes and the random generators restored, and the checkpoint's
+    ``extra``. Continue with ``model.learn(steps, reset_num_timesteps=False)``.
+
+    :raises FileNotFoundError: if ``path`` holds no complete checkpoint.
+    :raises ValueError: if the checkpoint does not fit ``algo_class`` or ``env``.
+    """
+    path = Path(path)
+    if not _complete(path):
+        if not _complete(_old(path)):
+            raise FileNotFoundError(f"{path} holds no complete checkpoint (needs {list(_FILES)})")
+        path = _old(path)  # a save was killed between its two renames
+    meta = json.loads((path / "meta.json").read_text())
+    if meta.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(
+            f"{path} is a checkpoint of version {meta.get('version')}; this version reads "
+            f"{CHECKPOINT_VERSION}"
+        )
+    if meta.get("algorithm") != algo_class.__name__:
+        raise ValueError(
+            f"{path} is a checkpoint of {meta.get('algorithm')}, not of {algo_class.__name__}"
+        )
+    vec_env = _dummy_vec_env(env)
+    with open(path / "state.pkl", "rb") as f:
+        state = pickle.load(f)  # our own file, as SB3's load unpickles its own
+    if len(state["envs"]) != len(vec_env.envs):
+        raise ValueError(
+            f"the checkpoint ran {len(state['envs'])} envs, the env given has {len(vec_env.envs)}"
+        )
+    model = algo_class.load(path / "model.zip", env=env, device=device, force_reset=False)
+    buffer = _check_buffer(model.replay_buffer)
+    with np.load(path / "replay.npz") as saved:
+        targets = _buffer_arrays(buffer)
+        if set(saved.files) != set(targets):
+            raise ValueError(
+                f"the checkpoint's replay buffer holds {sorted(saved.files)}, the model's "
+                f"{sorted(targets)}"
+            )
+        for name in saved.files:
+            rows = saved[name]
+            if rows.shape[1:] != targets[name].shape[1:] or len(rows) > len(targets[name]):
+                raise ValueError(
+                    f"the checkpoint's replay {name} has shape {rows.shape}, which does not fit "
+                    f"the model's buffer {targets[name].shape}"
+                )
+            targets[name][: len(rows)] = rows
+    buffer.pos = state["buffer"]["pos"]
+    buffer.full = state["buffer"]["full"]
+    for env_, env_state in zip(vec_env.envs, state["envs"], strict=True):
+        _set_env_state(env_, env_state)
+    for name, value in state["vec_env"].items():
+        setattr(vec_env, name, value)
+    # Last: loading the model reseeded the generators (SB3's _setup_model).
+    rng = state["rng"]
+    random.setstate(rng["python"])
+    np.random.set_state(rng["numpy"])
+    th.set_rng_state(rng["torch"])
+    if rng["cuda"] is not None and th.cuda.is_available():
+        th.cuda.set_rng_state_all(rng["cuda"])
+    return model, state["extra"]

@@ -1,0 +1,114 @@
+"""Training checkpoints (sb3_repmt.common.checkpoint): a run stopped at a checkpoint and resumed
+in fresh objects continues bit for bit as the uninterrupted run, for every algorithm."""
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import SubprocVecEnv
+
+from sb3_repmt import algorithms
+from sb3_repmt.common.checkpoint import has_checkpoint, load_checkpoint, save_checkpoint
+from sb3_repmt.zoo import model_settings
+
+TINY = dict(learning_starts=30, buffer_size=400, batch_size=16, device="cpu")
+# narrower networks than the shipped ones, which are what makes a test slow, not what it tests
+NARROW = {
+    "repmt_sac": dict(net_arch=[32, 32], feature_dim=16),
+    "ctrl_sac": dict(net_arch=[32, 32], feature_dim=16),
+    "sac": dict(net_arch=[32, 32]),
+    "tqc": dict(net_arch=[32, 32], n_critics=2, n_quantiles=5),
+    "crossq": dict(net_arch=dict(pi=[32, 32], qf=[64, 64])),
+}
+STEPS, STOP = 160, 80  # env steps of the whole run (2 envs), and where it is stopped
+
+
+def _env(name, seed=0):
+    return make_vec_env(
+        "MultiTaskQuad-v0",
+        n_envs=2,
+        seed=seed,
+        env_kwargs={"episode_s": 0.5},  # several episode ends within the run
+        wrapper_class=algorithms.get(name).env_wrapper(),
+    )
+
+
+def _model(name, seed=0):
+    settings = model_settings(name)
+    spec = algorithms.get(name)
+    kwargs = {**settings["model_kwargs"], **TINY, "policy_kwargs": NARROW[name]}
+    return spec.algorithm_class()(settings["policy"], _env(name, seed), seed=seed, **kwargs)
+
+
+def _parameters(model):
+    return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+
+
+@pytest.mark.parametrize("name", algorithms.names())
+def test_a_resumed_run_is_the_uninterrupted_run_bit_for_bit(name, tmp_path):
+    whole = _model(name)
+    whole.learn(STEPS)
+
+    first = _model(name)
+    first.learn(STOP)
+    save_checkpoint(first, tmp_path / "ckpt", extra={"note": "at 80"})
+    del first  # what a new process has: fresh objects; the generators are restored from disk
+    th.manual_seed(999)
+    np.random.seed(999)
+    spec = algorithms.get(name)
+    resumed, extra = load_checkpoint(spec.algorithm_class(), tmp_path / "ckpt", _env(name, seed=7))
+    assert extra == {"note": "at 80"}
+    assert resumed.num_timesteps == STOP
+    resumed.learn(STEPS - STOP, reset_num_timesteps=False)
+
+    assert resumed.num_timesteps == whole.num_timesteps
+    assert resumed._n_updates == whole._n_updates > 0
+    expected, got = _parameters(whole), _parameters(resumed)
+    assert expected.keys() == got.keys()
+    for key in expected:
+        assert th.equal(expected[key], got[key]), f"{name}: {key} differs"
+    np.testing.assert_array_equal(whole.replay_buffer.actions, resumed.replay_buffer.actions)
+
+
+def test_checkpoint_replaces_the_previous_one_and_refuses_what_it_cannot_resume(tmp_path):
+    model = _model("sac")
+    model.learn(60)
+    save_checkpoint(model, tmp_path / "ckpt")
+    model.learn(20, reset_num_timesteps=False)
+    save_checkpoint(model, tmp_path / "ckpt")
+    assert has_checkpoint(tmp_path / "ckpt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]  # no partial or old folder left
+    loaded, _ = load_checkpoint(SAC, tmp_path / "ckpt", _env("sac"))
+    assert loaded.num_timesteps == 80
+    assert loaded.replay_buffer.pos == 40  # 80 steps of 2 envs
+
+    with pytest.raises(ValueError, match="checkpoint of SAC, not of TQC"):
+        load_checkpoint(algorithms.get("tqc").algorithm_class(), tmp_path / "ckpt", _env("sac"))
+    three = make_vec_env("MultiTaskQuad-v0", n_envs=3, env_kwargs={"episode_s": 0.5})
+    with pytest.raises(ValueError, match="ran 2 envs, the env given has 3"):
+        load_checkpoint(SAC, tmp_path / "ckpt", three)
+    with pytest.raises(FileNotFoundError, match="no complete checkpoint"):
+        load_checkpoint(SAC, tmp_path / "missing", _env("sac"))
+
+
+def test_a_save_killed_between_its_renames_still_resumes(tmp_path):
+    model = _model("sac")
+    model.learn(60)
+    save_checkpoint(model, tmp_path / "ckpt")
+    # the state a kill between "move the old one aside" and "move the new one in" leaves
+    (tmp_path / "ckpt").rename(tmp_path / ".ckpt.old")
+    assert has_checkpoint(tmp_path / "ckpt")
+    loaded, _ = load_checkpoint(SAC, tmp_path / "ckpt", _env("sac"))
+    assert loaded.num_timesteps == 60
+
+
+def test_envs_in_other_processes_are_refused_with_the_reason(tmp_path):
+    env = make_vec_env("multitask_quad:MultiTaskQuad-v0", n_envs=2, vec_env_cls=SubprocVecEnv)
+    try:
+        model = SAC("MultiInputPolicy", env, **TINY)
+        with pytest.raises(TypeError, match="support a DummyVecEnv"):
+            save_checkpoint(model, tmp_path / "ckpt")
+    finally:
+        env.close()
+    assert not has_checkpoint(tmp_path / "ckpt")
