@@ -537,6 +537,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             "workers": args.workers,
             "conf_dir": args.conf_dir,
             "finetune_critic_warmup": args.finetune_critic_warmup,
+            "checkpoint_every": args.checkpoint_every,
         }.items()
         if v is not None
     }
@@ -680,8 +681,9 @@ def build_parser() -> argparse.ArgumentParser:
         description=(
             "The paper's protocol: pretrain, evaluate, fine-tune on OOD, evaluate, for every "
             "method and seed, in parallel workers. Rerun the same command to resume: finished "
-            "runs are kept, a run restarts at its first unfinished stage, and the metrics are "
-            "those of an uninterrupted run. One call per --out at a time (a file lock). "
+            "runs are kept, a pretraining goes on from its last checkpoint, a fine-tuning "
+            "restarts, and the metrics are those of an uninterrupted run. One call per --out "
+            "at a time (a file lock). "
             "SIGTERM or Ctrl-C stops every worker, keeps what finished and exits with status "
             "143 or 130."
         ),
@@ -720,6 +722,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_non_negative_int,
         metavar="N",
         help="first N fine-tuning updates train only the critic (default 0)",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=_non_negative_int,
+        metavar="STEPS",
+        help="pretraining steps between two checkpoints, from which an interrupted run resumes "
+        "bit for bit (default 25000; 0: none)",
     )
     p.set_defaults(func=cmd_reproduce)
 

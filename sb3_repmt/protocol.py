@@ -51,6 +51,10 @@ class ProtocolConfig:
         that replace the shipped ones; None uses the shipped hyperparameters.
     :param finetune_critic_warmup: first fine-tuning updates that train only the critic
         (``critic_warmup_updates`` of :func:`sb3_repmt.common.finetune.fine_tune`).
+    :param checkpoint_every: env steps between two checkpoints of a pretraining
+        (:mod:`sb3_repmt.common.checkpoint`), from which an interrupted run resumes bit for bit;
+        0: none (an interrupted pretraining starts again). Fine-tuning, 10% of the budget, has
+        none.
     """
 
     out: str
@@ -66,6 +70,7 @@ class ProtocolConfig:
     workers: int = 2
     conf_dir: str | None = None
     finetune_critic_warmup: int = 0
+    checkpoint_every: int = 25_000
 
     @classmethod
     def smoke(cls, out: str, **overrides: Any) -> ProtocolConfig:
@@ -124,6 +129,7 @@ class ProtocolConfig:
             if getattr(self, name) is not None:
                 check_int(name, getattr(self, name), 0)
         check_int("finetune_critic_warmup", self.finetune_critic_warmup, 0)
+        check_int("checkpoint_every", self.checkpoint_every, 0)
         self._check_budgets_make_updates()
 
     def _check_budgets_make_updates(self) -> None:

@@ -10,9 +10,14 @@ What the runner guarantees:
 - **Resume.** A run is two stages; each ends by writing its files atomically (the layout is in
   :mod:`sb3_repmt.protocol`). A rerun of the same command skips the finished runs, starts a run
   whose pretraining finished at fine-tuning, and redoes a stage whose files are missing or
-  unreadable (with one line saying so). A stage that was in flight restarts from its beginning.
-  Fine-tuning always starts from the saved ``pretrained.zip`` with its random generators seeded
-  anew, so a resumed protocol gives the same metrics as an uninterrupted one.
+  unreadable (with one line saying so). A pretraining that was in flight resumes from its last
+  checkpoint (every ``checkpoint_every`` steps, 25,000 by default, in ``checkpoint/``; the model,
+  replay buffer, envs' episodes and random generators, :mod:`sb3_repmt.common.checkpoint`), bit
+  for bit; a fine-tuning in flight restarts from its beginning. Fine-tuning always starts from
+  the saved ``pretrained.zip`` with its random generators seeded anew, so a resumed protocol
+  gives the same metrics as an uninterrupted one. The pretraining's ``progress.csv`` keeps the
+  rows up to the checkpoint; TensorBoard gets a new event file, which repeats the steps between
+  the checkpoint and the interruption.
 - **One runner per folder.** A second call on an ``--out`` in use refuses at once (a file lock,
   released when the first call ends, however it ends).
 - **Termination.** SIGTERM or Ctrl-C stops every worker, keeps what finished, lists the
@@ -24,6 +29,7 @@ What the runner guarantees:
 
 from __future__ import annotations
 
+import csv
 import io
 import json
 import multiprocessing
@@ -74,6 +80,8 @@ FINETUNE_SEED_OFFSET = 2000
 # Seed shift of each further fine-tuning replicate of one pretrained model (fine_tune_stage).
 REPLICATE_SEED_STRIDE = 10_000
 LOCK_NAME = ".protocol.lock"
+# A run's pretraining checkpoint (sb3_repmt.common.checkpoint), removed when the stage ends.
+CHECKPOINT_NAME = "checkpoint"
 
 
 class ProtocolInterrupted(Exception):
@@ -89,21 +97,55 @@ class ProtocolBusy(Exception):
 
 
 def curve_callback(
-    folder: Path, stage: str, task_set: str, every: int, total: int, episodes_per_task: int
+    folder: Path,
+    stage: str,
+    task_set: str,
+    every: int,
+    total: int,
+    episodes_per_task: int,
+    resume: dict[str, Any] | None = None,
 ) -> Any:
     """An SB3 callback that evaluates a suite every ``every`` steps into ``curve_<stage>.jsonl``
-    and keeps ``progress.json`` up to date."""
+    and keeps ``progress.json`` up to date.
+
+    One callback serves a stage trained in several ``learn()`` calls (between checkpoints): it
+    starts the curve at the first call only, and gives the model the stage's ``total`` as its
+    horizon, so that a learning-rate schedule runs as in one call. ``resume`` is what its
+    ``state()`` returned at a checkpoint: the curve keeps its rows up to there and the wall-clock
+    columns go on from the checkpoint's.
+    """
     from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_repmt.evaluation import evaluate, value_estimates
 
     class Curve(BaseCallback):
+        started = False
+
         def _on_training_start(self) -> None:
-            self.start = time.time()
-            self.next_eval = every
+            self.model._total_timesteps = total  # the stage's horizon, not this call's
+            if self.started:
+                return
+            self.started = True
             self.curve = folder / f"curve_{stage}.jsonl"
-            self.curve.write_text("")
-            self._progress(0)
+            if resume is None:
+                self.start = time.time()
+                self.next_eval = every
+                self.curve.write_text("")
+            else:
+                self.start = time.time() - resume["wall_s"]
+                self.next_eval = resume["next_eval"]
+                rows = self.curve.read_text().splitlines() if self.curve.is_file() else []
+                kept = [r for r in rows if r.strip() and json.loads(r)["steps"] <= resume["steps"]]
+                self.curve.write_text("".join(row + "\n" for row in kept))
+            self._progress(self.num_timesteps)
+
+        def state(self) -> dict[str, Any]:
+            """What a checkpoint keeps to resume this callback."""
+            return {
+                "steps": self.num_timesteps,
+                "next_eval": self.next_eval,
+                "wall_s": time.time() - self.start,
+            }
 
         def _progress(self, steps: int) -> None:
             progress = {"stage": stage, "steps": steps, "total": total, "pid": os.getpid()}
@@ -216,6 +258,145 @@ def _load_saved(algo_class: Any, path: Path, note: Callable[[str], None]) -> Any
         return None
 
 
+def _pretrain(
+    config: ProtocolConfig,
+    method: str,
+    seed: int,
+    pre: dict[str, Any],
+    folder: Path,
+    notes: list[str],
+) -> tuple[Any, float]:
+    """The pretraining stage: a new model, or the one of the run's checkpoint, trained to
+    ``config.pretrain_steps`` with a checkpoint every ``config.checkpoint_every`` steps.
+
+    :return: the model and the stage's wall time (that of the steps before the checkpoint it
+        resumed from included).
+    """
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_repmt.common.checkpoint import (
+        checkpoint_steps,
+        has_checkpoint,
+        load_checkpoint,
+        save_checkpoint,
+    )
+    from sb3_repmt.zoo import settings_record
+
+    algo_class = algorithms.get(method).algorithm_class()
+    settings_file = folder / "settings.json"
+    checkpoint = folder / CHECKPOINT_NAME
+
+    def make_env() -> Any:
+        return make_vec_env(
+            ENV_ID,
+            n_envs=pre["n_envs"],
+            seed=seed,
+            env_kwargs=pre["env_kwargs"],
+            wrapper_class=algorithms.get(method).env_wrapper(),
+        )
+
+    log_dir = folder / "log_pretrain"
+    model, resume = None, None
+    if has_checkpoint(checkpoint):
+        recorded = read_json(settings_file, ("pretrain",))
+        steps = checkpoint_steps(checkpoint)
+        if recorded is None or recorded["pretrain"] != settings_record(pre):
+            notes.append("the checkpoint's settings are not today's; pretraining from the start")
+        elif steps >= config.pretrain_steps:
+            notes.append(
+                f"the checkpoint is at {steps} steps, not before {config.pretrain_steps}; "
+                "pretraining from the start"
+            )
+        else:
+            _keep_log_rows(log_dir, steps)  # before the new logger starts progress.csv anew
+            try:
+                model, resume = load_checkpoint(
+                    algo_class, checkpoint, make_env(), logger=_logger(log_dir)
+                )
+            except Exception as error:
+                notes.append(
+                    f"the checkpoint is unreadable ({type(error).__name__}: {error}); "
+                    "pretraining from the start"
+                )
+            else:
+                notes.append(f"pretraining resumed at its checkpoint ({steps})")
+    if model is None:
+        shutil.rmtree(checkpoint, ignore_errors=True)
+        (log_dir / KEPT_LOG).unlink(missing_ok=True)
+        # What this run trains with, written before it starts, so that the report can say which
+        # settings each run had even after the yaml files changed.
+        write_json(settings_file, {"pretrain": settings_record(pre)})
+        kwargs = dict(pre["model_kwargs"])
+        if config.pretrain_learning_starts is not None:
+            kwargs["learning_starts"] = config.pretrain_learning_starts
+        model = algo_class(pre["policy"], make_env(), seed=seed, device="cpu", **kwargs)
+        model.set_logger(_logger(log_dir))
+    curve = curve_callback(
+        folder,
+        "pretrain",
+        "source",
+        config.eval_every,
+        config.pretrain_steps,
+        2,
+        resume=None if resume is None else resume["curve"],
+    )
+    total, every = config.pretrain_steps, config.checkpoint_every
+    start = time.time() - (0.0 if resume is None else resume["curve"]["wall_s"])
+    while model.num_timesteps < total:
+        stop = total if not every else min(total, (model.num_timesteps // every + 1) * every)
+        model.learn(
+            stop - model.num_timesteps,
+            callback=curve,
+            reset_num_timesteps=model.num_timesteps == 0,
+        )
+        if model.num_timesteps < total:
+            save_checkpoint(model, checkpoint, extra={"curve": curve.state()})
+    _merge_log_rows(log_dir)
+    return model, time.time() - start
+
+
+KEPT_LOG = "progress.before_resume.csv"
+
+
+def _read_rows(path: Path) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _write_rows(path: Path, rows: list[dict[str, str]]) -> None:
+    columns = list(dict.fromkeys(key for row in rows for key in row))
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, columns)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _keep_log_rows(log_dir: Path, steps: int) -> None:
+    """Before a resumed stage's logger starts ``progress.csv`` anew: keep its rows up to the
+    checkpoint's ``steps`` (after those of earlier resumes) in ``progress.before_resume.csv``."""
+
+    def before(row: dict[str, str]) -> bool:
+        return float(row.get("time/total_timesteps") or 0) <= steps
+
+    kept = [*_read_rows(log_dir / KEPT_LOG), *_read_rows(log_dir / "progress.csv")]
+    if kept:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        _write_rows(log_dir / KEPT_LOG, [row for row in kept if before(row)])
+
+
+def _merge_log_rows(log_dir: Path) -> None:
+    """At the end of a resumed stage: one ``progress.csv``, the kept rows then the new ones."""
+    kept_file = log_dir / KEPT_LOG
+    if kept_file.is_file():
+        _write_rows(
+            log_dir / "progress.csv",
+            [*_read_rows(kept_file), *_read_rows(log_dir / "progress.csv")],
+        )
+        kept_file.unlink()
+
+
 def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     """Pretrain, evaluate, fine-tune and evaluate one method and seed; resumes a started run.
 
@@ -223,7 +404,6 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         found and redid (not written to the file).
     """
     import torch as th
-    from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt.evaluation import evaluate
     from sb3_repmt.zoo import model_settings, settings_record
@@ -238,37 +418,17 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     pretrained = folder / "pretrained.zip"
     before_file = folder / "eval_pretrained.json"
     settings_file = folder / "settings.json"
+    checkpoint = folder / CHECKPOINT_NAME
     model = _load_saved(algo_class, pretrained, notes.append)
     if model is None:
         pre = model_settings(method, conf_dir=config.conf_dir)
-        # What this run trains with, written before it starts, so that the report can say which
-        # settings each run had even after the yaml files changed.
-        write_json(settings_file, {"pretrain": settings_record(pre)})
-        kwargs = dict(pre["model_kwargs"])
-        if config.pretrain_learning_starts is not None:
-            kwargs["learning_starts"] = config.pretrain_learning_starts
-        env = make_vec_env(
-            ENV_ID,
-            n_envs=pre["n_envs"],
-            seed=seed,
-            env_kwargs=pre["env_kwargs"],
-            wrapper_class=algorithms.get(method).env_wrapper(),
-        )
-        model = algo_class(pre["policy"], env, seed=seed, device="cpu", **kwargs)
-        model.set_logger(_logger(folder / "log_pretrain"))
-        start = time.time()
-        model.learn(
-            config.pretrain_steps,
-            callback=curve_callback(
-                folder, "pretrain", "source", config.eval_every, config.pretrain_steps, 2
-            ),
-        )
-        timings["pretrain_s"] = time.time() - start
+        model, timings["pretrain_s"] = _pretrain(config, method, seed, pre, folder, notes)
         before_file.unlink(missing_ok=True)  # it belonged to an earlier pretraining
         _save_model(model, pretrained)
         # Fine-tuning starts from the file whether or not this call pretrained, so that an
         # interrupted run gives what an uninterrupted one gives.
         model = algo_class.load(pretrained, device="cpu")
+    shutil.rmtree(checkpoint, ignore_errors=True)  # the stage it belonged to is over
     before = read_json(before_file, required=("source", "id", "ood"))
     if before is None:
         if before_file.exists():

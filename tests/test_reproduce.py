@@ -138,21 +138,30 @@ def _wait_for(condition, process, timeout=300.0):
 
 @pytest.mark.parametrize(
     "kill_point, signal_number",
-    [("stage boundary", signal.SIGINT), ("mid fine-tuning", signal.SIGTERM)],
+    [
+        ("stage boundary", signal.SIGINT),
+        ("mid fine-tuning", signal.SIGTERM),
+        ("mid pretraining", signal.SIGTERM),
+    ],
 )
 def test_a_killed_protocol_stops_cleanly_and_resumes_to_the_same_metrics(
     smoke, tmp_path, kill_point, signal_number
 ):
     out = tmp_path / "killed"
     folder = run_dir(out, "repmt_sac", 0)
+    extra = []
     if kill_point == "stage boundary":  # the pretrained model is saved, nothing after it
         condition = (folder / "pretrained.zip").is_file
-    else:  # the first fine-tuning evaluation (of two) is written
+    elif kill_point == "mid fine-tuning":  # the first fine-tuning evaluation (of two) is written
 
         def condition():
             return len(read_curve(folder / "curve_finetune.jsonl")) >= 1
 
-    process = _start_protocol(out)
+    else:  # the checkpoint at half of the 800 pretraining steps is written, the rest is not
+        extra = ["--checkpoint-every", "400"]
+        condition = (folder / "checkpoint" / "meta.json").is_file
+
+    process = _start_protocol(out, *extra)
     _wait_for(condition, process)
     process.send_signal(signal_number)
     _, err = process.communicate(timeout=120)
@@ -169,11 +178,19 @@ def test_a_killed_protocol_stops_cleanly_and_resumes_to_the_same_metrics(
     assert "Unfinished runs" in (out / "table.md").read_text()
     assert not (folder / "metrics.json").exists()
     # The same command again finishes the run with the metrics of the uninterrupted one.
-    process = _start_protocol(out)
-    _, err = process.communicate(timeout=600)
+    process = _start_protocol(out, *extra)
+    out_text, err = process.communicate(timeout=600)
     assert process.returncode == 0, err
-    same_metrics(load_run(folder), load_run(run_dir(smoke, "repmt_sac", 0)))
+    run, reference = load_run(folder), load_run(run_dir(smoke, "repmt_sac", 0))
+    same_metrics(run, reference)
     assert json.loads((out / "results.json").read_text())["unfinished"] == []
+    if kill_point == "mid pretraining":
+        # it went on from the checkpoint (the uninterrupted reference had none), and the training
+        # log holds the rows before it and after it once, as the uninterrupted run's
+        assert "pretraining resumed at its checkpoint (400)" in out_text
+        assert run["train_log_pretrain"] == reference["train_log_pretrain"]
+        assert not (folder / "checkpoint").exists()
+        assert not (folder / "log_pretrain" / "progress.before_resume.csv").exists()
 
 
 def test_a_folder_in_use_is_refused(tmp_path, capsys):

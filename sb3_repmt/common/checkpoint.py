@@ -44,7 +44,13 @@ import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-__all__ = ["CHECKPOINT_VERSION", "has_checkpoint", "load_checkpoint", "save_checkpoint"]
+__all__ = [
+    "CHECKPOINT_VERSION",
+    "checkpoint_steps",
+    "has_checkpoint",
+    "load_checkpoint",
+    "save_checkpoint",
+]
 
 CHECKPOINT_VERSION = 1
 _FILES = ("model.zip", "replay.npz", "state.pkl", "meta.json")
@@ -125,6 +131,17 @@ def _set_env_state(env: Any, states: list[dict[str, Any]]) -> None:
     layers[-1].set_state(states[-1]["base"])
 
 
+# SB3's Logger keeps what was recorded since its last dump in these (a dump writes a CSV row).
+_LOGGER_PENDING = ("name_to_value", "name_to_count", "name_to_excluded")
+
+
+def _pending_logs(model: Any) -> dict[str, Any] | None:
+    logger = getattr(model, "_logger", None)
+    if logger is None:
+        return None
+    return {name: dict(getattr(logger, name)) for name in _LOGGER_PENDING}
+
+
 def _buffer_arrays(buffer: ReplayBuffer) -> dict[str, np.ndarray]:
     """The buffer's arrays, flattened to ``name`` or ``name/key`` (dict observations)."""
     arrays: dict[str, np.ndarray] = {}
@@ -148,6 +165,20 @@ def _check_buffer(buffer: Any) -> ReplayBuffer:
 def has_checkpoint(path: str | os.PathLike[str]) -> bool:
     """Whether ``path`` holds a complete checkpoint (or one left by a save that was killed)."""
     return _complete(Path(path)) or _complete(_old(Path(path)))
+
+
+def checkpoint_steps(path: str | os.PathLike[str]) -> int:
+    """The env steps the checkpoint in ``path`` was taken at (``FileNotFoundError`` if none)."""
+    return int(json.loads((_readable(Path(path)) / "meta.json").read_text())["num_timesteps"])
+
+
+def _readable(path: Path) -> Path:
+    """The complete checkpoint folder of ``path``: itself, or the one a killed save left."""
+    if _complete(path):
+        return path
+    if _complete(_old(path)):
+        return _old(path)  # a save was killed between its two renames
+    raise FileNotFoundError(f"{path} holds no complete checkpoint (needs {list(_FILES)})")
 
 
 def _complete(path: Path) -> bool:
@@ -184,6 +215,7 @@ def save_checkpoint(
             "cuda": th.cuda.get_rng_state_all() if th.cuda.is_initialized() else None,
         },
         "extra": extra or {},
+        "logger": _pending_logs(model),
     }
     partial = path.with_name(f".{path.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
@@ -213,20 +245,25 @@ def save_checkpoint(
 
 
 def load_checkpoint(
-    algo_class: Any, path: str | os.PathLike[str], env: VecEnv, device: str | th.device = "cpu"
+    algo_class: Any,
+    path: str | os.PathLike[str],
+    env: VecEnv,
+    device: str | th.device = "cpu",
+    logger: Any = None,
 ) -> tuple[Any, dict[str, Any]]:
     """The model of a checkpoint, on ``env`` (built as the checkpointed run built its env), with
     its replay buffer, the envs' episodes and the random generators restored, and the checkpoint's
     ``extra``. Continue with ``model.learn(steps, reset_num_timesteps=False)``.
 
+    :param logger: an SB3 ``Logger`` for the model to go on with (``model.set_logger``); the
+        values the run had recorded since its last dump are put back into it, so that the
+        next CSV row is the uninterrupted run's. None: SB3's default logger of ``learn()``,
+        without them.
+
     :raises FileNotFoundError: if ``path`` holds no complete checkpoint.
     :raises ValueError: if the checkpoint does not fit ``algo_class`` or ``env``.
     """
-    path = Path(path)
-    if not _complete(path):
-        if not _complete(_old(path)):
-            raise FileNotFoundError(f"{path} holds no complete checkpoint (needs {list(_FILES)})")
-        path = _old(path)  # a save was killed between its two renames
+    path = _readable(Path(path))
     meta = json.loads((path / "meta.json").read_text())
     if meta.get("version") != CHECKPOINT_VERSION:
         raise ValueError(
@@ -267,6 +304,10 @@ def load_checkpoint(
         _set_env_state(env_, env_state)
     for name, value in state["vec_env"].items():
         setattr(vec_env, name, value)
+    if logger is not None:
+        model.set_logger(logger)
+        for name, values in (state["logger"] or {}).items():
+            getattr(logger, name).update(values)
     # Last: loading the model reseeded the generators (SB3's _setup_model).
     rng = state["rng"]
     random.setstate(rng["python"])
