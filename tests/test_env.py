@@ -581,3 +581,29 @@ def test_set_state_rejects_what_get_state_did_not_make(make):
         env.set_state({k: v for k, v in snapshot.items() if k != "physics"})
     with pytest.raises(ValueError, match="another episode length"):
         make(episode_s=2.0).set_state(snapshot)
+
+
+def test_rgb_array_envs_add_the_render_markers_at_their_first_render_only(make):
+    """SB3's make_vec_env builds every training env with render_mode="rgb_array": its world keeps
+    the vehicle alone (each step about 1.8x cheaper than with the 101 render-only bodies) until
+    something renders, and a snapshot restores only into an env whose world matches."""
+    venv = make_vec_env("MultiTaskQuad-v0", n_envs=1, env_kwargs={"episode_s": 0.2})
+    env = venv.envs[0].unwrapped
+    assert env.render_mode == "rgb_array"
+    venv.reset()
+    for _ in range(15):  # past an episode end and its reset
+        venv.step(np.zeros((1, 4)))
+    client = env.sim.client
+    assert pb.getNumBodies(physicsClientId=client) == 1
+    unrendered = env.get_state()
+    assert env.render().shape == (240, 320, 3)
+    assert pb.getNumBodies(physicsClientId=client) == 102  # ground, 40 + 60 dots, vehicle
+    rendered = env.get_state()
+    venv.step(np.zeros((1, 4)))
+    assert pb.getNumBodies(physicsClientId=client) == 102  # kept, and moved, at later resets
+    other = make(episode_s=0.2, render_mode="rgb_array")
+    other.set_state(rendered)  # places the markers first, as the snapshot's world had them
+    assert pb.getNumBodies(physicsClientId=other.sim.client) == 102
+    with pytest.raises(ValueError, match="has rendered"):
+        other.set_state(unrendered)
+    venv.close()

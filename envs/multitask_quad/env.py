@@ -87,6 +87,7 @@ _STATE_KEYS = frozenset(
         "cycle_index",
         "np_random",
         "np_random_seed",
+        "markers",
     )
 )
 
@@ -304,7 +305,9 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._prev_action = np.zeros(4)
         self._sq_error_sum = 0.0
         self._max_error = 0.0
-        if self.render_mode is not None:
+        if self.render_mode == "human" or self._markers:
+            # "rgb_array" places them at its first render(): SB3's make_vec_env builds every
+            # training env with that mode, and 101 bodies in the world slow each step 1.8x.
             self._place_markers()
         state = self.sim.state()
         self.position = state.position
@@ -405,6 +408,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             "cycle_index": self._cycle_index,
             "np_random": copy.deepcopy(self._np_random),
             "np_random_seed": getattr(self, "_np_random_seed", None),
+            "markers": bool(self._markers),
         }
 
     def set_state(self, state: Mapping[str, Any]) -> None:
@@ -427,8 +431,13 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
             )
         self.task = np.array(state["task"], dtype=float)
         self.reference = reference
-        if self.render_mode is not None and not self._markers and reference is not None:
+        if state["markers"] and not self._markers and reference is not None:
             self._place_markers()  # the snapshot's world has them (restore needs the same bodies)
+        elif self._markers and not state["markers"]:
+            raise ValueError(
+                "this env has rendered (its world holds the render markers) and the snapshot's "
+                "had not: restore it into an env that has not rendered yet"
+            )
         self.sim.restore_state(state["physics"])
         self._step = int(state["step"])
         self._episode_over = bool(state["episode_over"])
@@ -551,6 +560,8 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         if self.reference is None:
             raise ResetNeeded("call reset() before render()")
         cid = self.sim.client
+        if not self._markers:
+            self._place_markers()
         self._draw_trail()
         width, height = 320, 240
         view = pb.computeViewMatrixFromYawPitchRoll(
