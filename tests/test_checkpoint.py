@@ -112,3 +112,27 @@ def test_envs_in_other_processes_are_refused_with_the_reason(tmp_path):
     finally:
         env.close()
     assert not has_checkpoint(tmp_path / "ckpt")
+
+
+def test_vec_env_wrappers_state_is_resumed_too(tmp_path):
+    """VecNormalize's running statistics are part of the run: without them the rewards the
+    resumed run learns from would differ."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    def model():
+        env = VecNormalize(_env("sac"), norm_obs=False, norm_reward=True)
+        return SAC("MultiInputPolicy", env, seed=0, policy_kwargs=NARROW["sac"], **TINY)
+
+    whole = model()
+    whole.learn(STEPS)
+    first = model()
+    first.learn(STOP)
+    save_checkpoint(first, tmp_path / "ckpt")
+    env = VecNormalize(_env("sac"), norm_obs=False, norm_reward=True)
+    resumed, _ = load_checkpoint(SAC, tmp_path / "ckpt", env)
+    assert resumed.get_env().ret_rms.count == first.get_env().ret_rms.count
+    resumed.learn(STEPS - STOP, reset_num_timesteps=False)
+    for key, value in _parameters(whole).items():
+        assert th.equal(value, _parameters(resumed)[key]), key
+    with pytest.raises(ValueError, match="had 1 wrappers, this one has 0"):
+        load_checkpoint(SAC, tmp_path / "ckpt", _env("sac"))

@@ -68,10 +68,11 @@ _VEC_ENV_ATTRIBUTES = (
 _BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
-def _dummy_vec_env(env: Any) -> DummyVecEnv:
+def _vec_env_layers(env: Any) -> tuple[list[Any], DummyVecEnv]:
+    """The VecEnv wrappers of ``env`` (VecNormalize, ...), outermost first, and its DummyVecEnv."""
     if not isinstance(env, VecEnv):
         raise TypeError(f"a checkpoint needs the model's VecEnv, got {type(env).__name__}")
-    inner = env
+    wrappers, inner = [], env
     while not isinstance(inner, DummyVecEnv):
         if not hasattr(inner, "venv"):
             raise TypeError(
@@ -79,8 +80,13 @@ def _dummy_vec_env(env: Any) -> DummyVecEnv:
                 f"{type(inner).__name__}: its envs live in other processes, where their state "
                 "cannot be read"
             )
+        wrappers.append(inner)
         inner = inner.venv
-    return inner
+    return wrappers, inner
+
+
+def _dummy_vec_env(env: Any) -> DummyVecEnv:
+    return _vec_env_layers(env)[1]
 
 
 def _layers(env: Any) -> list[Any]:
@@ -108,7 +114,7 @@ def _picklable(attributes: dict[str, Any]) -> dict[str, Any]:
     its constructor (FlattenObservation's), which the rebuilt wrapper has already."""
     kept = {}
     for key, value in attributes.items():
-        if key == "env":
+        if key in ("env", "venv"):
             continue
         try:
             pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
@@ -201,12 +207,13 @@ def save_checkpoint(
         ``set_state()``, or a replay buffer other than SB3's plain ones.
     """
     path = Path(path)
-    vec_env = _dummy_vec_env(model.get_env())
+    wrappers, vec_env = _vec_env_layers(model.get_env())
     buffer = _check_buffer(model.replay_buffer)
     filled = buffer.buffer_size if buffer.full else buffer.pos
     state = {
         "envs": [_env_state(env) for env in vec_env.envs],
         "vec_env": {name: getattr(vec_env, name) for name in _VEC_ENV_ATTRIBUTES},
+        "vec_env_wrappers": [_picklable(vars(wrapper)) for wrapper in wrappers],
         "buffer": {"pos": buffer.pos, "full": buffer.full},
         "rng": {
             "python": random.getstate(),
@@ -304,6 +311,14 @@ def load_checkpoint(
         _set_env_state(env_, env_state)
     for name, value in state["vec_env"].items():
         setattr(vec_env, name, value)
+    wrappers = _vec_env_layers(model.get_env())[0]
+    if len(wrappers) != len(state["vec_env_wrappers"]):
+        raise ValueError(
+            f"the checkpoint's VecEnv had {len(state['vec_env_wrappers'])} wrappers, this one has "
+            f"{len(wrappers)} ({[type(w).__name__ for w in wrappers]})"
+        )
+    for wrapper, attributes in zip(wrappers, state["vec_env_wrappers"], strict=True):
+        wrapper.__dict__.update(attributes)  # VecNormalize's running statistics, ...
     if logger is not None:
         model.set_logger(logger)
         for name, values in (state["logger"] or {}).items():
