@@ -13,8 +13,11 @@ here holds all of it:
 - ``replay.npz``: the filled part of the replay buffer (``ReplayBuffer`` or ``DictReplayBuffer``);
 - ``state.pkl``: every training env's state (each wrapper's attributes, and the base env's
   ``get_state()`` snapshot, which :class:`~multitask_quad.env.MultiTaskQuadEnv` provides), the
-  ``DummyVecEnv``'s buffers, the python / numpy / torch random generators, and ``extra``, what
-  the caller wants back (a callback's state, a wall-clock offset).
+  ``DummyVecEnv``'s buffers and its VecEnv wrappers' attributes (``VecNormalize``'s running
+  statistics), the values the logger recorded since its last dump, the python / numpy / torch
+  random generators, and ``extra``, what the caller wants back (a callback's state). Wrapper
+  attributes that cannot be pickled (functions their constructors made) are not saved: the
+  rebuilt env has them.
 
 Resuming is :func:`load_checkpoint` then ``model.learn(remaining, reset_num_timesteps=False)``;
 the continuation is the uninterrupted run's, bit for bit, when the training is deterministic on
