@@ -307,7 +307,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         self._max_error = 0.0
         if self.render_mode == "human" or self._markers:
             # "rgb_array" places them at its first render(): SB3's make_vec_env builds every
-            # training env with that mode, and 101 bodies in the world slow each step 1.8x.
+            # training env with that mode, and 101 bodies in the world slow each step about 2x.
             self._place_markers()
         state = self.sim.state()
         self.position = state.position
@@ -391,8 +391,10 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         and the running episode statistics, and the random generator, so that an env of the same
         arguments given this snapshot continues exactly as this one would: the same
         observations, rewards and next tasks for the same actions. Picklable; what training
-        checkpoints (:mod:`sb3_repmt.common.checkpoint`) save. Markers drawn for rendering are
-        not part of it.
+        checkpoints (:mod:`sb3_repmt.common.checkpoint`) save. The physics state holds the render
+        markers once a render placed them, so such a snapshot restores into an env that has not
+        rendered (``set_state`` places them) or that has, and one taken before any render only
+        into an env that has not rendered either.
         """
         return {
             "version": _STATE_VERSION,
@@ -429,15 +431,15 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                 f"has {self._n_ref}: it was taken from an env with another episode length or "
                 "window"
             )
-        self.task = np.array(state["task"], dtype=float)
-        self.reference = reference
-        if state["markers"] and not self._markers and reference is not None:
-            self._place_markers()  # the snapshot's world has them (restore needs the same bodies)
-        elif self._markers and not state["markers"]:
+        if self._markers and not state["markers"]:
             raise ValueError(
                 "this env has rendered (its world holds the render markers) and the snapshot's "
                 "had not: restore it into an env that has not rendered yet"
             )
+        self.task = np.array(state["task"], dtype=float)
+        self.reference = reference
+        if state["markers"] and not self._markers and reference is not None:
+            self._place_markers()  # the snapshot's world has them (restore needs the same bodies)
         self.sim.restore_state(state["physics"])
         self._step = int(state["step"])
         self._episode_over = bool(state["episode_over"])
