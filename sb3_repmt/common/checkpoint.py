@@ -315,12 +315,13 @@ def load_checkpoint(
     for name, value in state["vec_env"].items():
         setattr(vec_env, name, value)
     wrappers = _vec_env_layers(model.get_env())[0]
-    if len(wrappers) != len(state["vec_env_wrappers"]):
+    saved_wrappers = state.get("vec_env_wrappers", [])  # absent from the first checkpoints
+    if len(wrappers) != len(saved_wrappers):
         raise ValueError(
-            f"the checkpoint's VecEnv had {len(state['vec_env_wrappers'])} wrappers, this one has "
+            f"the checkpoint's VecEnv had {len(saved_wrappers)} wrappers, this one has "
             f"{len(wrappers)} ({[type(w).__name__ for w in wrappers]})"
         )
-    for wrapper, attributes in zip(wrappers, state["vec_env_wrappers"], strict=True):
+    for wrapper, attributes in zip(wrappers, saved_wrappers, strict=True):
         wrapper.__dict__.update(attributes)  # VecNormalize's running statistics, ...
     if logger is not None:
         model.set_logger(logger)
