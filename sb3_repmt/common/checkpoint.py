@@ -88,10 +88,6 @@ def _vec_env_layers(env: Any) -> tuple[list[Any], DummyVecEnv]:
     return wrappers, inner
 
 
-def _dummy_vec_env(env: Any) -> DummyVecEnv:
-    return _vec_env_layers(env)[1]
-
-
 def _layers(env: Any) -> list[Any]:
     """The wrapper chain of one env, outermost first, ending with the base env."""
     layers = [env]
@@ -284,7 +280,7 @@ def load_checkpoint(
         raise ValueError(
             f"{path} is a checkpoint of {meta.get('algorithm')}, not of {algo_class.__name__}"
         )
-    vec_env = _dummy_vec_env(env)
+    _, vec_env = _vec_env_layers(env)
     with open(path / "state.pkl", "rb") as f:
         state = pickle.load(f)  # our own file, as SB3's load unpickles its own
     if len(state["envs"]) != len(vec_env.envs):
