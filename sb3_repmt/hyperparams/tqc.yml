@@ -1,7 +1,8 @@
 # sb3-contrib TQC on MultiTaskQuad-v0, pretraining on the source task set (rl-zoo3 format).
 # SAC's budget, networks, update schedule, learning rate, batch, gamma and tau (sac.yml); TQC's
 # own parameters at sb3-contrib's defaults (2 critics of 25 quantiles, 2 dropped per critic).
-# No method got a hyperparameter search on this benchmark (see the README, "Baselines").
+# Not in the equal-budget tuning grid that set SAC's, RepMT-SAC's and CTRL-SAC's lr and tau
+# (docs/results/tuning_grid_50k/); see the README, "Baselines".
 MultiTaskQuad-v0:
   n_timesteps: !!float 1.5e5
   policy: 'MultiInputPolicy'
