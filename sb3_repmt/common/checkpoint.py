@@ -311,7 +311,7 @@ def load_checkpoint(
     for name, value in state["vec_env"].items():
         setattr(vec_env, name, value)
     wrappers = _vec_env_layers(model.get_env())[0]
-    saved_wrappers = state.get("vec_env_wrappers", [])  # absent from the first checkpoints
+    saved_wrappers = state["vec_env_wrappers"]
     if len(wrappers) != len(saved_wrappers):
         raise ValueError(
             f"the checkpoint's VecEnv had {len(saved_wrappers)} wrappers, this one has "
