@@ -8,6 +8,9 @@ and ``far`` (corners outside them). Prints the mean return of 10 deterministic e
 reward in (0, 1] per step) before and after each variant, per seed. The same fine-tuning options
 as ``benchmarks/finetune_ablation.py`` on MultiTaskQuad: ``sac`` (the SAC actor step),
 ``awac_t01`` (the default: AWAC at temperature 0.1), ``fit_awac_t01`` (closed-form head fit first).
+``--heads-see task+reference`` pretrains with the heads seeing the toy's ``reference`` (goal - p)
+too and phi only the state (the default before task-only heads); by default phi sees state and
+reference and the heads only the task (the goal).
 """
 
 from __future__ import annotations
@@ -26,6 +29,10 @@ from toy_envs import TOY_REPMT_KWARGS, PointMassTasks, toy_mean_return
 from sb3_repmt import RepMTSAC
 
 GOALS = {"near": [(0.5, -0.5), (0.0, 0.5)], "far": [(1.0, -1.0), (-1.0, -1.0)]}
+HEAD_KEYS: dict[str, dict[str, tuple[str, ...]]] = {
+    "task": dict(state_keys=("state", "reference"), task_keys=("task",)),
+    "task+reference": dict(state_keys=("state",), task_keys=("task", "reference")),
+}
 VARIANTS: dict[str, dict[str, Any]] = {
     "sac": dict(actor_loss="sac", fit_heads=False),
     "awac_t01": dict(actor_loss="awac", awac_temperature=0.1, fit_heads=False),
@@ -38,13 +45,18 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--pretrain-steps", type=int, default=3_000)
     parser.add_argument("--finetune-steps", type=int, default=3_000)
+    parser.add_argument(
+        "--heads-see", choices=sorted(HEAD_KEYS), default="task", help="what w and b see"
+    )
     args = parser.parse_args()
+    kwargs = dict(TOY_REPMT_KWARGS)
+    kwargs["policy_kwargs"] = {**kwargs["policy_kwargs"], **HEAD_KEYS[args.heads_see]}
     th.set_num_threads(1)
     print(f"| goals | seed | before | {' | '.join(VARIANTS)} |")
     print("|---|---|---|" + "---|" * len(VARIANTS))
     with tempfile.TemporaryDirectory() as folder:
         for seed in range(args.seeds):
-            model = RepMTSAC("RepMTPolicy", PointMassTasks(), seed=seed, **TOY_REPMT_KWARGS)
+            model = RepMTSAC("RepMTPolicy", PointMassTasks(), seed=seed, **kwargs)
             model.learn(args.pretrain_steps)
             path = Path(folder) / f"pretrained_{seed}.zip"
             model.save(path)

@@ -119,8 +119,9 @@ def test_representation_options_on_a_model_without_representation_are_an_error()
 
 def test_default_adaptation_improves_the_return_on_new_toy_tasks():
     """RepMT-SAC's default fine-tuning (frozen phi, the AWAC actor at temperature 0.1) raises the
-    return on goals the model was not pretrained on."""
-    new_goals = [(0.5, -0.5), (0.0, 0.5)]
+    return on goals outside those the model was pretrained on: the toy's corners (the goals
+    between the pretraining ones it reaches zero-shot; benchmarks/toy_adaptation.py)."""
+    new_goals = [(1.0, -1.0), (-1.0, -1.0)]
     model = RepMTSAC("RepMTPolicy", PointMassTasks(), seed=0, **TOY_REPMT_KWARGS)
     model.learn(3_000)
     before = toy_mean_return(model, new_goals)

@@ -65,12 +65,13 @@ def test_one_liner_on_multitask_quad():
     pytest.importorskip("pybullet")
     pytest.importorskip("multitask_quad.env")
     model = RepMTSAC("MultiTaskQuad-v0")
-    # The default keys match the env: phi sees state (13) + action (4), w sees task + reference.
-    assert model.critic.phi_input.keys == ("state",)
-    assert model.critic.phi_net[0].in_features == 13 + 4
-    assert model.critic.task_input.keys == ("task", "reference")
-    assert model.critic.task_input.output_dim == 7 + 60
-    assert model.mu.mu_input.output_dim == 13
+    # The default keys match the env: phi sees state (13) + reference (60) + action (4), w only
+    # the task (7 Legendre coefficients).
+    assert model.critic.phi_input.keys == ("state", "reference")
+    assert model.critic.phi_net[0].in_features == 13 + 60 + 4
+    assert model.critic.task_input.keys == ("task",)
+    assert model.critic.task_input.output_dim == 7
+    assert model.mu.mu_input.output_dim == 13 + 60
     small = RepMTSAC("MultiTaskQuad-v0", learning_starts=40, batch_size=16, policy_kwargs=SMALL)
     small.learn(60)
     assert small._n_updates > 0
@@ -92,13 +93,21 @@ def test_missing_keys_are_a_clear_error():
 
 
 def test_keys_are_configurable():
+    # The default before task-only heads: the heads see the reference window too.
     model = small_model(
-        policy_kwargs=dict(SMALL, state_keys=["state", "reference"], task_keys=["task"])
+        policy_kwargs=dict(SMALL, state_keys=["state"], task_keys=["task", "reference"])
     )
-    assert model.critic.phi_input.output_dim == 4 + 2
-    assert model.critic.task_input.output_dim == 2
-    assert model.mu.mu_input.keys == ("state", "reference")
+    assert model.critic.phi_input.output_dim == 4
+    assert model.critic.task_input.output_dim == 2 + 2
+    assert model.mu.mu_input.keys == ("state",)
     model.learn(80)
+
+
+def test_default_keys_give_heads_of_the_task_only():
+    model = small_model()
+    assert model.critic.phi_input.keys == ("state", "reference")
+    assert model.critic.task_input.keys == ("task",)
+    assert model.mu.mu_input.keys == ("state", "reference")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -107,11 +116,11 @@ def test_keys_are_configurable():
 
 
 def test_phi_and_mu_see_only_the_state_and_w_only_the_task():
-    model = small_model()
+    model = small_model()  # default keys: phi and mu see state + reference, w only the task
     obs = batch_of_observations()
     actions = th.rand(8, 2) * 2 - 1
-    other_task = {**obs, "task": obs["task"] + 1.0, "reference": obs["reference"] - 1.0}
-    other_state = {**obs, "state": obs["state"] + 1.0}
+    other_task = {**obs, "task": obs["task"] + 1.0}
+    other_state = {**obs, "state": obs["state"] + 1.0, "reference": obs["reference"] - 1.0}
     critic = model.critic
     with th.no_grad():
         assert th.equal(critic.phi(obs, actions), critic.phi(other_task, actions))

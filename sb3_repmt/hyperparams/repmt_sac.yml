@@ -21,4 +21,6 @@ MultiTaskQuad-v0:
   feature_coef: 1.0
   feature_steps: 1
   contrastive_members: one
-  policy_kwargs: "dict(net_arch=[128, 128], feature_dim=128)"
+  # phi and mu see state + reference window, the heads w(tau), b(tau) only the Legendre
+  # coefficients (the policy's defaults, written out): docs/results/task_only_heads_250k/.
+  policy_kwargs: "dict(net_arch=[128, 128], feature_dim=128, state_keys=('state', 'reference'), task_keys=('task',))"

@@ -13,8 +13,11 @@ from sb3_repmt.common.networks import ObsKeys, check_observation_keys, last_line
 from sb3_repmt.common.policies import RepresentationCritic, RepresentationSACPolicy, TaskWeights
 from sb3_repmt.common.utils import check_widths
 
-DEFAULT_STATE_KEYS = ("state",)
-DEFAULT_TASK_KEYS = ("task", "reference")
+# phi and mu see the vehicle state and the reference window (the tracking error), the heads only
+# the task descriptor, so that with phi frozen Q is linear in a task-level w(tau) (Algorithm 2).
+# Chosen by a pre-registered rule over 5 seeds at 250k: docs/results/task_only_heads_250k/.
+DEFAULT_STATE_KEYS = ("state", "reference")
+DEFAULT_TASK_KEYS = ("task",)
 
 
 class TaskHead(nn.Module):

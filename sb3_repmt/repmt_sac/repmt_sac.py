@@ -28,7 +28,7 @@ class RepMTSAC(RepresentationSAC):
 
     The observation must be a ``spaces.Dict``: ``policy_kwargs=dict(state_keys=..., task_keys=...)``
     says which keys are the state (phi, mu) and the task (w); the defaults
-    (``("state",)``, ``("task", "reference")``) match MultiTaskQuad-v0.
+    (``("state", "reference")``, ``("task",)``) match MultiTaskQuad-v0.
     """
 
     __doc__ = (__doc__ or "") + PARAMETERS_DOC.format(
