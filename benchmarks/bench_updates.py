@@ -12,6 +12,9 @@ times owes to the arithmetic of the networks and what to the per-operation overh
 
 - "SAC-fused": SB3's SAC with the fused Adam that RepMTSAC and CTRLSAC use by default.
 - "RepMT-shared": RepMTSAC with one phi shared by the twin critics.
+- "RepMT-taskref": RepMTSAC with the keys of its default before 2026-12-18: phi and mu see the
+  state only, the heads the task and the 60-d reference window (today: phi sees state and
+  reference, the heads only the task).
 - "RepMT-lastlayer": RepMTSAC whose twin phis share every hidden layer
   (``shared_phi_layers``); only the output layer and its LayerNorm are per critic.
 - "RepMT-hiddenLN": RepMTSAC with a LayerNorm in each hidden layer of phi
@@ -45,6 +48,10 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
 
 from sb3_repmt import CTRLSAC, RepMTSAC
+
+PREVIOUS_KEYS: dict[str, tuple[str, ...]] = dict(
+    state_keys=("state",), task_keys=("task", "reference")
+)
 
 
 class QuadSizedEnv(gym.Env):
@@ -149,6 +156,12 @@ def main() -> None:
         ),
         "RepMT-shared": RepMTSAC(
             "RepMTPolicy", env, policy_kwargs={**repmt_kwargs, "independent_phi": False}, **common
+        ),
+        "RepMT-taskref": RepMTSAC(
+            "RepMTPolicy",
+            env,
+            policy_kwargs={**repmt_kwargs, **PREVIOUS_KEYS},
+            **common,
         ),
         "RepMT-lastlayer": RepMTSAC(
             "RepMTPolicy",
