@@ -31,6 +31,8 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   (more updates of the heads and the actor on the same fine-tuning data; same env steps);
 - ``shipped_high_lr``: ``shipped`` with every learning rate at ``--high-lr`` (default 1e-3)
   during fine-tuning (``fine_tune(learning_rate=...)``);
+- ``shipped_low_lr``: ``shipped`` with every learning rate at ``--low-lr`` (default 1e-4, the
+  paper's code) during fine-tuning: smaller steps of the heads and the AWAC actor;
 - ``shipped_unfrozen``: ``shipped`` (AWAC at the fine-tuning yaml's temperature) with phi and mu
   trained too (not the paper's frozen downstream phase; the comparison it needs).
 
@@ -78,6 +80,7 @@ VARIANTS = (
     "critic_warmup_awac_t01",
     "shipped_utd4",
     "shipped_high_lr",
+    "shipped_low_lr",
     "shipped_unfrozen",
 )
 VALIDATION_SEED = 777
@@ -155,8 +158,8 @@ def run_variant(
         overrides["freeze"] = False
     if variant == "shipped_utd4":
         model.gradient_steps = 4
-    if variant in ("low_lr", "shipped_high_lr"):
-        overrides["learning_rate"] = low_lr if variant == "low_lr" else high_lr
+    if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):
+        overrides["learning_rate"] = high_lr if variant == "shipped_high_lr" else low_lr
     if variant == "random_warmup":
         overrides["warmup"] = "random"
     if variant in ("critic_warmup", "critic_warmup_awac_t01"):
@@ -288,7 +291,9 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=["repmt_sac", "ctrl_sac"])
     parser.add_argument("--variants", nargs="+", default=["critic_warmup", "no_freeze"])
     parser.add_argument("--critic-warmup", type=int, default=2500, help="updates (critic_warmup)")
-    parser.add_argument("--low-lr", type=float, default=1e-4, help="learning rate (low_lr)")
+    parser.add_argument(
+        "--low-lr", type=float, default=1e-4, help="learning rate (low_lr, shipped_low_lr)"
+    )
     parser.add_argument(
         "--high-lr", type=float, default=1e-3, help="learning rate (shipped_high_lr)"
     )
