@@ -50,13 +50,20 @@ def q_of(model, data: dict) -> list[np.ndarray]:
         ]
 
 
-def test_recovers_the_true_heads_of_a_linear_mdp():
+@pytest.mark.parametrize(
+    ("keys", "task_dim"),
+    [
+        ({}, 2),  # the default: the heads see the task only
+        (dict(state_keys=("state",), task_keys=("task", "reference")), 2 + 2),
+    ],
+)
+def test_recovers_the_true_heads_of_a_linear_mdp(keys: dict, task_dim: int):
     # A head without hidden layer on a shared phi: both critics have the same features
-    # z = [phi; 1] x [task, reference, 1], so one reward function fixes both exactly.
+    # z = [phi; 1] x [task keys, 1], so one reward function fixes both exactly.
     model = RepMTSAC(
         "RepMTPolicy",
         PointMassTasks(),
-        policy_kwargs=dict(net_arch=[32], feature_dim=4, w_arch=[], independent_phi=False),
+        policy_kwargs=dict(net_arch=[32], feature_dim=4, w_arch=[], independent_phi=False, **keys),
         seed=0,
     )
     # (phi's LayerNorm fixes sum_j (phi_j - beta_j) / gamma_j = 0, so [phi; 1] has one linear
@@ -64,7 +71,7 @@ def test_recovers_the_true_heads_of_a_linear_mdp():
     model.freeze_representation()
     data = random_transitions(300)
     dim = model.critic.head_dimension(0)
-    assert dim == (4 + 1) * (2 + 2 + 1)
+    assert dim == (4 + 1) * (task_dim + 1)
     theta = th.tensor(np.random.default_rng(1).standard_normal(dim))
     data["rewards"] = linear_mdp_rewards(model, data, theta)
     phi = [p.detach().clone() for p in model.critic.phi_net.parameters()]
