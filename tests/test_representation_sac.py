@@ -898,6 +898,7 @@ def test_q_target_bounds_hold(bounds):
     assert logged["train/q_target_max"] <= high + 1e-4
     assert logged["train/q_target_clipped"] == 1.0
     assert "train/q_pi" in logged
+    assert logged["train/policy_std"] > 0
 
 
 def test_q_target_bounds_validation():

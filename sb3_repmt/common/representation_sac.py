@@ -686,6 +686,10 @@ class RepresentationSAC(SAC):
         # exp(advantage / temperature), so the actor never climbs dQ/da off the data.
         actions_pi, log_prob = self.actor.action_log_prob(obs)
         log_prob = log_prob.reshape(-1, 1)
+        # The policy's spread (std of the Gaussian before the tanh squashing), free to read here.
+        distribution = getattr(self.actor.action_dist, "distribution", None)
+        if distribution is not None:
+            logs["policy_std"].append(distribution.stddev.mean().item())
         with th.no_grad():
             w_pi = self.critic.w(obs)  # w(tau) does not depend on the action
         # Only the action's path through phi matters here: no gradient for phi's weights.
