@@ -34,7 +34,14 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 - ``shipped_low_lr``: ``shipped`` with every learning rate at ``--low-lr`` (default 1e-4, the
   paper's code) during fine-tuning: smaller steps of the heads and the AWAC actor;
 - ``shipped_unfrozen``: ``shipped`` (AWAC at the fine-tuning yaml's temperature) with phi and mu
-  trained too (not the paper's frozen downstream phase; the comparison it needs).
+  trained too (not the paper's frozen downstream phase; the comparison it needs);
+- ``shipped_target_adv``: ``shipped`` with ``awac_advantage="target"``: the AWAC weights rank the
+  replay actions by their TD targets (observed reward, then the target critics' value) instead of
+  the critics' value of the action (``benchmarks/advantage_probe.py``: the latter does not rank
+  the policy's own actions on the OOD tasks);
+- ``shipped_nstep``: ``shipped`` with an n-step fine-tuning buffer (``--n-steps``, default 5):
+  n-step TD targets for the heads, the AWAC advantage as shipped;
+- ``shipped_nstep_target_adv``: both: AWAC weights from n observed rewards, then the critic.
 
 Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_TASKS`` tasks drawn
 from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
@@ -82,6 +89,9 @@ VARIANTS = (
     "shipped_high_lr",
     "shipped_low_lr",
     "shipped_unfrozen",
+    "shipped_target_adv",
+    "shipped_nstep",
+    "shipped_nstep_target_adv",
 )
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
@@ -132,6 +142,7 @@ def run_variant(
     awac_temperature_low: float = 0.1,
     replicate: int = 0,
     high_lr: float = 1e-3,
+    n_steps: int = 5,
 ) -> dict[str, Any]:
     """Fine-tune one pretrained model with one variant; return its OOD curve and result."""
     import torch as th
@@ -156,6 +167,10 @@ def run_variant(
         overrides["awac_temperature"] = awac_temperature_low
     if variant in ("no_freeze", "shipped_unfrozen"):
         overrides["freeze"] = False
+    if variant in ("shipped_target_adv", "shipped_nstep_target_adv"):
+        overrides["awac_advantage"] = "target"
+    if variant in ("shipped_nstep", "shipped_nstep_target_adv"):
+        overrides["n_steps"] = n_steps
     if variant == "shipped_utd4":
         model.gradient_steps = 4
     if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):
@@ -165,7 +180,7 @@ def run_variant(
     if variant in ("critic_warmup", "critic_warmup_awac_t01"):
         overrides["critic_warmup_updates"] = critic_warmup
     if method == "sac":  # plain SAC has no representation options
-        for key in ("actor_loss", "awac_temperature", "fit_heads"):
+        for key in ("actor_loss", "awac_temperature", "fit_heads", "awac_advantage"):
             overrides.pop(key, None)
     suffix = f"_r{replicate}" if replicate else ""
     folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}{suffix}"
@@ -301,6 +316,9 @@ def main() -> None:
         "--awac-temperature-low", type=float, default=0.1, help="AWAC temperature (awac_t01)"
     )
     parser.add_argument(
+        "--n-steps", type=int, default=5, help="n of the n-step buffer (shipped_nstep*)"
+    )
+    parser.add_argument(
         "--seeds", type=int, nargs="+", default=None, help="seeds to run (default: the protocol's)"
     )
     parser.add_argument(
@@ -312,6 +330,8 @@ def main() -> None:
     )
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
+    if args.n_steps < 1:
+        parser.error(f"--n-steps must be an integer >= 1, got {args.n_steps}")
     if min(args.replicates) < 0:
         parser.error(f"--replicates must be integers >= 0, got {args.replicates}")
     unknown = sorted(set(args.variants) - set(VARIANTS))
@@ -364,6 +384,7 @@ def main() -> None:
             args.awac_temperature_low,
             k,
             args.high_lr,
+            args.n_steps,
         )
         for m, s, v, k in todo
     ]

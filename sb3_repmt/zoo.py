@@ -241,6 +241,8 @@ FINE_TUNE_KEYS = (
     "actor_loss",
     "awac_temperature",
     "fit_heads",
+    "awac_advantage",
+    "n_steps",
     "critic_warmup_updates",
     "warmup",
     "learning_rate",

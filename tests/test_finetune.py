@@ -169,3 +169,56 @@ def test_fine_tuning_learning_rate_replaces_the_actor_learning_rate_until_the_en
     assert model.actor_learning_rate == 1e-4
     fine_tune(model, None, total_timesteps=80, learning_starts=20, callback=Record())
     assert max(seen[-10:]) == pytest.approx(1e-4)  # without one, the model's actor lr
+
+
+def test_n_step_fine_tuning_samples_n_step_returns_and_restores_the_buffer_class():
+    from stable_baselines3.common.buffers import DictReplayBuffer
+
+    from sb3_repmt.common.buffers import DictNStepReplayBuffer
+
+    model = make_repmt()
+    model.learn(100)
+    seen = []
+
+    class Record(BaseCallback):
+        def _on_step(self) -> bool:
+            seen.append(self.model.replay_buffer)
+            return True
+
+    fine_tune(model, None, total_timesteps=80, learning_starts=40, n_steps=4, callback=Record())
+    buffer = seen[-1]
+    assert isinstance(buffer, DictNStepReplayBuffer) and buffer.n_steps == 4
+    assert buffer.gamma == model.gamma
+    assert buffer.sample(8).discounts is not None
+    # The model's own buffer class (what a later learn() or reset builds) is back.
+    assert model.replay_buffer_class is DictReplayBuffer
+    assert "n_steps" not in model.replay_buffer_kwargs
+    with pytest.raises(ValueError, match="n_steps=3 needs a fresh replay buffer"):
+        fine_tune(model, None, total_timesteps=10, n_steps=3, reset_buffer=False)
+    with pytest.raises(ValueError, match="n_steps must be an integer >= 1, got 0"):
+        fine_tune(model, None, total_timesteps=10, n_steps=0)
+
+
+def test_awac_advantage_option_is_used_during_fine_tuning_only():
+    model = make_repmt()
+    model.learn(100)
+    seen = []
+
+    class Record(BaseCallback):
+        def _on_step(self) -> bool:
+            seen.append(self.model.awac_advantage)
+            return True
+
+    fine_tune(
+        model,
+        None,
+        total_timesteps=60,
+        learning_starts=40,
+        awac_advantage="target",
+        callback=Record(),
+    )
+    assert set(seen) == {"target"} and model.awac_advantage == "q"
+    with pytest.raises(ValueError, match="awac_advantage must be one of"):
+        fine_tune(model, None, total_timesteps=10, awac_advantage="mc")
+    with pytest.raises(ValueError, match="no representation critic"):
+        fine_tune(make_sac(), None, total_timesteps=10, freeze=False, awac_advantage="target")

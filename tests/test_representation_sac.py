@@ -63,6 +63,7 @@ def assert_equal_nested(a, b):
 def sample_observations(n: int = 16, seed: int = 0) -> dict[str, np.ndarray]:
     env = PointMassTasks()
     env.reset(seed=seed)
+    env.observation_space.seed(seed)
     return {
         key: np.stack([env.observation_space[key].sample() for _ in range(n)])
         for key in env.observation_space
@@ -159,6 +160,7 @@ BAD_HYPERPARAMETERS = [
     ("feature_coef", -0.5),
     ("awac_temperature", NAN),
     ("awac_temperature", 0.0),
+    ("awac_advantage", "mc"),
     ("max_grad_norm", 0.0),
     ("max_grad_norm", -1.0),
     ("max_grad_norm", NAN),
@@ -963,10 +965,71 @@ def test_awac_actor_moves_towards_high_advantage_replay_actions(monkeypatch):
     assert "train/awac_weight" in model.logger.name_to_value
 
 
+def awac_gap_after_training(awac_advantage: str, rewards: tuple[float, float]) -> float:
+    """One state, two replay actions (the one the frozen critic prefers first) that end the
+    episode with the given rewards; after 20 AWAC steps with the critic held fixed, the
+    log-likelihood of the second action minus that of the first."""
+    model = make_model(
+        RepMTSAC,
+        actor_loss="awac",
+        awac_advantage=awac_advantage,
+        awac_temperature=1.0,
+        learning_rate=1e-2,
+    )
+    model.learn(total_timesteps=60)
+    model.freeze_representation()
+    obs = sample_observations(1)
+    obs_tensor, _ = model.policy.obs_to_tensor(obs)
+    good, bad = th.tensor([[0.5, 0.5]]), th.tensor([[-0.5, -0.5]])
+    with th.no_grad():
+        q_good = min(q.item() for q in model.critic(obs_tensor, good))
+        q_bad = min(q.item() for q in model.critic(obs_tensor, bad))
+    preferred, other = (good, bad) if q_good > q_bad else (bad, good)
+    buffer = model.replay_buffer
+    buffer.reset()
+    for action, reward in zip((preferred, other), rewards, strict=True):
+        buffer.add(obs, obs, action.numpy(), np.array([reward]), np.ones(1), [{}])
+    model.set_logger(configure(None, []))
+    model._update_learning_rate = lambda optimizers: None  # (lr 1e-2 for every network)
+    for group in model.critic.optimizer.param_groups:
+        group["lr"] = 0.0
+    np.random.seed(0)  # the same minibatches for every call
+    for _ in range(20):
+        model.train(gradient_steps=1, batch_size=2)
+    with th.no_grad():
+        mean, log_std, kwargs = model.actor.get_action_dist_params(obs_tensor)
+        dist = model.actor.action_dist.proba_distribution(mean, log_std, **kwargs)
+        return (dist.log_prob(other) - dist.log_prob(preferred)).item()
+
+
+@pytest.mark.parametrize("awac_advantage", ["q", "target"])
+def test_target_advantage_ranks_replay_actions_by_what_they_earned(monkeypatch, awac_advantage):
+    # Rewards (0, 3) against (3, 0) for the same two replay actions (weights e^3 apart): with
+    # awac_advantage="target" the rewarded action gains likelihood; with "q" AWAC only sees the
+    # (fixed) critic, so the rewards change nothing.
+    from sb3_repmt.common import representation_sac
+
+    monkeypatch.setattr(representation_sac, "AWAC_MAX_WEIGHT", 1e12)
+    other_rewarded = awac_gap_after_training(awac_advantage, (0.0, 3.0))
+    preferred_rewarded = awac_gap_after_training(awac_advantage, (3.0, 0.0))
+    if awac_advantage == "target":
+        assert other_rewarded > preferred_rewarded + 1.0
+    else:
+        assert other_rewarded == preferred_rewarded
+
+
 @pytest.mark.parametrize("algo", ALGOS)
-@pytest.mark.parametrize("actor_loss, fit_heads", [("awac", True), ("awac", False), ("sac", True)])
+@pytest.mark.parametrize(
+    "actor_loss, fit_heads, extra",
+    [
+        ("awac", True, {}),
+        ("awac", False, {}),
+        ("sac", True, {}),
+        ("awac", False, {"awac_advantage": "target", "n_steps": 3}),
+    ],
+)
 def test_new_fine_tuning_paths_keep_the_representation_bit_identical(
-    algo, actor_loss, fit_heads, tmp_path
+    algo, actor_loss, fit_heads, extra, tmp_path
 ):
     model = make_model(algo, learning_starts=50)
     model.learn(total_timesteps=100)
@@ -980,7 +1043,12 @@ def test_new_fine_tuning_paths_keep_the_representation_bit_identical(
     heads = snapshot(loaded.critic.w_heads)
     actor = snapshot(loaded.actor)
     loaded.fine_tune(
-        None, total_timesteps=120, learning_starts=60, actor_loss=actor_loss, fit_heads=fit_heads
+        None,
+        total_timesteps=120,
+        learning_starts=60,
+        actor_loss=actor_loss,
+        fit_heads=fit_heads,
+        **extra,
     )
     assert loaded.actor_loss == "sac"  # the model's own setting is restored
     assert (getattr(loaded, "head_fit_report", None) is not None) is fit_heads

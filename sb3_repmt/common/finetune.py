@@ -95,6 +95,8 @@ def fine_tune(
     actor_loss: str | None = None,
     awac_temperature: float | None = None,
     fit_heads: bool | None = None,
+    awac_advantage: str | None = None,
+    n_steps: int = 1,
     learning_rate: float | Schedule | None = None,
     callback: MaybeCallback = None,
     log_interval: int = 4,
@@ -129,6 +131,14 @@ def fine_tune(
     :param fit_heads: at the end of the warm-up, fit the critic heads in closed form on the
         warm-up transitions (:meth:`~sb3_repmt.RepMTSAC.fit_task_heads`) before the first update
         (None: ``fine_tune_defaults``; False for RepMTSAC and every other model)
+    :param awac_advantage: what the AWAC advantage weights rank the replay actions by during
+        fine-tuning (RepMT/CTRL-SAC: ``"q"`` or ``"target"``, see :class:`~sb3_repmt.RepMTSAC`;
+        None: ``fine_tune_defaults``, else the model's own); restored afterwards
+    :param n_steps: with ``n_steps > 1``, the fresh replay buffer samples n-step returns (SB3's
+        ``NStepReplayBuffer``, or :class:`~sb3_repmt.common.buffers.DictNStepReplayBuffer` for
+        Dict observations) during fine-tuning: the TD targets (and the ``"target"`` advantages)
+        sum up to n observed rewards before the critic's value. Needs ``reset_buffer``; the
+        model's buffer class is restored afterwards (the fine-tuning buffer stays in place)
     :param learning_rate: the learning rate (a number or an SB3 schedule of the fine-tuning's
         progress) of every optimizer during fine-tuning, the actor's included when the model has
         an ``actor_learning_rate`` (None: the model's own; a schedule of pretraining, such as a
@@ -143,6 +153,12 @@ def fine_tune(
     if warmup not in ("policy", "random"):
         raise ValueError(f"warmup must be 'policy' or 'random', not {warmup!r}")
     critic_warmup_updates = check_int("critic_warmup_updates", critic_warmup_updates, 0)
+    n_steps = check_int("n_steps", n_steps, 1)
+    if n_steps > 1 and not reset_buffer:
+        raise ValueError(
+            f"n_steps={n_steps} needs a fresh replay buffer (reset_buffer=True): the model's "
+            "buffer samples one-step transitions"
+        )
     if learning_starts is not None:
         learning_starts = check_int("learning_starts", learning_starts, 0)
     if learning_rate is not None and not callable(learning_rate):
@@ -154,6 +170,8 @@ def fine_tune(
         awac_temperature = defaults.get("awac_temperature")
     if fit_heads is None:
         fit_heads = bool(defaults.get("fit_heads", False))
+    if awac_advantage is None:
+        awac_advantage = defaults.get("awac_advantage")
     representation_only = [
         name
         for name, given in (
@@ -161,6 +179,7 @@ def fine_tune(
             ("actor_loss", actor_loss),
             ("awac_temperature", awac_temperature),
             ("fit_heads", fit_heads),
+            ("awac_advantage", awac_advantage),
         )
         if given and not hasattr(model, "freeze_representation")
     ]
@@ -169,6 +188,10 @@ def fine_tune(
             f"{type(model).__name__} has no representation critic: {representation_only} apply "
             "to RepMTSAC and CTRLSAC models only"
         )
+    if awac_advantage is not None:
+        from sb3_repmt.common.representation_sac import _check_awac_advantage
+
+        _check_awac_advantage(awac_advantage)
     if actor_loss is not None or awac_temperature is not None:
         from sb3_repmt.common.representation_sac import check_actor_loss
 
@@ -188,8 +211,22 @@ def fine_tune(
         if reset_buffer:
             model.n_envs = vec_env.num_envs  # a new buffer may have another number of envs
         model.set_env(vec_env)
-    if reset_buffer:
-        reset_replay_buffer(model)
+    saved_buffer = (model.replay_buffer_class, model.replay_buffer_kwargs)
+    if n_steps > 1:
+        from sb3_repmt.common.buffers import n_step_buffer_class
+
+        assert model.replay_buffer_class is not None
+        model.replay_buffer_class = n_step_buffer_class(model.replay_buffer_class)
+        model.replay_buffer_kwargs = {
+            **model.replay_buffer_kwargs,
+            "n_steps": n_steps,
+            "gamma": model.gamma,
+        }
+    try:
+        if reset_buffer:
+            reset_replay_buffer(model)
+    finally:
+        model.replay_buffer_class, model.replay_buffer_kwargs = saved_buffer
 
     saved_learning_starts = model.learning_starts
     if learning_starts is not None:
@@ -204,6 +241,9 @@ def fine_tune(
     algorithm = type(model)
     saved_actor_loss = getattr(model, "actor_loss", None)
     saved_awac_temperature = getattr(model, "awac_temperature", None)
+    saved_awac_advantage = getattr(model, "awac_advantage", "q")
+    if awac_advantage is not None:
+        model.awac_advantage = awac_advantage  # type: ignore[attr-defined]
     if actor_loss is not None:
         model.actor_loss = actor_loss  # type: ignore[attr-defined]
     if awac_temperature is not None:
@@ -232,4 +272,6 @@ def fine_tune(
             model.actor_loss = saved_actor_loss  # type: ignore[attr-defined]
         if awac_temperature is not None:
             model.awac_temperature = saved_awac_temperature  # type: ignore[attr-defined]
+        if awac_advantage is not None:
+            model.awac_advantage = saved_awac_advantage  # type: ignore[attr-defined]
         model.__class__ = algorithm

@@ -30,6 +30,7 @@ from sb3_repmt.common.utils import check_float, check_int, resolve_policy_and_en
 SelfRepresentationSAC = TypeVar("SelfRepresentationSAC", bound="RepresentationSAC")
 
 ACTOR_LOSSES = ("sac", "awac")
+AWAC_ADVANTAGES = ("q", "target")
 CONTRASTIVE_MEMBERS = ("all", "one")
 # Largest advantage weight of the AWAC actor loss (as in AWAC and IQL: keeps one lucky
 # transition from dominating the batch).
@@ -109,6 +110,12 @@ PARAMETERS_DOC = """
         frozen features, see :meth:`fine_tune`)
     :param awac_temperature: temperature of the advantage weights of ``actor_loss="awac"``
         (the weights are clipped at ``AWAC_MAX_WEIGHT``)
+    :param awac_advantage: what the AWAC advantage compares with ``min_i Q_i(s, a_pi)``: ``"q"``
+        the critics' value of the replay action, ``min_i Q_i(s, a)``; ``"target"`` the replay
+        sample's TD target (its observed reward(s), then the target critics' soft value; with an
+        n-step buffer, n observed rewards), so that the ranking of the replay actions rests on
+        what they earned rather than on the critic's action dependence alone
+        (``benchmarks/advantage_probe.py`` measures both against the simulator)
     :param max_grad_norm: clip the gradient norm of each optimizer's parameters (the heads w,
         the representation phi and mu, the actor) to this value before its step, as the paper
         authors' code does (at 1.0); the norms before clipping are logged
@@ -147,6 +154,14 @@ def _check_actor_loss_name(actor_loss: Any) -> str:
     if actor_loss not in ACTOR_LOSSES:
         raise ValueError(f"actor_loss must be one of {list(ACTOR_LOSSES)}, got {actor_loss!r}")
     return str(actor_loss)
+
+
+def _check_awac_advantage(awac_advantage: Any) -> str:
+    if awac_advantage not in AWAC_ADVANTAGES:
+        raise ValueError(
+            f"awac_advantage must be one of {list(AWAC_ADVANTAGES)}, got {awac_advantage!r}"
+        )
+    return str(awac_advantage)
 
 
 def check_actor_loss(actor_loss: str, awac_temperature: float) -> None:
@@ -225,6 +240,7 @@ _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
     "q_target_bounds": lambda v: check_q_target_bounds(v),
     "actor_loss": lambda v: _check_actor_loss_name(v),
     "awac_temperature": lambda v: check_float("awac_temperature", v, 0.0, low_open=True),
+    "awac_advantage": _check_awac_advantage,
     "max_grad_norm": lambda v: (
         None if v is None else check_float("max_grad_norm", v, 0.0, low_open=True)
     ),
@@ -371,6 +387,7 @@ class RepresentationSAC(SAC):
         q_target_bounds: tuple[float, float] | str | None = None,
         actor_loss: str = "sac",
         awac_temperature: float = 1.0,
+        awac_advantage: str = "q",
         max_grad_norm: float | None = None,
         policy_delay: int = 1,
         actor_learning_rate: float | Schedule | None = None,
@@ -411,6 +428,7 @@ class RepresentationSAC(SAC):
                 q_target_bounds=q_target_bounds,
                 actor_loss=actor_loss,
                 awac_temperature=awac_temperature,
+                awac_advantage=awac_advantage,
                 max_grad_norm=max_grad_norm,
                 policy_delay=policy_delay,
                 actor_learning_rate=actor_learning_rate,
@@ -419,6 +437,7 @@ class RepresentationSAC(SAC):
         self.q_target_bounds = hp.pop("q_target_bounds")
         self.actor_loss = hp.pop("actor_loss")
         self.awac_temperature = hp.pop("awac_temperature")
+        self.awac_advantage = hp.pop("awac_advantage")
         self.max_grad_norm = hp.pop("max_grad_norm")
         self.policy_delay = hp.pop("policy_delay")
         self.actor_learning_rate = hp.pop("actor_learning_rate")
@@ -657,7 +676,9 @@ class RepresentationSAC(SAC):
 
             # 3-4. The actor and alpha, once every policy_delay gradient steps.
             if (self._n_updates + gradient_step) % self.policy_delay == 0:
-                self._actor_step(obs, actions, q, ent_coef, phi_parameters, frozen, logs)
+                self._actor_step(
+                    obs, actions, q, q_target, ent_coef, phi_parameters, frozen, logs
+                )
 
             # 5. Target critic: Polyak average of phi and w (of w alone while phi is frozen).
             if gradient_step % self.target_update_interval == 0:
@@ -673,6 +694,7 @@ class RepresentationSAC(SAC):
         obs: Any,
         actions: th.Tensor,
         q: Sequence[th.Tensor],
+        q_target: th.Tensor,
         ent_coef: th.Tensor,
         phi_parameters: list[th.nn.Parameter],
         frozen: bool,
@@ -680,7 +702,7 @@ class RepresentationSAC(SAC):
     ) -> None:
         """The actor's step (SAC's or AWAC's) and then the entropy coefficient's, on the batch
         of this gradient step (``q``: the critics' values of its replay actions, from the TD
-        forward pass)."""
+        forward pass; ``q_target``: their TD targets)."""
         # 3. Actor loss. SAC: alpha * log pi(a|s, tau) - min_i Q_i(s, a; tau), a ~ pi
         # reparametrised. AWAC: the log-likelihood of the replay actions, weighted by
         # exp(advantage / temperature), so the actor never climbs dQ/da off the data.
@@ -704,6 +726,9 @@ class RepresentationSAC(SAC):
                 # Q of the replay action from this step's TD forward pass (before the
                 # critic step, which moves it little), against one policy sample after it.
                 q_data, _ = th.min(th.cat([q_i.detach() for q_i in q], dim=1), 1, True)
+                # getattr: model files saved before the option existed do not hold it.
+                if getattr(self, "awac_advantage", "q") == "target":
+                    q_data = q_target
                 advantage = q_data - min_q_pi
                 weights = th.exp(advantage / self.awac_temperature).clamp(max=AWAC_MAX_WEIGHT)
             mean_actions, log_std, kwargs = self.actor.get_action_dist_params(obs)
