@@ -303,11 +303,16 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         options["actor_loss"] = args.actor_loss
     if args.fit_heads is not None:
         options["fit_heads"] = args.fit_heads
-    if not spec.has_representation and (options.get("actor_loss") or options.get("fit_heads")):
+    if args.awac_advantage is not None:
+        options["awac_advantage"] = args.awac_advantage
+    if args.n_steps is not None:
+        options["n_steps"] = args.n_steps
+    representation_only = ("actor_loss", "fit_heads", "awac_advantage")
+    if not spec.has_representation and any(options.get(k) for k in representation_only):
         with_representation = [n for n, s in algorithms.ALGORITHMS.items() if s.has_representation]
         raise CLIError(
-            f"--actor-loss and --fit-heads apply to {' and '.join(with_representation)} models, "
-            f"not {algo}"
+            "--actor-loss, --fit-heads and --awac-advantage apply to "
+            f"{' and '.join(with_representation)} models, not {algo}"
         )
     if steps <= learning_starts:
         raise CLIError(
@@ -637,6 +642,18 @@ def build_parser() -> argparse.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="fit the critic heads in closed form after the warm-up (default: the yaml's)",
+    )
+    p.add_argument(
+        "--awac-advantage",
+        choices=["q", "target"],
+        help="what the AWAC weights rank the replay actions by (default: the yaml's)",
+    )
+    p.add_argument(
+        "--n-steps",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="n-step returns in the fine-tuning buffer (default: the yaml's, else 1)",
     )
     p.add_argument(
         "--output", help="file or folder to save to (default: MODEL_finetuned_<set>.zip)"

@@ -88,6 +88,27 @@ def test_finetune_adaptation_options(trained, tmp_path, capsys):
     assert "apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
 
 
+def test_finetune_advantage_and_n_step_flags(trained, tmp_path, capsys, monkeypatch):
+    from sb3_repmt.common import finetune
+
+    seen = {}
+    real = finetune.fine_tune
+
+    def recording(model, env, total_timesteps, **kwargs):
+        seen.update(kwargs)
+        return real(model, env, total_timesteps, **kwargs)
+
+    monkeypatch.setattr(finetune, "fine_tune", recording)
+    out = tmp_path / "nstep.zip"
+    argv = ["finetune", str(trained["ctrl_sac"]), "-n", "150", "--learning-starts", "100"]
+    assert main([*argv, "--awac-advantage", "target", "--n-steps", "3", "--output", str(out)]) == 0
+    assert seen["awac_advantage"] == "target" and seen["n_steps"] == 3
+    _, model = load_model(out)
+    assert model.awac_advantage == "q"  # the model's own setting is restored
+    assert main(["finetune", str(trained["sac"]), "--awac-advantage", "target", "-n", "10"]) == 2
+    assert "apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
+
+
 def test_negative_critic_warmup_is_refused(trained, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["finetune", str(trained["sac"]), "--critic-warmup", "-1"])

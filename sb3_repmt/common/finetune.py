@@ -96,7 +96,7 @@ def fine_tune(
     awac_temperature: float | None = None,
     fit_heads: bool | None = None,
     awac_advantage: str | None = None,
-    n_steps: int = 1,
+    n_steps: int | None = None,
     learning_rate: float | Schedule | None = None,
     callback: MaybeCallback = None,
     log_interval: int = 4,
@@ -138,7 +138,8 @@ def fine_tune(
         ``NStepReplayBuffer``, or :class:`~sb3_repmt.common.buffers.DictNStepReplayBuffer` for
         Dict observations) during fine-tuning: the TD targets (and the ``"target"`` advantages)
         sum up to n observed rewards before the critic's value. Needs ``reset_buffer``; the
-        model's buffer class is restored afterwards (the fine-tuning buffer stays in place)
+        model's buffer class is restored afterwards (the fine-tuning buffer stays in place).
+        None: ``fine_tune_defaults``, else 1
     :param learning_rate: the learning rate (a number or an SB3 schedule of the fine-tuning's
         progress) of every optimizer during fine-tuning, the actor's included when the model has
         an ``actor_learning_rate`` (None: the model's own; a schedule of pretraining, such as a
@@ -153,6 +154,9 @@ def fine_tune(
     if warmup not in ("policy", "random"):
         raise ValueError(f"warmup must be 'policy' or 'random', not {warmup!r}")
     critic_warmup_updates = check_int("critic_warmup_updates", critic_warmup_updates, 0)
+    defaults = getattr(model, "fine_tune_defaults", {})
+    if n_steps is None:
+        n_steps = int(defaults.get("n_steps", 1))
     n_steps = check_int("n_steps", n_steps, 1)
     if n_steps > 1 and not reset_buffer:
         raise ValueError(
@@ -163,7 +167,6 @@ def fine_tune(
         learning_starts = check_int("learning_starts", learning_starts, 0)
     if learning_rate is not None and not callable(learning_rate):
         learning_rate = check_float("learning_rate", learning_rate, 0.0)
-    defaults = getattr(model, "fine_tune_defaults", {})
     if actor_loss is None:
         actor_loss = defaults.get("actor_loss")
     if awac_temperature is None:

@@ -676,9 +676,7 @@ class RepresentationSAC(SAC):
 
             # 3-4. The actor and alpha, once every policy_delay gradient steps.
             if (self._n_updates + gradient_step) % self.policy_delay == 0:
-                self._actor_step(
-                    obs, actions, q, q_target, ent_coef, phi_parameters, frozen, logs
-                )
+                self._actor_step(obs, actions, q, q_target, ent_coef, phi_parameters, frozen, logs)
 
             # 5. Target critic: Polyak average of phi and w (of w alone while phi is frozen).
             if gradient_step % self.target_update_interval == 0:
