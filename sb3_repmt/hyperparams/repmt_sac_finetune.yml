@@ -5,6 +5,10 @@
 # advantage-weighted regression on the replay actions, not by the SAC step (which collapsed the
 # OOD policy in every seed); the closed-form head fit made it worse here, so it is off. The
 # choice was made on validation OOD tasks: docs/results/indep_phi_150k/README.md.
+# awac_advantage: target ranks the replay actions by their TD targets (observed reward, then the
+# target critics' value), not by the frozen critic's Q(s, a), which orders the policy's actions
+# at chance on the OOD tasks: docs/results/advantage_probe/README.md (chosen there by a rule
+# written before the runs, on validation OOD tasks).
 MultiTaskQuad-v0:
   n_timesteps: 15000
   learning_starts: 2000
@@ -13,4 +17,5 @@ MultiTaskQuad-v0:
     task_set: ood
   actor_loss: awac
   awac_temperature: 0.1
+  awac_advantage: target
   fit_heads: false

@@ -42,10 +42,12 @@ class RepMTSAC(RepresentationSAC):
         "MultiInputPolicy": RepMTPolicy,
     }
     default_policy: ClassVar[str] = "RepMTPolicy"
-    # What fine_tune() does unless told otherwise (docs/results/indep_phi_150k: the ablation).
+    # What fine_tune() does unless told otherwise (docs/results/indep_phi_150k: the ablation;
+    # awac_advantage: docs/results/advantage_probe, by a rule written before its runs).
     fine_tune_defaults: ClassVar[dict[str, Any]] = {
         "actor_loss": "awac",
         "awac_temperature": 0.1,
+        "awac_advantage": "target",
         "fit_heads": False,
     }
     policy: RepMTPolicy
