@@ -51,21 +51,36 @@ import numpy as np
 RIDGE = 1e-3  # relative to the number of samples, as in feature_probe.py
 
 
+def branch(
+    model: Any,
+    env: Any,
+    snapshot: dict[str, Any],
+    action: np.ndarray,
+    steps: int,
+    gamma: float,
+    stochastic_after: bool = False,
+) -> tuple[float, float, Any, bool]:
+    """Take ``action`` from ``snapshot``, then the policy (deterministic, or stochastic as in the
+    replay data) for at most ``steps`` steps in all (fewer where the episode ends): the
+    discounted reward sum, gamma^(steps taken), the last observation and whether it terminated."""
+    env.set_state(snapshot)
+    total, discount = 0.0, 1.0
+    for _ in range(steps):
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total += discount * float(reward)
+        discount *= gamma
+        if terminated or truncated:
+            return total, discount, obs, bool(terminated)
+        action, _ = model.predict(obs, deterministic=not stochastic_after)
+    return total, discount, obs, False
+
+
 def branch_return(
     model: Any, env: Any, snapshot: dict[str, Any], action: np.ndarray, horizon: int, gamma: float
 ) -> float:
     """sum_k gamma^k r_k of ``action`` from ``snapshot``, then the deterministic policy, for at
     most ``horizon`` steps (fewer where the episode ends)."""
-    env.set_state(snapshot)
-    total, discount = 0.0, 1.0
-    for _ in range(horizon):
-        obs, reward, terminated, truncated, _ = env.step(action)
-        total += discount * float(reward)
-        discount *= gamma
-        if terminated or truncated:
-            break
-        action, _ = model.predict(obs, deterministic=True)
-    return total
+    return branch(model, env, snapshot, action, horizon, gamma)[0]
 
 
 def nstep_estimate(
@@ -74,17 +89,11 @@ def nstep_estimate(
     """What an n-step replay sample says about ``action``: sum_{k<n} gamma^k r_k with the
     *stochastic* policy after the first step (as in the replay data), plus gamma^n V(s_n), with
     V(s) = min_i Q_i(s, pi_det(s)) from the critic (0 after a termination)."""
-    env.set_state(snapshot)
-    total, discount = 0.0, 1.0
-    for _ in range(n):
-        obs, reward, terminated, truncated, _ = env.step(action)
-        total += discount * float(reward)
-        discount *= gamma
-        if terminated:
-            return total
-        if truncated:
-            break
-        action, _ = model.predict(obs, deterministic=False)
+    total, discount, obs, terminated = branch(
+        model, env, snapshot, action, n, gamma, stochastic_after=True
+    )
+    if terminated:
+        return total
     deterministic, _ = model.predict(obs, deterministic=True)
     value, _ = critic_values(model, obs, deterministic[None])
     return total + discount * float(value[0])

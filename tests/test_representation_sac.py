@@ -922,6 +922,19 @@ def test_actor_loss_validation():
         make_model(RepMTSAC).fine_tune(None, total_timesteps=10, actor_loss="ppo")
 
 
+def two_actions_by_critic(model):
+    """One observation, and the actions (0.5, 0.5) and (-0.5, -0.5) ordered by the critic
+    (preferred first), with the gap of their min_i Q_i."""
+    obs = sample_observations(1)
+    obs_tensor, _ = model.policy.obs_to_tensor(obs)
+    good, bad = th.tensor([[0.5, 0.5]]), th.tensor([[-0.5, -0.5]])
+    with th.no_grad():
+        q_good = min(q.item() for q in model.critic(obs_tensor, good))
+        q_bad = min(q.item() for q in model.critic(obs_tensor, bad))
+    order = (good, bad) if q_good > q_bad else (bad, good)
+    return obs, obs_tensor, order, abs(q_good - q_bad)
+
+
 def test_awac_actor_moves_towards_high_advantage_replay_actions(monkeypatch):
     # One state, two replay actions, a critic held fixed: AWAC raises the likelihood of the
     # action the critic prefers, relative to the other. (Unclipped weights: with both weights at
@@ -934,15 +947,9 @@ def test_awac_actor_moves_towards_high_advantage_replay_actions(monkeypatch):
     model.freeze_representation()
     for group in model.critic.optimizer.param_groups:
         group["lr"] = 0.0  # (_update_learning_rate resets it: see below)
-    obs = sample_observations(1)
-    obs_tensor, _ = model.policy.obs_to_tensor(obs)
-    good, bad = th.tensor([[0.5, 0.5]]), th.tensor([[-0.5, -0.5]])
-    with th.no_grad():
-        q_good = min(q.item() for q in model.critic(obs_tensor, good))
-        q_bad = min(q.item() for q in model.critic(obs_tensor, bad))
-    better, worse = (good, bad) if q_good > q_bad else (bad, good)
+    obs, obs_tensor, (better, worse), q_gap = two_actions_by_critic(model)
     # A temperature that makes the weights of the two actions differ by a factor e^3.
-    model.awac_temperature = abs(q_good - q_bad) / 3
+    model.awac_temperature = q_gap / 3
 
     def log_likelihood(action: th.Tensor) -> float:
         with th.no_grad():
@@ -953,7 +960,7 @@ def test_awac_actor_moves_towards_high_advantage_replay_actions(monkeypatch):
     gap = log_likelihood(better) - log_likelihood(worse)
     buffer = model.replay_buffer
     buffer.reset()
-    for action in (good, bad):
+    for action in (better, worse):
         buffer.add(obs, obs, action.numpy(), np.zeros(1), np.zeros(1), [{}])
     model.set_logger(configure(None, []))
     critic = snapshot(model.critic)
@@ -978,13 +985,7 @@ def awac_gap_after_training(awac_advantage: str, rewards: tuple[float, float]) -
     )
     model.learn(total_timesteps=60)
     model.freeze_representation()
-    obs = sample_observations(1)
-    obs_tensor, _ = model.policy.obs_to_tensor(obs)
-    good, bad = th.tensor([[0.5, 0.5]]), th.tensor([[-0.5, -0.5]])
-    with th.no_grad():
-        q_good = min(q.item() for q in model.critic(obs_tensor, good))
-        q_bad = min(q.item() for q in model.critic(obs_tensor, bad))
-    preferred, other = (good, bad) if q_good > q_bad else (bad, good)
+    obs, obs_tensor, (preferred, other), _ = two_actions_by_critic(model)
     buffer = model.replay_buffer
     buffer.reset()
     for action, reward in zip((preferred, other), rewards, strict=True):
