@@ -62,7 +62,12 @@ def test_smoke_protocol_writes_every_report_file(smoke):
     assert "train/q_pi" in log
     # The fine-tuning yaml's options reach fine_tune and are recorded with the hyperparameters.
     options = results["hyperparameters"]["repmt_sac"]["finetune"]["fine_tune_kwargs"]
-    assert options == {"actor_loss": "awac", "awac_temperature": 0.1, "fit_heads": False}
+    assert options == {
+        "actor_loss": "awac",
+        "awac_temperature": 0.1,
+        "awac_advantage": "target",
+        "fit_heads": False,
+    }
     # ... as each run recorded them when it ran (not read again from the yaml files).
     settings = json.loads((run_dir(smoke, "repmt_sac", 0) / "metrics.json").read_text())["settings"]
     assert settings["finetune"]["fine_tune_kwargs"] == options
