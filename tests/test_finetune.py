@@ -35,6 +35,19 @@ def make_repmt(learning_starts=50, **kwargs):
     )
 
 
+class Recorder(BaseCallback):
+    """Appends ``read(model)`` to ``self.seen`` at every environment step."""
+
+    def __init__(self, read):
+        super().__init__()
+        self.read = read
+        self.seen: list = []
+
+    def _on_step(self) -> bool:
+        self.seen.append(self.read(self.model))
+        return True
+
+
 def test_sac_fine_tune_after_load(tmp_path):
     model = make_sac()
     model.learn(100)
@@ -136,15 +149,11 @@ def test_default_adaptation_improves_the_return_on_new_toy_tasks():
 def test_fine_tuning_learning_rate_applies_during_fine_tuning_only():
     model = make_repmt()
     model.learn(100)
-    seen = []
-
-    class Record(BaseCallback):
-        def _on_step(self) -> bool:
-            seen.append(self.model.representation_optimizer.param_groups[0]["lr"])
-            return True
+    record = Recorder(lambda m: m.representation_optimizer.param_groups[0]["lr"])
+    seen = record.seen
 
     fine_tune(
-        model, None, total_timesteps=80, learning_starts=20, learning_rate=1e-5, callback=Record()
+        model, None, total_timesteps=80, learning_starts=20, learning_rate=1e-5, callback=record
     )
     assert max(seen[-10:]) == pytest.approx(1e-5)  # set on the optimizers by train()
     assert model.learning_rate == 3e-4 and model.lr_schedule(0.5) == pytest.approx(3e-4)
@@ -155,19 +164,15 @@ def test_fine_tuning_learning_rate_applies_during_fine_tuning_only():
 def test_fine_tuning_learning_rate_replaces_the_actor_learning_rate_until_the_end():
     model = make_repmt(actor_learning_rate=1e-4)
     model.learn(100)
-    seen = []
-
-    class Record(BaseCallback):
-        def _on_step(self) -> bool:
-            seen.append(self.model.actor.optimizer.param_groups[0]["lr"])
-            return True
+    record = Recorder(lambda m: m.actor.optimizer.param_groups[0]["lr"])
+    seen = record.seen
 
     fine_tune(
-        model, None, total_timesteps=80, learning_starts=20, learning_rate=5e-5, callback=Record()
+        model, None, total_timesteps=80, learning_starts=20, learning_rate=5e-5, callback=record
     )
     assert max(seen[-10:]) == pytest.approx(5e-5)
     assert model.actor_learning_rate == 1e-4
-    fine_tune(model, None, total_timesteps=80, learning_starts=20, callback=Record())
+    fine_tune(model, None, total_timesteps=80, learning_starts=20, callback=record)
     assert max(seen[-10:]) == pytest.approx(1e-4)  # without one, the model's actor lr
 
 
@@ -178,14 +183,10 @@ def test_n_step_fine_tuning_samples_n_step_returns_and_restores_the_buffer_class
 
     model = make_repmt()
     model.learn(100)
-    seen = []
+    record = Recorder(lambda m: m.replay_buffer)
+    seen = record.seen
 
-    class Record(BaseCallback):
-        def _on_step(self) -> bool:
-            seen.append(self.model.replay_buffer)
-            return True
-
-    fine_tune(model, None, total_timesteps=80, learning_starts=40, n_steps=4, callback=Record())
+    fine_tune(model, None, total_timesteps=80, learning_starts=40, n_steps=4, callback=record)
     buffer = seen[-1]
     assert isinstance(buffer, DictNStepReplayBuffer) and buffer.n_steps == 4
     assert buffer.gamma == model.gamma
@@ -202,12 +203,8 @@ def test_n_step_fine_tuning_samples_n_step_returns_and_restores_the_buffer_class
 def test_awac_advantage_option_is_used_during_fine_tuning_only():
     model = make_repmt()
     model.learn(100)
-    seen = []
-
-    class Record(BaseCallback):
-        def _on_step(self) -> bool:
-            seen.append(self.model.awac_advantage)
-            return True
+    record = Recorder(lambda m: m.awac_advantage)
+    seen = record.seen
 
     fine_tune(
         model,
@@ -215,7 +212,7 @@ def test_awac_advantage_option_is_used_during_fine_tuning_only():
         total_timesteps=60,
         learning_starts=40,
         awac_advantage="target",
-        callback=Record(),
+        callback=record,
     )
     assert set(seen) == {"target"} and model.awac_advantage == "q"
     with pytest.raises(ValueError, match="awac_advantage must be one of"):

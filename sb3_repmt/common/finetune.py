@@ -192,9 +192,9 @@ def fine_tune(
             "to RepMTSAC and CTRLSAC models only"
         )
     if awac_advantage is not None:
-        from sb3_repmt.common.representation_sac import _check_awac_advantage
+        from sb3_repmt.common.representation_sac import check_awac_advantage
 
-        _check_awac_advantage(awac_advantage)
+        check_awac_advantage(awac_advantage)
     if actor_loss is not None or awac_temperature is not None:
         from sb3_repmt.common.representation_sac import check_actor_loss
 

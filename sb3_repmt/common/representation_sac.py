@@ -156,7 +156,8 @@ def _check_actor_loss_name(actor_loss: Any) -> str:
     return str(actor_loss)
 
 
-def _check_awac_advantage(awac_advantage: Any) -> str:
+def check_awac_advantage(awac_advantage: Any) -> str:
+    """Return ``awac_advantage`` if it is one of ``AWAC_ADVANTAGES``, else raise ``ValueError``."""
     if awac_advantage not in AWAC_ADVANTAGES:
         raise ValueError(
             f"awac_advantage must be one of {list(AWAC_ADVANTAGES)}, got {awac_advantage!r}"
@@ -240,7 +241,7 @@ _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
     "q_target_bounds": lambda v: check_q_target_bounds(v),
     "actor_loss": lambda v: _check_actor_loss_name(v),
     "awac_temperature": lambda v: check_float("awac_temperature", v, 0.0, low_open=True),
-    "awac_advantage": _check_awac_advantage,
+    "awac_advantage": check_awac_advantage,
     "max_grad_norm": lambda v: (
         None if v is None else check_float("max_grad_norm", v, 0.0, low_open=True)
     ),
@@ -724,8 +725,7 @@ class RepresentationSAC(SAC):
                 # Q of the replay action from this step's TD forward pass (before the
                 # critic step, which moves it little), against one policy sample after it.
                 q_data, _ = th.min(th.cat([q_i.detach() for q_i in q], dim=1), 1, True)
-                # getattr: model files saved before the option existed do not hold it.
-                if getattr(self, "awac_advantage", "q") == "target":
+                if self.awac_advantage == "target":
                     q_data = q_target
                 advantage = q_data - min_q_pi
                 weights = th.exp(advantage / self.awac_temperature).clamp(max=AWAC_MAX_WEIGHT)
