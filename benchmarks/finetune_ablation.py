@@ -42,6 +42,9 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 - ``shipped_nstep``: ``shipped`` with an n-step fine-tuning buffer (``--n-steps``, default 5):
   n-step TD targets for the heads, the AWAC advantage as shipped;
 - ``shipped_nstep_target_adv``: both: AWAC weights from n observed rewards, then the critic.
+- ``awac_t01_target``: RepMT-SAC's fine-tuning default written out, for any method: phi and mu
+  frozen, AWAC at temperature ``--awac-temperature-low`` with ``awac_advantage="target"``, no
+  head fit (for CTRL-SAC, whose fine-tuning yaml keeps the SAC step).
 
 Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_TASKS`` tasks drawn
 from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
@@ -92,6 +95,7 @@ VARIANTS = (
     "shipped_target_adv",
     "shipped_nstep",
     "shipped_nstep_target_adv",
+    "awac_t01_target",
 )
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
@@ -159,15 +163,16 @@ def run_variant(
     overrides: dict[str, Any] = {}
     if variant in ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac"):
         overrides.update(actor_loss="sac", fit_heads=False)
-    if variant in ("awac", "fit_awac", "awac_t01", "fit_awac_t01", "critic_warmup_awac_t01"):
+    awac_variants = ("awac", "fit_awac", "awac_t01", "fit_awac_t01", "critic_warmup_awac_t01")
+    if variant in (*awac_variants, "awac_t01_target"):
         overrides.update(actor_loss="awac", awac_temperature=1.0, fit_heads=False)
     if variant in ("fit_sac", "fit_awac", "fit_awac_t01"):
         overrides["fit_heads"] = True
-    if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01"):
+    if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01", "awac_t01_target"):
         overrides["awac_temperature"] = awac_temperature_low
     if variant in ("no_freeze", "shipped_unfrozen"):
         overrides["freeze"] = False
-    if variant in ("shipped_target_adv", "shipped_nstep_target_adv"):
+    if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
         overrides["awac_advantage"] = "target"
     if variant in ("shipped_nstep", "shipped_nstep_target_adv"):
         overrides["n_steps"] = n_steps
