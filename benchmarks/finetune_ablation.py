@@ -135,6 +135,47 @@ def load_config(protocol: str) -> Any:
     return ProtocolConfig(**{**saved, "out": protocol})
 
 
+def variant_overrides(
+    variant: str,
+    method: str,
+    critic_warmup: int = 0,
+    low_lr: float = 1e-4,
+    awac_temperature_low: float = 0.1,
+    high_lr: float = 1e-3,
+    n_steps: int = 5,
+) -> dict[str, Any]:
+    """The options a variant passes to the protocol's fine-tuning stage (``fine_tune_stage``) on
+    top of the fine-tuning yaml's; ``shipped_utd4`` also sets the model's gradient steps."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; accepted: {list(VARIANTS)}")
+    overrides: dict[str, Any] = {}
+    if variant in ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac"):
+        overrides.update(actor_loss="sac", fit_heads=False)
+    awac_variants = ("awac", "fit_awac", "awac_t01", "fit_awac_t01", "critic_warmup_awac_t01")
+    if variant in (*awac_variants, "awac_t01_target"):
+        overrides.update(actor_loss="awac", awac_temperature=1.0, fit_heads=False)
+    if variant in ("fit_sac", "fit_awac", "fit_awac_t01"):
+        overrides["fit_heads"] = True
+    if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01", "awac_t01_target"):
+        overrides["awac_temperature"] = awac_temperature_low
+    if variant in ("no_freeze", "shipped_unfrozen"):
+        overrides["freeze"] = False
+    if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
+        overrides["awac_advantage"] = "target"
+    if variant in ("shipped_nstep", "shipped_nstep_target_adv"):
+        overrides["n_steps"] = n_steps
+    if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):
+        overrides["learning_rate"] = high_lr if variant == "shipped_high_lr" else low_lr
+    if variant == "random_warmup":
+        overrides["warmup"] = "random"
+    if variant in ("critic_warmup", "critic_warmup_awac_t01"):
+        overrides["critic_warmup_updates"] = critic_warmup
+    if method == "sac":  # plain SAC has no representation options
+        for key in ("actor_loss", "awac_temperature", "fit_heads", "awac_advantage"):
+            overrides.pop(key, None)
+    return overrides
+
+
 def run_variant(
     protocol: str,
     out: str,
@@ -160,33 +201,11 @@ def run_variant(
     model = algorithm_classes()[method].load(
         run_dir(config, method, seed) / "pretrained.zip", device="cpu"
     )
-    overrides: dict[str, Any] = {}
-    if variant in ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac"):
-        overrides.update(actor_loss="sac", fit_heads=False)
-    awac_variants = ("awac", "fit_awac", "awac_t01", "fit_awac_t01", "critic_warmup_awac_t01")
-    if variant in (*awac_variants, "awac_t01_target"):
-        overrides.update(actor_loss="awac", awac_temperature=1.0, fit_heads=False)
-    if variant in ("fit_sac", "fit_awac", "fit_awac_t01"):
-        overrides["fit_heads"] = True
-    if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01", "awac_t01_target"):
-        overrides["awac_temperature"] = awac_temperature_low
-    if variant in ("no_freeze", "shipped_unfrozen"):
-        overrides["freeze"] = False
-    if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
-        overrides["awac_advantage"] = "target"
-    if variant in ("shipped_nstep", "shipped_nstep_target_adv"):
-        overrides["n_steps"] = n_steps
+    overrides = variant_overrides(
+        variant, method, critic_warmup, low_lr, awac_temperature_low, high_lr, n_steps
+    )
     if variant == "shipped_utd4":
         model.gradient_steps = 4
-    if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):
-        overrides["learning_rate"] = high_lr if variant == "shipped_high_lr" else low_lr
-    if variant == "random_warmup":
-        overrides["warmup"] = "random"
-    if variant in ("critic_warmup", "critic_warmup_awac_t01"):
-        overrides["critic_warmup_updates"] = critic_warmup
-    if method == "sac":  # plain SAC has no representation options
-        for key in ("actor_loss", "awac_temperature", "fit_heads", "awac_advantage"):
-            overrides.pop(key, None)
     suffix = f"_r{replicate}" if replicate else ""
     folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}{suffix}"
     folder.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,9 @@
-"""benchmarks/finetune_ablation.py: a stopped ablation takes its worker processes with it."""
+"""benchmarks/finetune_ablation.py: what each variant changes, and a stopped ablation takes its
+worker processes with it."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import signal
 import subprocess
@@ -11,7 +13,42 @@ from pathlib import Path
 
 import pytest
 
+from sb3_repmt import RepMTSAC
+from sb3_repmt.common.finetune import fine_tune
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "finetune_ablation.py"
+sys.path.insert(0, str(SCRIPT.parent))
+import finetune_ablation  # noqa: E402
+
+
+def test_every_variant_passes_only_arguments_of_fine_tune():
+    accepted = set(inspect.signature(fine_tune).parameters)
+    for variant in finetune_ablation.VARIANTS:
+        for method in ("repmt_sac", "ctrl_sac", "sac"):
+            overrides = finetune_ablation.variant_overrides(variant, method)
+            assert set(overrides) <= accepted, (variant, method, overrides)
+    assert finetune_ablation.variant_overrides("shipped", "repmt_sac") == {}
+    assert finetune_ablation.variant_overrides("pretrained", "repmt_sac") == {}
+    with pytest.raises(ValueError, match="unknown variant 'nope'; accepted"):
+        finetune_ablation.variant_overrides("nope", "repmt_sac")
+
+
+def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
+    # The variant gives CTRL-SAC RepMT-SAC's recipe: it must stay equal to that default.
+    for method in ("repmt_sac", "ctrl_sac"):
+        overrides = finetune_ablation.variant_overrides("awac_t01_target", method)
+        assert overrides == RepMTSAC.fine_tune_defaults
+    # Plain SAC has no representation options: nothing of the recipe applies.
+    assert finetune_ablation.variant_overrides("awac_t01_target", "sac") == {}
+    # Other variants keep their own meaning.
+    assert finetune_ablation.variant_overrides("shipped_target_adv", "ctrl_sac") == {
+        "awac_advantage": "target"
+    }
+    assert finetune_ablation.variant_overrides("low_lr", "repmt_sac", low_lr=3e-5) == {
+        "actor_loss": "sac",
+        "fit_heads": False,
+        "learning_rate": 3e-5,
+    }
 
 
 def _children(pid: int) -> list[int]:
