@@ -139,7 +139,11 @@ def test_default_adaptation_improves_the_return_on_new_toy_tasks():
     model.learn(3_000)
     before = toy_mean_return(model, new_goals)
     phi = [p.detach().clone() for p in model.critic.phi_net.parameters()]
-    model.fine_tune(PointMassTasks(goals=new_goals), total_timesteps=3_000, learning_starts=300)
+    # Seeded: SB3 does not seed an env given after construction, and an unseeded draw of the
+    # fine-tuning data failed this bound once in a full run (+4.1; seeds 0-3 give +7.7 to +17).
+    new_env = PointMassTasks(goals=new_goals)
+    new_env.reset(seed=0)
+    model.fine_tune(new_env, total_timesteps=3_000, learning_starts=300)
     after = toy_mean_return(model, new_goals)
     assert model.representation_frozen
     assert all(th.equal(a, b) for a, b in zip(phi, model.critic.phi_net.parameters(), strict=True))
