@@ -151,8 +151,15 @@ def variant_overrides(
     overrides: dict[str, Any] = {}
     if variant in ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac"):
         overrides.update(actor_loss="sac", fit_heads=False)
-    awac_variants = ("awac", "fit_awac", "awac_t01", "fit_awac_t01", "critic_warmup_awac_t01")
-    if variant in (*awac_variants, "awac_t01_target"):
+    awac_variants = (
+        "awac",
+        "fit_awac",
+        "awac_t01",
+        "fit_awac_t01",
+        "critic_warmup_awac_t01",
+        "awac_t01_target",
+    )
+    if variant in awac_variants:
         overrides.update(actor_loss="awac", awac_temperature=1.0, fit_heads=False)
     if variant in ("fit_sac", "fit_awac", "fit_awac_t01"):
         overrides["fit_heads"] = True
