@@ -50,6 +50,34 @@ def check_observation_keys(
     return keys
 
 
+def block_columns(
+    observation_space: spaces.Space, keys: Sequence[str] | None, block_keys: Sequence[str]
+) -> list[int]:
+    """
+    The columns of ``block_keys`` in the flat input that :class:`ObsKeys` makes of ``keys``.
+
+    :param observation_space: the observation space (Dict)
+    :param keys: the keys of the flat input, in order (None: every key of the space)
+    :param block_keys: the keys to locate, each one of ``keys``
+    :return: the column indices, in the order of ``block_keys``
+    :raises ValueError: if a key of ``block_keys`` is not one of ``keys``
+    """
+    assert isinstance(observation_space, spaces.Dict)
+    keys = tuple(observation_space.spaces) if keys is None else tuple(keys)
+    offsets, start = {}, 0
+    for key in keys:
+        size = get_flattened_obs_dim(observation_space[key])
+        offsets[key] = range(start, start + size)
+        start += size
+    missing = [key for key in block_keys if key not in offsets]
+    if missing or not block_keys:
+        raise ValueError(
+            f"the keys of phi's second block must be some of the keys phi sees {keys}; "
+            f"got {tuple(block_keys)}"
+        )
+    return [column for key in block_keys for column in offsets[key]]
+
+
 class ObsKeys(nn.Module):
     """
     Select keys of an observation, preprocess them as SB3 does and concatenate them flat.
@@ -221,3 +249,27 @@ def ensemble_mlp(
     if layer_norm_output:
         layers.append(EnsembleLayerNorm(n, output_dim))
     return nn.Sequential(*layers)
+
+
+class BlockPhi(nn.Module):
+    """
+    phi as two feature blocks: ``[phi_main(x), phi_block(x[..., columns])]``.
+
+    Both are networks built by :func:`mlp` or :func:`ensemble_mlp` (each with its own output
+    LayerNorm); ``phi_block`` sees only some input columns (for RepMT-SAC's ``state_block_dim``:
+    the vehicle state and the action, not the reference window). The output is the two blocks
+    concatenated along the last dimension, so ``phi_main``'s features come first.
+
+    :param main: the network of the first block (all input columns)
+    :param block: the network of the second block
+    :param columns: the input columns the second block sees
+    """
+
+    def __init__(self, main: nn.Sequential, block: nn.Sequential, columns: Sequence[int]):
+        super().__init__()
+        self.main = main
+        self.block = block
+        self.register_buffer("columns", th.as_tensor(list(columns), dtype=th.long))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return th.cat([self.main(x), self.block(x.index_select(-1, self.columns))], dim=-1)

@@ -24,7 +24,15 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
-from sb3_repmt.common.networks import ObsKeys, ensemble_mlp, hidden_layers, last_linear, mlp
+from sb3_repmt.common.networks import (
+    BlockPhi,
+    ObsKeys,
+    block_columns,
+    ensemble_mlp,
+    hidden_layers,
+    last_linear,
+    mlp,
+)
 from sb3_repmt.common.utils import check_float, check_int, check_net_arch, check_widths
 
 # Scale of mu's output layer at initialisation: logits <phi, mu> start near 0, so the contrastive
@@ -64,6 +72,10 @@ class RepresentationCritic(BaseModel):
         layer and its LayerNorm are per critic), a cheaper middle ground
     :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi too, before its activation
         (phi's output is LayerNorm'd in any case)
+    :param state_block_dim: 0 (the default): phi is one network; > 0: the last
+        ``state_block_dim`` of phi's ``feature_dim`` features are a second network of
+        ``state_block_keys`` and the action only (:class:`~sb3_repmt.common.networks.BlockPhi`)
+    :param state_block_keys: the observation keys (among ``state_keys``) of that second block
     """
 
     w_heads: nn.ModuleList
@@ -80,6 +92,8 @@ class RepresentationCritic(BaseModel):
         independent_phi: bool = False,
         shared_phi_layers: int = 0,
         phi_hidden_layer_norm: bool = False,
+        state_block_dim: int = 0,
+        state_block_keys: Sequence[str] = (),
     ):
         super().__init__(observation_space, action_space)
         self.feature_dim = feature_dim
@@ -88,33 +102,56 @@ class RepresentationCritic(BaseModel):
         self.shared_phi_layers = shared_phi_layers
         self.n_phi = n_critics if independent_phi else 1
         self.phi_input = ObsKeys(observation_space, state_keys)
+        self.state_block_dim = state_block_dim
         phi_in = self.phi_input.output_dim + get_action_dim(action_space)
-        self.phi_net: nn.Sequential
-        if independent_phi:
-            widths = [phi_in, *phi_arch]
-            # the shared first layers, if any
-            trunk = hidden_layers(
-                widths[: shared_phi_layers + 1], activation_fn, phi_hidden_layer_norm
+        main = self._phi_network(
+            phi_in, feature_dim - state_block_dim, phi_arch, activation_fn, phi_hidden_layer_norm
+        )
+        self.phi_net: nn.Module
+        if state_block_dim:
+            columns = [
+                *block_columns(observation_space, self.phi_input.keys, state_block_keys),
+                *range(self.phi_input.output_dim, phi_in),  # the action
+            ]
+            block = self._phi_network(
+                len(columns), state_block_dim, phi_arch, activation_fn, phi_hidden_layer_norm
             )
+            self.phi_net = BlockPhi(main, block, columns)
+        else:
+            self.phi_net = main
+
+    def _phi_network(
+        self,
+        input_dim: int,
+        output_dim: int,
+        phi_arch: Sequence[int],
+        activation_fn: type[nn.Module],
+        hidden_layer_norm: bool,
+    ) -> nn.Sequential:
+        """One phi network ``input_dim -> phi_arch -> output_dim`` with a LayerNorm'd output:
+        a batched ensemble (first ``shared_phi_layers`` shared) with ``independent_phi``."""
+        if self.independent_phi:
+            widths = [input_dim, *phi_arch]
+            shared = self.shared_phi_layers
+            trunk = hidden_layers(widths[: shared + 1], activation_fn, hidden_layer_norm)
             members = ensemble_mlp(
-                n_critics,
-                widths[shared_phi_layers],
-                feature_dim,
-                phi_arch[shared_phi_layers:],
+                self.n_critics,
+                widths[shared],
+                output_dim,
+                phi_arch[shared:],
                 activation_fn,
                 layer_norm_output=True,
-                hidden_layer_norm=phi_hidden_layer_norm,
+                hidden_layer_norm=hidden_layer_norm,
             )
-            self.phi_net = nn.Sequential(*trunk, *members)
-        else:
-            self.phi_net = mlp(
-                phi_in,
-                feature_dim,
-                phi_arch,
-                activation_fn,
-                nn.LayerNorm(feature_dim),
-                hidden_layer_norm=phi_hidden_layer_norm,
-            )
+            return nn.Sequential(*trunk, *members)
+        return mlp(
+            input_dim,
+            output_dim,
+            phi_arch,
+            activation_fn,
+            nn.LayerNorm(output_dim),
+            hidden_layer_norm=hidden_layer_norm,
+        )
 
     def phi(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """The features phi_k(s, a), shape (n_phi, B, feature_dim): n_phi is 1 for a shared
@@ -233,6 +270,9 @@ class RepresentationSACPolicy(SACPolicy):
         the critics share (0, the default: none)
     :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
         (False, the default: only phi's output is LayerNorm'd)
+    :param state_block_dim: how many of phi's ``feature_dim`` features are a second network
+        that sees only ``state_block_keys`` and the action (0, the default: phi is one network)
+    :param state_block_keys: the observation keys of that second block, some of ``state_keys``
     """
 
     critic: RepresentationCritic
@@ -263,6 +303,8 @@ class RepresentationSACPolicy(SACPolicy):
         independent_phi: bool = False,
         shared_phi_layers: int = 0,
         phi_hidden_layer_norm: bool = False,
+        state_block_dim: int = 0,
+        state_block_keys: Sequence[str] = ("state",),
     ):
         # Set before SACPolicy.__init__, which builds the networks (make_critic, _build).
         owner = type(self).__name__
@@ -292,6 +334,32 @@ class RepresentationSACPolicy(SACPolicy):
                 f"got {shared_phi_layers}"
             )
         self.mu_arch = list(self.phi_arch if mu_arch is None else mu_arch)
+        self.state_block_dim = check_int(
+            f"{owner}: policy_kwargs['state_block_dim']", state_block_dim, 0
+        )
+        if self.state_block_dim >= feature_dim:
+            raise ValueError(
+                f"{owner}: policy_kwargs['state_block_dim'] is the part of feature_dim "
+                f"({feature_dim}) given to phi's second block, so it must be between 0 and "
+                f"{feature_dim - 1}; got {state_block_dim}"
+            )
+        if isinstance(state_block_keys, str):
+            state_block_keys = (state_block_keys,)
+        self.state_block_keys = tuple(state_block_keys)
+        if self.state_block_dim:
+            phi_keys = self.state_keys
+            if phi_keys is None and isinstance(observation_space, spaces.Dict):
+                phi_keys = tuple(observation_space.spaces)
+            if (
+                phi_keys is None
+                or not self.state_block_keys
+                or any(key not in phi_keys for key in self.state_block_keys)
+            ):
+                raise ValueError(
+                    f"{owner}: policy_kwargs['state_block_keys'] must name some of the "
+                    f"observation keys phi sees ({phi_keys}) for its second block; got "
+                    f"{self.state_block_keys}"
+                )
         if features_extractor_class is None:
             is_dict = isinstance(observation_space, spaces.Dict)
             features_extractor_class = CombinedExtractor if is_dict else FlattenExtractor
@@ -379,6 +447,10 @@ class RepresentationSACPolicy(SACPolicy):
             shared_phi_layers=self.shared_phi_layers,
             phi_hidden_layer_norm=self.phi_hidden_layer_norm,
         )
+        if self.state_block_dim:
+            data.update(
+                state_block_dim=self.state_block_dim, state_block_keys=self.state_block_keys
+            )
         return data
 
     def _critic_kwargs(self) -> dict[str, Any]:
@@ -394,6 +466,12 @@ class RepresentationSACPolicy(SACPolicy):
             independent_phi=self.independent_phi,
             shared_phi_layers=self.shared_phi_layers,
             phi_hidden_layer_norm=self.phi_hidden_layer_norm,
+            # only for a critic that has a second phi block (CTRL-SAC's does not take these)
+            **(
+                dict(state_block_dim=self.state_block_dim, state_block_keys=self.state_block_keys)
+                if self.state_block_dim
+                else {}
+            ),
         )
 
     def representation_modules(self) -> list[nn.Module]:

@@ -51,6 +51,45 @@ class TaskHead(nn.Module):
         return out, out.new_zeros(out.shape[0], 1)
 
 
+class BlockTaskHead(nn.Module):
+    """
+    The heads of a two-block phi: ``w = [w_main(tau), w_block(x)]`` and ``b = b_main(tau)``.
+
+    ``w_main`` weighs phi's first block and sees the task keys; ``w_block`` weighs the second
+    block (phi of the vehicle state and the action) and sees its own keys (by default the task
+    and the reference window, so that the weights on state features depend on the tracking
+    error, as in the previous default's heads).
+
+    :param task_dim: size of the task input of ``w_main``
+    :param block_input_dim: size of the input of ``w_block``
+    :param main_dim: size of phi's first block
+    :param block_dim: size of phi's second block
+    :param net_arch: hidden widths of each head
+    :param activation_fn: activation function
+    :param task_bias: ``w_main`` also outputs a bias b(tau)
+    """
+
+    def __init__(
+        self,
+        task_dim: int,
+        block_input_dim: int,
+        main_dim: int,
+        block_dim: int,
+        net_arch: Sequence[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+        task_bias: bool = True,
+    ):
+        super().__init__()
+        self.task_bias = task_bias
+        self.main = TaskHead(task_dim, main_dim, net_arch, activation_fn, task_bias)
+        self.block = TaskHead(block_input_dim, block_dim, net_arch, activation_fn, False)
+
+    def forward(self, tau: th.Tensor, block_input: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        w_main, b = self.main(tau)
+        w_block, _ = self.block(block_input)
+        return th.cat([w_main, w_block], dim=1), b
+
+
 class RepMTCritic(RepresentationCritic):
     """
     Twin critics ``Q_i(s, a; tau) = <phi_i(s, a), w_i(tau)> + b_i(tau)`` on task-invariant features
@@ -69,6 +108,10 @@ class RepMTCritic(RepresentationCritic):
     :param independent_phi: one phi per critic instead of one shared phi
     :param shared_phi_layers: with ``independent_phi``, phi's first hidden layers the critics share
     :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi too
+    :param state_block_dim: size of phi's second block (phi of ``state_block_keys`` and the
+        action, weighed by heads of ``state_block_task_keys``); 0: none
+    :param state_block_keys: the observation keys of phi's second block
+    :param state_block_task_keys: the observation keys of the heads of phi's second block
     """
 
     def __init__(
@@ -86,6 +129,9 @@ class RepMTCritic(RepresentationCritic):
         independent_phi: bool = False,
         shared_phi_layers: int = 0,
         phi_hidden_layer_norm: bool = False,
+        state_block_dim: int = 0,
+        state_block_keys: Sequence[str] = ("state",),
+        state_block_task_keys: Sequence[str] = ("task", "reference"),
     ):
         super().__init__(
             observation_space,
@@ -98,28 +144,60 @@ class RepMTCritic(RepresentationCritic):
             independent_phi,
             shared_phi_layers,
             phi_hidden_layer_norm,
+            state_block_dim,
+            state_block_keys,
         )
         self.task_input = ObsKeys(observation_space, task_keys)
-        self.w_heads = nn.ModuleList(
-            TaskHead(self.task_input.output_dim, feature_dim, w_arch, activation_fn, task_bias)
-            for _ in range(n_critics)
-        )
+        self.w_heads: nn.ModuleList
+        if state_block_dim:
+            self.block_task_input = ObsKeys(observation_space, state_block_task_keys)
+            self.w_heads = nn.ModuleList(
+                BlockTaskHead(
+                    self.task_input.output_dim,
+                    self.block_task_input.output_dim,
+                    feature_dim - state_block_dim,
+                    state_block_dim,
+                    w_arch,
+                    activation_fn,
+                    task_bias,
+                )
+                for _ in range(n_critics)
+            )
+        else:
+            self.w_heads = nn.ModuleList(
+                TaskHead(self.task_input.output_dim, feature_dim, w_arch, activation_fn, task_bias)
+                for _ in range(n_critics)
+            )
 
     def w(self, obs: PyTorchObs) -> TaskWeights:
         tau = self.task_input(obs)
+        if self.state_block_dim:
+            block_input = self.block_task_input(obs)
+            return [w_head(tau, block_input) for w_head in self.w_heads]
         return [w_head(tau) for w_head in self.w_heads]
 
     def head_has_bias(self, i: int) -> bool:
         return self.w_heads[i].task_bias
 
+    def _check_one_head(self) -> None:
+        if self.state_block_dim:
+            raise ValueError(
+                "the closed-form head fit needs one linear output layer per critic head; a "
+                "critic with a second phi block (policy_kwargs['state_block_dim'] > 0) has two. "
+                "Fine-tune it with fit_heads=False"
+            )
+
     def head_inputs(self, obs: PyTorchObs, i: int) -> th.Tensor:
+        self._check_one_head()
         hidden = self.w_heads[i].net[:-1](self.task_input(obs))  # the task input if no hidden layer
         return th.cat([hidden, th.ones_like(hidden[:, :1])], dim=1)
 
     def head_output_size(self, i: int) -> int:
+        self._check_one_head()
         return last_linear(self.w_heads[i].net).in_features + 1
 
     def set_head_parameters(self, i: int, theta: th.Tensor) -> None:
+        self._check_one_head()
         output_layer = last_linear(self.w_heads[i].net)
         p = theta.reshape(output_layer.out_features, output_layer.in_features + 1)
         with th.no_grad():
@@ -168,6 +246,14 @@ class RepMTPolicy(RepresentationSACPolicy):
         critic)
     :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
         (False, the default: only phi's output is LayerNorm'd)
+    :param state_block_dim: how many of the ``feature_dim`` features are a second phi block
+        that sees only ``state_block_keys`` and the action, weighed by heads of
+        ``state_block_task_keys`` (0, the default: none). The first block (phi of
+        ``state_keys``, heads of ``task_keys``) transfers the pretrained values to new
+        references; a phi of the state alone keeps its ranking of actions on them
+        (``docs/results/advantage_probe/``). The closed-form head fit needs one block
+    :param state_block_keys: the observation keys of the second block, some of ``state_keys``
+    :param state_block_task_keys: the observation keys of the second block's heads
     """
 
     critic: RepMTCritic
@@ -199,9 +285,15 @@ class RepMTPolicy(RepresentationSACPolicy):
         independent_phi: bool = True,
         shared_phi_layers: int = 0,
         phi_hidden_layer_norm: bool = False,
+        state_block_dim: int = 0,
+        state_block_keys: Sequence[str] = ("state",),
+        state_block_task_keys: Sequence[str] = ("task", "reference"),
     ):
         # Set before the base class builds the networks.
         self.task_keys = tuple(task_keys)
+        if isinstance(state_block_task_keys, str):
+            state_block_task_keys = (state_block_task_keys,)
+        self.state_block_task_keys = tuple(state_block_task_keys)
         if w_arch is not None:
             w_arch = check_widths(f"{type(self).__name__}: policy_kwargs['w_arch']", w_arch)
         self.w_arch = w_arch
@@ -228,6 +320,8 @@ class RepMTPolicy(RepresentationSACPolicy):
             independent_phi=independent_phi,
             shared_phi_layers=shared_phi_layers,
             phi_hidden_layer_norm=phi_hidden_layer_norm,
+            state_block_dim=state_block_dim,
+            state_block_keys=state_block_keys,
         )
 
     def _check_observation_space(
@@ -247,6 +341,9 @@ class RepMTPolicy(RepresentationSACPolicy):
         self.task_keys = check_observation_keys(
             observation_space, self.task_keys, "task_keys", "RepMTPolicy"
         )
+        self.state_block_task_keys = check_observation_keys(
+            observation_space, self.state_block_task_keys, "state_block_task_keys", "RepMTPolicy"
+        )
         return check_observation_keys(observation_space, state_keys, "state_keys", "RepMTPolicy")
 
     def default_w_arch(self) -> list[int]:
@@ -259,11 +356,17 @@ class RepMTPolicy(RepresentationSACPolicy):
             task_keys=self.task_keys,
             w_arch=self.default_w_arch() if self.w_arch is None else self.w_arch,
             task_bias=self.task_bias,
+            state_block_task_keys=self.state_block_task_keys,
         ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(task_keys=self.task_keys, w_arch=self.w_arch, task_bias=self.task_bias)
+        data.update(
+            task_keys=self.task_keys,
+            w_arch=self.w_arch,
+            task_bias=self.task_bias,
+            state_block_task_keys=self.state_block_task_keys,
+        )
         return data
 
 
