@@ -10,7 +10,15 @@ from gymnasium import spaces
 from toy_envs import TOY_ENV_ID, PointMassTasks
 
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
-from sb3_repmt.common.networks import EnsembleLinear, ObsKeys, check_observation_keys, ensemble_mlp
+from sb3_repmt.common.networks import (
+    BlockPhi,
+    EnsembleLinear,
+    ObsKeys,
+    block_columns,
+    check_observation_keys,
+    ensemble_mlp,
+    mlp,
+)
 from sb3_repmt.common.utils import resolve_policy_and_env
 
 # ----------------------------------------------------------------------------------------------
@@ -185,3 +193,31 @@ def test_ensemble_mlp_members_are_independent_mlps():
         assert th.allclose(out[k], expected, atol=1e-6)
     assert th.allclose(net(x.expand(3, 6, 5)), out, atol=1e-6)
     assert not th.allclose(linears[0].weight[0], linears[0].weight[1])
+
+
+def test_block_columns_locate_keys_in_the_flat_input():
+    space = PointMassTasks().observation_space  # state 4, task 2, reference 2
+    obs = {key: th.as_tensor(space[key].sample())[None] for key in space.spaces}
+    keys = ("state", "reference")
+    flat = ObsKeys(space, keys)(obs)
+    assert block_columns(space, keys, ("state",)) == [0, 1, 2, 3]
+    assert block_columns(space, keys, ("reference",)) == [4, 5]
+    assert th.equal(flat[:, block_columns(space, keys, ("reference",))], obs["reference"])
+    every_key = ObsKeys(space)(obs)  # None: every key, in the space's order
+    assert th.equal(every_key[:, block_columns(space, None, ("task",))], obs["task"])
+    with pytest.raises(ValueError, match="some of the keys phi sees"):
+        block_columns(space, keys, ("task",))
+    with pytest.raises(ValueError, match="some of the keys phi sees"):
+        block_columns(space, keys, ())
+
+
+def test_block_phi_concatenates_a_network_of_some_columns():
+    th.manual_seed(0)
+    main, block = mlp(5, 3, [8]), mlp(2, 4, [8])
+    phi = BlockPhi(main, block, [1, 4])
+    x = th.randn(6, 5)
+    out = phi(x)
+    assert out.shape == (6, 7)
+    assert th.equal(out[:, :3], main(x)) and th.equal(out[:, 3:], block(x[:, [1, 4]]))
+    members = BlockPhi(ensemble_mlp(2, 5, 3, [8]), ensemble_mlp(2, 2, 4, [8]), [0, 2])
+    assert members(x).shape == (2, 6, 7)

@@ -272,6 +272,84 @@ def test_without_task_bias():
     model.learn(80)
 
 
+# ----------------------------------------------------------------------------------------------
+# state_block_dim: a second phi block of the state alone, weighed by heads of task + reference
+# ----------------------------------------------------------------------------------------------
+
+BLOCK = dict(SMALL, state_block_dim=6)  # 10 features of (state, reference, a), 6 of (state, a)
+
+
+def test_state_block_sees_only_the_state_and_its_heads_the_reference():
+    model = small_model(policy_kwargs=BLOCK)
+    critic = model.critic
+    obs = batch_of_observations()
+    actions = th.rand(8, 2) * 2 - 1
+    other_reference = {**obs, "reference": obs["reference"] + 1.0}
+    other_state = {**obs, "state": obs["state"] + 1.0}
+    main, block = slice(0, 10), slice(10, 16)
+    with th.no_grad():
+        phi = critic.phi(obs, actions)
+        assert phi.shape == (2, 8, 16)
+        # each block LayerNorm'd on its own
+        assert th.allclose(phi[..., main].mean(dim=2), th.zeros(2, 8), atol=1e-5)
+        assert th.allclose(phi[..., block].mean(dim=2), th.zeros(2, 8), atol=1e-5)
+        phi_ref = critic.phi(other_reference, actions)
+        assert th.equal(phi_ref[..., block], phi[..., block])
+        assert not th.allclose(phi_ref[..., main], phi[..., main])
+        phi_state = critic.phi(other_state, actions)
+        assert not th.allclose(phi_state[..., block], phi[..., block])
+        phi_action = critic.phi(obs, -actions)
+        assert not th.allclose(phi_action[..., block], phi[..., block])
+        for (w, b), (w_ref, b_ref) in zip(critic.w(obs), critic.w(other_reference), strict=True):
+            assert th.equal(w[:, main], w_ref[:, main]) and th.equal(b, b_ref)
+            assert not th.allclose(w[:, block], w_ref[:, block])
+        # Q_i = <phi_i, [w_i(task), w_s,i(task, reference)]> + b_i(task)
+        for i, (q_i, head) in enumerate(zip(critic(obs, actions), critic.w_heads, strict=True)):
+            out = head.main.net(obs["task"])
+            w_s = head.block.net(th.cat([obs["task"], obs["reference"]], dim=1))
+            expected = (phi[i, :, main] * out[:, :-1]).sum(1) + (phi[i, :, block] * w_s).sum(1)
+            assert th.allclose(q_i[:, 0], expected + out[:, -1], atol=1e-6)
+
+
+def test_state_block_trains_and_stays_frozen_through_fine_tuning_save_and_load(tmp_path):
+    model = small_model(policy_kwargs=BLOCK)
+    model.learn(120)
+    model.save(tmp_path / "pretrained.zip")
+    loaded = RepMTSAC.load(tmp_path / "pretrained.zip", env=PointMassTasks())
+    assert loaded.policy.state_block_dim == 6
+    assert loaded.policy.state_block_keys == ("state",)
+    assert loaded.policy.state_block_task_keys == ("task", "reference")
+    before, after = model.policy.state_dict(), loaded.policy.state_dict()
+    assert all(th.equal(before[key], after[key]) for key in before)
+    phi = [p.detach().clone() for p in loaded.critic.phi_net.state_dict().values()]
+    heads = [p.detach().clone() for p in loaded.critic.w_heads.parameters()]
+    loaded.fine_tune(PointMassTasks(goals=[(0.3, -0.3)]), 150, learning_starts=50)
+    after = list(loaded.critic.phi_net.state_dict().values())
+    assert all(th.equal(a, b) for a, b in zip(phi, after, strict=True))
+    trained = loaded.critic.w_heads.parameters()
+    assert not all(th.equal(a, b) for a, b in zip(heads, trained, strict=True))
+    loaded.save(tmp_path / "finetuned.zip")
+    again = RepMTSAC.load(tmp_path / "finetuned.zip")
+    assert all(
+        th.equal(a, b) for a, b in zip(phi, again.critic.phi_net.state_dict().values(), strict=True)
+    )
+
+
+def test_state_block_bad_options_are_clear_errors():
+    with pytest.raises(ValueError, match=r"state_block_dim.*between 0 and 15"):
+        small_model(policy_kwargs=dict(SMALL, state_block_dim=16))
+    with pytest.raises(ValueError, match="state_block_dim"):
+        small_model(policy_kwargs=dict(SMALL, state_block_dim=-1))
+    with pytest.raises(ValueError, match=r"state_block_keys.*some of the observation keys"):
+        small_model(policy_kwargs=dict(BLOCK, state_block_keys=("task",)))
+    with pytest.raises(ValueError, match="state_block_task_keys"):
+        small_model(policy_kwargs=dict(BLOCK, state_block_task_keys=("goal",)))
+    model = small_model(policy_kwargs=BLOCK)
+    model.learn(80)
+    with pytest.raises(ValueError, match="closed-form head fit needs one linear output layer"):
+        model.fit_task_heads()
+
+
 def test_mu_is_bounded():
     model = small_model()
     with th.no_grad():
