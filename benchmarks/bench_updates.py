@@ -19,6 +19,8 @@ times owes to the arithmetic of the networks and what to the per-operation overh
   (``shared_phi_layers``); only the output layer and its LayerNorm are per critic.
 - "RepMT-hiddenLN": RepMTSAC with a LayerNorm in each hidden layer of phi
   (``phi_hidden_layer_norm``).
+- "RepMT-stateblock": RepMTSAC with half of phi's features a second phi block of the state and
+  the action alone, weighed by heads of task + reference (``state_block_dim``).
 - "RepMT-one" / "RepMT-all": RepMTSAC whose contrastive loss fits one of the twin phis per
   update, in turn, or both at every update (``contrastive_members``).
 - TQC and CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation
@@ -33,6 +35,7 @@ times owes to the arithmetic of the networks and what to the per-operation overh
 """
 
 import argparse
+import inspect
 import statistics
 import time
 from typing import Any
@@ -47,7 +50,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
 
-from sb3_repmt import CTRLSAC, RepMTSAC
+from sb3_repmt import CTRLSAC, RepMTPolicy, RepMTSAC
 
 PREVIOUS_KEYS: dict[str, tuple[str, ...]] = dict(
     state_keys=("state",), task_keys=("task", "reference")
@@ -135,6 +138,9 @@ def main() -> None:
         repmt_kwargs["w_arch"] = args.w_arch
     if args.mu_arch is not None:
         repmt_kwargs["mu_arch"] = args.mu_arch
+    # half of phi's features as a second block of the state alone (state_block_dim)
+    default_dim = inspect.signature(RepMTPolicy).parameters["feature_dim"].default
+    feature_dim = default_dim if args.feature_dim is None else args.feature_dim
     env = QuadSizedEnv()
     common = dict(buffer_size=10_000, batch_size=args.batch_size, seed=0, device=args.device)
     sac_fused = dict(net_arch=args.net_arch, optimizer_kwargs=dict(fused=True))
@@ -161,6 +167,12 @@ def main() -> None:
             "RepMTPolicy",
             env,
             policy_kwargs={**repmt_kwargs, **PREVIOUS_KEYS},
+            **common,
+        ),
+        "RepMT-stateblock": RepMTSAC(
+            "RepMTPolicy",
+            env,
+            policy_kwargs={**repmt_kwargs, "state_block_dim": feature_dim // 2},
             **common,
         ),
         "RepMT-lastlayer": RepMTSAC(
