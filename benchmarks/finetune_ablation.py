@@ -39,6 +39,10 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   replay actions by their TD targets (observed reward, then the target critics' value) instead of
   the critics' value of the action (``benchmarks/advantage_probe.py``: the latter does not rank
   the policy's own actions on the OOD tasks);
+- ``shipped_q_adv``: ``shipped`` with ``awac_advantage="q"`` (RepMT-SAC's default before
+  2026-12-18): the AWAC weights rank the replay actions by the critics' Q(s, a), which needs a
+  critic that orders actions on the new tasks (``state_block_dim``:
+  ``docs/results/state_block_150k/``);
 - ``shipped_nstep``: ``shipped`` with an n-step fine-tuning buffer (``--n-steps``, default 5):
   n-step TD targets for the heads, the AWAC advantage as shipped;
 - ``shipped_nstep_target_adv``: both: AWAC weights from n observed rewards, then the critic.
@@ -93,6 +97,7 @@ VARIANTS = (
     "shipped_low_lr",
     "shipped_unfrozen",
     "shipped_target_adv",
+    "shipped_q_adv",
     "shipped_nstep",
     "shipped_nstep_target_adv",
     "awac_t01_target",
@@ -169,6 +174,8 @@ def variant_overrides(
         overrides["freeze"] = False
     if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
         overrides["awac_advantage"] = "target"
+    if variant == "shipped_q_adv":
+        overrides["awac_advantage"] = "q"
     if variant in ("shipped_nstep", "shipped_nstep_target_adv"):
         overrides["n_steps"] = n_steps
     if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):
