@@ -251,7 +251,9 @@ class RepMTPolicy(RepresentationSACPolicy):
         ``state_block_task_keys`` (0, the default: none). The first block (phi of
         ``state_keys``, heads of ``task_keys``) transfers the pretrained values to new
         references; a phi of the state alone keeps its ranking of actions on them
-        (``docs/results/advantage_probe/``). The closed-form head fit needs one block
+        (``docs/results/advantage_probe/``). Screened in ``docs/results/state_block_150k/``
+        (better ranking in every seed, one seed of three transferred worse zero-shot): an
+        option, not the default. The closed-form head fit needs one block
     :param state_block_keys: the observation keys of the second block, some of ``state_keys``
     :param state_block_task_keys: the observation keys of the second block's heads
     """
