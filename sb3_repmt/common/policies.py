@@ -270,9 +270,6 @@ class RepresentationSACPolicy(SACPolicy):
         the critics share (0, the default: none)
     :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
         (False, the default: only phi's output is LayerNorm'd)
-    :param state_block_dim: how many of phi's ``feature_dim`` features are a second network
-        that sees only ``state_block_keys`` and the action (0, the default: phi is one network)
-    :param state_block_keys: the observation keys of that second block, some of ``state_keys``
     """
 
     critic: RepresentationCritic
@@ -303,8 +300,6 @@ class RepresentationSACPolicy(SACPolicy):
         independent_phi: bool = False,
         shared_phi_layers: int = 0,
         phi_hidden_layer_norm: bool = False,
-        state_block_dim: int = 0,
-        state_block_keys: Sequence[str] = ("state",),
     ):
         # Set before SACPolicy.__init__, which builds the networks (make_critic, _build).
         owner = type(self).__name__
@@ -317,8 +312,8 @@ class RepresentationSACPolicy(SACPolicy):
         )
         if mu_arch is not None:
             mu_arch = check_widths(f"{owner}: policy_kwargs['mu_arch']", mu_arch)
+        self.feature_dim = feature_dim  # before the check, which may compare with it
         self.state_keys = self._check_observation_space(observation_space, state_keys)
-        self.feature_dim = feature_dim
         self.independent_phi = bool(independent_phi)
         self.phi_hidden_layer_norm = bool(phi_hidden_layer_norm)
         self.phi_arch = list(get_actor_critic_arch(net_arch)[1])
@@ -334,32 +329,6 @@ class RepresentationSACPolicy(SACPolicy):
                 f"got {shared_phi_layers}"
             )
         self.mu_arch = list(self.phi_arch if mu_arch is None else mu_arch)
-        self.state_block_dim = check_int(
-            f"{owner}: policy_kwargs['state_block_dim']", state_block_dim, 0
-        )
-        if self.state_block_dim >= feature_dim:
-            raise ValueError(
-                f"{owner}: policy_kwargs['state_block_dim'] is the part of feature_dim "
-                f"({feature_dim}) given to phi's second block, so it must be between 0 and "
-                f"{feature_dim - 1}; got {state_block_dim}"
-            )
-        if isinstance(state_block_keys, str):
-            state_block_keys = (state_block_keys,)
-        self.state_block_keys = tuple(state_block_keys)
-        if self.state_block_dim:
-            phi_keys = self.state_keys
-            if phi_keys is None and isinstance(observation_space, spaces.Dict):
-                phi_keys = tuple(observation_space.spaces)
-            if (
-                phi_keys is None
-                or not self.state_block_keys
-                or any(key not in phi_keys for key in self.state_block_keys)
-            ):
-                raise ValueError(
-                    f"{owner}: policy_kwargs['state_block_keys'] must name some of the "
-                    f"observation keys phi sees ({phi_keys}) for its second block; got "
-                    f"{self.state_block_keys}"
-                )
         if features_extractor_class is None:
             is_dict = isinstance(observation_space, spaces.Dict)
             features_extractor_class = CombinedExtractor if is_dict else FlattenExtractor
@@ -447,10 +416,6 @@ class RepresentationSACPolicy(SACPolicy):
             shared_phi_layers=self.shared_phi_layers,
             phi_hidden_layer_norm=self.phi_hidden_layer_norm,
         )
-        if self.state_block_dim:
-            data.update(
-                state_block_dim=self.state_block_dim, state_block_keys=self.state_block_keys
-            )
         return data
 
     def _critic_kwargs(self) -> dict[str, Any]:
@@ -466,12 +431,6 @@ class RepresentationSACPolicy(SACPolicy):
             independent_phi=self.independent_phi,
             shared_phi_layers=self.shared_phi_layers,
             phi_hidden_layer_norm=self.phi_hidden_layer_norm,
-            # only for a critic that has a second phi block (CTRL-SAC's does not take these)
-            **(
-                dict(state_block_dim=self.state_block_dim, state_block_keys=self.state_block_keys)
-                if self.state_block_dim
-                else {}
-            ),
         )
 
     def representation_modules(self) -> list[nn.Module]:

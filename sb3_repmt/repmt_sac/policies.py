@@ -11,7 +11,7 @@ from torch import nn
 
 from sb3_repmt.common.networks import ObsKeys, check_observation_keys, last_linear, mlp
 from sb3_repmt.common.policies import RepresentationCritic, RepresentationSACPolicy, TaskWeights
-from sb3_repmt.common.utils import check_widths
+from sb3_repmt.common.utils import check_int, check_widths
 
 # phi and mu see the vehicle state and the reference window (the tracking error), the heads only
 # the task descriptor, so that with phi frozen Q is linear in a task-level w(tau) (Algorithm 2).
@@ -291,11 +291,13 @@ class RepMTPolicy(RepresentationSACPolicy):
         state_block_keys: Sequence[str] = ("state",),
         state_block_task_keys: Sequence[str] = ("task", "reference"),
     ):
-        # Set before the base class builds the networks.
+        # Set before the base class builds the networks (checked in _check_observation_space).
         self.task_keys = tuple(task_keys)
-        if isinstance(state_block_task_keys, str):
-            state_block_task_keys = (state_block_task_keys,)
-        self.state_block_task_keys = tuple(state_block_task_keys)
+        self.state_block_dim = check_int(
+            "RepMTPolicy: policy_kwargs['state_block_dim']", state_block_dim, 0
+        )
+        self.state_block_keys = state_block_keys
+        self.state_block_task_keys = state_block_task_keys
         if w_arch is not None:
             w_arch = check_widths(f"{type(self).__name__}: policy_kwargs['w_arch']", w_arch)
         self.w_arch = w_arch
@@ -322,8 +324,6 @@ class RepMTPolicy(RepresentationSACPolicy):
             independent_phi=independent_phi,
             shared_phi_layers=shared_phi_layers,
             phi_hidden_layer_norm=phi_hidden_layer_norm,
-            state_block_dim=state_block_dim,
-            state_block_keys=state_block_keys,
         )
 
     def _check_observation_space(
@@ -343,10 +343,28 @@ class RepMTPolicy(RepresentationSACPolicy):
         self.task_keys = check_observation_keys(
             observation_space, self.task_keys, "task_keys", "RepMTPolicy"
         )
+        state_keys = check_observation_keys(
+            observation_space, state_keys, "state_keys", "RepMTPolicy"
+        )
+        if self.state_block_dim >= self.feature_dim:
+            raise ValueError(
+                "RepMTPolicy: policy_kwargs['state_block_dim'] is the part of feature_dim "
+                f"({self.feature_dim}) given to phi's second block, so it must be between 0 and "
+                f"{self.feature_dim - 1}; got {self.state_block_dim}"
+            )
+        keys = self.state_block_keys
+        self.state_block_keys = (keys,) if isinstance(keys, str) else tuple(keys)
+        if self.state_block_dim and (
+            not self.state_block_keys or any(key not in state_keys for key in self.state_block_keys)
+        ):
+            raise ValueError(
+                "RepMTPolicy: policy_kwargs['state_block_keys'] must name some of the observation "
+                f"keys phi sees ({state_keys}) for its second block; got {self.state_block_keys}"
+            )
         self.state_block_task_keys = check_observation_keys(
             observation_space, self.state_block_task_keys, "state_block_task_keys", "RepMTPolicy"
         )
-        return check_observation_keys(observation_space, state_keys, "state_keys", "RepMTPolicy")
+        return state_keys
 
     def default_w_arch(self) -> list[int]:
         # Small on purpose: the heads run three times per update (TD, target, actor loss).
@@ -358,6 +376,8 @@ class RepMTPolicy(RepresentationSACPolicy):
             task_keys=self.task_keys,
             w_arch=self.default_w_arch() if self.w_arch is None else self.w_arch,
             task_bias=self.task_bias,
+            state_block_dim=self.state_block_dim,
+            state_block_keys=self.state_block_keys,
             state_block_task_keys=self.state_block_task_keys,
         ).to(self.device)
 
@@ -367,6 +387,8 @@ class RepMTPolicy(RepresentationSACPolicy):
             task_keys=self.task_keys,
             w_arch=self.w_arch,
             task_bias=self.task_bias,
+            state_block_dim=self.state_block_dim,
+            state_block_keys=self.state_block_keys,
             state_block_task_keys=self.state_block_task_keys,
         )
         return data
