@@ -43,6 +43,9 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   2026-12-18): the AWAC weights rank the replay actions by the critics' Q(s, a), which needs a
   critic that orders actions on the new tasks (``state_block_dim``:
   ``docs/results/state_block_150k/``);
+- ``shipped_q_adv_t003``: ``shipped_q_adv`` at AWAC temperature 0.03 instead of the fine-tuning
+  yaml's (0.1): sharper weights on the critic's advantages, which the two-block critic makes safe
+  to follow but flat;
 - ``shipped_nstep``: ``shipped`` with an n-step fine-tuning buffer (``--n-steps``, default 5):
   n-step TD targets for the heads, the AWAC advantage as shipped;
 - ``shipped_nstep_target_adv``: both: AWAC weights from n observed rewards, then the critic.
@@ -98,6 +101,7 @@ VARIANTS = (
     "shipped_unfrozen",
     "shipped_target_adv",
     "shipped_q_adv",
+    "shipped_q_adv_t003",
     "shipped_nstep",
     "shipped_nstep_target_adv",
     "awac_t01_target",
@@ -174,8 +178,10 @@ def variant_overrides(
         overrides["freeze"] = False
     if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
         overrides["awac_advantage"] = "target"
-    if variant == "shipped_q_adv":
+    if variant in ("shipped_q_adv", "shipped_q_adv_t003"):
         overrides["awac_advantage"] = "q"
+    if variant == "shipped_q_adv_t003":
+        overrides["awac_temperature"] = 0.03
     if variant in ("shipped_nstep", "shipped_nstep_target_adv"):
         overrides["n_steps"] = n_steps
     if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):

@@ -44,6 +44,10 @@ def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
     assert finetune_ablation.variant_overrides("shipped_target_adv", "ctrl_sac") == {
         "awac_advantage": "target"
     }
+    assert finetune_ablation.variant_overrides("shipped_q_adv_t003", "repmt_sac") == {
+        "awac_advantage": "q",
+        "awac_temperature": 0.03,
+    }
     assert finetune_ablation.variant_overrides("low_lr", "repmt_sac", low_lr=3e-5) == {
         "actor_loss": "sac",
         "fit_heads": False,
