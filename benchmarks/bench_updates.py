@@ -1,14 +1,16 @@
 """Gradient updates per second of RepMTSAC, CTRLSAC, SB3's SAC, TQC and CrossQ, in one run.
 
-The algorithms get the same hidden widths and batch size, and a replay buffer of random
-transitions on a Dict space of the sizes of MultiTaskQuad-v0 (state 13, task 7, reference 60,
-action 4), so the environment is not needed. Each repeat times ``model.train(gradient_steps=K)``
-for every algorithm in turn (interleaved, so drifts of a shared machine hit all alike); the table
-gives the median over repeats of the wall time per update and its ratio to SAC, and the same for
-the process CPU time (less sensitive to other processes on a shared machine), and the floating
-point operations of one update counted by ``torch.utils.flop_counter`` (matrix products, which
-are most of the work at these widths; the same on every machine, so it tells what a ratio of
-times owes to the arithmetic of the networks and what to the per-operation overhead).
+The algorithms get the same hidden widths and batch size, and a replay buffer of random transitions
+on a Dict space of the sizes of MultiTaskQuad-v0 (state 13, task 7, reference 60, action 4), so the
+environment is not needed. The task key holds one of the three one-hot source tasks, as in
+pretraining (``--tasks random``: a random vector per transition, as in the runs before 2026-12-21,
+which every table up to that date measured). Each repeat times ``model.train(gradient_steps=K)`` for
+every algorithm in turn (interleaved, so drifts of a shared machine hit all alike); the table gives
+the median over repeats of the wall time per update and its ratio to SAC, and the same for the
+process CPU time (less sensitive to other processes on a shared machine), and the floating point
+operations of one update counted by ``torch.utils.flop_counter`` (matrix products, which are most of
+the work at these widths; the same on every machine, so it tells what a ratio of times owes to the
+arithmetic of the networks and what to the per-operation overhead).
 
 - "SAC-fused": SB3's SAC with the fused Adam that RepMTSAC and CTRLSAC use by default.
 - "RepMT-shared": RepMTSAC with one phi shared by the twin critics.
@@ -21,6 +23,8 @@ times owes to the arithmetic of the networks and what to the per-operation overh
   (``phi_hidden_layer_norm``).
 - "RepMT-stateblock": RepMTSAC with half of phi's features a second phi block of the state and
   the action alone, weighed by heads of task + reference (``state_block_dim``).
+- "RepMT-everyrow": RepMTSAC whose heads run on every row of the batch instead of once per
+  distinct task (``unique_task_heads=False``, the only way before 2026-12-21).
 - "RepMT-one" / "RepMT-all": RepMTSAC whose contrastive loss fits one of the twin phis per
   update, in turn, or both at every update (``contrastive_members``).
 - TQC and CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation
@@ -75,19 +79,30 @@ class QuadSizedEnv(gym.Env):
         return self.observation_space.sample(), 0.5, False, False, {}
 
 
-def fill_buffer(model: BaseAlgorithm, n: int, rng: np.random.Generator) -> None:
+SOURCE_TASKS = 3
+
+
+def fill_buffer(
+    model: BaseAlgorithm, n: int, rng: np.random.Generator, tasks: str = "source"
+) -> None:
+    """``n`` random transitions; the task key one of ``SOURCE_TASKS`` one-hot vectors (kept
+    from a transition to its next observation), or random (``tasks="random"``)."""
     obs_space = model.observation_space
 
-    def sample() -> Any:
+    def sample(task: np.ndarray) -> Any:
         if isinstance(obs_space, spaces.Dict):
-            return {
+            obs = {
                 k: rng.standard_normal((1, *s.shape)).astype(np.float32)
                 for k, s in obs_space.items()
             }
+            if tasks == "source":
+                obs["task"] = task
+            return obs
         return rng.standard_normal((1, *obs_space.shape)).astype(np.float32)
 
     for _ in range(n):
-        obs, next_obs = sample(), sample()
+        task = np.eye(7, dtype=np.float32)[rng.integers(SOURCE_TASKS)][None]
+        obs, next_obs = sample(task), sample(task)
         action = rng.uniform(-1, 1, (1, 4)).astype(np.float32)
         model.replay_buffer.add(obs, next_obs, action, rng.uniform(0, 1, 1), np.zeros(1), [{}])  # type: ignore[union-attr]
 
@@ -122,6 +137,12 @@ def main() -> None:
     parser.add_argument(
         "--only", nargs="+", default=None, help="time only these rows (SAC is always timed)"
     )
+    parser.add_argument(
+        "--tasks",
+        choices=("source", "random"),
+        default="source",
+        help="the task key of the transitions: one of 3 one-hot tasks (default) or random",
+    )
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--steps", type=int, default=50, help="gradient steps per timing")
     parser.add_argument("--repeats", type=int, default=7)
@@ -148,6 +169,12 @@ def main() -> None:
         "SAC": SAC("MultiInputPolicy", env, policy_kwargs=dict(net_arch=args.net_arch), **common),
         "SAC-fused": SAC("MultiInputPolicy", env, policy_kwargs=sac_fused, **common),
         "RepMTSAC": RepMTSAC("RepMTPolicy", env, policy_kwargs=repmt_kwargs, **common),
+        "RepMT-everyrow": RepMTSAC(
+            "RepMTPolicy",
+            env,
+            policy_kwargs={**repmt_kwargs, "unique_task_heads": False},
+            **common,
+        ),
         "RepMT-hiddenLN": RepMTSAC(
             "RepMTPolicy",
             env,
@@ -203,7 +230,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     for model in models.values():
         model.set_logger(Logger(folder=None, output_formats=[]))
-        fill_buffer(model, 5_000, rng)
+        fill_buffer(model, 5_000, rng, args.tasks)
         model.train(gradient_steps=5, batch_size=args.batch_size)  # warm-up
 
     flops = {name: update_flops(model, args.batch_size) for name, model in models.items()}
@@ -219,7 +246,8 @@ def main() -> None:
     print(
         f"net_arch={args.net_arch} feature_dim={args.feature_dim or 'default'} "
         f"w_arch={args.w_arch or 'default'} mu_arch={args.mu_arch or 'default'} "
-        f"batch_size={args.batch_size} threads={args.threads} device={args.device} "
+        f"batch_size={args.batch_size} tasks={args.tasks} threads={args.threads} "
+        f"device={args.device} "
         f"steps={args.steps} repeats={args.repeats}"
     )
     print(

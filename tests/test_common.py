@@ -18,6 +18,7 @@ from sb3_repmt.common.networks import (
     check_observation_keys,
     ensemble_mlp,
     mlp,
+    unique_rows,
 )
 from sb3_repmt.common.utils import resolve_policy_and_env
 
@@ -221,3 +222,33 @@ def test_block_phi_concatenates_a_network_of_some_columns():
     assert th.equal(out[:, :3], main(x)) and th.equal(out[:, 3:], block(x[:, [1, 4]]))
     members = BlockPhi(ensemble_mlp(2, 5, 3, [8]), ensemble_mlp(2, 2, 4, [8]), [0, 2])
     assert members(x).shape == (2, 6, 7)
+
+
+# ----------------------------------------------------------------------------------------------
+# unique_rows
+# ----------------------------------------------------------------------------------------------
+
+
+def test_unique_rows_finds_each_distinct_row_once():
+    tasks = th.eye(7)[th.tensor([2, 0, 2, 2, 1, 0, 2, 1])]
+    rows, inverse = unique_rows(tasks)
+    assert inverse is not None and rows.shape == (3, 7)
+    assert th.equal(rows.index_select(0, inverse), tasks)
+    assert len({tuple(r.tolist()) for r in rows}) == 3
+    # rows that differ in one coordinate only stay apart
+    close = th.tensor([[0.5, 0.25], [0.5, 0.25 + 1e-7], [0.5, 0.25], [0.5, 0.25 + 1e-7]])
+    rows, inverse = unique_rows(close)
+    assert inverse is not None and rows.shape == (2, 2)
+    assert th.equal(rows.index_select(0, inverse), close)
+
+
+def test_unique_rows_returns_the_batch_when_there_is_nothing_to_gain_or_keys_collide():
+    distinct = th.randn(16, 7)
+    rows, inverse = unique_rows(distinct)
+    assert inverse is None and rows is distinct
+    # The projection weights are 1 and 2 for two columns: [2, 0] and [0, 1] project alike.
+    colliding = th.tensor([[2.0, 0.0], [0.0, 1.0]] * 4)
+    rows, inverse = unique_rows(colliding)
+    assert inverse is None and rows is colliding
+    single = th.ones(1, 3)
+    assert unique_rows(single)[1] is None

@@ -273,6 +273,42 @@ def test_without_task_bias():
 
 
 # ----------------------------------------------------------------------------------------------
+# unique_task_heads: the heads run once per distinct task of the batch
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("policy_kwargs", [SMALL, dict(SMALL, state_block_dim=6)])
+def test_unique_task_heads_give_the_values_and_gradients_of_every_row(policy_kwargs):
+    on = small_model(policy_kwargs=policy_kwargs)
+    off = small_model(policy_kwargs=dict(policy_kwargs, unique_task_heads=False))
+    off.critic.load_state_dict(on.critic.state_dict())
+    obs = batch_of_observations(12)
+    obs["task"] = obs["task"][th.tensor([0, 1, 2] * 4)]  # three tasks, each four times
+    actions = th.rand(12, 2) * 2 - 1
+    values, grads = [], []
+    for model in (on, off):
+        model.critic.zero_grad()
+        q = model.critic(obs, actions)
+        sum(q_i.square().sum() for q_i in q).backward()
+        values.append(th.cat(q, dim=1).detach())
+        grads.append([p.grad.clone() for p in model.critic.w_heads.parameters()])
+    assert th.allclose(values[0], values[1], atol=1e-6)
+    for g_on, g_off in zip(*grads, strict=True):
+        assert th.allclose(g_on, g_off, atol=1e-5)
+    assert g_on.abs().sum() > 0
+    assert on.policy.unique_task_heads and not off.policy.unique_task_heads
+
+
+def test_unique_task_heads_is_saved_and_old_models_load_with_it(tmp_path):
+    model = small_model(policy_kwargs=dict(SMALL, unique_task_heads=False))
+    model.save(tmp_path / "off.zip")
+    assert RepMTSAC.load(tmp_path / "off.zip").policy.unique_task_heads is False
+    data = RepMTSAC("RepMTPolicy", PointMassTasks()).policy._get_constructor_parameters()
+    data.pop("unique_task_heads")  # a model saved before the option existed
+    assert RepMTPolicy(**data).unique_task_heads is True
+
+
+# ----------------------------------------------------------------------------------------------
 # state_block_dim: a second phi block of the state alone, weighed by heads of task + reference
 # ----------------------------------------------------------------------------------------------
 

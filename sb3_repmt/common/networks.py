@@ -273,3 +273,32 @@ class BlockPhi(nn.Module):
 
     def forward(self, x: th.Tensor) -> th.Tensor:
         return th.cat([self.main(x), self.block(x.index_select(-1, self.columns))], dim=-1)
+
+
+def unique_rows(x: th.Tensor, max_fraction: float = 0.5) -> tuple[th.Tensor, th.Tensor | None]:
+    """
+    The distinct rows of a batch, so that a network of them runs once per distinct row.
+
+    A multi-task batch repeats a few task descriptors (MultiTaskQuad-v0's source set has three),
+    and a network of the task alone then computes the same rows many times. Rows are told apart
+    by a projection on a fixed vector (one 1-d ``unique``, much faster on CPU than
+    ``th.unique(dim=0)``), and the result is checked exactly, so two different rows are never
+    merged: if the projections collide, or more than ``max_fraction`` of the rows are distinct,
+    there is nothing to gain and ``(x, None)`` is returned.
+
+    :param x: a batch of shape (B, n)
+    :param max_fraction: the largest share of distinct rows for which the rows are deduplicated
+    :return: ``(rows, inverse)`` with ``rows[inverse]`` equal to ``x``, or ``(x, None)``
+    """
+    if x.dim() != 2 or x.shape[0] < 2:
+        return x, None
+    weights = th.linspace(1.0, 2.0, x.shape[1], dtype=th.float64, device=x.device)
+    keys, inverse = th.unique(x.detach().double() @ weights, return_inverse=True)
+    if keys.shape[0] > max_fraction * x.shape[0]:
+        return x, None
+    first = th.empty(keys.shape[0], dtype=th.long, device=x.device)
+    first.scatter_(0, inverse, th.arange(x.shape[0], device=x.device))
+    rows = x.index_select(0, first)
+    if not th.equal(rows.index_select(0, inverse), x):  # a collision of the projections
+        return x, None
+    return rows, inverse

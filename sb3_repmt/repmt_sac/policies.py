@@ -9,7 +9,13 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_repmt.common.networks import ObsKeys, check_observation_keys, last_linear, mlp
+from sb3_repmt.common.networks import (
+    ObsKeys,
+    check_observation_keys,
+    last_linear,
+    mlp,
+    unique_rows,
+)
 from sb3_repmt.common.policies import RepresentationCritic, RepresentationSACPolicy, TaskWeights
 from sb3_repmt.common.utils import check_int, check_widths
 
@@ -112,6 +118,9 @@ class RepMTCritic(RepresentationCritic):
         action, weighed by heads of ``state_block_task_keys``); 0: none
     :param state_block_keys: the observation keys of phi's second block
     :param state_block_task_keys: the observation keys of the heads of phi's second block
+    :param unique_task_heads: run the heads of ``task_keys`` once per distinct task of a batch
+        (:func:`~sb3_repmt.common.networks.unique_rows`) and copy their output to its rows: the
+        same values and gradients, less work when the batch repeats a few tasks
     """
 
     def __init__(
@@ -132,6 +141,7 @@ class RepMTCritic(RepresentationCritic):
         state_block_dim: int = 0,
         state_block_keys: Sequence[str] = ("state",),
         state_block_task_keys: Sequence[str] = ("task", "reference"),
+        unique_task_heads: bool = True,
     ):
         super().__init__(
             observation_space,
@@ -148,6 +158,7 @@ class RepMTCritic(RepresentationCritic):
             state_block_keys,
         )
         self.task_input = ObsKeys(observation_space, task_keys)
+        self.unique_task_heads = unique_task_heads
         self.w_heads: nn.ModuleList
         if state_block_dim:
             self.block_task_input = ObsKeys(observation_space, state_block_task_keys)
@@ -171,10 +182,23 @@ class RepMTCritic(RepresentationCritic):
 
     def w(self, obs: PyTorchObs) -> TaskWeights:
         tau = self.task_input(obs)
+        inverse = None
+        if self.unique_task_heads:
+            tau, inverse = unique_rows(tau)
+
+        def rows(x: th.Tensor) -> th.Tensor:
+            """A head's output for its distinct tasks, copied to each row of the batch."""
+            return x if inverse is None else x.index_select(0, inverse)
+
         if self.state_block_dim:
             block_input = self.block_task_input(obs)
-            return [w_head(tau, block_input) for w_head in self.w_heads]
-        return [w_head(tau) for w_head in self.w_heads]
+            weights = []
+            for w_head in self.w_heads:
+                w_main, b = w_head.main(tau)
+                w_block, _ = w_head.block(block_input)
+                weights.append((th.cat([rows(w_main), w_block], dim=1), rows(b)))
+            return weights
+        return [(rows(w_i), rows(b_i)) for w_i, b_i in (w_head(tau) for w_head in self.w_heads)]
 
     def head_has_bias(self, i: int) -> bool:
         return self.w_heads[i].task_bias
@@ -256,6 +280,10 @@ class RepMTPolicy(RepresentationSACPolicy):
         option, not the default. The closed-form head fit needs one block
     :param state_block_keys: the observation keys of the second block, some of ``state_keys``
     :param state_block_task_keys: the observation keys of the second block's heads
+    :param unique_task_heads: compute the heads of ``task_keys`` once per distinct task of a
+        batch (True, the default): the same values and gradients, and at the shipped widths
+        about a sixth less arithmetic per update when the batch repeats a few tasks (the three
+        source tasks of MultiTaskQuad-v0); False computes them on every row
     """
 
     critic: RepMTCritic
@@ -290,6 +318,7 @@ class RepMTPolicy(RepresentationSACPolicy):
         state_block_dim: int = 0,
         state_block_keys: Sequence[str] = ("state",),
         state_block_task_keys: Sequence[str] = ("task", "reference"),
+        unique_task_heads: bool = True,
     ):
         # Set before the base class builds the networks (checked in _check_observation_space).
         self.task_keys = tuple(task_keys)
@@ -302,6 +331,7 @@ class RepMTPolicy(RepresentationSACPolicy):
             w_arch = check_widths(f"{type(self).__name__}: policy_kwargs['w_arch']", w_arch)
         self.w_arch = w_arch
         self.task_bias = task_bias
+        self.unique_task_heads = bool(unique_task_heads)
         super().__init__(
             observation_space,
             action_space,
@@ -379,6 +409,7 @@ class RepMTPolicy(RepresentationSACPolicy):
             state_block_dim=self.state_block_dim,
             state_block_keys=self.state_block_keys,
             state_block_task_keys=self.state_block_task_keys,
+            unique_task_heads=self.unique_task_heads,
         ).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -390,6 +421,7 @@ class RepMTPolicy(RepresentationSACPolicy):
             state_block_dim=self.state_block_dim,
             state_block_keys=self.state_block_keys,
             state_block_task_keys=self.state_block_task_keys,
+            unique_task_heads=self.unique_task_heads,
         )
         return data
 
