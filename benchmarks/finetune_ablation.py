@@ -46,6 +46,10 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 - ``shipped_q_adv_t003``: ``shipped_q_adv`` at AWAC temperature 0.03 instead of the fine-tuning
   yaml's (0.1): sharper weights on the critic's advantages, which the two-block critic makes safe
   to follow but flat;
+- ``shipped_noise03``, ``shipped_q_adv_noise03``: ``shipped`` and ``shipped_q_adv`` with Gaussian
+  exploration noise of std 0.3 on the fine-tuning's actions (``fine_tune(action_noise=0.3)``, in
+  [-1, 1] units, the advantage probe's perturbation scale): replay actions that differ from the
+  nearly deterministic pretrained policy's, for the advantage weights to rank;
 - ``shipped_nstep``: ``shipped`` with an n-step fine-tuning buffer (``--n-steps``, default 5):
   n-step TD targets for the heads, the AWAC advantage as shipped;
 - ``shipped_nstep_target_adv``: both: AWAC weights from n observed rewards, then the critic.
@@ -102,6 +106,8 @@ VARIANTS = (
     "shipped_target_adv",
     "shipped_q_adv",
     "shipped_q_adv_t003",
+    "shipped_noise03",
+    "shipped_q_adv_noise03",
     "shipped_nstep",
     "shipped_nstep_target_adv",
     "awac_t01_target",
@@ -182,6 +188,10 @@ def variant_overrides(
         overrides["awac_advantage"] = "q"
     if variant == "shipped_q_adv_t003":
         overrides["awac_temperature"] = 0.03
+    if variant in ("shipped_noise03", "shipped_q_adv_noise03"):
+        overrides["action_noise"] = 0.3
+    if variant == "shipped_q_adv_noise03":
+        overrides["awac_advantage"] = "q"
     if variant in ("shipped_nstep", "shipped_nstep_target_adv"):
         overrides["n_steps"] = n_steps
     if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):

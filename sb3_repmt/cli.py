@@ -246,6 +246,16 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not 0.0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
+    return value
+
+
 def _task_sets(values: Sequence[str] | None) -> list[str]:
     names = list(values or ["source"])
     for name in names:
@@ -307,6 +317,8 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         options["awac_advantage"] = args.awac_advantage
     if args.n_steps is not None:
         options["n_steps"] = args.n_steps
+    if args.action_noise is not None:
+        options["action_noise"] = args.action_noise
     representation_only = ("actor_loss", "fit_heads", "awac_advantage")
     if not spec.has_representation and any(options.get(k) for k in representation_only):
         with_representation = [n for n, s in algorithms.ALGORITHMS.items() if s.has_representation]
@@ -654,6 +666,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="n-step returns in the fine-tuning buffer (default: the yaml's, else 1)",
+    )
+    p.add_argument(
+        "--action-noise",
+        type=_non_negative_float,
+        default=None,
+        metavar="STD",
+        help="Gaussian exploration noise of this std on the actions, in [-1, 1] units "
+        "(default: the yaml's, else none)",
     )
     p.add_argument(
         "--output", help="file or folder to save to (default: MODEL_finetuned_<set>.zip)"

@@ -246,6 +246,7 @@ FINE_TUNE_KEYS = (
     "critic_warmup_updates",
     "warmup",
     "learning_rate",
+    "action_noise",
 )
 # Entry keys that may hold an rl-zoo schedule string ("lin_<initial value>").
 _SCHEDULE_KEYS = ("learning_rate", "actor_learning_rate")

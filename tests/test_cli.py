@@ -101,10 +101,13 @@ def test_finetune_advantage_and_n_step_flags(trained, tmp_path, capsys, monkeypa
     monkeypatch.setattr(finetune, "fine_tune", recording)
     out = tmp_path / "nstep.zip"
     argv = ["finetune", str(trained["ctrl_sac"]), "-n", "150", "--learning-starts", "100"]
-    assert main([*argv, "--awac-advantage", "target", "--n-steps", "3", "--output", str(out)]) == 0
+    flags = ["--awac-advantage", "target", "--n-steps", "3", "--action-noise", "0.2"]
+    assert main([*argv, *flags, "--output", str(out)]) == 0
     assert seen["awac_advantage"] == "target" and seen["n_steps"] == 3
+    assert seen["action_noise"] == 0.2
     _, model = load_model(out)
-    assert model.awac_advantage == "q"  # the model's own setting is restored
+    assert model.awac_advantage == "q"  # the model's own settings are restored
+    assert model.action_noise is None
     assert main(["finetune", str(trained["sac"]), "--awac-advantage", "target", "-n", "10"]) == 2
     assert "apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
 
@@ -114,6 +117,10 @@ def test_negative_critic_warmup_is_refused(trained, capsys):
         main(["finetune", str(trained["sac"]), "--critic-warmup", "-1"])
     assert exit_info.value.code == 2
     assert "expected a non-negative integer" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["finetune", str(trained["sac"]), "--action-noise", "-0.5"])
+    assert exit_info.value.code == 2
+    assert "expected a non-negative number, got '-0.5'" in capsys.readouterr().err
 
 
 def test_user_tasks_finetune(trained, tmp_path):

@@ -223,3 +223,40 @@ def test_awac_advantage_option_is_used_during_fine_tuning_only():
         fine_tune(model, None, total_timesteps=10, awac_advantage="mc")
     with pytest.raises(ValueError, match="no representation critic"):
         fine_tune(make_sac(), None, total_timesteps=10, freeze=False, awac_advantage="target")
+
+
+def _deviation_from_policy(model) -> float:
+    """Mean |replay action - the policy's deterministic action| over the replay buffer."""
+    buffer = model.replay_buffer
+    n = buffer.size()
+    obs = {key: value[:n, 0] for key, value in buffer.observations.items()}
+    actions, _ = model.predict(obs, deterministic=True)
+    return float(np.abs(buffer.actions[:n, 0] - model.policy.scale_action(actions)).mean())
+
+
+def test_action_noise_widens_the_replay_actions_during_fine_tuning_only():
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    model = make_repmt()
+    model.learn(100)
+    with th.no_grad():  # a nearly deterministic policy (std ~5e-5), as a pretrained one is
+        model.actor.log_std.weight.zero_()
+        model.actor.log_std.bias.fill_(-10.0)
+    phi = _params(model.critic.phi_net)
+    record = Recorder(lambda m: m.action_noise)
+    # No update (the warm-up is the whole run): the policy that acted is the one we compare to.
+    fine_tune(model, None, total_timesteps=150, learning_starts=150)
+    quiet = _deviation_from_policy(model)
+    fine_tune(
+        model, None, total_timesteps=150, learning_starts=150, action_noise=0.5, callback=record
+    )
+    noisy = _deviation_from_policy(model)
+    assert quiet < 0.01 and noisy > 0.2, (quiet, noisy)
+    assert all(isinstance(noise, NormalActionNoise) for noise in record.seen)
+    assert np.allclose(record.seen[0]._sigma, 0.5) and model.action_noise is None
+    # With updates, the frozen representation stays bit-identical on this path too.
+    fine_tune(model, None, total_timesteps=120, learning_starts=60, action_noise=0.3)
+    assert not _changed(phi, model.critic.phi_net)
+    for bad in (-0.1, "0.3", True):
+        with pytest.raises(ValueError, match="action_noise"):
+            fine_tune(model, None, total_timesteps=10, action_noise=bad)

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from typing import Any, Literal, TypeVar
 
+import numpy as np
 from stable_baselines3.common.base_class import maybe_make_env
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
@@ -98,6 +100,7 @@ def fine_tune(
     awac_advantage: str | None = None,
     n_steps: int | None = None,
     learning_rate: float | Schedule | None = None,
+    action_noise: ActionNoise | float | None = None,
     callback: MaybeCallback = None,
     log_interval: int = 4,
     tb_log_name: str | None = None,
@@ -147,6 +150,12 @@ def fine_tune(
         model's are restored afterwards
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
+    :param action_noise: exploration noise added to the policy's actions while fine-tuning
+        (warm-up included), as SB3's ``action_noise``: an ``ActionNoise``, or a number, the std
+        of Gaussian noise in the policy's [-1, 1] action units (clipped to [-1, 1], as SB3
+        does). The replay actions then vary more than the pretrained policy's own (nearly
+        deterministic) ones, which is what an advantage-weighted actor step needs to rank.
+        None: the model's own ``action_noise`` (none by default); restored afterwards
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
     :param progress_bar: display a progress bar
     :return: the fine-tuned model
@@ -165,6 +174,15 @@ def fine_tune(
         )
     if learning_starts is not None:
         learning_starts = check_int("learning_starts", learning_starts, 0)
+    if action_noise is not None and not isinstance(action_noise, ActionNoise):
+        if isinstance(action_noise, bool) or not isinstance(action_noise, (int, float)):
+            raise ValueError(
+                "action_noise must be a stable_baselines3 ActionNoise or a number (the std of "
+                f"Gaussian noise in [-1, 1] action units), not {action_noise!r}"
+            )
+        std = check_float("action_noise", action_noise, 0.0)
+        action_dim = int(np.prod(model.action_space.shape))  # type: ignore[arg-type]
+        action_noise = NormalActionNoise(np.zeros(action_dim), np.full(action_dim, std))
     if learning_rate is not None and not callable(learning_rate):
         learning_rate = check_float("learning_rate", learning_rate, 0.0)
     if actor_loss is None:
@@ -232,6 +250,9 @@ def fine_tune(
         model.replay_buffer_class, model.replay_buffer_kwargs = saved_buffer
 
     saved_learning_starts = model.learning_starts
+    saved_action_noise = model.action_noise
+    if action_noise is not None:
+        model.action_noise = action_noise
     if learning_starts is not None:
         model.learning_starts = learning_starts
     saved_learning_rate = model.learning_rate
@@ -266,6 +287,7 @@ def fine_tune(
         )
     finally:
         model.learning_starts = saved_learning_starts
+        model.action_noise = saved_action_noise
         if learning_rate is not None:
             model.learning_rate = saved_learning_rate
             model._setup_lr_schedule()
