@@ -50,6 +50,8 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   exploration noise of std 0.3 on the fine-tuning's actions (``fine_tune(action_noise=0.3)``, in
   [-1, 1] units, the advantage probe's perturbation scale): replay actions that differ from the
   nearly deterministic pretrained policy's, for the advantage weights to rank;
+- ``shipped_noise005``, ``shipped_q_adv_noise005``: the same with noise of std 0.05 (0.3 on
+  every step crashed the fine-tuning's episodes within a few steps);
 - ``shipped_nstep``: ``shipped`` with an n-step fine-tuning buffer (``--n-steps``, default 5):
   n-step TD targets for the heads, the AWAC advantage as shipped;
 - ``shipped_nstep_target_adv``: both: AWAC weights from n observed rewards, then the critic.
@@ -108,6 +110,8 @@ VARIANTS = (
     "shipped_q_adv_t003",
     "shipped_noise03",
     "shipped_q_adv_noise03",
+    "shipped_noise005",
+    "shipped_q_adv_noise005",
     "shipped_nstep",
     "shipped_nstep_target_adv",
     "awac_t01_target",
@@ -188,9 +192,15 @@ def variant_overrides(
         overrides["awac_advantage"] = "q"
     if variant == "shipped_q_adv_t003":
         overrides["awac_temperature"] = 0.03
-    if variant in ("shipped_noise03", "shipped_q_adv_noise03"):
-        overrides["action_noise"] = 0.3
-    if variant == "shipped_q_adv_noise03":
+    noise = {
+        "shipped_noise03": 0.3,
+        "shipped_q_adv_noise03": 0.3,
+        "shipped_noise005": 0.05,
+        "shipped_q_adv_noise005": 0.05,
+    }
+    if variant in noise:
+        overrides["action_noise"] = noise[variant]
+    if variant in ("shipped_q_adv_noise03", "shipped_q_adv_noise005"):
         overrides["awac_advantage"] = "q"
     if variant in ("shipped_nstep", "shipped_nstep_target_adv"):
         overrides["n_steps"] = n_steps

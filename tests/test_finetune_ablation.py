@@ -54,6 +54,10 @@ def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
     assert finetune_ablation.variant_overrides("shipped_q_adv_noise03", "sac") == {
         "action_noise": 0.3
     }
+    assert finetune_ablation.variant_overrides("shipped_q_adv_noise005", "repmt_sac") == {
+        "action_noise": 0.05,
+        "awac_advantage": "q",
+    }
     assert finetune_ablation.variant_overrides("low_lr", "repmt_sac", low_lr=3e-5) == {
         "actor_loss": "sac",
         "fit_heads": False,
