@@ -148,14 +148,15 @@ def fine_tune(
         an ``actor_learning_rate`` (None: the model's own; a schedule of pretraining, such as a
         linear decay, restarts from its first value, since the step counter restarts); the
         model's are restored afterwards
-    :param callback: callback(s) called at every step, as in ``learn()``
-    :param log_interval: episodes between two logs, as in ``learn()``
     :param action_noise: exploration noise added to the policy's actions while fine-tuning
         (warm-up included), as SB3's ``action_noise``: an ``ActionNoise``, or a number, the std
         of Gaussian noise in the policy's [-1, 1] action units (clipped to [-1, 1], as SB3
         does). The replay actions then vary more than the pretrained policy's own (nearly
         deterministic) ones, which is what an advantage-weighted actor step needs to rank.
-        None: the model's own ``action_noise`` (none by default); restored afterwards
+        None: the model's own ``action_noise`` (none by default); restored afterwards. On
+        MultiTaskQuad it did not help: ``docs/results/state_block_150k/`` (follow-ups 3, 4)
+    :param callback: callback(s) called at every step, as in ``learn()``
+    :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
     :param progress_bar: display a progress bar
     :return: the fine-tuned model

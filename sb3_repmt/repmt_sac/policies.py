@@ -281,9 +281,11 @@ class RepMTPolicy(RepresentationSACPolicy):
     :param state_block_keys: the observation keys of the second block, some of ``state_keys``
     :param state_block_task_keys: the observation keys of the second block's heads
     :param unique_task_heads: compute the heads of ``task_keys`` once per distinct task of a
-        batch (True, the default): the same values and gradients, and at the shipped widths
-        about a sixth less arithmetic per update when the batch repeats a few tasks (the three
-        source tasks of MultiTaskQuad-v0); False computes them on every row
+        batch (True, the default): the same values and gradients up to float rounding, and less
+        work when the batch repeats a few tasks (the three source tasks of MultiTaskQuad-v0):
+        10% of an update's arithmetic at the shipped widths (its time: within the noise), 25% of
+        its time with heads of [256, 256]; False computes them on every row (the computation of
+        model files saved before the option)
     """
 
     critic: RepMTCritic
