@@ -590,6 +590,12 @@ def run_protocol(
             f"{len(runs) - len(todo)} of {len(runs)} runs already done; running {len(todo)} "
             f"with {config.workers} worker(s)"
         )
+        if not todo and isinstance(config.seeds, int) and not isinstance(config.seeds, bool):
+            n = config.seeds
+            log(
+                f"(seeds={n} is a number of seeds, 0..{n - 1}; for seed {n} alone give a list: "
+                f"--seeds {n}, on the command line, seeds=[{n}] in Python)"
+            )
         started = time.time()
         failures: dict[tuple[str, int], str] = {}
         try:

@@ -109,6 +109,8 @@ def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke):
     logs.clear()
     run_protocol(config, log=logs.append)
     assert "1 of 1 runs already done; running 0" in logs[0]
+    # seeds=1 done: a user who meant seed 1 is told how to say it
+    assert "seeds=1 is a number of seeds, 0..0; for seed 1 alone" in logs[1]
     assert (run_dir(config, "repmt_sac", 0) / "metrics.json").stat().st_mtime_ns == repmt_metrics
 
 
