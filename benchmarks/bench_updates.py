@@ -88,20 +88,24 @@ def fill_buffer(
     """``n`` random transitions; the task key one of ``SOURCE_TASKS`` one-hot vectors (kept
     from a transition to its next observation), or random (``tasks="random"``)."""
     obs_space = model.observation_space
+    one_hot = tasks == "source" and isinstance(obs_space, spaces.Dict)
 
-    def sample(task: np.ndarray) -> Any:
+    def sample(task: np.ndarray | None) -> Any:
         if isinstance(obs_space, spaces.Dict):
             obs = {
                 k: rng.standard_normal((1, *s.shape)).astype(np.float32)
                 for k, s in obs_space.items()
             }
-            if tasks == "source":
+            if task is not None:
                 obs["task"] = task
             return obs
         return rng.standard_normal((1, *obs_space.shape)).astype(np.float32)
 
     for _ in range(n):
-        task = np.eye(7, dtype=np.float32)[rng.integers(SOURCE_TASKS)][None]
+        task = None  # random (and, with --tasks random, the draws of the runs before 2026-12-21)
+        if one_hot:
+            task = np.eye(obs_space["task"].shape[0], dtype=np.float32)[rng.integers(SOURCE_TASKS)]
+            task = task[None]
         obs, next_obs = sample(task), sample(task)
         action = rng.uniform(-1, 1, (1, 4)).astype(np.float32)
         model.replay_buffer.add(obs, next_obs, action, rng.uniform(0, 1, 1), np.zeros(1), [{}])  # type: ignore[union-attr]

@@ -302,3 +302,9 @@ def unique_rows(x: th.Tensor, max_fraction: float = 0.5) -> tuple[th.Tensor, th.
     if not th.equal(rows.index_select(0, inverse), x):  # a collision of the projections
         return x, None
     return rows, inverse
+
+
+def expand_rows(x: th.Tensor, inverse: th.Tensor | None) -> th.Tensor:
+    """The rows of a network's output on :func:`unique_rows`, copied back to every row of the
+    batch (``x`` itself when ``inverse`` is None)."""
+    return x if inverse is None else x.index_select(0, inverse)

@@ -12,6 +12,7 @@ from torch import nn
 from sb3_repmt.common.networks import (
     ObsKeys,
     check_observation_keys,
+    expand_rows,
     last_linear,
     mlp,
     unique_rows,
@@ -90,10 +91,14 @@ class BlockTaskHead(nn.Module):
         self.main = TaskHead(task_dim, main_dim, net_arch, activation_fn, task_bias)
         self.block = TaskHead(block_input_dim, block_dim, net_arch, activation_fn, False)
 
-    def forward(self, tau: th.Tensor, block_input: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    def forward(
+        self, tau: th.Tensor, block_input: th.Tensor, inverse: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """``inverse``: when ``tau`` holds the distinct rows of the batch
+        (:func:`~sb3_repmt.common.networks.unique_rows`), their index for each row."""
         w_main, b = self.main(tau)
         w_block, _ = self.block(block_input)
-        return th.cat([w_main, w_block], dim=1), b
+        return th.cat([expand_rows(w_main, inverse), w_block], dim=1), expand_rows(b, inverse)
 
 
 class RepMTCritic(RepresentationCritic):
@@ -185,20 +190,11 @@ class RepMTCritic(RepresentationCritic):
         inverse = None
         if self.unique_task_heads:
             tau, inverse = unique_rows(tau)
-
-        def rows(x: th.Tensor) -> th.Tensor:
-            """A head's output for its distinct tasks, copied to each row of the batch."""
-            return x if inverse is None else x.index_select(0, inverse)
-
         if self.state_block_dim:
             block_input = self.block_task_input(obs)
-            weights = []
-            for w_head in self.w_heads:
-                w_main, b = w_head.main(tau)
-                w_block, _ = w_head.block(block_input)
-                weights.append((th.cat([rows(w_main), w_block], dim=1), rows(b)))
-            return weights
-        return [(rows(w_i), rows(b_i)) for w_i, b_i in (w_head(tau) for w_head in self.w_heads)]
+            return [w_head(tau, block_input, inverse) for w_head in self.w_heads]
+        heads = (w_head(tau) for w_head in self.w_heads)
+        return [(expand_rows(w_i, inverse), expand_rows(b_i, inverse)) for w_i, b_i in heads]
 
     def head_has_bias(self, i: int) -> bool:
         return self.w_heads[i].task_bias
