@@ -58,6 +58,12 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 - ``awac_t01_target``: RepMT-SAC's fine-tuning default written out, for any method: phi and mu
   frozen, AWAC at temperature ``--awac-temperature-low`` with ``awac_advantage="target"``, no
   head fit (for CTRL-SAC, whose fine-tuning yaml keeps the SAC step).
+- ``shipped_select4``: ``shipped`` with ``selection_episodes=4``: the deterministic policy flies
+  the same 4 episodes of the fine-tuning env (random OOD-family tasks, seeded apart from the
+  suite's and the validation tasks) before and after, and the fine-tuning is undone if they
+  earn less after; their env steps come out of the fine-tuning budget.
+- ``shipped_nstep_select4``: ``shipped_nstep_target_adv`` with the same selection (the n-step
+  recipe gained more but collapsed one run in ten at 250k: ``docs/results/advantage_probe/``).
 
 Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_TASKS`` tasks drawn
 from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
@@ -115,6 +121,8 @@ VARIANTS = (
     "shipped_nstep",
     "shipped_nstep_target_adv",
     "awac_t01_target",
+    "shipped_select4",
+    "shipped_nstep_select4",
 )
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
@@ -202,10 +210,14 @@ def variant_overrides(
         overrides["action_noise"] = noise[variant]
     if variant in ("shipped_q_adv_noise03", "shipped_q_adv_noise005"):
         overrides["awac_advantage"] = "q"
-    if variant in ("shipped_nstep", "shipped_nstep_target_adv"):
+    if variant in ("shipped_nstep", "shipped_nstep_target_adv", "shipped_nstep_select4"):
         overrides["n_steps"] = n_steps
+    if variant == "shipped_nstep_select4":
+        overrides["awac_advantage"] = "target"
     if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):
         overrides["learning_rate"] = high_lr if variant == "shipped_high_lr" else low_lr
+    if variant in ("shipped_select4", "shipped_nstep_select4"):
+        overrides["selection_episodes"] = 4
     if variant == "random_warmup":
         overrides["warmup"] = "random"
     if variant in ("critic_warmup", "critic_warmup_awac_t01"):
@@ -269,6 +281,7 @@ def run_variant(
         "ood_after": after,
         "ood_validation_after": validation,
         "head_fit": getattr(model, "head_fit_report", None),
+        "selection": getattr(model, "selection_report", None),
         "train_log": read_train_log(folder / "log_finetune" / "progress.csv"),
         "curve": [json.loads(line) for line in curve_file.open()] if curve_file.is_file() else [],
         "wall_s": wall_s,

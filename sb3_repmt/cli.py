@@ -319,6 +319,8 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         options["n_steps"] = args.n_steps
     if args.action_noise is not None:
         options["action_noise"] = args.action_noise
+    if args.selection_episodes is not None:
+        options["selection_episodes"] = args.selection_episodes
     representation_only = ("actor_loss", "fit_heads", "awac_advantage")
     if not spec.has_representation and any(options.get(k) for k in representation_only):
         with_representation = [n for n, s in algorithms.ALGORITHMS.items() if s.has_representation]
@@ -367,6 +369,15 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         progress_bar=args.progress,
         **options,
     )
+    if options.get("selection_episodes"):
+        report = model.selection_report  # type: ignore[attr-defined]
+        print(
+            f"selection on {len(report['before']['returns'])} episodes: mean return "
+            f"{report['before']['mean_return']:.1f} before, {report['after']['mean_return']:.1f} "
+            f"after fine-tuning: kept the "
+            f"{'fine-tuned' if report['kept_fine_tuned'] else 'pretrained (fine-tuning undone)'}"
+            f" policy ({report['training_steps']} training steps of {report['env_steps']})"
+        )
     model.save(output)
     saved_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("task_set", "tasks")}
     output.with_suffix(".env.json").write_text(json.dumps(saved_kwargs))
@@ -674,6 +685,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="STD",
         help="Gaussian exploration noise of this std on the actions, in [-1, 1] units "
         "(default: the yaml's, else none)",
+    )
+    p.add_argument(
+        "--selection-episodes",
+        type=_non_negative_int,
+        default=None,
+        metavar="N",
+        help="fly N deterministic episodes before and after fine-tuning and keep the better "
+        "policy; their steps count in -n (default: the yaml's, else 0: no selection)",
     )
     p.add_argument(
         "--output", help="file or folder to save to (default: MODEL_finetuned_<set>.zip)"

@@ -79,6 +79,9 @@ __all__ = [
 FINETUNE_SEED_OFFSET = 2000
 # Seed shift of each further fine-tuning replicate of one pretrained model (fine_tune_stage).
 REPLICATE_SEED_STRIDE = 10_000
+# Seed of the first selection episodes of a fine-tuning with ``selection_episodes`` (plus the
+# run's seed and the replicate's shift): other episodes than the fine-tuning envs' own.
+SELECTION_SEED_OFFSET = 5000
 LOCK_NAME = ".protocol.lock"
 # A run's pretraining checkpoint (sb3_repmt.common.checkpoint), removed when the stage ends.
 CHECKPOINT_NAME = "checkpoint"
@@ -238,6 +241,8 @@ def fine_tune_stage(
         ),
         **overrides,
     }
+    if kwargs.get("selection_episodes") and "selection_seed" not in kwargs:
+        kwargs["selection_seed"] = SELECTION_SEED_OFFSET + seed + shift  # not the envs' seeds
     start = time.time()
     fine_tune(model, ood_env, total_timesteps=config.finetune_steps, **kwargs)
     return time.time() - start

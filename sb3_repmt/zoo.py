@@ -247,6 +247,8 @@ FINE_TUNE_KEYS = (
     "warmup",
     "learning_rate",
     "action_noise",
+    "selection_episodes",
+    "selection_seed",
 )
 # Entry keys that may hold an rl-zoo schedule string ("lin_<initial value>").
 _SCHEDULE_KEYS = ("learning_rate", "actor_learning_rate")

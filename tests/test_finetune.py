@@ -260,3 +260,100 @@ def test_action_noise_widens_the_replay_actions_during_fine_tuning_only():
     for bad in (-0.1, "0.3", True):
         with pytest.raises(ValueError, match="action_noise"):
             fine_tune(model, None, total_timesteps=10, action_noise=bad)
+
+
+class ScrambleActorAtTheEnd(BaseCallback):
+    """Replaces the actor's weights by noise when training ends: a fine-tuning that ruins the
+    policy, which the selection has to undo."""
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_training_end(self) -> None:
+        generator = th.Generator().manual_seed(0)
+        with th.no_grad():
+            for p in self.model.actor.parameters():
+                p.copy_(3.0 * th.randn(p.shape, generator=generator))
+
+
+def saved_state(model):
+    """Every tensor that ``model.save`` keeps (networks, optimizer moments, entropy
+    coefficient), copied, by a flat name."""
+    from stable_baselines3.common.save_util import recursive_getattr
+
+    state_dicts, tensors = model._get_torch_save_params()
+    flat = {}
+    for name in state_dicts:
+        state = recursive_getattr(model, name).state_dict()
+        if name == "policy":
+            flat.update({f"policy.{k}": v.detach().clone() for k, v in state.items()})
+        else:  # an optimizer: its per-parameter moments
+            for index, moments in state["state"].items():
+                for key, value in moments.items():
+                    flat[f"{name}.{index}.{key}"] = th.as_tensor(value).clone()
+    for name in tensors:
+        flat[name] = recursive_getattr(model, name).detach().clone()
+    return flat
+
+
+def test_selection_scores_the_same_episodes_twice_and_counts_their_steps():
+    from sb3_repmt.common.finetune import selection_return
+
+    model = make_repmt()
+    model.learn(60)
+    first = selection_return(model, 3, seed=5)
+    second = selection_return(model, 3, seed=5)
+    other = selection_return(model, 3, seed=6)
+    assert first["returns"] == second["returns"] and first["returns"] != other["returns"]
+    assert len(first["returns"]) == 3 and first["env_steps"] == 3 * 50  # one env, 50-step episodes
+    assert model._last_obs is None  # the next learn() starts from a reset
+
+
+def test_selection_reverts_a_fine_tuning_that_made_the_policy_worse():
+    model = make_repmt()
+    model.learn(200)
+    model.freeze_representation()  # what fine_tune does first; the snapshot is taken after it
+    before = saved_state(model)
+    fine_tune(
+        model,
+        None,
+        total_timesteps=400,
+        learning_starts=50,
+        selection_episodes=2,
+        callback=ScrambleActorAtTheEnd(),
+    )
+    report = model.selection_report
+    assert not report["kept_fine_tuned"]
+    assert report["after"]["mean_return"] < report["before"]["mean_return"]
+    assert report["training_steps"] == 400 - 2 * report["before"]["env_steps"] == 200
+    assert model.num_timesteps == 200
+    after = saved_state(model)
+    assert before.keys() == after.keys()
+    assert all(th.equal(before[k], after[k]) for k in before), "not restored bit for bit"
+    # the model then acts as before fine-tuning: the first selection's episodes again
+    from sb3_repmt.common.finetune import selection_return
+
+    assert selection_return(model, 2, 0)["returns"] == report["before"]["returns"]
+
+
+def test_selection_keeps_a_fine_tuning_that_improved_the_policy():
+    new_goals = [(1.0, -1.0), (-1.0, -1.0)]
+    model = RepMTSAC("RepMTPolicy", PointMassTasks(), seed=0, **TOY_REPMT_KWARGS)
+    model.learn(3_000)
+    phi = [p.detach().clone() for p in model.critic.phi_net.parameters()]
+    new_env = PointMassTasks(goals=new_goals)
+    new_env.reset(seed=0)
+    model.fine_tune(new_env, total_timesteps=3_200, learning_starts=300, selection_episodes=2)
+    report = model.selection_report
+    assert report["kept_fine_tuned"], report
+    assert report["after"]["mean_return"] > report["before"]["mean_return"] + 5.0, report
+    assert report["env_steps"] == 3_200 and model.num_timesteps == 3_000
+    assert all(th.equal(a, b) for a, b in zip(phi, model.critic.phi_net.parameters(), strict=True))
+
+
+def test_selection_arguments_are_checked():
+    model = make_repmt()
+    with pytest.raises(ValueError, match="selection_episodes"):
+        fine_tune(model, None, total_timesteps=100, selection_episodes=-1)
+    with pytest.raises(ValueError, match="leaves 0 of total_timesteps=200"):
+        fine_tune(model, None, total_timesteps=200, learning_starts=50, selection_episodes=2)

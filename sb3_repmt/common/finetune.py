@@ -9,13 +9,17 @@ algorithms) freezes phi and mu first.
 
 from __future__ import annotations
 
+import copy
+import math
 from typing import Any, Literal, TypeVar
 
 import numpy as np
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.save_util import recursive_getattr
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_repmt.common.utils import check_float, check_int
@@ -85,6 +89,73 @@ def reset_replay_buffer(model: OffPolicyAlgorithm) -> None:
     )
 
 
+def selection_return(model: OffPolicyAlgorithm, episodes: int, seed: int) -> dict[str, Any]:
+    """Fly the model's deterministic policy on the first episodes of its own (vectorized)
+    environment after seeding it with ``seed``: the same seed gives the same episodes (tasks and
+    starts) to two policies, so that their returns compare on equal terms.
+
+    Runs ``ceil(episodes / n_envs)`` rounds; round ``k`` seeds the envs with
+    ``seed + k * n_envs`` (env i: ``+ i``) and lasts until every env has ended its first
+    episode (an env that ends early goes on stepping its next episode, which is not scored, but
+    its steps count). With :class:`~stable_baselines3.common.vec_env.VecNormalize`, its
+    statistics are not updated and the original rewards are summed.
+
+    :return: ``mean_return`` (over every scored episode: a whole number of rounds, so at least
+        ``episodes``), ``returns`` (one per episode) and ``env_steps`` (every env step taken,
+        over all envs).
+    """
+    env = model.get_env()
+    if env is None:
+        raise ValueError("selection needs the model's environment; give fine_tune an env")
+    n_envs = env.num_envs
+    normalize = env if isinstance(env, VecNormalize) else None
+    training = normalize.training if normalize is not None else False
+    if normalize is not None:
+        normalize.training = False
+    returns: list[float] = []
+    steps = 0
+    try:
+        for round_index in range(math.ceil(episodes / n_envs)):
+            env.seed(seed + round_index * n_envs)
+            observation = env.reset()
+            ended = np.zeros(n_envs, dtype=bool)
+            total = np.zeros(n_envs)
+            while not ended.all():
+                action, _ = model.predict(observation, deterministic=True)  # type: ignore[arg-type]
+                observation, reward, dones, _ = env.step(action)
+                if normalize is not None:
+                    reward = normalize.get_original_reward()
+                steps += n_envs
+                total += np.where(ended, 0.0, reward)
+                ended |= dones
+            returns.extend(float(r) for r in total)
+    finally:
+        if normalize is not None:
+            normalize.training = training
+    model._last_obs = None  # type: ignore[assignment]  # the next learn() resets the env
+    return {"mean_return": float(np.mean(returns)), "returns": returns, "env_steps": steps}
+
+
+def _snapshot(model: OffPolicyAlgorithm) -> dict[str, Any]:
+    """Copies of everything ``model.save`` keeps of the networks: the state dicts (policy and
+    optimizers) and the PyTorch variables (e.g. the entropy coefficient)."""
+    state_dicts, tensors = model._get_torch_save_params()
+    return {
+        "state_dicts": {
+            name: copy.deepcopy(recursive_getattr(model, name).state_dict()) for name in state_dicts
+        },
+        "tensors": {name: recursive_getattr(model, name).detach().clone() for name in tensors},
+    }
+
+
+def _restore(model: OffPolicyAlgorithm, snapshot: dict[str, Any]) -> None:
+    """Put back what :func:`_snapshot` copied, in place (parameters keep their identity)."""
+    for name, state in snapshot["state_dicts"].items():
+        recursive_getattr(model, name).load_state_dict(state)
+    for name, tensor in snapshot["tensors"].items():
+        recursive_getattr(model, name).data.copy_(tensor)
+
+
 def fine_tune(
     model: ModelT,
     env: GymEnv | str | None,
@@ -101,6 +172,8 @@ def fine_tune(
     n_steps: int | None = None,
     learning_rate: float | Schedule | None = None,
     action_noise: ActionNoise | float | None = None,
+    selection_episodes: int = 0,
+    selection_seed: int = 0,
     callback: MaybeCallback = None,
     log_interval: int = 4,
     tb_log_name: str | None = None,
@@ -155,6 +228,18 @@ def fine_tune(
         deterministic) ones, which is what an advantage-weighted actor step needs to rank.
         None: the model's own ``action_noise`` (none by default); restored afterwards. On
         MultiTaskQuad it did not help: ``docs/results/state_block_150k/`` (follow-ups 3, 4)
+    :param selection_episodes: with ``n > 0``, keep the better of the policy before and after
+        fine-tuning: before the first step and after the last, the deterministic policy flies the
+        same ``n`` episodes of the fine-tuning env (:func:`selection_return`: rounded up to whole
+        rounds of the env's ``n_envs``, seeded with ``selection_seed``), and if the fine-tuned
+        policy's mean return is below the one before, every network, optimizer and entropy
+        coefficient goes back to its state before fine-tuning (the replay buffer of the new tasks
+        is kept). The selection's env steps come out of ``total_timesteps``: training runs for
+        ``total_timesteps`` minus twice the first selection's steps (the second selection's
+        length may differ a little; ``model.selection_report`` gives both, the two mean returns
+        and which policy was kept; they are also logged as ``finetune/selection_*``). 0: no
+        selection (the default)
+    :param selection_seed: seed of the selection episodes' first round
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
@@ -175,6 +260,8 @@ def fine_tune(
         )
     if learning_starts is not None:
         learning_starts = check_int("learning_starts", learning_starts, 0)
+    selection_episodes = check_int("selection_episodes", selection_episodes, 0)
+    selection_seed = check_int("selection_seed", selection_seed, 0)
     if action_noise is not None and not isinstance(action_noise, ActionNoise):
         if isinstance(action_noise, bool) or not isinstance(action_noise, (int, float)):
             raise ValueError(
@@ -278,14 +365,43 @@ def fine_tune(
             algorithm, warmup == "policy", model._n_updates + critic_warmup_updates, fit_heads
         )
     try:
-        return model.learn(
-            total_timesteps=total_timesteps,
+        training_steps = total_timesteps
+        if selection_episodes:
+            before = selection_return(model, selection_episodes, selection_seed)
+            snapshot = _snapshot(model)
+            training_steps = total_timesteps - 2 * before["env_steps"]
+            if training_steps <= model.learning_starts:
+                raise ValueError(
+                    f"selection_episodes={selection_episodes} costs {before['env_steps']} env "
+                    f"steps per selection, which leaves {training_steps} of total_timesteps="
+                    f"{total_timesteps} for training, not more than its {model.learning_starts} "
+                    "warm-up steps; give fewer selection episodes or a larger budget"
+                )
+        model.learn(
+            total_timesteps=training_steps,
             callback=callback,
             log_interval=log_interval,
             tb_log_name=tb_log_name or f"{algorithm.__name__}_finetune",
             reset_num_timesteps=True,
             progress_bar=progress_bar,
         )
+        if selection_episodes:
+            after = selection_return(model, selection_episodes, selection_seed)
+            kept = after["mean_return"] >= before["mean_return"]
+            if not kept:
+                _restore(model, snapshot)
+            model.selection_report = {  # type: ignore[attr-defined]
+                "before": before,
+                "after": after,
+                "kept_fine_tuned": kept,
+                "training_steps": training_steps,
+                "env_steps": training_steps + before["env_steps"] + after["env_steps"],
+            }
+            model.logger.record("finetune/selection_before", before["mean_return"])
+            model.logger.record("finetune/selection_after", after["mean_return"])
+            model.logger.record("finetune/selection_kept_fine_tuned", int(kept))
+            model.logger.dump(model.num_timesteps)
+        return model
     finally:
         model.learning_starts = saved_learning_starts
         model.action_noise = saved_action_noise
