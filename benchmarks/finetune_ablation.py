@@ -64,6 +64,9 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   earn less after; their env steps come out of the fine-tuning budget.
 - ``shipped_nstep_select4``: ``shipped_nstep_target_adv`` with the same selection (the n-step
   recipe gained more but collapsed one run in ten at 250k: ``docs/results/advantage_probe/``).
+- ``zeroed``: no fine-tuning, but the first-layer weights of the task inputs that are 0 in every
+  pretraining task set to 0 (``sb3_repmt.zero_unseen_inputs``: they never trained);
+  ``zeroed_shipped``: that, then ``shipped``.
 
 Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_TASKS`` tasks drawn
 from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
@@ -123,6 +126,8 @@ VARIANTS = (
     "awac_t01_target",
     "shipped_select4",
     "shipped_nstep_select4",
+    "zeroed",
+    "zeroed_shipped",
 )
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
@@ -152,6 +157,21 @@ def evaluate_validation(model: Any, episodes_per_task: int = 1) -> dict[str, flo
     finally:
         env.close()
     return summarize(episodes)
+
+
+def zero_pretraining_unseen_inputs(model: Any, method: str, conf_dir: str | None) -> Any:
+    """Zero the model's weights on the task inputs that no pretraining task uses
+    (``sb3_repmt.zero_unseen_inputs``, the tasks drawn from the pretraining yaml's task set)."""
+    import numpy as np
+
+    from multitask_quad.trajectories import sample_task
+    from sb3_repmt.common.unseen_inputs import zero_unseen_inputs
+    from sb3_repmt.zoo import model_settings
+
+    task_set = model_settings(method, conf_dir=conf_dir)["env_kwargs"].get("task_set", "source")
+    rng = np.random.default_rng(0)
+    tasks = np.stack([sample_task(task_set, rng) for _ in range(1000)])
+    return zero_unseen_inputs(model, {"task": tasks})
 
 
 def load_config(protocol: str) -> Any:
@@ -258,11 +278,14 @@ def run_variant(
     )
     if variant == "shipped_utd4":
         model.gradient_steps = 4
+    unseen = None
+    if variant in ("zeroed", "zeroed_shipped"):
+        unseen = zero_pretraining_unseen_inputs(model, method, config.conf_dir)
     suffix = f"_r{replicate}" if replicate else ""
     folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}{suffix}"
     folder.mkdir(parents=True, exist_ok=True)
     wall_s = 0.0
-    if variant != "pretrained":
+    if variant not in ("pretrained", "zeroed"):
         wall_s = fine_tune_stage(
             config, method, seed, model, folder, replicate=replicate, **overrides
         )
@@ -282,6 +305,7 @@ def run_variant(
         "ood_validation_after": validation,
         "head_fit": getattr(model, "head_fit_report", None),
         "selection": getattr(model, "selection_report", None),
+        "unseen_inputs": unseen,
         "train_log": read_train_log(folder / "log_finetune" / "progress.csv"),
         "curve": [json.loads(line) for line in curve_file.open()] if curve_file.is_file() else [],
         "wall_s": wall_s,
@@ -441,7 +465,7 @@ def main() -> None:
     todo = [
         (m, s, v, k)
         for v in args.variants
-        for k in ([0] if v == "pretrained" else sorted(set(args.replicates)))
+        for k in ([0] if v in ("pretrained", "zeroed") else sorted(set(args.replicates)))
         for m in args.methods
         for s in seeds
         if (m, s, v, k) not in done

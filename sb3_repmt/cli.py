@@ -360,15 +360,18 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         f"fine-tuning {algo} from {model_path} on {target} for {steps} steps "
         f"({learning_starts} warm-up, representation {'frozen' if freeze else 'trained'})"
     )
-    fine_tune(
-        model,
-        env,
-        total_timesteps=steps,
-        learning_starts=learning_starts,
-        freeze=freeze,
-        progress_bar=args.progress,
-        **options,
-    )
+    try:
+        fine_tune(
+            model,
+            env,
+            total_timesteps=steps,
+            learning_starts=learning_starts,
+            freeze=freeze,
+            progress_bar=args.progress,
+            **options,
+        )
+    except ValueError as error:  # a setting that fine_tune refuses, e.g. a too small budget
+        raise CLIError(str(error)) from None
     if options.get("selection_episodes"):
         report = model.selection_report  # type: ignore[attr-defined]
         print(

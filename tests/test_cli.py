@@ -112,6 +112,19 @@ def test_finetune_advantage_and_n_step_flags(trained, tmp_path, capsys, monkeypa
     assert "apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
 
 
+def test_finetune_selection_flag_reaches_fine_tune_and_a_too_small_budget_is_a_clear_error(
+    trained, capsys
+):
+    # 4 envs fly one selection round before training: more than -n 150 leaves for training.
+    argv = ["finetune", str(trained["repmt_sac"]), "-n", "150", "--learning-starts", "100"]
+    assert main([*argv, "--selection-episodes", "1"]) == 2
+    error = capsys.readouterr().err
+    assert "selection_episodes=1 costs" in error and "total_timesteps=150" in error
+    with pytest.raises(SystemExit):
+        main([*argv, "--selection-episodes", "-1"])
+    assert "expected a non-negative integer" in capsys.readouterr().err
+
+
 def test_negative_critic_warmup_is_refused(trained, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["finetune", str(trained["sac"]), "--critic-warmup", "-1"])

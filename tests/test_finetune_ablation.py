@@ -58,11 +58,30 @@ def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
         "action_noise": 0.05,
         "awac_advantage": "q",
     }
+    assert finetune_ablation.variant_overrides("shipped_select4", "repmt_sac") == {
+        "selection_episodes": 4
+    }
+    assert finetune_ablation.variant_overrides("shipped_nstep_select4", "repmt_sac") == {
+        "n_steps": 5,
+        "awac_advantage": "target",
+        "selection_episodes": 4,
+    }
+    assert finetune_ablation.variant_overrides("zeroed_shipped", "repmt_sac") == {}
     assert finetune_ablation.variant_overrides("low_lr", "repmt_sac", low_lr=3e-5) == {
         "actor_loss": "sac",
         "fit_heads": False,
         "learning_rate": 3e-5,
     }
+
+
+def test_zeroed_variants_zero_the_task_coefficients_no_source_task_uses():
+    """The source tasks P_0..P_2 are one-hot in coefficients 0-2: 3-6 are never seen."""
+    model = RepMTSAC("RepMTPolicy", "MultiTaskQuad-v0", learning_starts=10)
+    report = finetune_ablation.zero_pretraining_unseen_inputs(model, "repmt_sac", None)
+    assert report["unseen"] == {"task": [3, 4, 5, 6]}
+    assert report["zeroed"]["actor.latent_pi.0"] == 4
+    assert len(report["zeroed"]) == 5  # the actor, two heads, two target heads
+    assert model.actor.latent_pi[0].weight[:, -4:].abs().sum() == 0
 
 
 def _children(pid: int) -> list[int]:

@@ -342,3 +342,38 @@ def test_ray_backend_gives_the_process_pool_metrics(smoke, tmp_path):
     results = json.loads((out / "results.json").read_text())
     assert [r["method"] for r in results["runs"]] == ["sac", "tqc"]
     assert main([*argv, "--address", "auto"]) == 2  # an address is for the ray backend
+
+
+def test_fine_tune_stage_seeds_the_selection_apart_from_the_envs(tmp_path, monkeypatch):
+    """A fine-tuning yaml's ``selection_episodes`` reaches fine_tune with a selection seed of its
+    own per run and replicate (not the fine-tuning envs' 1000 + seed)."""
+    from sb3_repmt.common import finetune
+    from sb3_repmt.reproduce import (
+        REPLICATE_SEED_STRIDE,
+        SELECTION_SEED_OFFSET,
+        ProtocolConfig,
+        fine_tune_stage,
+    )
+    from sb3_repmt.zoo import hyperparams_path
+
+    (tmp_path / "repmt_sac_finetune.yml").write_text(
+        hyperparams_path("repmt_sac", True).read_text() + "  selection_episodes: 4\n"
+    )
+    config = ProtocolConfig(out=str(tmp_path / "out"), conf_dir=str(tmp_path))
+    seen = []
+    monkeypatch.setattr(finetune, "fine_tune", lambda model, env, **kwargs: seen.append(kwargs))
+
+    class Model:
+        def set_random_seed(self, seed):
+            pass
+
+        def set_logger(self, logger):
+            pass
+
+    for replicate in (0, 1):
+        fine_tune_stage(config, "repmt_sac", 3, Model(), tmp_path / "run", replicate=replicate)
+    assert [k["selection_episodes"] for k in seen] == [4, 4]
+    assert [k["selection_seed"] for k in seen] == [
+        SELECTION_SEED_OFFSET + 3,
+        SELECTION_SEED_OFFSET + 3 + REPLICATE_SEED_STRIDE,
+    ]
