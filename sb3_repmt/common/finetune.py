@@ -238,7 +238,8 @@ def fine_tune(
         ``total_timesteps`` minus twice the first selection's steps (the second selection's
         length may differ a little; ``model.selection_report`` gives both, the two mean returns
         and which policy was kept; they are also logged as ``finetune/selection_*``). 0: no
-        selection (the default)
+        selection (the default). On MultiTaskQuad it removed the rare large losses but undid
+        small gains as often: ``docs/results/selection_150k/``
     :param selection_seed: seed of the selection episodes' first round
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
