@@ -137,21 +137,19 @@ def selection_return(model: OffPolicyAlgorithm, episodes: int, seed: int) -> dic
 
 
 def _snapshot(model: OffPolicyAlgorithm) -> dict[str, Any]:
-    """Copies of everything ``model.save`` keeps of the networks: the state dicts (policy and
-    optimizers) and the PyTorch variables (e.g. the entropy coefficient)."""
-    state_dicts, tensors = model._get_torch_save_params()
+    """Copies of everything ``model.save`` keeps of the networks: SB3's ``get_parameters()``
+    (the policy's and the optimizers' state dicts) and the PyTorch variables (e.g. the entropy
+    coefficient)."""
+    _, tensors = model._get_torch_save_params()
     return {
-        "state_dicts": {
-            name: copy.deepcopy(recursive_getattr(model, name).state_dict()) for name in state_dicts
-        },
+        "parameters": copy.deepcopy(model.get_parameters()),
         "tensors": {name: recursive_getattr(model, name).detach().clone() for name in tensors},
     }
 
 
 def _restore(model: OffPolicyAlgorithm, snapshot: dict[str, Any]) -> None:
     """Put back what :func:`_snapshot` copied, in place (parameters keep their identity)."""
-    for name, state in snapshot["state_dicts"].items():
-        recursive_getattr(model, name).load_state_dict(state)
+    model.set_parameters(snapshot["parameters"], exact_match=True, device=model.device)
     for name, tensor in snapshot["tensors"].items():
         recursive_getattr(model, name).data.copy_(tensor)
 
