@@ -1,7 +1,8 @@
 """Network building blocks shared by RepMT-SAC and CTRL-SAC.
 
 ``ObsKeys`` picks the observation keys a network sees (phi and mu see the state, w sees the task
-descriptor); ``mlp`` builds the fully connected trunks, ``ensemble_mlp`` several independent
+descriptor), ``KeysExtractor`` is the same as an SB3 features extractor (an actor that does not
+read the task); ``mlp`` builds the fully connected trunks, ``ensemble_mlp`` several independent
 trunks evaluated as one batched network (one phi per twin critic).
 """
 
@@ -11,6 +12,7 @@ from collections.abc import Sequence
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import get_flattened_obs_dim, preprocess_obs
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 from torch.nn import functional as F
@@ -113,6 +115,40 @@ class ObsKeys(nn.Module):
 
     def extra_repr(self) -> str:
         return f"keys={self.keys}, output_dim={self.output_dim}"
+
+
+class KeysExtractor(BaseFeaturesExtractor):
+    """
+    SB3 features extractor that flattens and concatenates some keys of a Dict observation.
+
+    ``CombinedExtractor`` (SB3's default for Dict observations) reads every key; this one reads
+    only ``keys``, in the order given, so that a network cannot depend on the others. An example
+    is an actor that does not read the task descriptor (``actor_keys`` of RepMT-SAC's and
+    CTRL-SAC's policies): inputs that are zero on every pretraining task keep their random
+    initial weights, which then act on new tasks (``sb3_repmt.zero_unseen_inputs``). With SB3's
+    SAC, ``policy_kwargs=dict(features_extractor_class=KeysExtractor,
+    features_extractor_kwargs=dict(keys=(...)))`` restricts the actor and the critics alike.
+
+    :param observation_space: a Dict observation space
+    :param keys: the keys to read (at least one, each a key of ``observation_space``)
+    """
+
+    def __init__(self, observation_space: spaces.Space, keys: Sequence[str]):
+        if not isinstance(observation_space, spaces.Dict):
+            raise ValueError(
+                "KeysExtractor reads keys of a Dict observation space; got "
+                f"{type(observation_space).__name__}. Use SB3's FlattenExtractor for other spaces."
+            )
+        keys = check_observation_keys(
+            observation_space, keys, "features_extractor_kwargs']['keys", "KeysExtractor"
+        )
+        select = ObsKeys(observation_space, keys)
+        super().__init__(observation_space, select.output_dim)
+        self.select = select
+        self.keys = keys
+
+    def forward(self, observations: PyTorchObs) -> th.Tensor:
+        return self.select(observations)
 
 
 def hidden_layers(

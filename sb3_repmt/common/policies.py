@@ -26,8 +26,10 @@ from torch import nn
 
 from sb3_repmt.common.networks import (
     BlockPhi,
+    KeysExtractor,
     ObsKeys,
     block_columns,
+    check_observation_keys,
     ensemble_mlp,
     hidden_layers,
     last_linear,
@@ -239,9 +241,10 @@ class RepresentationSACPolicy(SACPolicy):
     """
     SAC policy whose critic is linear in learned features phi, plus the contrastive network mu.
 
-    The actor is SAC's, over the whole observation. Optimizers: ``actor.optimizer`` (actor),
-    ``critic.optimizer`` (the heads w, trained by the TD loss) and ``representation_optimizer``
-    (phi and mu, trained by the contrastive loss and, for phi, also by the TD loss).
+    The actor is SAC's, over the whole observation (or over ``actor_keys``). Optimizers:
+    ``actor.optimizer`` (actor), ``critic.optimizer`` (the heads w, trained by the TD loss) and
+    ``representation_optimizer`` (phi and mu, trained by the contrastive loss and, for phi, also
+    by the TD loss).
 
     :param observation_space: observation space
     :param action_space: action space
@@ -270,6 +273,11 @@ class RepresentationSACPolicy(SACPolicy):
         the critics share (0, the default: none)
     :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
         (False, the default: only phi's output is LayerNorm'd)
+    :param actor_keys: the observation keys the actor reads (a :class:`KeysExtractor` of them);
+        None, the default: all of them (``features_extractor_class``). For example
+        ``("state", "reference")``: an actor that does not read the task descriptor, so that no
+        weight of it can act on task inputs the pretraining never switched on. Not together with
+        ``features_extractor_class``.
     """
 
     critic: RepresentationCritic
@@ -300,6 +308,7 @@ class RepresentationSACPolicy(SACPolicy):
         independent_phi: bool = False,
         shared_phi_layers: int = 0,
         phi_hidden_layer_norm: bool = False,
+        actor_keys: Sequence[str] | None = None,
     ):
         # Set before SACPolicy.__init__, which builds the networks (make_critic, _build).
         owner = type(self).__name__
@@ -329,6 +338,24 @@ class RepresentationSACPolicy(SACPolicy):
                 f"got {shared_phi_layers}"
             )
         self.mu_arch = list(self.phi_arch if mu_arch is None else mu_arch)
+        self.actor_keys: tuple[str, ...] | None = None
+        if actor_keys is not None:
+            if features_extractor_class is not None:
+                raise ValueError(
+                    f"{owner}: policy_kwargs['actor_keys'] builds the actor's features extractor "
+                    "(a KeysExtractor of those keys); pass it or features_extractor_class, not "
+                    f"both (got {features_extractor_class.__name__})"
+                )
+            if not isinstance(observation_space, spaces.Dict):
+                raise ValueError(
+                    f"{owner}: policy_kwargs['actor_keys'] needs a Dict observation space; got "
+                    f"{type(observation_space).__name__}"
+                )
+            self.actor_keys = check_observation_keys(
+                observation_space, actor_keys, "actor_keys", owner
+            )
+            features_extractor_class = KeysExtractor
+            features_extractor_kwargs = dict(keys=self.actor_keys)
         if features_extractor_class is None:
             is_dict = isinstance(observation_space, spaces.Dict)
             features_extractor_class = CombinedExtractor if is_dict else FlattenExtractor
@@ -415,7 +442,10 @@ class RepresentationSACPolicy(SACPolicy):
             independent_phi=self.independent_phi,
             shared_phi_layers=self.shared_phi_layers,
             phi_hidden_layer_norm=self.phi_hidden_layer_norm,
+            actor_keys=self.actor_keys,
         )
+        if self.actor_keys is not None:  # rebuilt from actor_keys on load
+            data.update(features_extractor_class=None, features_extractor_kwargs=None)
         return data
 
     def _critic_kwargs(self) -> dict[str, Any]:

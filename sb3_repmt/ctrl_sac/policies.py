@@ -115,6 +115,7 @@ class CTRLPolicy(RepresentationSACPolicy):
     :param independent_phi: one phi per critic (a batched ensemble); False (the default, CTRL's
         own form and what the committed CTRL-SAC results ran with) shares one phi
     :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
+    :param actor_keys: the observation keys the actor reads (None, the default: all of them)
     """
 
     critic: CTRLCritic

@@ -282,6 +282,10 @@ class RepMTPolicy(RepresentationSACPolicy):
         10% of an update's arithmetic at the shipped widths (its time: within the noise), 25% of
         its time with heads of [256, 256]; False computes them on every row (the computation of
         model files saved before the option)
+    :param actor_keys: the observation keys the actor reads (None, the default: all of them);
+        ``("state", "reference")`` gives an actor that does not read the task descriptor (the
+        reference window carries what tracking needs), so that none of its weights acts on task
+        coefficients the source tasks never switched on
     """
 
     critic: RepMTCritic
@@ -317,6 +321,7 @@ class RepMTPolicy(RepresentationSACPolicy):
         state_block_keys: Sequence[str] = ("state",),
         state_block_task_keys: Sequence[str] = ("task", "reference"),
         unique_task_heads: bool = True,
+        actor_keys: Sequence[str] | None = None,
     ):
         # Set before the base class builds the networks (checked in _check_observation_space).
         self.task_keys = tuple(task_keys)
@@ -352,6 +357,7 @@ class RepMTPolicy(RepresentationSACPolicy):
             independent_phi=independent_phi,
             shared_phi_layers=shared_phi_layers,
             phi_hidden_layer_norm=phi_hidden_layer_norm,
+            actor_keys=actor_keys,
         )
 
     def _check_observation_space(
