@@ -13,6 +13,7 @@ from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
 from sb3_repmt.common.networks import (
     BlockPhi,
     EnsembleLinear,
+    KeysExtractor,
     ObsKeys,
     block_columns,
     check_observation_keys,
@@ -115,6 +116,27 @@ def test_missing_keys_error_names_missing_and_available_keys():
     with pytest.raises(ValueError, match="at least one"):
         check_observation_keys(DICT_SPACE, (), "task_keys", "SomePolicy")
     assert check_observation_keys(DICT_SPACE, "state", "state_keys", "SomePolicy") == ("state",)
+
+
+def test_keys_extractor_reads_only_its_keys():
+    extractor = KeysExtractor(DICT_SPACE, ("state", "reference"))
+    assert extractor.features_dim == 7
+    obs = {
+        "state": th.tensor([[1.0, 2.0, 3.0]]),
+        "task": th.tensor([[4.0, 5.0]]),
+        "reference": th.tensor([[[6.0, 7.0], [8.0, 9.0]]]),
+    }
+    assert extractor(obs).tolist() == [[1.0, 2.0, 3.0, 6.0, 7.0, 8.0, 9.0]]
+    assert th.equal(extractor({**obs, "task": obs["task"] * 100}), extractor(obs))
+
+
+def test_keys_extractor_bad_input_is_a_clear_error():
+    with pytest.raises(ValueError, match=r"Dict observation space; got Box.*FlattenExtractor"):
+        KeysExtractor(spaces.Box(-1, 1, (3,)), ("state",))
+    with pytest.raises(ValueError, match=r"not in it: \['goal'\]\). Available keys: \['reference'"):
+        KeysExtractor(DICT_SPACE, ("goal",))
+    with pytest.raises(ValueError, match="at least one key"):
+        KeysExtractor(DICT_SPACE, ())
 
 
 # ----------------------------------------------------------------------------------------------

@@ -96,6 +96,22 @@ def test_state_keys_select_what_phi_and_mu_see():
         )
 
 
+def test_actor_keys_select_what_the_actor_reads():
+    model = CTRLSAC(
+        "CTRLPolicy", PointMassTasks(), policy_kwargs=dict(SMALL, actor_keys=("state",))
+    )
+    assert model.actor.latent_pi[0].in_features == 4
+    env = PointMassTasks()
+    env.observation_space.seed(0)
+    sample = env.observation_space.sample()
+    obs, _ = model.policy.obs_to_tensor(sample)
+    changed, _ = model.policy.obs_to_tensor({**sample, "task": sample["task"] + 1.0})
+    with th.no_grad():
+        assert th.equal(
+            model.actor(obs, deterministic=True), model.actor(changed, deterministic=True)
+        )
+
+
 def test_learns_an_easy_task():
     """One goal, 30-step episodes: after 2,000 steps the return clearly beats the untrained one."""
     goals = [(0.5, 0.5)]

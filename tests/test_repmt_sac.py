@@ -16,6 +16,7 @@ from toy_envs import SMALL, TOY_ENV_ID, PointMassTasks
 
 from sb3_repmt import RepMTPolicy, RepMTSAC
 from sb3_repmt.common.contrastive import contrastive_loss
+from sb3_repmt.common.networks import KeysExtractor
 from sb3_repmt.repmt_sac.policies import RepMTCritic
 
 
@@ -306,6 +307,50 @@ def test_unique_task_heads_is_saved_and_old_models_load_with_it(tmp_path):
     data = RepMTSAC("RepMTPolicy", PointMassTasks()).policy._get_constructor_parameters()
     data.pop("unique_task_heads")  # a model saved before the option existed
     assert RepMTPolicy(**data).unique_task_heads is True
+
+
+# ----------------------------------------------------------------------------------------------
+# actor_keys: an actor that reads only some observation keys
+# ----------------------------------------------------------------------------------------------
+
+
+def deterministic_actions(model: RepMTSAC, obs: dict[str, th.Tensor]) -> th.Tensor:
+    with th.no_grad():
+        return model.actor(obs, deterministic=True)
+
+
+def test_actor_keys_give_an_actor_that_does_not_read_the_task(tmp_path):
+    obs = batch_of_observations()
+    other_task = {**obs, "task": obs["task"] + 1.0}
+    default = small_model()
+    assert not th.equal(
+        deterministic_actions(default, obs), deterministic_actions(default, other_task)
+    )
+
+    model = small_model(policy_kwargs=dict(SMALL, actor_keys=("state", "reference")))
+    assert model.actor.latent_pi[0].in_features == 4 + 2  # state + reference, no task
+    before = [p.detach().clone() for p in model.actor.parameters()]
+    model.learn(300)
+    assert any(not th.equal(a, p) for a, p in zip(before, model.actor.parameters(), strict=True))
+    actions = deterministic_actions(model, obs)
+    assert th.equal(actions, deterministic_actions(model, other_task))
+    # the critic still reads the task through its heads
+    q, q_task = model.critic(obs, actions), model.critic(other_task, actions)
+    assert not th.equal(q[0], q_task[0])
+
+    model.save(tmp_path / "actor_keys.zip")
+    loaded = RepMTSAC.load(tmp_path / "actor_keys.zip")
+    assert loaded.policy.actor_keys == ("state", "reference")
+    assert th.equal(deterministic_actions(loaded, obs), actions)
+
+
+def test_actor_keys_bad_options_are_clear_errors():
+    with pytest.raises(ValueError, match=r"\['goal'\].*actor_keys"):
+        small_model(policy_kwargs=dict(SMALL, actor_keys=("state", "goal")))
+    with pytest.raises(ValueError, match="not both"):
+        small_model(
+            policy_kwargs=dict(SMALL, actor_keys=("state",), features_extractor_class=KeysExtractor)
+        )
 
 
 # ----------------------------------------------------------------------------------------------

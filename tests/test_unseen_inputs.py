@@ -102,6 +102,24 @@ def test_the_repmt_heads_and_the_actor_are_the_layers_that_read_the_task():
     assert columns["critic.w_heads.0.net.0"] == {("task", 1): 1}
 
 
+def test_an_actor_that_does_not_read_the_task_has_no_task_columns():
+    model = RepMTSAC(
+        "RepMTPolicy",
+        PointMassTasks(goals=ON_AXIS),
+        policy_kwargs={
+            "net_arch": [32, 32],
+            "feature_dim": 16,
+            "actor_keys": ("state", "reference"),
+        },
+    )
+    assert sorted(input_columns(model, {"task": [1]})) == [
+        "critic.w_heads.0.net.0",
+        "critic.w_heads.1.net.0",
+        "critic_target.w_heads.0.net.0",
+        "critic_target.w_heads.1.net.0",
+    ]
+
+
 def test_unseen_dims_of_arrays_and_tolerance():
     seen = {"task": [[1.0, 0.0, 1e-9], [0.0, 0.0, -1e-9]], "reference": np.ones((2, 3))}
     assert {k: v.tolist() for k, v in unseen_dims(seen).items()} == {

@@ -139,9 +139,14 @@ class KeysExtractor(BaseFeaturesExtractor):
                 "KeysExtractor reads keys of a Dict observation space; got "
                 f"{type(observation_space).__name__}. Use SB3's FlattenExtractor for other spaces."
             )
-        keys = check_observation_keys(
-            observation_space, keys, "features_extractor_kwargs']['keys", "KeysExtractor"
-        )
+        keys = (keys,) if isinstance(keys, str) else tuple(keys)
+        available = list(observation_space.spaces)
+        missing = [key for key in keys if key not in observation_space.spaces]
+        if not keys or missing:
+            raise ValueError(
+                "KeysExtractor: keys must name at least one key of the observation space, "
+                f"got {keys} (not in it: {missing}). Available keys: {available}."
+            )
         select = ObsKeys(observation_space, keys)
         super().__init__(observation_space, select.output_dim)
         self.select = select
