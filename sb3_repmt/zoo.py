@@ -276,6 +276,13 @@ def zoo_schedule(value: Any, where: str) -> Any:
     return LinearSchedule(start, 0.0, 1.0)
 
 
+def _package_policies() -> dict[str, type[Any]]:
+    """Policies of this package that a yaml file may name (``policy: 'ActorKeysSACPolicy'``)."""
+    from sb3_repmt.common.sac_policies import POLICY_CLASSES
+
+    return POLICY_CLASSES
+
+
 def model_settings(
     algo: str,
     env_id: str = "MultiTaskQuad-v0",
@@ -286,8 +293,9 @@ def model_settings(
 
     :param conf_dir: a folder whose ``<algo>[_finetune].yml`` replaces the shipped file.
     :return: ``{"policy", "n_timesteps", "n_envs", "env_kwargs", "model_kwargs",
-        "fine_tune_kwargs"}`` where ``model_kwargs`` are constructor arguments (``policy_kwargs``
-        evaluated as rl-zoo does, with ``nn``, ``th`` and ``np`` in scope) and
+        "fine_tune_kwargs"}`` where ``policy`` is the yaml's name, or the class for a policy of
+        this package (``ActorKeysSACPolicy``), ``model_kwargs`` the constructor arguments
+        (``policy_kwargs`` evaluated as rl-zoo does, with ``nn``, ``th`` and ``np`` in scope) and
         ``fine_tune_kwargs`` the arguments of :func:`sb3_repmt.fine_tune` that a fine-tuning
         yaml (``finetune=True``) sets (``FINE_TUNE_KEYS``: ``actor_loss``, ``fit_heads``,
         ``learning_rate``, ...). A ``learning_rate`` or ``actor_learning_rate`` of the form
@@ -303,8 +311,11 @@ def model_settings(
     if isinstance(model_kwargs.get("policy_kwargs"), str):
         where = f"{path}: {env_id}: policy_kwargs"
         model_kwargs["policy_kwargs"] = safe_policy_kwargs(model_kwargs["policy_kwargs"], where)
+    policy = entry.get("policy")
+    if isinstance(policy, str) and policy in _package_policies():
+        policy = _package_policies()[policy]  # a class SB3 takes in place of an alias
     return {
-        "policy": entry.get("policy"),
+        "policy": policy,
         "n_timesteps": int(float(entry.get("n_timesteps", 0))),
         "n_envs": int(entry.get("n_envs", 1)),
         "env_kwargs": dict(entry.get("env_kwargs") or {}),

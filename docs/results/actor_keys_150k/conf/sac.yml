@@ -1,0 +1,20 @@
+# SB3 SAC on MultiTaskQuad-v0, pretraining on the source task set (rl-zoo3 format).
+# ABLATION (docs/results/actor_keys_150k): the actor reads only state + reference
+# (sb3_repmt's ActorKeysSACPolicy; the critics read everything, as in SB3); the rest is shipped.
+# The same budget, networks and update schedule as repmt_sac.yml, for a fair comparison.
+MultiTaskQuad-v0:
+  n_timesteps: !!float 1.5e5
+  policy: 'ActorKeysSACPolicy'
+  env_kwargs:
+    task_set: source
+  n_envs: 4
+  learning_starts: 5000
+  buffer_size: 300000
+  batch_size: 256
+  learning_rate: !!float 7.3e-4
+  train_freq: 1
+  gradient_steps: 2
+  gamma: 0.98
+  tau: 0.02
+  ent_coef: 'auto'
+  policy_kwargs: "dict(net_arch=[128, 128], actor_keys=('state', 'reference'))"
