@@ -3,10 +3,10 @@
     python docs/results/actor_keys_150k/gather.py
 
 Reads the protocol folders (``runs/<arm>/runs/<method>_seed<k>/``: the pretraining curve and
-``metrics.json``) and the finetune_ablation result files (``results.jsonl``) named in ``ARMS``,
-relative to the current folder (where `runs/` is), and prints per seed: the source success of the last three
-pretraining evaluations (R1), the validation OOD reward zero-shot (R2) and after the shipped
-fine-tuning (R3), and the protocol's suites for the record.
+``metrics.json``) and the finetune_ablation result files (``results.jsonl``) named in
+``ARMS``, relative to the current folder (where ``runs/`` is), and prints per seed: the source
+success of the last three pretraining evaluations (R1), the validation OOD reward zero-shot (R2)
+and after the shipped fine-tuning (R3), and the protocol's suites for the record.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ def main() -> None:
         rows = ablation_rows(folders)
         print(f"== {arm} ({protocol})")
         zero_shot, finals, changes = [], [], []
+        suite_rows: list[dict] = []
         for seed in SEEDS:
             run = Path(protocol) / "runs" / f"{method}_seed{seed}"
             curve_file, metrics_file = run / "curve_pretrain.jsonl", run / "metrics.json"
@@ -51,6 +52,7 @@ def main() -> None:
             curve = [json.loads(line) for line in curve_file.read_text().splitlines()]
             last3 = [c["success_rate"] for c in curve[-3:]]
             metrics = json.loads(metrics_file.read_text())
+            suite_rows.append(metrics)
             suites = " ".join(
                 f"{k} {metrics[k]['mean_reward']:.1f}/{metrics[k]['success_rate']:.0%}"
                 for k in ("source", "id", "ood_before", "ood_after")
@@ -74,6 +76,13 @@ def main() -> None:
                     changes.append(value - start[0])
                     line += f", shipped r{replicate} {value:.1f} ({value - start[0]:+.1f})"
             print(line + f"\n    suites (record only): {suites}")
+        if suite_rows:
+            means = " | ".join(
+                f"{k} {statistics.fmean(m[k]['mean_reward'] for m in suite_rows):.1f} / "
+                f"{100 * statistics.fmean(m[k]['success_rate'] for m in suite_rows):.1f}%"
+                for k in ("source", "id", "ood_before", "ood_after")
+            )
+            print(f"  suites, mean over {len(suite_rows)} seeds (record only): {means}")
         if zero_shot:
             print(f"  mean zero-shot validation {statistics.fmean(zero_shot):.1f}")
         if changes:
