@@ -27,6 +27,8 @@ arithmetic of the networks and what to the per-operation overhead).
   distinct task (``unique_task_heads=False``, the only way before 2026-12-21).
 - "RepMT-one" / "RepMT-all": RepMTSAC whose contrastive loss fits one of the twin phis per
   update, in turn, or both at every update (``contrastive_members``).
+- "RepMT-feature2" / "RepMT-feature4": RepMTSAC whose contrastive loss (and mu's update) runs
+  on one gradient step in every 2 / 4 (``feature_interval``).
 - TQC and CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation
   (as the package trains it) and is also timed with each critic width of ``--crossq-qf`` (its
   library default is 1024, its paper's 2048).
@@ -193,6 +195,12 @@ def main() -> None:
         ),
         "RepMT-shared": RepMTSAC(
             "RepMTPolicy", env, policy_kwargs={**repmt_kwargs, "independent_phi": False}, **common
+        ),
+        "RepMT-feature2": RepMTSAC(
+            "RepMTPolicy", env, feature_interval=2, policy_kwargs=repmt_kwargs, **common
+        ),
+        "RepMT-feature4": RepMTSAC(
+            "RepMTPolicy", env, feature_interval=4, policy_kwargs=repmt_kwargs, **common
         ),
         "RepMT-taskref": RepMTSAC(
             "RepMTPolicy",

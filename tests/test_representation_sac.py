@@ -199,6 +199,8 @@ BAD_HYPERPARAMETERS = [
     ("target_update_interval", 0),
     ("policy_delay", 0),
     ("policy_delay", 2.0),
+    ("feature_interval", 0),
+    ("feature_interval", 1.5),
     ("sde_sample_freq", -2),
     ("stats_window_size", 0),
     # choices and ranges
@@ -286,6 +288,36 @@ def test_policy_delay_updates_the_actor_once_every_k_critic_steps(algo, tmp_path
     assert unchanged(model.actor, actor_before) and not unchanged(model.critic, critic_before)
     model.save(tmp_path / "model.zip")
     assert algo.load(tmp_path / "model.zip").policy_delay == 3
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_feature_interval_fits_the_contrastive_loss_once_every_k_steps(algo, tmp_path):
+    """feature_interval=2: mu moves and the contrastive loss is fitted at every second gradient
+    step (counted across train() calls), phi and the heads at every step; the phis take their
+    contrastive turns in order over those steps; the setting survives save and load."""
+    model = make_model(algo, feature_interval=2)
+    model.learn(60)  # fills the buffer past learning_starts
+    moved = []
+    members = []
+    original = model._contrastive_member
+
+    def member(update, _original=original):
+        members.append(_original(update))
+        return members[-1]
+
+    model._contrastive_member = member
+    model._n_updates = 0
+    for _ in range(6):
+        mu_before, phi_before = snapshot(model.mu), snapshot(model.critic.phi_net)
+        model.train(gradient_steps=1, batch_size=32)
+        assert not unchanged(model.critic.phi_net, phi_before)
+        moved.append(not unchanged(model.mu, mu_before))
+    assert moved == [True, False, True, False, True, False]
+    if model.critic.n_phi > 1 and model.contrastive_members == "one":
+        # the next phi's turn at each contrastive step, not the same phi every time
+        assert members[0] != members[2] and members[2] != members[4]
+    model.save(tmp_path / "model.zip")
+    assert algo.load(tmp_path / "model.zip").feature_interval == 2
 
 
 @pytest.mark.parametrize("algo", ALGOS)

@@ -124,6 +124,12 @@ PARAMETERS_DOC = """
     :param policy_delay: the actor (and the entropy coefficient) is updated once every
         ``policy_delay`` gradient steps, the critic and the representation at every one (as in
         TD3; the paper authors' code ran 6 critic steps per actor step). 1 (default): every step
+    :param feature_interval: the contrastive loss (phi's and mu's fit of ``<phi, mu>``) runs on
+        one gradient step in every ``feature_interval`` (counted across ``train()`` calls); on
+        the others phi learns from the TD loss alone and mu does not move, which saves mu's
+        forward and backward pass and the B x B logits (the paper authors' code ran one feature
+        step per 6 critic steps). 1 (default): every step. With ``contrastive_members="one"``
+        the phis take their contrastive turns in order over the steps that have one
     :param actor_learning_rate: learning rate of the actor's optimizer (a number or a schedule
         of the progress remaining); None (default): ``learning_rate``. Logged as
         ``train/actor_learning_rate`` when set
@@ -234,6 +240,7 @@ _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
     "stats_window_size": lambda v: check_int("stats_window_size", v, 1),
     "feature_coef": lambda v: check_float("feature_coef", v, 0.0),
     "feature_steps": lambda v: check_int("feature_steps", v, 0),
+    "feature_interval": lambda v: check_int("feature_interval", v, 1),
     "contrastive_temperature": lambda v: check_float(
         "contrastive_temperature", v, 0.0, low_open=True
     ),
@@ -391,6 +398,7 @@ class RepresentationSAC(SAC):
         awac_advantage: str = "q",
         max_grad_norm: float | None = None,
         policy_delay: int = 1,
+        feature_interval: int = 1,
         actor_learning_rate: float | Schedule | None = None,
         temperature: float | None = None,
         _init_setup_model: bool = True,
@@ -432,6 +440,7 @@ class RepresentationSAC(SAC):
                 awac_advantage=awac_advantage,
                 max_grad_norm=max_grad_norm,
                 policy_delay=policy_delay,
+                feature_interval=feature_interval,
                 actor_learning_rate=actor_learning_rate,
             )
         )
@@ -441,6 +450,7 @@ class RepresentationSAC(SAC):
         self.awac_advantage = hp.pop("awac_advantage")
         self.max_grad_norm = hp.pop("max_grad_norm")
         self.policy_delay = hp.pop("policy_delay")
+        self.feature_interval = hp.pop("feature_interval")
         self.actor_learning_rate = hp.pop("actor_learning_rate")
         self._reward_bounds: tuple[float, float] | None = None
         # Set before SAC.__init__, which calls _setup_model().
@@ -627,13 +637,15 @@ class RepresentationSAC(SAC):
 
             # 1. Feature loss: contrastive fit of P(s'|s,a) ~ <phi(s,a), mu(s')> over the batch
             # (of every phi, or of one phi per step in turn: contrastive_members).
-            member = self._contrastive_member(self._n_updates + gradient_step)
-            if learn_features:
+            update = self._n_updates + gradient_step
+            member = self._contrastive_member(update // self.feature_interval)
+            features_now = learn_features and update % self.feature_interval == 0
+            if features_now:
                 for _ in range(self.feature_steps - 1):
                     self._feature_step(obs, actions, next_obs, member)
             phi = self.critic.phi(obs, actions)
             feature_loss = th.zeros((), device=self.device)
-            if learn_features:
+            if features_now:
                 mu = self.mu(next_obs)
                 feature_loss, feature_accuracy = contrastive_loss(
                     phi if member is None else phi[member], mu, self.contrastive_temperature
