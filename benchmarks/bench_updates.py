@@ -113,14 +113,20 @@ def fill_buffer(
         model.replay_buffer.add(obs, next_obs, action, rng.uniform(0, 1, 1), np.zeros(1), [{}])  # type: ignore[union-attr]
 
 
-def update_flops(model: BaseAlgorithm, batch_size: int) -> int:
-    """Floating point operations of one gradient update (forward, backward, optimizer)."""
+# Updates the floating point operations are averaged over: a multiple of every feature_interval
+# timed here, so that a model whose contrastive loss runs one step in k is counted fairly.
+FLOP_UPDATES = 4
+
+
+def update_flops(model: BaseAlgorithm, batch_size: int) -> float:
+    """Floating point operations of one gradient update (forward, backward, optimizer), the mean
+    over ``FLOP_UPDATES`` consecutive updates."""
     from torch.utils.flop_counter import FlopCounterMode
 
     counter = FlopCounterMode(display=False)
     with counter:
-        model.train(gradient_steps=1, batch_size=batch_size)  # type: ignore[attr-defined]
-    return counter.get_total_flops()
+        model.train(gradient_steps=FLOP_UPDATES, batch_size=batch_size)  # type: ignore[attr-defined]
+    return counter.get_total_flops() / FLOP_UPDATES
 
 
 def main() -> None:
