@@ -1,6 +1,7 @@
 """The pre-registered readings of docs/results/actor_keys_150k (R1, R2, R3), arm against arm.
 
-    python docs/results/actor_keys_150k/gather.py
+    python docs/results/actor_keys_150k/gather.py            # this page's four arms
+    python docs/results/actor_keys_150k/gather.py "NAME=METHOD:PROTOCOL:ABLATION[,ABLATION]" ...
 
 Reads the protocol folders (``runs/<arm>/runs/<method>_seed<k>/``: the pretraining curve and
 ``metrics.json``) and the finetune_ablation result files (``results.jsonl``) named in
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import json
 import statistics
+import sys
 from pathlib import Path
 
 SEEDS = (0, 1, 2)
@@ -34,8 +36,16 @@ def ablation_rows(folders: tuple[str, ...]) -> list[dict]:
     return rows
 
 
-def main() -> None:
-    for arm, (method, protocol, folders) in ARMS.items():
+def parse_arm(text: str) -> tuple[str, tuple[str, str, tuple[str, ...]]]:
+    """``NAME=METHOD:PROTOCOL:ABLATION[,ABLATION...]`` -> an entry of ``ARMS``."""
+    name, _, rest = text.partition("=")
+    method, protocol, ablations = rest.split(":")
+    return name, (method, protocol, tuple(ablations.split(",")))
+
+
+def main(arm_args: list[str]) -> None:
+    arms = dict(parse_arm(a) for a in arm_args) if arm_args else ARMS
+    for arm, (method, protocol, folders) in arms.items():
         if not Path(protocol).is_dir():
             print(f"{arm}: {protocol} missing")
             continue
@@ -94,4 +104,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])
