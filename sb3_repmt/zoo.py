@@ -312,8 +312,8 @@ def model_settings(
         where = f"{path}: {env_id}: policy_kwargs"
         model_kwargs["policy_kwargs"] = safe_policy_kwargs(model_kwargs["policy_kwargs"], where)
     policy = entry.get("policy")
-    if isinstance(policy, str) and policy in _package_policies():
-        policy = _package_policies()[policy]  # a class SB3 takes in place of an alias
+    if isinstance(policy, str):  # a class SB3 takes in place of an alias, for this package's
+        policy = _package_policies().get(policy, policy)
     return {
         "policy": policy,
         "n_timesteps": int(float(entry.get("n_timesteps", 0))),

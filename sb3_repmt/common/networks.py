@@ -25,7 +25,8 @@ def check_observation_keys(
     owner: str,
 ) -> tuple[str, ...]:
     """
-    Check that ``keys`` name sub-spaces of a Dict observation space.
+    Check that ``keys`` name sub-spaces of a Dict observation space (a clear error otherwise,
+    for another kind of space too).
 
     :param observation_space: the observation space of the environment
     :param keys: the keys to look for
@@ -40,7 +41,11 @@ def check_observation_keys(
         raise ValueError(
             f"{owner}: policy_kwargs['{argument}'] must name at least one observation key"
         )
-    assert isinstance(observation_space, spaces.Dict)
+    if not isinstance(observation_space, spaces.Dict):
+        raise ValueError(
+            f"{owner}: policy_kwargs['{argument}'] selects keys of a Dict observation space; "
+            f"got {type(observation_space).__name__}"
+        )
     available = list(observation_space.spaces)
     missing = [key for key in keys if key not in observation_space.spaces]
     if missing:

@@ -346,11 +346,6 @@ class RepresentationSACPolicy(SACPolicy):
                     "(a KeysExtractor of those keys); pass it or features_extractor_class, not "
                     f"both (got {features_extractor_class.__name__})"
                 )
-            if not isinstance(observation_space, spaces.Dict):
-                raise ValueError(
-                    f"{owner}: policy_kwargs['actor_keys'] needs a Dict observation space; got "
-                    f"{type(observation_space).__name__}"
-                )
             self.actor_keys = check_observation_keys(
                 observation_space, actor_keys, "actor_keys", owner
             )

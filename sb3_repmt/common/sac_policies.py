@@ -4,7 +4,6 @@ counterpart of the ``actor_keys`` option of RepMT-SAC's and CTRL-SAC's policies.
 from collections.abc import Sequence
 from typing import Any
 
-from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.sac.policies import Actor as SACActor
 from stable_baselines3.sac.policies import MultiInputPolicy, SACPolicy
@@ -35,11 +34,6 @@ class ActorKeysSACPolicy(MultiInputPolicy):
         self, *args: Any, actor_keys: Sequence[str] = ("state", "reference"), **kwargs: Any
     ):
         observation_space = kwargs.get("observation_space", args[0] if args else None)
-        if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(
-                "ActorKeysSACPolicy reads keys of a Dict observation space; got "
-                f"{type(observation_space).__name__}"
-            )
         if kwargs.get("share_features_extractor", False):
             raise ValueError(
                 "ActorKeysSACPolicy: share_features_extractor=True would give the critics the "
