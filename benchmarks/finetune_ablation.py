@@ -64,6 +64,9 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   earn less after; their env steps come out of the fine-tuning budget.
 - ``shipped_nstep_select4``: ``shipped_nstep_target_adv`` with the same selection (the n-step
   recipe gained more but collapsed one run in ten at 250k: ``docs/results/advantage_probe/``).
+- ``shipped_unfrozen_select4``: ``shipped_unfrozen`` with the same selection (training phi too
+  raised the OOD reward in 9 of 10 runs at 250k and collapsed one:
+  ``docs/results/task_only_heads_250k/``).
 - ``zeroed``: no fine-tuning, but the first-layer weights of the task inputs that are 0 in every
   pretraining task set to 0 (``sb3_repmt.zero_unseen_inputs``: they never trained);
   ``zeroed_shipped``: that, then ``shipped``.
@@ -126,6 +129,7 @@ VARIANTS = (
     "awac_t01_target",
     "shipped_select4",
     "shipped_nstep_select4",
+    "shipped_unfrozen_select4",
     "zeroed",
     "zeroed_shipped",
 )
@@ -212,7 +216,7 @@ def variant_overrides(
         overrides["fit_heads"] = True
     if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01", "awac_t01_target"):
         overrides["awac_temperature"] = awac_temperature_low
-    if variant in ("no_freeze", "shipped_unfrozen"):
+    if variant in ("no_freeze", "shipped_unfrozen", "shipped_unfrozen_select4"):
         overrides["freeze"] = False
     if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
         overrides["awac_advantage"] = "target"
@@ -236,7 +240,7 @@ def variant_overrides(
         overrides["awac_advantage"] = "target"
     if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):
         overrides["learning_rate"] = high_lr if variant == "shipped_high_lr" else low_lr
-    if variant in ("shipped_select4", "shipped_nstep_select4"):
+    if variant in ("shipped_select4", "shipped_nstep_select4", "shipped_unfrozen_select4"):
         overrides["selection_episodes"] = 4
     if variant == "random_warmup":
         overrides["warmup"] = "random"

@@ -66,6 +66,10 @@ def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
         "awac_advantage": "target",
         "selection_episodes": 4,
     }
+    assert finetune_ablation.variant_overrides("shipped_unfrozen_select4", "repmt_sac") == {
+        "freeze": False,
+        "selection_episodes": 4,
+    }
     assert finetune_ablation.variant_overrides("zeroed_shipped", "repmt_sac") == {}
     assert finetune_ablation.variant_overrides("low_lr", "repmt_sac", low_lr=3e-5) == {
         "actor_loss": "sac",
