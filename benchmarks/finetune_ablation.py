@@ -64,6 +64,9 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   earn less after; their env steps come out of the fine-tuning budget.
 - ``shipped_nstep_select4``: ``shipped_nstep_target_adv`` with the same selection (the n-step
   recipe gained more but collapsed one run in ten at 250k: ``docs/results/advantage_probe/``).
+- ``shipped_select4_warm``: ``shipped_select4`` whose first selection's episodes also go into
+  the replay buffer as warm-up data (``selection_warmup=True``), so training starts that many
+  steps earlier.
 - ``shipped_unfrozen_select4``: ``shipped_unfrozen`` with the same selection (training phi too
   raised the OOD reward in 9 of 10 runs at 250k and collapsed one:
   ``docs/results/task_only_heads_250k/``).
@@ -130,6 +133,7 @@ VARIANTS = (
     "shipped_select4",
     "shipped_nstep_select4",
     "shipped_unfrozen_select4",
+    "shipped_select4_warm",
     "zeroed",
     "zeroed_shipped",
 )
@@ -240,8 +244,11 @@ def variant_overrides(
         overrides["awac_advantage"] = "target"
     if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):
         overrides["learning_rate"] = high_lr if variant == "shipped_high_lr" else low_lr
-    if variant in ("shipped_select4", "shipped_nstep_select4", "shipped_unfrozen_select4"):
+    selection = ("shipped_select4", "shipped_nstep_select4", "shipped_unfrozen_select4")
+    if variant in (*selection, "shipped_select4_warm"):
         overrides["selection_episodes"] = 4
+    if variant == "shipped_select4_warm":
+        overrides["selection_warmup"] = True
     if variant == "random_warmup":
         overrides["warmup"] = "random"
     if variant in ("critic_warmup", "critic_warmup_awac_t01"):

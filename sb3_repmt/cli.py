@@ -321,6 +321,8 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         options["action_noise"] = args.action_noise
     if args.selection_episodes is not None:
         options["selection_episodes"] = args.selection_episodes
+    if args.selection_warmup:
+        options["selection_warmup"] = True
     representation_only = ("actor_loss", "fit_heads", "awac_advantage")
     if not spec.has_representation and any(options.get(k) for k in representation_only):
         with_representation = [n for n, s in algorithms.ALGORITHMS.items() if s.has_representation]
@@ -696,6 +698,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="fly N deterministic episodes before and after fine-tuning and keep the better "
         "policy; their steps count in -n (default: the yaml's, else 0: no selection)",
+    )
+    p.add_argument(
+        "--selection-warmup",
+        action="store_true",
+        help="also store the first selection's episodes in the replay buffer as warm-up data "
+        "(training starts that many steps earlier); needs a selection",
     )
     p.add_argument(
         "--output", help="file or folder to save to (default: MODEL_finetuned_<set>.zip)"

@@ -249,6 +249,7 @@ FINE_TUNE_KEYS = (
     "action_noise",
     "selection_episodes",
     "selection_seed",
+    "selection_warmup",
 )
 # Entry keys that may hold an rl-zoo schedule string ("lin_<initial value>").
 _SCHEDULE_KEYS = ("learning_rate", "actor_learning_rate")

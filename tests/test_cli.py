@@ -123,6 +123,8 @@ def test_finetune_selection_flag_reaches_fine_tune_and_a_too_small_budget_is_a_c
     with pytest.raises(SystemExit):
         main([*argv, "--selection-episodes", "-1"])
     assert "expected a non-negative integer" in capsys.readouterr().err
+    assert main([*argv, "--selection-warmup"]) == 2  # without a selection
+    assert "needs selection_episodes > 0" in capsys.readouterr().err
 
 
 def test_negative_critic_warmup_is_refused(trained, capsys):

@@ -351,9 +351,64 @@ def test_selection_keeps_a_fine_tuning_that_improved_the_policy():
     assert all(th.equal(a, b) for a, b in zip(phi, model.critic.phi_net.parameters(), strict=True))
 
 
+def test_selection_warmup_stores_the_scored_episodes_and_starts_training_that_much_earlier():
+    updates = {}
+    for warm in (False, True):
+        model = make_repmt()
+        model.learn(60)
+        start = model._n_updates
+        fine_tune(
+            model,
+            None,
+            total_timesteps=400,
+            learning_starts=150,
+            selection_episodes=2,
+            selection_warmup=warm,
+        )
+        updates[warm] = model._n_updates - start
+        report = model.selection_report
+        assert model.learning_starts == 50  # the model's own value, restored
+        buffer = model.replay_buffer
+        if not warm:
+            assert report["warmup_steps_stored"] == 0
+            assert buffer.pos == report["training_steps"] == 200
+            continue
+        # Rows 0-99 of the fresh buffer are the two scored episodes (one env, 50 steps each),
+        # then the 200 training steps.
+        assert report["warmup_steps_stored"] == report["before"]["env_steps"] == 100
+        assert buffer.pos == 100 + report["training_steps"] == 300
+        stored = [float(buffer.rewards[k * 50 : (k + 1) * 50, 0].sum()) for k in range(2)]
+        assert np.allclose(stored, report["before"]["returns"], atol=1e-4)
+        assert buffer.dones[49, 0] == 1 and buffer.dones[99, 0] == 1
+    # training starts at step 150 - 100 = 50 instead of 150 of the 200 training steps
+    assert updates[True] == updates[False] + 100, updates
+
+
+def test_an_unfinished_selection_episode_is_marked_as_a_truncation():
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    from sb3_repmt.common.finetune import _truncate_last_transitions
+
+    model = make_repmt()
+    box = model.observation_space["state"]
+    model.replay_buffer = ReplayBuffer(10, box, model.action_space, n_envs=2)
+    obs = np.zeros((2, *box.shape), dtype=np.float32)
+    action = np.zeros((2, *model.action_space.shape), dtype=np.float32)
+    dones = np.array([True, False])
+    model.replay_buffer.add(obs, obs, action, np.ones(2), dones, [{}, {}])
+    _truncate_last_transitions(model, dones)
+    # the open episode of env 1 ends there for an n-step sample; env 0's termination stays one
+    assert model.replay_buffer.timeouts[0].tolist() == [0.0, 1.0]
+    assert model.replay_buffer.dones[0].tolist() == [1.0, 0.0]
+
+
 def test_selection_arguments_are_checked():
     model = make_repmt()
     with pytest.raises(ValueError, match="selection_episodes"):
         fine_tune(model, None, total_timesteps=100, selection_episodes=-1)
+    with pytest.raises(ValueError, match="needs selection_episodes > 0"):
+        fine_tune(model, None, total_timesteps=100, selection_warmup=True)
+    with pytest.raises(ValueError, match="selection_warmup must be True or False"):
+        fine_tune(model, None, total_timesteps=100, selection_episodes=1, selection_warmup="yes")
     with pytest.raises(ValueError, match="leaves 0 of total_timesteps=200"):
         fine_tune(model, None, total_timesteps=200, learning_starts=50, selection_episodes=2)

@@ -70,6 +70,10 @@ def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
         "freeze": False,
         "selection_episodes": 4,
     }
+    assert finetune_ablation.variant_overrides("shipped_select4_warm", "repmt_sac") == {
+        "selection_episodes": 4,
+        "selection_warmup": True,
+    }
     assert finetune_ablation.variant_overrides("zeroed_shipped", "repmt_sac") == {}
     assert finetune_ablation.variant_overrides("low_lr", "repmt_sac", low_lr=3e-5) == {
         "actor_loss": "sac",

@@ -14,6 +14,7 @@ import math
 from typing import Any, Literal, TypeVar
 
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -89,7 +90,9 @@ def reset_replay_buffer(model: OffPolicyAlgorithm) -> None:
     )
 
 
-def selection_return(model: OffPolicyAlgorithm, episodes: int, seed: int) -> dict[str, Any]:
+def selection_return(
+    model: OffPolicyAlgorithm, episodes: int, seed: int, store: bool = False
+) -> dict[str, Any]:
     """Fly the model's deterministic policy on the first episodes of its own (vectorized)
     environment after seeding it with ``seed``: the same seed gives the same episodes (tasks and
     starts) to two policies, so that their returns compare on equal terms.
@@ -99,6 +102,10 @@ def selection_return(model: OffPolicyAlgorithm, episodes: int, seed: int) -> dic
     episode (an env that ends early goes on stepping its next episode, which is not scored, but
     its steps count). With :class:`~stable_baselines3.common.vec_env.VecNormalize`, its
     statistics are not updated and the original rewards are summed.
+
+    With ``store``, every transition (scored or not) also goes into the model's replay buffer, as
+    ``learn()`` would store it; the last one of each env in a round, unless it ended an episode,
+    is marked as a truncation, so that an n-step sample never runs into the next round's reset.
 
     :return: ``mean_return`` (over every scored episode: a whole number of rounds, so at least
         ``episodes``), ``returns`` (one per episode) and ``env_steps`` (every env step taken,
@@ -118,22 +125,58 @@ def selection_return(model: OffPolicyAlgorithm, episodes: int, seed: int) -> dic
         for round_index in range(math.ceil(episodes / n_envs)):
             env.seed(seed + round_index * n_envs)
             observation = env.reset()
+            if store:
+                _start_storing(model, observation)
             ended = np.zeros(n_envs, dtype=bool)
             total = np.zeros(n_envs)
+            dones = np.zeros(n_envs, dtype=bool)
             while not ended.all():
                 action, _ = model.predict(observation, deterministic=True)  # type: ignore[arg-type]
-                observation, reward, dones, _ = env.step(action)
+                observation, reward, dones, infos = env.step(action)
+                if store:
+                    buffer_action = action
+                    if isinstance(model.action_space, spaces.Box):
+                        buffer_action = model.policy.scale_action(action)
+                    model._store_transition(
+                        model.replay_buffer,  # type: ignore[arg-type]
+                        buffer_action,
+                        observation,
+                        reward,
+                        dones,
+                        infos,
+                    )
                 if normalize is not None:
                     reward = normalize.get_original_reward()
                 steps += n_envs
                 total += np.where(ended, 0.0, reward)
                 ended |= dones
+            if store:
+                _truncate_last_transitions(model, dones)
             returns.extend(float(r) for r in total)
     finally:
         if normalize is not None:
             normalize.training = training
     model._last_obs = None  # type: ignore[assignment]  # the next learn() resets the env
     return {"mean_return": float(np.mean(returns)), "returns": returns, "env_steps": steps}
+
+
+def _start_storing(model: OffPolicyAlgorithm, observation: Any) -> None:
+    """Set what ``_store_transition`` reads for the first transition after a reset."""
+    model._last_obs = observation
+    normalize = model._vec_normalize_env
+    if normalize is not None:
+        model._last_original_obs = normalize.get_original_obs()
+
+
+def _truncate_last_transitions(model: OffPolicyAlgorithm, dones: np.ndarray) -> None:
+    """Mark the newest transition of each env that did not end an episode as a truncation: an
+    n-step sample (SB3's ``NStepReplayBuffer``, :class:`DictNStepReplayBuffer`) stops at a
+    ``timeouts`` flag and bootstraps from its stored next observation; a one-step sample reads
+    the flag only together with ``dones``, which stays 0, so nothing changes for it."""
+    buffer = model.replay_buffer
+    assert buffer is not None
+    row = (buffer.pos - 1) % buffer.buffer_size
+    buffer.timeouts[row, ~np.asarray(dones, dtype=bool)] = 1.0
 
 
 def _snapshot(model: OffPolicyAlgorithm) -> dict[str, Any]:
@@ -172,6 +215,7 @@ def fine_tune(
     action_noise: ActionNoise | float | None = None,
     selection_episodes: int = 0,
     selection_seed: int = 0,
+    selection_warmup: bool = False,
     callback: MaybeCallback = None,
     log_interval: int = 4,
     tb_log_name: str | None = None,
@@ -239,6 +283,11 @@ def fine_tune(
         selection (the default). On MultiTaskQuad it removed the rare large losses but undid
         small gains as often: ``docs/results/selection_150k/``
     :param selection_seed: seed of the selection episodes' first round
+    :param selection_warmup: with a selection, the first selection's transitions (the
+        deterministic policy's, on the fine-tuning tasks) also go into the replay buffer and count
+        as warm-up data: training starts after ``learning_starts`` minus their number of env
+        steps (at least 0), so the steps the selection costs give back as many gradient updates.
+        False (the default): they are only scored
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
@@ -261,6 +310,13 @@ def fine_tune(
         learning_starts = check_int("learning_starts", learning_starts, 0)
     selection_episodes = check_int("selection_episodes", selection_episodes, 0)
     selection_seed = check_int("selection_seed", selection_seed, 0)
+    if not isinstance(selection_warmup, (bool, np.bool_)):
+        raise ValueError(f"selection_warmup must be True or False, not {selection_warmup!r}")
+    if selection_warmup and not selection_episodes:
+        raise ValueError(
+            "selection_warmup=True stores the selection episodes as warm-up data, so it needs "
+            "selection_episodes > 0"
+        )
     if action_noise is not None and not isinstance(action_noise, ActionNoise):
         if isinstance(action_noise, bool) or not isinstance(action_noise, (int, float)):
             raise ValueError(
@@ -366,9 +422,13 @@ def fine_tune(
     try:
         training_steps = total_timesteps
         if selection_episodes:
-            before = selection_return(model, selection_episodes, selection_seed)
+            before = selection_return(
+                model, selection_episodes, selection_seed, store=bool(selection_warmup)
+            )
             snapshot = _snapshot(model)
             training_steps = total_timesteps - 2 * before["env_steps"]
+            if selection_warmup:
+                model.learning_starts = max(0, model.learning_starts - before["env_steps"])
             if training_steps <= model.learning_starts:
                 raise ValueError(
                     f"selection_episodes={selection_episodes} costs {before['env_steps']} env "
@@ -394,6 +454,7 @@ def fine_tune(
                 "after": after,
                 "kept_fine_tuned": kept,
                 "training_steps": training_steps,
+                "warmup_steps_stored": before["env_steps"] if selection_warmup else 0,
                 "env_steps": training_steps + before["env_steps"] + after["env_steps"],
             }
             model.logger.record("finetune/selection_before", before["mean_return"])
