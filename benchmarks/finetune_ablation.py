@@ -67,6 +67,10 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 - ``shipped_select4_warm``: ``shipped_select4`` whose first selection's episodes also go into
   the replay buffer as warm-up data (``selection_warmup=True``), so training starts that many
   steps earlier.
+- ``shipped_unfrozen_td_only`` / ``shipped_unfrozen_contrastive_only``: ``shipped_unfrozen``
+  with phi trained by the TD loss alone (``feature_steps=0``: no contrastive loss, mu unchanged)
+  or by the contrastive loss alone (``td_updates_phi=False``): which of the two losses on the new
+  tasks' data makes the unfrozen recipe's gain.
 - ``shipped_unfrozen_select4``: ``shipped_unfrozen`` with the same selection (training phi too
   raised the OOD reward in 9 of 10 runs at 250k and collapsed one:
   ``docs/results/task_only_heads_250k/``).
@@ -134,6 +138,8 @@ VARIANTS = (
     "shipped_nstep_select4",
     "shipped_unfrozen_select4",
     "shipped_select4_warm",
+    "shipped_unfrozen_td_only",
+    "shipped_unfrozen_contrastive_only",
     "zeroed",
     "zeroed_shipped",
 )
@@ -220,7 +226,8 @@ def variant_overrides(
         overrides["fit_heads"] = True
     if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01", "awac_t01_target"):
         overrides["awac_temperature"] = awac_temperature_low
-    if variant in ("no_freeze", "shipped_unfrozen", "shipped_unfrozen_select4"):
+    unfrozen = ("shipped_unfrozen", "shipped_unfrozen_td_only", "shipped_unfrozen_contrastive_only")
+    if variant in ("no_freeze", *unfrozen, "shipped_unfrozen_select4"):
         overrides["freeze"] = False
     if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
         overrides["awac_advantage"] = "target"
@@ -289,6 +296,10 @@ def run_variant(
     )
     if variant == "shipped_utd4":
         model.gradient_steps = 4
+    if variant == "shipped_unfrozen_td_only":
+        model.feature_steps = 0  # type: ignore[attr-defined]
+    if variant == "shipped_unfrozen_contrastive_only":
+        model.td_updates_phi = False  # type: ignore[attr-defined]
     unseen = None
     if variant in ("zeroed", "zeroed_shipped"):
         unseen = zero_pretraining_unseen_inputs(model, method, config.conf_dir)

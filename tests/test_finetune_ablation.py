@@ -74,6 +74,8 @@ def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
         "selection_episodes": 4,
         "selection_warmup": True,
     }
+    for variant in ("shipped_unfrozen_td_only", "shipped_unfrozen_contrastive_only"):
+        assert finetune_ablation.variant_overrides(variant, "repmt_sac") == {"freeze": False}
     assert finetune_ablation.variant_overrides("zeroed_shipped", "repmt_sac") == {}
     assert finetune_ablation.variant_overrides("low_lr", "repmt_sac", low_lr=3e-5) == {
         "actor_loss": "sac",
