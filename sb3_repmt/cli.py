@@ -335,7 +335,8 @@ def cmd_finetune(args: argparse.Namespace) -> None:
             f"-n {steps} is not more than the {learning_starts} warm-up steps, so fine-tuning "
             "would make no update; give a larger -n or a smaller --learning-starts"
         )
-    freeze = spec.has_representation and not args.no_freeze
+    # the yaml's ``freeze`` (default: freeze a representation if there is one), unless --no-freeze
+    freeze = bool(options.pop("freeze", spec.has_representation)) and not args.no_freeze
     if args.output:
         output = Path(args.output)
         if output.is_dir():  # a folder: save into it under the default name

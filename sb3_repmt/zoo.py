@@ -238,6 +238,7 @@ def enjoy(argv: Sequence[str]) -> None:
 _ZOO_ONLY_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "normalize", "env_wrapper")
 # Keys of a *_finetune.yml entry that are arguments of sb3_repmt.fine_tune, not of the model.
 FINE_TUNE_KEYS = (
+    "freeze",
     "actor_loss",
     "awac_temperature",
     "fit_heads",

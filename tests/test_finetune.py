@@ -412,3 +412,11 @@ def test_selection_arguments_are_checked():
         fine_tune(model, None, total_timesteps=100, selection_episodes=1, selection_warmup="yes")
     with pytest.raises(ValueError, match="leaves 0 of total_timesteps=200"):
         fine_tune(model, None, total_timesteps=200, learning_starts=50, selection_episodes=2)
+
+
+def test_freeze_must_be_a_bool():
+    # a yaml's "freeze: no" is a bool, but a string or a number is refused with the accepted values
+    model = make_repmt()
+    for bad in ("false", 0, None):
+        with pytest.raises(ValueError, match="freeze must be True or False"):
+            fine_tune(model, None, total_timesteps=100, freeze=bad)

@@ -344,6 +344,31 @@ def test_ray_backend_gives_the_process_pool_metrics(smoke, tmp_path):
     assert main([*argv, "--address", "auto"]) == 2  # an address is for the ray backend
 
 
+def test_a_fine_tuning_yaml_can_train_the_representation_too(tmp_path, monkeypatch):
+    """``freeze: false`` in a fine-tuning yaml reaches fine_tune (the protocol's default for a
+    method with a representation is to freeze it)."""
+    from sb3_repmt.common import finetune
+    from sb3_repmt.reproduce import ProtocolConfig, fine_tune_stage
+    from sb3_repmt.zoo import hyperparams_path
+
+    (tmp_path / "repmt_sac_finetune.yml").write_text(
+        hyperparams_path("repmt_sac", True).read_text() + "  freeze: false\n"
+    )
+    config = ProtocolConfig(out=str(tmp_path / "out"), conf_dir=str(tmp_path))
+    seen = []
+    monkeypatch.setattr(finetune, "fine_tune", lambda model, env, **kwargs: seen.append(kwargs))
+
+    class Model:
+        def set_random_seed(self, seed):
+            pass
+
+        def set_logger(self, logger):
+            pass
+
+    fine_tune_stage(config, "repmt_sac", 0, Model(), tmp_path / "run")
+    assert seen[0]["freeze"] is False
+
+
 def test_fine_tune_stage_seeds_the_selection_apart_from_the_envs(tmp_path, monkeypatch):
     """A fine-tuning yaml's ``selection_episodes`` reaches fine_tune with a selection seed of its
     own per run and replicate (not the fine-tuning envs' 1000 + seed)."""
@@ -373,6 +398,7 @@ def test_fine_tune_stage_seeds_the_selection_apart_from_the_envs(tmp_path, monke
     for replicate in (0, 1):
         fine_tune_stage(config, "repmt_sac", 3, Model(), tmp_path / "run", replicate=replicate)
     assert [k["selection_episodes"] for k in seen] == [4, 4]
+    assert [k["freeze"] for k in seen] == [True, True]  # the default for a representation
     assert [k["selection_seed"] for k in seen] == [
         SELECTION_SEED_OFFSET + 3,
         SELECTION_SEED_OFFSET + 3 + REPLICATE_SEED_STRIDE,

@@ -294,6 +294,8 @@ def fine_tune(
     :param progress_bar: display a progress bar
     :return: the fine-tuned model
     """
+    if not isinstance(freeze, (bool, np.bool_)):
+        raise ValueError(f"freeze must be True or False, not {freeze!r}")
     if warmup not in ("policy", "random"):
         raise ValueError(f"warmup must be 'policy' or 'random', not {warmup!r}")
     critic_warmup_updates = check_int("critic_warmup_updates", critic_warmup_updates, 0)
