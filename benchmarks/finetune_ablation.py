@@ -71,6 +71,8 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   with phi trained by the TD loss alone (``feature_steps=0``: no contrastive loss, mu unchanged)
   or by the contrastive loss alone (``td_updates_phi=False``): which of the two losses on the new
   tasks' data makes the unfrozen recipe's gain.
+- ``shipped_output_layer``: ``shipped`` with phi's output layer (and its LayerNorm) trainable by
+  TD, the rest of phi and mu frozen (``trainable_phi_layers=1``).
 - ``shipped_unfrozen_select4``: ``shipped_unfrozen`` with the same selection (training phi too
   raised the OOD reward in 9 of 10 runs at 250k and collapsed one:
   ``docs/results/task_only_heads_250k/``).
@@ -140,6 +142,7 @@ VARIANTS = (
     "shipped_select4_warm",
     "shipped_unfrozen_td_only",
     "shipped_unfrozen_contrastive_only",
+    "shipped_output_layer",
     "zeroed",
     "zeroed_shipped",
 )
@@ -256,12 +259,15 @@ def variant_overrides(
         overrides["selection_episodes"] = 4
     if variant == "shipped_select4_warm":
         overrides["selection_warmup"] = True
+    if variant == "shipped_output_layer":
+        overrides["trainable_phi_layers"] = 1
     if variant == "random_warmup":
         overrides["warmup"] = "random"
     if variant in ("critic_warmup", "critic_warmup_awac_t01"):
         overrides["critic_warmup_updates"] = critic_warmup
     if method == "sac":  # plain SAC has no representation options
-        for key in ("actor_loss", "awac_temperature", "fit_heads", "awac_advantage"):
+        representation_only = ("awac_advantage", "trainable_phi_layers")
+        for key in ("actor_loss", "awac_temperature", "fit_heads", *representation_only):
             overrides.pop(key, None)
     return overrides
 

@@ -323,11 +323,13 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         options["selection_episodes"] = args.selection_episodes
     if args.selection_warmup:
         options["selection_warmup"] = True
-    representation_only = ("actor_loss", "fit_heads", "awac_advantage")
+    if args.trainable_phi_layers is not None:
+        options["trainable_phi_layers"] = args.trainable_phi_layers
+    representation_only = ("actor_loss", "fit_heads", "awac_advantage", "trainable_phi_layers")
     if not spec.has_representation and any(options.get(k) for k in representation_only):
         with_representation = [n for n, s in algorithms.ALGORITHMS.items() if s.has_representation]
         raise CLIError(
-            "--actor-loss, --fit-heads and --awac-advantage apply to "
+            "--actor-loss, --fit-heads, --awac-advantage and --trainable-phi-layers apply to "
             f"{' and '.join(with_representation)} models, not {algo}"
         )
     if steps <= learning_starts:
@@ -652,6 +654,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--learning-starts", type=_non_negative_int, help="warm-up steps (default: yaml)"
     )
     p.add_argument("--no-freeze", action="store_true", help="also train the representation")
+    p.add_argument(
+        "--trainable-phi-layers",
+        type=_non_negative_int,
+        default=None,
+        metavar="K",
+        help="keep phi's last K linear layers trainable (by TD) while the rest of the "
+        "representation is frozen (default: the yaml's, else 0)",
+    )
     p.add_argument(
         "--critic-warmup-updates",
         "--critic-warmup",

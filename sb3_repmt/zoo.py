@@ -239,6 +239,7 @@ _ZOO_ONLY_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "normalize", 
 # Keys of a *_finetune.yml entry that are arguments of sb3_repmt.fine_tune, not of the model.
 FINE_TUNE_KEYS = (
     "freeze",
+    "trainable_phi_layers",
     "actor_loss",
     "awac_temperature",
     "fit_heads",

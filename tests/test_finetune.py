@@ -420,3 +420,66 @@ def test_freeze_must_be_a_bool():
     for bad in ("false", 0, None):
         with pytest.raises(ValueError, match="freeze must be True or False"):
             fine_tune(model, None, total_timesteps=100, freeze=bad)
+
+
+@pytest.mark.parametrize("independent_phi", [True, False])
+def test_partly_frozen_phi_trains_only_its_output_layer_and_keeps_that_through_save_load(
+    tmp_path, independent_phi
+):
+    from sb3_repmt.common.representation_sac import phi_linear_layers
+
+    model = RepMTSAC(
+        "RepMTPolicy",
+        PointMassTasks(),
+        policy_kwargs={"net_arch": [32, 32], "feature_dim": 16, "independent_phi": independent_phi},
+        batch_size=32,
+        learning_starts=50,
+        seed=0,
+    )
+    model.learn(100)
+    phi_net, target_phi = model.critic.phi_net, model.critic_target.phi_net
+    last = phi_linear_layers(model.critic)[-1]  # the output layer; its LayerNorm comes after it
+    names = [n for n, _ in phi_net.named_parameters()]
+    trainable = {n for n in names if int(n.split(".")[0]) >= last}
+    assert trainable and len(trainable) < len(names)
+    phi = {n: p.detach().clone() for n, p in phi_net.named_parameters()}
+    mu = [p.detach().clone() for p in model.mu.parameters()]
+    fine_tune(model, None, total_timesteps=150, learning_starts=50, trainable_phi_layers=1)
+    assert model.representation_frozen and model.trainable_phi_layers == 1
+    now = dict(phi_net.named_parameters())
+    for name in names:  # the output layer and its LayerNorm learn, the hidden layers do not
+        assert th.equal(phi[name], now[name]) == (name not in trainable), name
+    assert not _changed(mu, model.mu)
+    # phi's target: the frozen layers equal phi's, the trainable ones follow by Polyak averaging
+    for name, p in target_phi.named_parameters():
+        if name in trainable:
+            assert not th.equal(p, now[name]) and not th.equal(p, phi[name]), name
+        else:
+            assert th.equal(p, now[name]), name
+    model.save(tmp_path / "partly.zip")
+    loaded = RepMTSAC.load(tmp_path / "partly.zip", env=PointMassTasks())
+    assert loaded.representation_frozen and loaded.trainable_phi_layers == 1
+    flags = {n: p.requires_grad for n, p in loaded.critic.phi_net.named_parameters()}
+    assert flags == {n: n in trainable for n in names}
+    assert not any(p.requires_grad for p in loaded.mu.parameters())
+    # the full freeze again: nothing of phi trains
+    fine_tune(loaded, None, total_timesteps=120, learning_starts=60)
+    assert loaded.trainable_phi_layers == 0
+    assert not any(p.requires_grad for p in loaded.critic.phi_net.parameters())
+
+
+def test_trainable_phi_layers_is_checked():
+    model = make_repmt()
+    with pytest.raises(ValueError, match="phi has 3 linear layers; give 0 to 3"):
+        model.freeze_representation(trainable_phi_layers=4)
+    with pytest.raises(ValueError, match="trainable_phi_layers"):
+        model.freeze_representation(trainable_phi_layers=-1)
+    with pytest.raises(ValueError, match="needs freeze=True"):
+        fine_tune(model, None, total_timesteps=100, freeze=False, trainable_phi_layers=1)
+    with pytest.raises(ValueError, match="no representation to freeze"):
+        fine_tune(make_sac(), None, total_timesteps=100, trainable_phi_layers=1)
+    model.freeze_representation(trainable_phi_layers=3)  # all of phi, mu still frozen
+    assert all(p.requires_grad for p in model.critic.phi_net.parameters())
+    assert not any(p.requires_grad for p in model.mu.parameters())
+    model.unfreeze_representation()
+    assert model.trainable_phi_layers == 0 and all(p.requires_grad for p in model.mu.parameters())

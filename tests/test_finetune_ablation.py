@@ -76,6 +76,9 @@ def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
     }
     for variant in ("shipped_unfrozen_td_only", "shipped_unfrozen_contrastive_only"):
         assert finetune_ablation.variant_overrides(variant, "repmt_sac") == {"freeze": False}
+    assert finetune_ablation.variant_overrides("shipped_output_layer", "repmt_sac") == {
+        "trainable_phi_layers": 1
+    }
     assert finetune_ablation.variant_overrides("zeroed_shipped", "repmt_sac") == {}
     assert finetune_ablation.variant_overrides("low_lr", "repmt_sac", low_lr=3e-5) == {
         "actor_loss": "sac",

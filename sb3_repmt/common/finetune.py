@@ -216,6 +216,7 @@ def fine_tune(
     selection_episodes: int = 0,
     selection_seed: int = 0,
     selection_warmup: bool = False,
+    trainable_phi_layers: int = 0,
     callback: MaybeCallback = None,
     log_interval: int = 4,
     tb_log_name: str | None = None,
@@ -288,6 +289,10 @@ def fine_tune(
         as warm-up data: training starts after ``learning_starts`` minus their number of env
         steps (at least 0), so the steps the selection costs give back as many gradient updates.
         False (the default): they are only scored
+    :param trainable_phi_layers: with ``freeze``, keep phi's last ``k`` linear layers (and its
+        output LayerNorm) trainable by the TD loss of the new tasks, the rest of phi and mu frozen
+        (:meth:`~sb3_repmt.common.representation_sac.RepresentationSAC.freeze_representation`).
+        0 (the default): all of phi frozen, the paper's downstream phase
     :param callback: callback(s) called at every step, as in ``learn()``
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
@@ -365,13 +370,22 @@ def fine_tune(
             actor_loss or model.actor_loss,  # type: ignore[attr-defined]
             model.awac_temperature if awac_temperature is None else awac_temperature,  # type: ignore[attr-defined]
         )
+    trainable_phi_layers = check_int("trainable_phi_layers", trainable_phi_layers, 0)
+    if trainable_phi_layers and not freeze:
+        raise ValueError(
+            f"trainable_phi_layers={trainable_phi_layers} keeps some of a frozen phi trainable, "
+            "so it needs freeze=True (freeze=False trains all of phi)"
+        )
     if freeze:
         if not hasattr(model, "freeze_representation"):
             raise ValueError(
                 f"{type(model).__name__} has no representation to freeze; use freeze=False to "
                 "fine-tune all of it"
             )
-        model.freeze_representation()
+        if trainable_phi_layers:
+            model.freeze_representation(trainable_phi_layers=trainable_phi_layers)
+        else:
+            model.freeze_representation()
     if env is not None:
         vec_env = model._wrap_env(maybe_make_env(env, model.verbose), model.verbose)  # type: ignore[arg-type]
         if reset_buffer:

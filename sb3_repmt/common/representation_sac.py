@@ -24,6 +24,7 @@ from torch.nn import functional as F
 
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
 from sb3_repmt.common.finetune import fine_tune
+from sb3_repmt.common.networks import EnsembleLinear
 from sb3_repmt.common.policies import MuNetwork, RepresentationCritic, RepresentationSACPolicy
 from sb3_repmt.common.utils import check_float, check_int, resolve_policy_and_env
 
@@ -341,6 +342,24 @@ def env_reward_bounds(env: Any) -> tuple[float, float]:
     return r_min, r_max
 
 
+def phi_linear_layers(critic: RepresentationCritic) -> list[int]:
+    """Indices in ``critic.phi_net`` (an ``nn.Sequential``) of its linear layers, in order; none
+    for a phi that is not one sequence of layers (a second feature block)."""
+    net = critic.phi_net
+    if not isinstance(net, th.nn.Sequential):
+        return []
+    return [i for i, m in enumerate(net) if isinstance(m, (th.nn.Linear, EnsembleLinear))]
+
+
+def phi_output_parameters(critic: RepresentationCritic, k: int) -> list[th.nn.Parameter]:
+    """The parameters of phi's last ``k`` linear layers and of every layer after the first of
+    them (its LayerNorms), in order; none for ``k = 0``."""
+    if k <= 0:
+        return []
+    start = phi_linear_layers(critic)[-k]
+    return [p for module in list(critic.phi_net)[start:] for p in module.parameters()]
+
+
 class RepresentationSAC(SAC):
     """
     SAC whose twin critics are linear in a shared feature map:
@@ -460,6 +479,7 @@ class RepresentationSAC(SAC):
         self.td_updates_phi = td_updates_phi
         self.contrastive_temperature = hp.pop("contrastive_temperature")
         self._representation_frozen = False
+        self._trainable_phi_layers = 0
         super().__init__(
             policy,  # type: ignore[arg-type]
             env,  # type: ignore[arg-type]
@@ -618,6 +638,8 @@ class RepresentationSAC(SAC):
         self._update_learning_rate(optimizers)
 
         frozen = self._representation_frozen
+        # Frozen with trainable output layers: those still learn by TD (the feature loss is off).
+        phi_learns = not frozen or self.trainable_phi_layers > 0
         learn_features = self.feature_steps > 0 and not frozen
         phi_parameters = list(self.critic.phi_net.parameters())
         target_update = self._target_update_parameters()
@@ -677,19 +699,20 @@ class RepresentationSAC(SAC):
             logs["critic_loss"].append(td_loss.item())
 
             # phi is learned jointly by both losses: one backward pass, then both optimizers step.
-            # Frozen, phi and mu have no gradient and the representation optimizer does not step.
+            # Frozen, phi and mu have no gradient and the representation optimizer does not step
+            # (partly frozen, it steps the trainable layers: the others have no gradient).
             self.critic.optimizer.zero_grad()
             self.representation_optimizer.zero_grad()
             (td_loss + self.feature_coef * feature_loss).backward()
             self._clip_gradients(self.critic.optimizer, "critic", logs)
             self.critic.optimizer.step()
-            if not frozen:
+            if phi_learns:
                 self._clip_gradients(self.representation_optimizer, "representation", logs)
                 self.representation_optimizer.step()
 
             # 3-4. The actor and alpha, once every policy_delay gradient steps.
             if (self._n_updates + gradient_step) % self.policy_delay == 0:
-                self._actor_step(obs, actions, q, q_target, ent_coef, phi_parameters, frozen, logs)
+                self._actor_step(obs, actions, q, q_target, ent_coef, phi_parameters, logs)
 
             # 5. Target critic: Polyak average of phi and w (of w alone while phi is frozen).
             if gradient_step % self.target_update_interval == 0:
@@ -708,7 +731,6 @@ class RepresentationSAC(SAC):
         q_target: th.Tensor,
         ent_coef: th.Tensor,
         phi_parameters: list[th.nn.Parameter],
-        frozen: bool,
         logs: dict[str, list[float]],
     ) -> None:
         """The actor's step (SAC's or AWAC's) and then the entropy coefficient's, on the batch
@@ -726,6 +748,7 @@ class RepresentationSAC(SAC):
         with th.no_grad():
             w_pi = self.critic.w(obs)  # w(tau) does not depend on the action
         # Only the action's path through phi matters here: no gradient for phi's weights.
+        phi_trainable = [param.requires_grad for param in phi_parameters]
         for param in phi_parameters:
             param.requires_grad_(False)
         # (AWAC only weighs the replay actions by Q: no gradient through Q there.)
@@ -757,8 +780,8 @@ class RepresentationSAC(SAC):
         actor_loss.backward()
         self._clip_gradients(self.actor.optimizer, "actor", logs)
         self.actor.optimizer.step()
-        for param in phi_parameters:
-            param.requires_grad_(not frozen)
+        for param, trainable in zip(phi_parameters, phi_trainable, strict=True):
+            param.requires_grad_(trainable)
 
         # 4. Entropy-coefficient loss (alpha above is this step's value, as in SAC).
         logs["ent_coef"].append(ent_coef.item())
@@ -836,9 +859,15 @@ class RepresentationSAC(SAC):
 
     def _target_update_parameters(self) -> tuple[list[th.Tensor], list[th.Tensor]]:
         if self._representation_frozen:
-            return list(self.critic.w_heads.parameters()), list(
-                self.critic_target.w_heads.parameters()
-            )
+            # the heads, and phi's trainable output layers when it is only partly frozen
+            k = self.trainable_phi_layers
+            return [
+                *self.critic.w_heads.parameters(),
+                *phi_output_parameters(self.critic, k),
+            ], [
+                *self.critic_target.w_heads.parameters(),
+                *phi_output_parameters(self.critic_target, k),
+            ]
         return list(self.critic.parameters()), list(self.critic_target.parameters())
 
     # ----------------------------------------------------------------------------------------
@@ -850,20 +879,46 @@ class RepresentationSAC(SAC):
         """Whether phi and mu are frozen (see :meth:`freeze_representation`)."""
         return self._representation_frozen
 
-    def freeze_representation(self) -> None:
+    @property
+    def trainable_phi_layers(self) -> int:
+        """How many of phi's output layers stay trainable while it is frozen (0: none)."""
+        # getattr: model files saved before the option existed do not hold it.
+        return int(getattr(self, "_trainable_phi_layers", 0))
+
+    def freeze_representation(self, trainable_phi_layers: int = 0) -> None:
         """
         Freeze the representation phi and mu (the downstream phase, Algorithm 2 of the paper).
 
         No loss updates phi or mu any more, the feature loss is switched off, and phi's target copy
         is set equal to phi and left there; the heads w, their targets, the actor and the entropy
-        coefficient keep training. The flag is saved with the model and re-applied by ``load()``.
+        coefficient keep training. The flags are saved with the model and re-applied by
+        ``load()``.
+
+        :param trainable_phi_layers: keep phi's last ``k`` linear layers (and the LayerNorms
+            after them) trainable, by the TD loss of the new tasks, with a Polyak-averaged target
+            as in pretraining; the rest of phi and all of mu stay frozen. 0 (the default): all of
+            phi is frozen, the paper's method. Between 0 and the number of phi's linear layers.
         """
+        n_layers = len(phi_linear_layers(self.critic))
+        k = check_int("trainable_phi_layers", trainable_phi_layers, 0)
+        if k > n_layers:
+            raise ValueError(
+                f"trainable_phi_layers={k}, but phi has {n_layers} linear layers; give 0 to "
+                f"{n_layers}"
+            )
+        if k and getattr(self.critic, "state_block_dim", 0):
+            raise ValueError(
+                "trainable_phi_layers > 0 is not supported for a phi with a second feature block "
+                "(policy_kwargs['state_block_dim'] > 0); give 0"
+            )
         self._representation_frozen = True
+        self._trainable_phi_layers = k
         self._apply_representation_freeze()
 
     def unfreeze_representation(self) -> None:
         """Undo :meth:`freeze_representation`: phi and mu learn again, phi's target follows."""
         self._representation_frozen = False
+        self._trainable_phi_layers = 0
         self._apply_representation_freeze()
 
     def _apply_representation_freeze(self) -> None:
@@ -871,6 +926,8 @@ class RepresentationSAC(SAC):
         for module in self.policy.representation_modules():
             module.requires_grad_(not frozen)
         if frozen:
+            for param in phi_output_parameters(self.critic, self.trainable_phi_layers):
+                param.requires_grad_(True)
             self.critic_target.phi_net.load_state_dict(self.critic.phi_net.state_dict())
 
     def fine_tune(
