@@ -88,6 +88,18 @@ def test_finetune_adaptation_options(trained, tmp_path, capsys):
     assert "apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
 
 
+def test_finetune_with_phi_output_layer_trainable(trained, tmp_path, capsys):
+    out = tmp_path / "partly.zip"
+    argv = ["finetune", str(trained["repmt_sac"]), "-n", "150", "--learning-starts", "100"]
+    assert main([*argv, "--trainable-phi-layers", "1", "--output", str(out)]) == 0
+    _, model = load_model(out)
+    assert model.representation_frozen and model.trainable_phi_layers == 1
+    assert main([*argv, "--trainable-phi-layers", "1", "--no-freeze"]) == 2
+    assert "needs freeze=True" in capsys.readouterr().err
+    assert main(["finetune", str(trained["sac"]), "--trainable-phi-layers", "1", "-n", "10"]) == 2
+    assert "--trainable-phi-layers apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
+
+
 def test_finetune_advantage_and_n_step_flags(trained, tmp_path, capsys, monkeypatch):
     from sb3_repmt.common import finetune
 
