@@ -344,15 +344,15 @@ def test_ray_backend_gives_the_process_pool_metrics(smoke, tmp_path):
     assert main([*argv, "--address", "auto"]) == 2  # an address is for the ray backend
 
 
-def test_a_fine_tuning_yaml_can_train_the_representation_too(tmp_path, monkeypatch):
-    """``freeze: false`` in a fine-tuning yaml reaches fine_tune (the protocol's default for a
-    method with a representation is to freeze it)."""
+def _fine_tune_stage_calls(tmp_path, monkeypatch, yaml_lines, seed, replicates=(0,)):
+    """The keyword arguments that ``fine_tune_stage`` gives fine_tune (recorded, not run) for
+    repmt_sac's shipped fine-tuning yaml plus ``yaml_lines``, one call per replicate."""
     from sb3_repmt.common import finetune
     from sb3_repmt.reproduce import ProtocolConfig, fine_tune_stage
     from sb3_repmt.zoo import hyperparams_path
 
     (tmp_path / "repmt_sac_finetune.yml").write_text(
-        hyperparams_path("repmt_sac", True).read_text() + "  freeze: false\n"
+        hyperparams_path("repmt_sac", True).read_text() + yaml_lines
     )
     config = ProtocolConfig(out=str(tmp_path / "out"), conf_dir=str(tmp_path))
     seen = []
@@ -365,38 +365,26 @@ def test_a_fine_tuning_yaml_can_train_the_representation_too(tmp_path, monkeypat
         def set_logger(self, logger):
             pass
 
-    fine_tune_stage(config, "repmt_sac", 0, Model(), tmp_path / "run")
+    for replicate in replicates:
+        fine_tune_stage(config, "repmt_sac", seed, Model(), tmp_path / "run", replicate=replicate)
+    return seen
+
+
+def test_a_fine_tuning_yaml_can_train_the_representation_too(tmp_path, monkeypatch):
+    """``freeze: false`` in a fine-tuning yaml reaches fine_tune (the protocol's default for a
+    method with a representation is to freeze it)."""
+    seen = _fine_tune_stage_calls(tmp_path, monkeypatch, "  freeze: false\n", seed=0)
     assert seen[0]["freeze"] is False
 
 
 def test_fine_tune_stage_seeds_the_selection_apart_from_the_envs(tmp_path, monkeypatch):
     """A fine-tuning yaml's ``selection_episodes`` reaches fine_tune with a selection seed of its
     own per run and replicate (not the fine-tuning envs' 1000 + seed)."""
-    from sb3_repmt.common import finetune
-    from sb3_repmt.reproduce import (
-        REPLICATE_SEED_STRIDE,
-        SELECTION_SEED_OFFSET,
-        ProtocolConfig,
-        fine_tune_stage,
+    from sb3_repmt.reproduce import REPLICATE_SEED_STRIDE, SELECTION_SEED_OFFSET
+
+    seen = _fine_tune_stage_calls(
+        tmp_path, monkeypatch, "  selection_episodes: 4\n", seed=3, replicates=(0, 1)
     )
-    from sb3_repmt.zoo import hyperparams_path
-
-    (tmp_path / "repmt_sac_finetune.yml").write_text(
-        hyperparams_path("repmt_sac", True).read_text() + "  selection_episodes: 4\n"
-    )
-    config = ProtocolConfig(out=str(tmp_path / "out"), conf_dir=str(tmp_path))
-    seen = []
-    monkeypatch.setattr(finetune, "fine_tune", lambda model, env, **kwargs: seen.append(kwargs))
-
-    class Model:
-        def set_random_seed(self, seed):
-            pass
-
-        def set_logger(self, logger):
-            pass
-
-    for replicate in (0, 1):
-        fine_tune_stage(config, "repmt_sac", 3, Model(), tmp_path / "run", replicate=replicate)
     assert [k["selection_episodes"] for k in seen] == [4, 4]
     assert [k["freeze"] for k in seen] == [True, True]  # the default for a representation
     assert [k["selection_seed"] for k in seen] == [
