@@ -371,10 +371,12 @@ def _fine_tune_stage_calls(tmp_path, monkeypatch, yaml_lines, seed, replicates=(
 
 
 def test_a_fine_tuning_yaml_can_train_the_representation_too(tmp_path, monkeypatch):
-    """``freeze: false`` in a fine-tuning yaml reaches fine_tune (the protocol's default for a
-    method with a representation is to freeze it)."""
+    """``freeze: false`` and ``trainable_phi_layers`` in a fine-tuning yaml reach fine_tune (the
+    protocol's default for a method with a representation is to freeze it)."""
     seen = _fine_tune_stage_calls(tmp_path, monkeypatch, "  freeze: false\n", seed=0)
     assert seen[0]["freeze"] is False
+    seen = _fine_tune_stage_calls(tmp_path, monkeypatch, "  trainable_phi_layers: 1\n", seed=0)
+    assert seen[0]["freeze"] is True and seen[0]["trainable_phi_layers"] == 1
 
 
 def test_fine_tune_stage_seeds_the_selection_apart_from_the_envs(tmp_path, monkeypatch):
