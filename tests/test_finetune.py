@@ -478,6 +478,10 @@ def test_trainable_phi_layers_is_checked():
         fine_tune(model, None, total_timesteps=100, freeze=False, trainable_phi_layers=1)
     with pytest.raises(ValueError, match="no representation to freeze"):
         fine_tune(make_sac(), None, total_timesteps=100, trainable_phi_layers=1)
+    kwargs = {"net_arch": [32, 32], "feature_dim": 16, "state_block_dim": 6}
+    block = RepMTSAC("RepMTPolicy", PointMassTasks(), policy_kwargs=kwargs, seed=0)
+    with pytest.raises(ValueError, match="second feature block"):
+        block.freeze_representation(trainable_phi_layers=1)
     model.freeze_representation(trainable_phi_layers=3)  # all of phi, mu still frozen
     assert all(p.requires_grad for p in model.critic.phi_net.parameters())
     assert not any(p.requires_grad for p in model.mu.parameters())

@@ -23,7 +23,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
-from sb3_repmt.common.utils import check_float, check_int
+from sb3_repmt.common.utils import check_bool, check_float, check_int
 
 ModelT = TypeVar("ModelT", bound=OffPolicyAlgorithm)
 
@@ -299,8 +299,7 @@ def fine_tune(
     :param progress_bar: display a progress bar
     :return: the fine-tuned model
     """
-    if not isinstance(freeze, (bool, np.bool_)):
-        raise ValueError(f"freeze must be True or False, not {freeze!r}")
+    freeze = check_bool("freeze", freeze)
     if warmup not in ("policy", "random"):
         raise ValueError(f"warmup must be 'policy' or 'random', not {warmup!r}")
     critic_warmup_updates = check_int("critic_warmup_updates", critic_warmup_updates, 0)
@@ -317,8 +316,7 @@ def fine_tune(
         learning_starts = check_int("learning_starts", learning_starts, 0)
     selection_episodes = check_int("selection_episodes", selection_episodes, 0)
     selection_seed = check_int("selection_seed", selection_seed, 0)
-    if not isinstance(selection_warmup, (bool, np.bool_)):
-        raise ValueError(f"selection_warmup must be True or False, not {selection_warmup!r}")
+    selection_warmup = check_bool("selection_warmup", selection_warmup)
     if selection_warmup and not selection_episodes:
         raise ValueError(
             "selection_warmup=True stores the selection episodes as warm-up data, so it needs "
@@ -382,10 +380,7 @@ def fine_tune(
                 f"{type(model).__name__} has no representation to freeze; use freeze=False to "
                 "fine-tune all of it"
             )
-        if trainable_phi_layers:
-            model.freeze_representation(trainable_phi_layers=trainable_phi_layers)
-        else:
-            model.freeze_representation()
+        model.freeze_representation(trainable_phi_layers=trainable_phi_layers)
     if env is not None:
         vec_env = model._wrap_env(maybe_make_env(env, model.verbose), model.verbose)  # type: ignore[arg-type]
         if reset_buffer:
@@ -439,7 +434,7 @@ def fine_tune(
         training_steps = total_timesteps
         if selection_episodes:
             before = selection_return(
-                model, selection_episodes, selection_seed, store=bool(selection_warmup)
+                model, selection_episodes, selection_seed, store=selection_warmup
             )
             snapshot = _snapshot(model)
             training_steps = total_timesteps - 2 * before["env_steps"]

@@ -899,17 +899,17 @@ class RepresentationSAC(SAC):
             as in pretraining; the rest of phi and all of mu stay frozen. 0 (the default): all of
             phi is frozen, the paper's method. Between 0 and the number of phi's linear layers.
         """
-        n_layers = len(phi_linear_layers(self.critic))
         k = check_int("trainable_phi_layers", trainable_phi_layers, 0)
-        if k > n_layers:
-            raise ValueError(
-                f"trainable_phi_layers={k}, but phi has {n_layers} linear layers; give 0 to "
-                f"{n_layers}"
-            )
         if k and getattr(self.critic, "state_block_dim", 0):
             raise ValueError(
                 "trainable_phi_layers > 0 is not supported for a phi with a second feature block "
                 "(policy_kwargs['state_block_dim'] > 0); give 0"
+            )
+        n_layers = len(phi_linear_layers(self.critic))
+        if k > n_layers:
+            raise ValueError(
+                f"trainable_phi_layers={k}, but phi has {n_layers} linear layers; give 0 to "
+                f"{n_layers}"
             )
         self._representation_frozen = True
         self._trainable_phi_layers = k

@@ -61,6 +61,13 @@ def is_integer(value: Any) -> bool:
     return isinstance(value, numbers.Integral) and not _is_bool(value)
 
 
+def check_bool(name: str, value: Any) -> bool:
+    """``value`` if it is a bool (Python or numpy), else a ValueError naming ``name``."""
+    if not _is_bool(value):
+        raise ValueError(f"{name} must be True or False, not {value!r}")
+    return bool(value)
+
+
 def check_int(
     name: str, value: Any, minimum: int | None = None, *, also: Sequence[int] = ()
 ) -> int:
