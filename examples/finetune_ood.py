@@ -2,10 +2,13 @@
 
     python examples/finetune_ood.py --out demo_output                  # a few minutes on 2 cores
     python examples/finetune_ood.py --model demo_output/pretrained.zip  # skip pretraining
+    python examples/finetune_ood.py --model demo_output/pretrained.zip --trainable-phi-layers 1
 
 Uses the shipped hyperparameters (sb3_repmt/hyperparams/repmt_sac*.yml) at a shorter budget,
 prints source / in-distribution / OOD metrics before and after fine-tuning, and saves the models
-and the OOD path plots (before and after) in ``--out``.
+and the OOD path plots (before and after) in ``--out``. By default phi and mu are frozen and only
+the task heads w and the policy adapt (the paper's downstream phase); ``--trainable-phi-layers 1``
+also lets phi's output layer learn by TD (the README's recommended adaptation).
 """
 
 from __future__ import annotations
@@ -43,6 +46,14 @@ def main() -> None:
     parser.add_argument("--model", help="a pretrained RepMTSAC zip (skips pretraining)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--progress", action="store_true", help="show progress bars")
+    parser.add_argument(
+        "--trainable-phi-layers",
+        type=int,
+        default=None,
+        metavar="K",
+        help="phi's last K linear layers keep learning while fine-tuning (default: the "
+        "fine-tuning yaml's, 0: all of phi frozen)",
+    )
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -68,14 +79,20 @@ def main() -> None:
     ood_env = make_vec_env(
         ENV_ID, n_envs=ft["n_envs"], seed=args.seed + 1, env_kwargs=ft["env_kwargs"]
     )
-    model.freeze_representation()
-    print(f"fine-tuning w and the policy on OOD tasks for {args.finetune_steps} steps ...")
+    options = dict(ft["fine_tune_kwargs"])  # the fine-tuning yaml's options (actor_loss, ...)
+    if args.trainable_phi_layers is not None:
+        options["trainable_phi_layers"] = args.trainable_phi_layers
+    k = options.pop("trainable_phi_layers", 0)
+    model.freeze_representation(trainable_phi_layers=k)  # fine_tune() would do it too
+    what = "w and the policy" if k == 0 else f"w, phi's last {k} layer(s) and the policy"
+    print(f"fine-tuning {what} on OOD tasks for {args.finetune_steps} steps ...")
     model.fine_tune(
         ood_env,
         total_timesteps=args.finetune_steps,
         learning_starts=ft["model_kwargs"].get("learning_starts"),
         progress_bar=args.progress,
-        **ft["fine_tune_kwargs"],  # the fine-tuning yaml's options (actor_loss, ...)
+        trainable_phi_layers=k,
+        **options,
     )
     model.save(out / "finetuned_ood.zip")
     after, after_episodes = evaluate(model, "ood", return_episodes=True)

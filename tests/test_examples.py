@@ -54,6 +54,36 @@ def test_finetune_ood(demo_dir):
         assert (demo_dir / name).is_file(), name
 
 
+def test_finetune_ood_trainable_phi_layers(demo_dir, tmp_path):
+    """The demo's --trainable-phi-layers reaches fine_tune: the output layer of phi moved, the
+    rest of phi and mu stayed as pretrained, and the saved model keeps the setting (2,400 steps:
+    past the fine-tuning yaml's 2,000 steps of warm-up, so that some updates happen)."""
+    import torch as th
+
+    from sb3_repmt import RepMTSAC
+    from sb3_repmt.common.representation_sac import phi_output_parameters
+
+    pretrained = demo_dir / "pretrained.zip"
+    text = run(
+        "finetune_ood.py",
+        *("--model", str(pretrained), "--out", str(tmp_path), "--finetune-steps", "2400"),
+        *("--trainable-phi-layers", "1"),
+        cwd=tmp_path,
+    )
+    assert "fine-tuning w, phi's last 1 layer(s) and the policy" in text
+    before = RepMTSAC.load(pretrained, device="cpu")
+    after = RepMTSAC.load(tmp_path / "finetuned_ood.zip", device="cpu")
+    assert after._trainable_phi_layers == 1 and after._representation_frozen
+    n_out = len(phi_output_parameters(after.critic, 1))
+    old = list(before.critic.phi_net.parameters())
+    new = list(after.critic.phi_net.parameters())
+    assert 0 < n_out < len(new)
+    assert all(th.equal(a, b) for a, b in zip(old[:-n_out], new[:-n_out], strict=True))
+    assert not all(th.equal(a, b) for a, b in zip(old[-n_out:], new[-n_out:], strict=True))
+    mu_old, mu_new = before.policy.mu.parameters(), after.policy.mu.parameters()
+    assert all(th.equal(a, b) for a, b in zip(mu_old, mu_new, strict=True))
+
+
 def test_custom_trajectory(demo_dir):
     model = demo_dir / "pretrained.zip"
     out = run(
