@@ -62,6 +62,7 @@ def main() -> None:
     pre = model_settings("repmt_sac")
     if args.model:
         model = RepMTSAC.load(args.model)
+        model.set_random_seed(args.seed)  # a loaded model's generators are not the saved ones
         print(f"loaded {args.model}")
     else:
         env = make_vec_env(
