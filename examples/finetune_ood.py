@@ -8,7 +8,7 @@ Uses the shipped hyperparameters (sb3_repmt/hyperparams/repmt_sac*.yml) at a sho
 prints source / in-distribution / OOD metrics before and after fine-tuning, and saves the models
 and the OOD path plots (before and after) in ``--out``. By default phi and mu are frozen and only
 the task heads w and the policy adapt (the paper's downstream phase); ``--trainable-phi-layers 1``
-also lets phi's output layer learn by TD (the README's recommended adaptation).
+also lets phi's output layer learn by TD (an option: see the README's "Results so far").
 """
 
 from __future__ import annotations

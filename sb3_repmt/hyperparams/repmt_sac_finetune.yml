@@ -9,9 +9,9 @@
 # target critics' value), not by the frozen critic's Q(s, a), which orders the policy's actions
 # at chance on the OOD tasks: docs/results/advantage_probe/README.md (chosen there by a rule
 # written before the runs, on validation OOD tasks).
-# Not the default but recommended: trainable_phi_layers: 1 (phi's output layer keeps learning by
-# TD, the rest of phi and mu frozen) ended above the pretrained policy in 9 of 10 runs with 2.5x
-# this recipe's mean gain: docs/results/unfrozen_select_150k/README.md.
+# An option, not the default: trainable_phi_layers: 1 (phi's output layer keeps learning by TD,
+# the rest of phi and mu frozen) gained more on average than this recipe (20 runs: mean +9.4
+# against +5.6) but did not improve more runs (16 of 20 each): docs/results/unfrozen_select_150k/.
 MultiTaskQuad-v0:
   n_timesteps: 15000
   learning_starts: 2000
