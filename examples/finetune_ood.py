@@ -83,7 +83,7 @@ def main() -> None:
     options = dict(ft["fine_tune_kwargs"])  # the fine-tuning yaml's options (actor_loss, ...)
     if args.trainable_phi_layers is not None:
         options["trainable_phi_layers"] = args.trainable_phi_layers
-    k = options.pop("trainable_phi_layers", 0)
+    k = options.get("trainable_phi_layers", 0)
     model.freeze_representation(trainable_phi_layers=k)  # fine_tune() would do it too
     what = "w and the policy" if k == 0 else f"w, phi's last {k} layer(s) and the policy"
     print(f"fine-tuning {what} on OOD tasks for {args.finetune_steps} steps ...")
@@ -92,7 +92,6 @@ def main() -> None:
         total_timesteps=args.finetune_steps,
         learning_starts=ft["model_kwargs"].get("learning_starts"),
         progress_bar=args.progress,
-        trainable_phi_layers=k,
         **options,
     )
     model.save(out / "finetuned_ood.zip")

@@ -882,8 +882,8 @@ class RepresentationSAC(SAC):
     @property
     def trainable_phi_layers(self) -> int:
         """How many of phi's output layers stay trainable while it is frozen (0: none)."""
-        # getattr: model files saved before the option existed do not hold it.
-        return int(getattr(self, "_trainable_phi_layers", 0))
+        # (A model file saved before the option existed loads with __init__'s 0.)
+        return self._trainable_phi_layers
 
     def freeze_representation(self, trainable_phi_layers: int = 0) -> None:
         """
