@@ -815,10 +815,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="one table and set of figures from protocol folders (merges machines' runs)",
         description=(
             "Rebuild the report of a protocol folder, or merge several folders run on different "
-            "machines (same budgets) into one table and one set of figures. Trains nothing."
+            "machines (same budgets) into one table and one set of figures. A DIR may also be "
+            "a report folder that holds only its results.json (one committed or copied from "
+            "another machine). Trains nothing."
         ),
     )
-    p.add_argument("folders", nargs="+", metavar="DIR", help="protocol (--out) folders")
+    p.add_argument(
+        "folders", nargs="+", metavar="DIR", help="protocol (--out) folders or report folders"
+    )
     p.add_argument("--out", help="where the merged report goes (default: the one DIR)")
     p.set_defaults(func=cmd_report)
     return parser

@@ -211,3 +211,6 @@ def read_json(path: Path, required: Sequence[str] = ()) -> dict[str, Any] | None
 
 # The keys a finished run's metrics.json must have to be trusted on resume and in the report.
 METRICS_KEYS = ("method", "seed", "source", "id", "ood_before", "ood_after")
+
+# A run folder's OOD paths after fine-tuning (the report's trajectory figure draws them).
+PATHS_FILE = "ood_after_paths.npz"

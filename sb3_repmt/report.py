@@ -23,6 +23,7 @@ import numpy as np
 from sb3_repmt import algorithms
 from sb3_repmt.protocol import (
     METRICS_KEYS,
+    PATHS_FILE,
     ProtocolConfig,
     atomic_write,
     read_json,
@@ -572,6 +573,33 @@ def folder_runs(folder: Path) -> dict[tuple[str, int], tuple[Path, dict[str, Any
     return runs
 
 
+def source_runs(
+    folder: Path,
+) -> tuple[dict[str, Any], dict[tuple[str, int], tuple[Path, dict[str, Any]]]]:
+    """The protocol config and the finished runs (by (method, seed), with the folder they were
+    read from) of a protocol folder (``config.json`` and ``runs/``), or of a report folder that
+    holds only a ``results.json`` (a report committed or copied from another machine, whose
+    run folders are gone: its runs are read from the file, as the report recorded them).
+
+    :raises ValueError: for a folder that is neither.
+    """
+    config = read_json(folder / "config.json")
+    if config is not None:
+        return config, folder_runs(folder)
+    results = read_json(folder / "results.json", required=("config", "runs"))
+    if results is None:
+        raise ValueError(
+            f"{folder} has no readable config.json (a protocol folder) or results.json with "
+            "'config' and 'runs' (a report folder): not a protocol folder"
+        )
+    runs = {}
+    for run in results["runs"]:
+        if not isinstance(run, dict) or any(k not in run for k in METRICS_KEYS):
+            raise ValueError(f"{folder / 'results.json'} has a run without {list(METRICS_KEYS)}")
+        runs[(run["method"], int(run["seed"]))] = (folder, run)
+    return results["config"], runs
+
+
 def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
     """One table and one set of figures from protocol folders run on different machines.
 
@@ -588,12 +616,11 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
     folders = [Path(f) for f in sources]
     if not folders:
         raise ValueError("give at least one protocol folder")
-    configs = []
+    configs, sources_runs = [], []
     for folder in folders:
-        config = read_json(folder / "config.json")
-        if config is None:
-            raise ValueError(f"{folder} has no readable config.json: not a protocol folder")
+        config, runs = source_runs(folder)
         configs.append(config)
+        sources_runs.append(runs)
     first = configs[0]
     for folder, config in zip(folders[1:], configs[1:], strict=True):
         differ = [k for k in _BUDGET_FIELDS if config.get(k) != first.get(k)]
@@ -604,8 +631,8 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
             )
     merged: dict[tuple[str, int], tuple[Path, dict[str, Any]]] = {}
     settings_from: dict[str, tuple[Path, dict[str, Any]]] = {}
-    for folder, folder_config in zip(folders, configs, strict=True):
-        for key, (run_folder, run) in folder_runs(folder).items():
+    for folder_config, runs in zip(configs, sources_runs, strict=True):
+        for key, (run_folder, run) in runs.items():
             fill_settings(run, folder_config.get("conf_dir"))
             known = settings_from.setdefault(key[0], (run_folder, run["settings"]))
             if not _same_settings(run["settings"], known[1]):
@@ -636,9 +663,15 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
         **{k: first[k] for k in _BUDGET_FIELDS if k in first},
     )
     ordered = sorted(merged, key=lambda k: (methods.index(k[0]), k[1]))
+    # Per method, the OOD paths of its first seed whose run folder is here (a report folder
+    # holds none).
     figures: dict[str, Path] = {}
     for method, seed in ordered:
-        figures.setdefault(method, merged[(method, seed)][0])
+        folder = merged[(method, seed)][0]
+        if method not in figures or (
+            not (figures[method] / PATHS_FILE).is_file() and (folder / PATHS_FILE).is_file()
+        ):
+            figures[method] = folder
     Path(out).mkdir(parents=True, exist_ok=True)
     return write_report(
         config,

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from sb3_repmt import algorithms
+from sb3_repmt.protocol import PATHS_FILE
 
 
 def _pyplot() -> Any:
@@ -112,7 +113,7 @@ def ood_trajectories(folders: dict[str, Path], path: Path) -> None:
 
     :param folders: per method, the run folder (``runs/<method>_seed<seed>``) to draw.
     """
-    files = [(m, Path(f) / "ood_after_paths.npz") for m, f in folders.items()]
+    files = [(m, Path(f) / PATHS_FILE) for m, f in folders.items()]
     files = [(m, f) for m, f in files if f.is_file()]
     if not files:
         return

@@ -53,6 +53,7 @@ from sb3_repmt.common.utils import check_int
 from sb3_repmt.protocol import (
     ENV_ID,
     METRICS_KEYS,
+    PATHS_FILE,
     ProtocolConfig,
     atomic_write,
     read_json,
@@ -455,7 +456,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         "tasks": np.stack([e.task for e in episodes["ood"]]),
         "success": np.array([e.success for e in episodes["ood"]]),
     }
-    atomic_write(folder / "ood_after_paths.npz", lambda tmp: np.savez_compressed(tmp, **paths))
+    atomic_write(folder / PATHS_FILE, lambda tmp: np.savez_compressed(tmp, **paths))
     recorded = read_json(settings_file, ("pretrain",))
     if recorded is None:  # pretrained before settings were recorded
         notes.append(f"{settings_file.name} is missing; recording the pretraining settings of now")

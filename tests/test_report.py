@@ -55,6 +55,37 @@ def test_merged_folders_give_the_table_of_one_run(smoke, tmp_path, capsys):
         assert (out / name).is_file()
 
 
+def test_a_report_folder_merges_like_the_protocol_folder_it_came_from(smoke, tmp_path):
+    # A report committed from another machine keeps only results.json: its runs merge with a
+    # protocol folder's as if its run folders were still there.
+    folders = split_copy(
+        smoke, tmp_path, {"a": ["repmt_sac", "sac"], "b": ["ctrl_sac", "tqc", "crossq"]}
+    )
+    merge_reports([folders["b"]], folders["b"])  # b's own report, rebuilt in place
+    committed = tmp_path / "committed"
+    committed.mkdir()
+    shutil.copy(folders["b"] / "results.json", committed / "results.json")
+    out = tmp_path / "merged"
+    merged = merge_reports([folders["a"], committed], out)
+    original = json.loads((smoke / "results.json").read_text())
+    assert [r["method"] for r in merged["runs"]] == [r["method"] for r in original["runs"]]
+    for mine, theirs in zip(merged["runs"], original["runs"], strict=True):
+        assert mine["ood_after"] == theirs["ood_after"]
+        assert mine["curve_finetune"] == theirs["curve_finetune"]
+    assert (out / "table.md").read_text() == (smoke / "table.md").read_text()
+    assert (out / "ood_trajectories.png").is_file()  # drawn from a's run folders
+    # A report folder repeats nothing twice, and it is refused when it is not a report.
+    assert merge_reports([committed, committed], tmp_path / "twice")["runs"] == [
+        r for r in merged["runs"] if r["method"] in ("ctrl_sac", "tqc", "crossq")
+    ]
+    (committed / "results.json").write_text(json.dumps({"config": {}, "runs": [{"seed": 0}]}))
+    with pytest.raises(ValueError, match=r"has a run without \['method'"):
+        merge_reports([committed], tmp_path / "bad")
+    (committed / "results.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"no readable config\.json .* or results\.json"):
+        merge_reports([committed], tmp_path / "bad")
+
+
 def test_runs_that_cannot_share_a_table_are_refused(smoke, tmp_path, capsys):
     folders = split_copy(smoke, tmp_path, {"a": ["sac"], "b": ["sac"], "c": ["tqc"]})
     metrics = run_dir(folders["b"], "sac", 0) / "metrics.json"
