@@ -601,7 +601,8 @@ def source_runs(
 
 
 def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
-    """One table and one set of figures from protocol folders run on different machines.
+    """One table and one set of figures from protocol folders run on different machines (or
+    report folders that hold only a ``results.json``: :func:`source_runs`).
 
     The folders must have run the same budgets (``_BUDGET_FIELDS``), and every run of a method
     the same settings (its ``conf_dir`` may differ between folders: the runs' recorded settings
