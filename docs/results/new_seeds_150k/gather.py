@@ -35,27 +35,21 @@ def main(paths: list[str]) -> None:
                 f"{after['success_rate']:.0%}"
             )
         held = sum(r["source"]["success_rate"] >= 0.9 for r in mine)
-        reward_up = sum(
-            r["ood_after"]["mean_reward"] > r["ood_before"]["mean_reward"] for r in mine
-        )
-        success_up = sum(
-            r["ood_after"]["success_rate"] > r["ood_before"]["success_rate"] for r in mine
-        )
-        success_down = sum(
-            r["ood_after"]["success_rate"] < r["ood_before"]["success_rate"] for r in mine
-        )
 
-        def mean(suite: str, key: str, runs: list[dict] = mine) -> float:
-            return statistics.fmean(r[suite][key] for r in runs)
-
+        reward, success = (
+            [r["ood_after"][key] - r["ood_before"][key] for r in mine]
+            for key in ("mean_reward", "success_rate")
+        )
+        means = ", ".join(
+            f"{suite} {statistics.fmean(r[suite]['mean_reward'] for r in mine):.1f} / "
+            f"{statistics.fmean(r[suite]['success_rate'] for r in mine):.0%}"
+            for suite in ("source", "id", "ood_before", "ood_after")
+        )
         print(
-            f"  {len(mine)} seeds: source >= 90% in {held}; OOD reward up in {reward_up}, "
-            f"success up in {success_up} (down in {success_down}); means: source "
-            f"{mean('source', 'mean_reward'):.1f} / {mean('source', 'success_rate'):.0%}, ID "
-            f"{mean('id', 'mean_reward'):.1f} / {mean('id', 'success_rate'):.0%}, OOD before "
-            f"{mean('ood_before', 'mean_reward'):.1f} / {mean('ood_before', 'success_rate'):.0%}"
-            f", after {mean('ood_after', 'mean_reward'):.1f} / "
-            f"{mean('ood_after', 'success_rate'):.0%}"
+            f"  {len(mine)} seeds: source >= 90% in {held}; OOD reward up in "
+            f"{sum(c > 0 for c in reward)}, success up in "
+            f"{sum(c > 0 for c in success)} (down in "
+            f"{sum(c < 0 for c in success)}); means: {means}"
         )
 
 
