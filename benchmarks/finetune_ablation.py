@@ -76,6 +76,12 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
 - ``shipped_unfrozen_select4``: ``shipped_unfrozen`` with the same selection (training phi too
   raised the OOD reward in 9 of 10 runs at 250k and collapsed one:
   ``docs/results/task_only_heads_250k/``).
+- ``shipped_data8x``: ``shipped`` on ``DATA_RICH_ENVS`` (32) fine-tuning envs instead of the
+  yaml's 4, for 8x the env steps after the same warm-up, so the same number of gradient updates
+  sees 8x as many OOD transitions (episodes, tasks, starts): is the frozen phase short of data
+  rather than of updates? (The paper's code steps 32 envs per trainer step; its "25,000
+  iterations" would be 800,000 transitions. This exceeds the protocol's 10%-of-pretraining
+  budget in env steps.)
 - ``zeroed``: no fine-tuning, but the first-layer weights of the task inputs that are 0 in every
   pretraining task set to 0 (``sb3_repmt.zero_unseen_inputs``: they never trained);
   ``zeroed_shipped``: that, then ``shipped``.
@@ -143,9 +149,11 @@ VARIANTS = (
     "shipped_unfrozen_td_only",
     "shipped_unfrozen_contrastive_only",
     "shipped_output_layer",
+    "shipped_data8x",
     "zeroed",
     "zeroed_shipped",
 )
+DATA_RICH_ENVS = 32
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
 
@@ -197,6 +205,39 @@ def load_config(protocol: str) -> Any:
 
     saved = json.loads((Path(protocol) / "config.json").read_text())
     return ProtocolConfig(**{**saved, "out": protocol})
+
+
+def data_rich_config(config: Any, method: str, out: str) -> Any:
+    """``config`` for ``shipped_data8x``: the method's fine-tuning yaml (the protocol's own, or
+    the shipped one) with ``n_envs: DATA_RICH_ENVS``, written to ``<out>/conf_data_rich/``, and
+    the fine-tuning steps after the warm-up scaled by ``DATA_RICH_ENVS / n_envs``, so the number
+    of gradient updates stays the same (SB3 trains once per vector step); OOD evaluations as
+    often, counted in updates."""
+    import dataclasses
+
+    from sb3_repmt.zoo import hyperparams_path, model_settings
+
+    ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
+    n_envs = ft["n_envs"]
+    starts = config.finetune_learning_starts
+    if starts is None:
+        starts = int(ft["model_kwargs"].get("learning_starts", 0))
+    text = hyperparams_path(method, True, config.conf_dir).read_text()
+    line = f"  n_envs: {n_envs}\n"
+    if text.count(line) != 1:
+        raise ValueError(f"cannot set n_envs in {method}'s fine-tuning yaml (no line {line!r})")
+    folder = Path(out) / "conf_data_rich"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{method}_finetune.yml").write_text(
+        text.replace(line, f"  n_envs: {DATA_RICH_ENVS}\n")
+    )
+    scale = DATA_RICH_ENVS // n_envs
+    return dataclasses.replace(
+        config,
+        conf_dir=str(folder),
+        finetune_steps=starts + (config.finetune_steps - starts) * scale,
+        finetune_eval_every=config.finetune_eval_every * scale,
+    )
 
 
 def variant_overrides(
@@ -294,6 +335,8 @@ def run_variant(
 
     th.set_num_threads(1)
     config = load_config(protocol)
+    if variant == "shipped_data8x":
+        config = data_rich_config(config, method, out)
     model = algorithm_classes()[method].load(
         run_dir(config, method, seed) / "pretrained.zip", device="cpu"
     )
