@@ -97,6 +97,29 @@ def test_zeroed_variants_zero_the_task_coefficients_no_source_task_uses():
     assert model.actor.latent_pi[0].weight[:, -4:].abs().sum() == 0
 
 
+def test_data_rich_variant_keeps_the_updates_and_multiplies_the_data(tmp_path):
+    from sb3_repmt.reproduce import ProtocolConfig
+    from sb3_repmt.zoo import model_settings
+
+    config = ProtocolConfig(
+        out=str(tmp_path / "p"), finetune_steps=15_000, finetune_eval_every=2_500
+    )
+    rich = finetune_ablation.data_rich_config(config, "repmt_sac", str(tmp_path / "ab"))
+    shipped = model_settings("repmt_sac", finetune=True)
+    settings = model_settings("repmt_sac", finetune=True, conf_dir=rich.conf_dir)
+    assert shipped["n_envs"] == 4 and settings["n_envs"] == finetune_ablation.DATA_RICH_ENVS
+    # everything else of the fine-tuning yaml is the shipped one
+    assert {k: v for k, v in settings.items() if k != "n_envs"} == {
+        k: v for k, v in shipped.items() if k != "n_envs"
+    }
+    starts = shipped["model_kwargs"]["learning_starts"]
+    # SB3 trains once per vector step: the same number of training calls after the warm-up
+    calls = (config.finetune_steps - starts) // shipped["n_envs"]
+    assert (rich.finetune_steps - starts) // settings["n_envs"] == calls
+    assert rich.finetune_eval_every == config.finetune_eval_every * 8
+    assert rich.pretrain_steps == config.pretrain_steps and rich.seeds == config.seeds
+
+
 def _children(pid: int) -> list[int]:
     """Every descendant of ``pid`` (Linux /proc)."""
     found: list[int] = []
