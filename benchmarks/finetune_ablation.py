@@ -81,7 +81,8 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   sees 8x as many OOD transitions (episodes, tasks, starts): is the frozen phase short of data
   rather than of updates? (The paper's code steps 32 envs per trainer step; its "25,000
   iterations" would be 800,000 transitions. This exceeds the protocol's 10%-of-pretraining
-  budget in env steps.)
+  budget in env steps.) ``shipped_unfrozen_data8x``: the same data with phi and mu trained too
+  (``shipped_unfrozen``'s options).
 - ``zeroed``: no fine-tuning, but the first-layer weights of the task inputs that are 0 in every
   pretraining task set to 0 (``sb3_repmt.zero_unseen_inputs``: they never trained);
   ``zeroed_shipped``: that, then ``shipped``.
@@ -150,10 +151,12 @@ VARIANTS = (
     "shipped_unfrozen_contrastive_only",
     "shipped_output_layer",
     "shipped_data8x",
+    "shipped_unfrozen_data8x",
     "zeroed",
     "zeroed_shipped",
 )
 DATA_RICH_ENVS = 32
+DATA_RICH_VARIANTS = ("shipped_data8x", "shipped_unfrozen_data8x")
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
 
@@ -271,7 +274,7 @@ def variant_overrides(
     if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01", "awac_t01_target"):
         overrides["awac_temperature"] = awac_temperature_low
     unfrozen = ("shipped_unfrozen", "shipped_unfrozen_td_only", "shipped_unfrozen_contrastive_only")
-    if variant in ("no_freeze", *unfrozen, "shipped_unfrozen_select4"):
+    if variant in ("no_freeze", *unfrozen, "shipped_unfrozen_select4", "shipped_unfrozen_data8x"):
         overrides["freeze"] = False
     if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
         overrides["awac_advantage"] = "target"
@@ -335,7 +338,7 @@ def run_variant(
 
     th.set_num_threads(1)
     config = load_config(protocol)
-    if variant == "shipped_data8x":
+    if variant in DATA_RICH_VARIANTS:
         config = data_rich_config(config, method, out)
     model = algorithm_classes()[method].load(
         run_dir(config, method, seed) / "pretrained.zip", device="cpu"
