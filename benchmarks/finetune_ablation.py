@@ -82,7 +82,8 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   rather than of updates? (The paper's code steps 32 envs per trainer step; its "25,000
   iterations" would be 800,000 transitions. This exceeds the protocol's 10%-of-pretraining
   budget in env steps.) ``shipped_unfrozen_data8x``: the same data with phi and mu trained too
-  (``shipped_unfrozen``'s options).
+  (``shipped_unfrozen``'s options); ``sac_data8x``: the same data with the ``sac`` variant's
+  options (phi frozen, the SAC actor step instead of AWAC, no head fit).
 - ``zeroed``: no fine-tuning, but the first-layer weights of the task inputs that are 0 in every
   pretraining task set to 0 (``sb3_repmt.zero_unseen_inputs``: they never trained);
   ``zeroed_shipped``: that, then ``shipped``.
@@ -152,11 +153,12 @@ VARIANTS = (
     "shipped_output_layer",
     "shipped_data8x",
     "shipped_unfrozen_data8x",
+    "sac_data8x",
     "zeroed",
     "zeroed_shipped",
 )
 DATA_RICH_ENVS = 32
-DATA_RICH_VARIANTS = ("shipped_data8x", "shipped_unfrozen_data8x")
+DATA_RICH_VARIANTS = ("shipped_data8x", "shipped_unfrozen_data8x", "sac_data8x")
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
 
@@ -257,7 +259,8 @@ def variant_overrides(
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; accepted: {list(VARIANTS)}")
     overrides: dict[str, Any] = {}
-    if variant in ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac"):
+    sac_step = ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac")
+    if variant in (*sac_step, "sac_data8x"):
         overrides.update(actor_loss="sac", fit_heads=False)
     awac_variants = (
         "awac",
