@@ -213,11 +213,11 @@ def load_config(protocol: str) -> Any:
 
 
 def data_rich_config(config: Any, method: str, out: str) -> Any:
-    """``config`` for ``shipped_data8x``: the method's fine-tuning yaml (the protocol's own, or
-    the shipped one) with ``n_envs: DATA_RICH_ENVS``, written to ``<out>/conf_data_rich/``, and
-    the fine-tuning steps after the warm-up scaled by ``DATA_RICH_ENVS / n_envs``, so the number
-    of gradient updates stays the same (SB3 trains once per vector step); OOD evaluations as
-    often, counted in updates."""
+    """``config`` for the ``DATA_RICH_VARIANTS``: the method's fine-tuning yaml (the
+    protocol's own, or the shipped one) with ``n_envs: DATA_RICH_ENVS``, written to
+    ``<out>/conf_data_rich/``, and the fine-tuning steps after the warm-up scaled by
+    ``DATA_RICH_ENVS / n_envs``, so the number of gradient updates stays the same (SB3 trains
+    once per vector step); OOD evaluations as often, counted in updates."""
     import dataclasses
 
     from sb3_repmt.zoo import hyperparams_path, model_settings
@@ -227,6 +227,11 @@ def data_rich_config(config: Any, method: str, out: str) -> Any:
     starts = config.finetune_learning_starts
     if starts is None:
         starts = int(ft["model_kwargs"].get("learning_starts", 0))
+    if DATA_RICH_ENVS % n_envs:
+        raise ValueError(
+            f"{method}'s fine-tuning yaml has n_envs {n_envs}, which does not divide "
+            f"{DATA_RICH_ENVS}: the data-rich variants would not keep the number of updates"
+        )
     text = hyperparams_path(method, True, config.conf_dir).read_text()
     line = f"  n_envs: {n_envs}\n"
     if text.count(line) != 1:
