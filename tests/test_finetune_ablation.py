@@ -99,7 +99,7 @@ def test_zeroed_variants_zero_the_task_coefficients_no_source_task_uses():
 
 def test_data_rich_variant_keeps_the_updates_and_multiplies_the_data(tmp_path):
     from sb3_repmt.reproduce import ProtocolConfig
-    from sb3_repmt.zoo import model_settings
+    from sb3_repmt.zoo import hyperparams_path, model_settings
 
     config = ProtocolConfig(
         out=str(tmp_path / "p"), finetune_steps=15_000, finetune_eval_every=2_500
@@ -118,6 +118,14 @@ def test_data_rich_variant_keeps_the_updates_and_multiplies_the_data(tmp_path):
     assert (rich.finetune_steps - starts) // settings["n_envs"] == calls
     assert rich.finetune_eval_every == config.finetune_eval_every * 8
     assert rich.pretrain_steps == config.pretrain_steps and rich.seeds == config.seeds
+    # a fine-tuning env count that does not divide 32 would change the updates: refused
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    shipped_text = hyperparams_path("repmt_sac", True).read_text()
+    (conf / "repmt_sac_finetune.yml").write_text(shipped_text.replace("n_envs: 4", "n_envs: 3"))
+    odd = ProtocolConfig(out=str(tmp_path / "q"), conf_dir=str(conf))
+    with pytest.raises(ValueError, match="n_envs 3, which does not divide 32"):
+        finetune_ablation.data_rich_config(odd, "repmt_sac", str(tmp_path / "ab2"))
 
 
 def _children(pid: int) -> list[int]:
