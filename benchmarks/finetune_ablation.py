@@ -83,7 +83,8 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   iterations" would be 800,000 transitions. This exceeds the protocol's 10%-of-pretraining
   budget in env steps.) ``shipped_unfrozen_data8x``: the same data with phi and mu trained too
   (``shipped_unfrozen``'s options); ``sac_data8x``: the same data with the ``sac`` variant's
-  options (phi frozen, the SAC actor step instead of AWAC, no head fit).
+  options (phi frozen, the SAC actor step instead of AWAC, no head fit);
+  ``no_freeze_data8x``: the same data with ``no_freeze``'s (the SAC step, phi and mu trained).
 - ``zeroed``: no fine-tuning, but the first-layer weights of the task inputs that are 0 in every
   pretraining task set to 0 (``sb3_repmt.zero_unseen_inputs``: they never trained);
   ``zeroed_shipped``: that, then ``shipped``.
@@ -154,11 +155,17 @@ VARIANTS = (
     "shipped_data8x",
     "shipped_unfrozen_data8x",
     "sac_data8x",
+    "no_freeze_data8x",
     "zeroed",
     "zeroed_shipped",
 )
 DATA_RICH_ENVS = 32
-DATA_RICH_VARIANTS = ("shipped_data8x", "shipped_unfrozen_data8x", "sac_data8x")
+DATA_RICH_VARIANTS = (
+    "shipped_data8x",
+    "shipped_unfrozen_data8x",
+    "sac_data8x",
+    "no_freeze_data8x",
+)
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
 
@@ -265,7 +272,7 @@ def variant_overrides(
         raise ValueError(f"unknown variant {variant!r}; accepted: {list(VARIANTS)}")
     overrides: dict[str, Any] = {}
     sac_step = ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac")
-    if variant in (*sac_step, "sac_data8x"):
+    if variant in (*sac_step, "sac_data8x", "no_freeze_data8x"):
         overrides.update(actor_loss="sac", fit_heads=False)
     awac_variants = (
         "awac",
@@ -282,7 +289,8 @@ def variant_overrides(
     if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01", "awac_t01_target"):
         overrides["awac_temperature"] = awac_temperature_low
     unfrozen = ("shipped_unfrozen", "shipped_unfrozen_td_only", "shipped_unfrozen_contrastive_only")
-    if variant in ("no_freeze", *unfrozen, "shipped_unfrozen_select4", "shipped_unfrozen_data8x"):
+    unfrozen_data = ("shipped_unfrozen_data8x", "no_freeze_data8x")
+    if variant in ("no_freeze", *unfrozen, "shipped_unfrozen_select4", *unfrozen_data):
         overrides["freeze"] = False
     if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
         overrides["awac_advantage"] = "target"
