@@ -117,6 +117,12 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+DATA_RICH_VARIANTS = (
+    "shipped_data8x",
+    "shipped_unfrozen_data8x",
+    "sac_data8x",
+    "no_freeze_data8x",
+)
 VARIANTS = (
     "pretrained",
     "shipped",
@@ -152,20 +158,11 @@ VARIANTS = (
     "shipped_unfrozen_td_only",
     "shipped_unfrozen_contrastive_only",
     "shipped_output_layer",
-    "shipped_data8x",
-    "shipped_unfrozen_data8x",
-    "sac_data8x",
-    "no_freeze_data8x",
+    *DATA_RICH_VARIANTS,
     "zeroed",
     "zeroed_shipped",
 )
 DATA_RICH_ENVS = 32
-DATA_RICH_VARIANTS = (
-    "shipped_data8x",
-    "shipped_unfrozen_data8x",
-    "sac_data8x",
-    "no_freeze_data8x",
-)
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
 
@@ -231,9 +228,7 @@ def data_rich_config(config: Any, method: str, out: str) -> Any:
 
     ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
     n_envs = ft["n_envs"]
-    starts = config.finetune_learning_starts
-    if starts is None:
-        starts = int(ft["model_kwargs"].get("learning_starts", 0))
+    starts = config.finetune_warmup(ft)
     if DATA_RICH_ENVS % n_envs:
         raise ValueError(
             f"{method}'s fine-tuning yaml has n_envs {n_envs}, which does not divide "

@@ -72,6 +72,14 @@ class ProtocolConfig:
     finetune_critic_warmup: int = 0
     checkpoint_every: int = 25_000
 
+    def finetune_warmup(self, finetune_settings: dict[str, Any]) -> int:
+        """The fine-tuning warm-up in env steps: ``finetune_learning_starts``, else the
+        ``learning_starts`` of ``finetune_settings`` (a method's fine-tuning
+        :func:`~sb3_repmt.zoo.model_settings`), else 0."""
+        if self.finetune_learning_starts is not None:
+            return self.finetune_learning_starts
+        return int(finetune_settings["model_kwargs"].get("learning_starts", 0))
+
     @classmethod
     def smoke(cls, out: str, **overrides: Any) -> ProtocolConfig:
         """A budget that finishes in a couple of minutes (what the tests run)."""

@@ -217,9 +217,7 @@ def fine_tune_stage(
     from sb3_repmt.zoo import model_settings
 
     ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
-    learning_starts = config.finetune_learning_starts
-    if learning_starts is None:
-        learning_starts = int(ft["model_kwargs"].get("learning_starts", 0))
+    learning_starts = config.finetune_warmup(ft)
     shift = REPLICATE_SEED_STRIDE * check_int("replicate", replicate, 0)
     model.set_random_seed(FINETUNE_SEED_OFFSET + seed + shift)
     ood_env = make_vec_env(

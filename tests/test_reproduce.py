@@ -393,3 +393,12 @@ def test_fine_tune_stage_seeds_the_selection_apart_from_the_envs(tmp_path, monke
         SELECTION_SEED_OFFSET + 3,
         SELECTION_SEED_OFFSET + 3 + REPLICATE_SEED_STRIDE,
     ]
+
+
+def test_finetune_warmup_is_the_configs_else_the_yamls():
+    from sb3_repmt.zoo import model_settings
+
+    ft = model_settings("repmt_sac", finetune=True)
+    assert ProtocolConfig(out="x").finetune_warmup(ft) == ft["model_kwargs"]["learning_starts"]
+    assert ProtocolConfig(out="x", finetune_learning_starts=7).finetune_warmup(ft) == 7
+    assert ProtocolConfig(out="x").finetune_warmup({"model_kwargs": {}}) == 0
