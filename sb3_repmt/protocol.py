@@ -147,18 +147,21 @@ class ProtocolConfig:
         from sb3_repmt.zoo import model_settings
 
         for method in self.methods:
-            for stage, steps, given in (
-                ("pretrain", self.pretrain_steps, self.pretrain_learning_starts),
-                ("finetune", self.finetune_steps, self.finetune_learning_starts),
+            for stage, steps in (
+                ("pretrain", self.pretrain_steps),
+                ("finetune", self.finetune_steps),
             ):
                 settings = model_settings(
                     method, ENV_ID, finetune=stage == "finetune", conf_dir=self.conf_dir
                 )
-                warmup = (
-                    given
-                    if given is not None
-                    else settings["model_kwargs"].get("learning_starts", 100)
-                )
+                # The warm-up each stage runs with: fine-tuning's from finetune_warmup (its
+                # fallback is 0), pretraining's the yaml's, else SB3's class default (100).
+                if stage == "finetune":
+                    warmup = self.finetune_warmup(settings)
+                elif self.pretrain_learning_starts is not None:
+                    warmup = self.pretrain_learning_starts
+                else:
+                    warmup = settings["model_kwargs"].get("learning_starts", 100)
                 if steps <= int(warmup):
                     raise ValueError(
                         f"{stage}_steps {steps} is not more than {method}'s {stage} warm-up "

@@ -402,3 +402,25 @@ def test_finetune_warmup_is_the_configs_else_the_yamls():
     assert ProtocolConfig(out="x").finetune_warmup(ft) == ft["model_kwargs"]["learning_starts"]
     assert ProtocolConfig(out="x", finetune_learning_starts=7).finetune_warmup(ft) == 7
     assert ProtocolConfig(out="x").finetune_warmup({"model_kwargs": {}}) == 0
+
+
+def test_budget_check_uses_the_warmup_the_stages_run_with(tmp_path):
+    from sb3_repmt.zoo import hyperparams_path
+
+    # A fine-tuning yaml without learning_starts: the fine-tuning stage runs with no warm-up,
+    # so 50 steps make updates and the check must accept them (it once assumed SB3's 100).
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    text = hyperparams_path("sac", finetune=True).read_text()
+    lines = [line for line in text.splitlines() if "learning_starts" not in line]
+    (conf / "sac_finetune.yml").write_text("\n".join(lines) + "\n")
+    config = ProtocolConfig(out=str(tmp_path / "out"), methods=["sac"], conf_dir=str(conf))
+    config.finetune_steps = 50
+    config.validate()
+    # Pretraining without learning_starts in its yaml runs with SB3's default of 100.
+    text = hyperparams_path("sac").read_text()
+    lines = [line for line in text.splitlines() if "learning_starts" not in line]
+    (conf / "sac.yml").write_text("\n".join(lines) + "\n")
+    config.pretrain_steps = 100
+    with pytest.raises(ValueError, match=r"pretrain_steps 100 .*\(learning_starts 100\)"):
+        config.validate()
