@@ -407,6 +407,74 @@ def speed_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> st
     return "\n".join(lines) + "\n"
 
 
+def stage_updates(
+    env_steps: int, warmup: int, n_envs: int, train_freq: Any, gradient_steps: Any
+) -> int | None:
+    """The gradient updates SB3 makes in a stage of ``env_steps`` (counted over all envs) after
+    ``warmup`` env steps: ``gradient_steps`` per rollout of ``train_freq`` vector steps
+    (``gradient_steps=-1``: as many as the rollout's env steps). None when ``train_freq`` counts
+    episodes (the count then depends on the episodes' lengths)."""
+    if isinstance(train_freq, list | tuple):
+        frequency, unit = int(train_freq[0]), str(train_freq[1])
+        if unit != "step":
+            return None
+    else:
+        frequency = int(train_freq)
+    rollouts = max(env_steps - warmup, 0) // (n_envs * frequency)
+    per_rollout = frequency * n_envs if int(gradient_steps) < 0 else int(gradient_steps)
+    return rollouts * per_rollout
+
+
+def budget_markdown(
+    runs: Sequence[dict[str, Any]], methods: Sequence[str], config: ProtocolConfig
+) -> str:
+    """Per method, what each stage's budget is made of: env steps (all envs together), envs,
+    warm-up, and the gradient updates it gives (from the settings of the method's first run;
+    the fine-tuning keeps the pretrained model's update schedule)."""
+    lines = [
+        "| Method | pretraining env steps (envs) | warm-up | updates | fine-tuning env steps "
+        "(envs) | warm-up | updates |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for method in methods:
+        mine = [r for r in runs if r["method"] == method and "settings" in r]
+        if not mine:
+            continue
+        pre, ft = mine[0]["settings"]["pretrain"], mine[0]["settings"]["finetune"]
+        schedule = pre["model_kwargs"]
+        train_freq, gradient_steps = (
+            schedule.get("train_freq", 1),
+            schedule.get("gradient_steps", 1),
+        )
+        if config.pretrain_learning_starts is not None:
+            pre_warmup = config.pretrain_learning_starts
+        else:
+            pre_warmup = int(schedule.get("learning_starts", 100))
+        ft_warmup = config.finetune_warmup(ft)
+        pre_envs, ft_envs = int(pre.get("n_envs") or 1), int(ft.get("n_envs") or 1)
+        pre_updates = stage_updates(
+            config.pretrain_steps, pre_warmup, pre_envs, train_freq, gradient_steps
+        )
+        ft_updates = stage_updates(
+            config.finetune_steps, ft_warmup, ft_envs, train_freq, gradient_steps
+        )
+
+        def count(value: int | None) -> str:
+            return "-" if value is None else f"{value:,}"
+
+        cells = [
+            algorithms.label(method),
+            f"{config.pretrain_steps:,} ({pre_envs})",
+            f"{pre_warmup:,}",
+            count(pre_updates),
+            f"{config.finetune_steps:,} ({ft_envs})",
+            f"{ft_warmup:,}",
+            count(ft_updates),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def fill_settings(run: dict[str, Any], conf_dir: str | None) -> None:
     """Give a run that predates recorded settings (no ``settings`` in its ``metrics.json``) the
     settings of its yaml files as they are now, marked ``"resolved_at_report": True``."""
@@ -524,6 +592,9 @@ def write_report(
         + "\n## Time to 90% success on the source suite (pretraining curves), and wall time "
         "per stage\n\n"
         + speed
+        + "\n## Budget of each stage (env steps counted over all envs; the paper's fine-tuning: "
+        "25,000 iterations, 10% of its pretraining, with 32 envs in its authors' code)\n\n"
+        + budget_markdown(runs, config.methods, config)
         + (
             "\n## Unfinished runs (not in the table; rerun the same command to resume)\n\n"
             + "".join(f"- {line}\n" for line in unfinished)

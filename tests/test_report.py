@@ -6,6 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
+from sb3_repmt import algorithms
 from sb3_repmt.cli import main
 from sb3_repmt.protocol import ProtocolConfig, run_dir
 from sb3_repmt.report import (
@@ -17,6 +18,7 @@ from sb3_repmt.report import (
     per_task_markdown,
     read_curve,
     speed_markdown,
+    stage_updates,
     suite_task_labels,
 )
 
@@ -237,3 +239,27 @@ def test_per_task_table_shows_which_ood_tasks_fine_tuning_adds():
     assert lines[2].startswith("| SAC | 2 | 100 → 100 | 0 → 50 | 50 → 50 |")
     assert lines[3].startswith("| *classical controller (reference)* | - | 100 |")
     assert lines[3].endswith("| 100 | 0 |") and len(lines) == 4
+
+
+def test_budget_table_counts_the_updates_the_runs_made(smoke):
+    from sb3_repmt.evaluation import load_model
+
+    table = (smoke / "table.md").read_text()
+    assert "## Budget of each stage" in table
+    rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines()}
+    config = ProtocolConfig(**json.loads((smoke / "config.json").read_text()))
+    for method in config.methods:
+        _, pretrained = load_model(run_dir(smoke, method, 0) / "pretrained.zip")
+        _, finetuned = load_model(run_dir(smoke, method, 0) / "finetuned.zip")
+        cells = rows[algorithms.label(method)].strip("| ").split(" | ")
+        # The table's update counts are SB3's own for both stages of every method's run.
+        assert cells[3] == f"{pretrained._n_updates:,}" and pretrained._n_updates > 0
+        assert cells[6] == f"{finetuned._n_updates - pretrained._n_updates:,}"
+        assert cells[1] == f"{config.pretrain_steps:,} ({pretrained.n_envs})"
+
+
+def test_stage_updates_follow_sb3s_schedule():
+    assert stage_updates(15_000, 2_000, 4, 1, 2) == 6_500
+    assert stage_updates(1_000, 0, 4, [2, "step"], -1) == 1_000  # one update per env step
+    assert stage_updates(100, 200, 4, 1, 1) == 0  # never past the warm-up
+    assert stage_updates(1_000, 0, 4, [1, "episode"], 1) is None  # depends on episode lengths
