@@ -72,6 +72,14 @@ class ProtocolConfig:
     finetune_critic_warmup: int = 0
     checkpoint_every: int = 25_000
 
+    def pretrain_warmup(self, pretrain_settings: dict[str, Any]) -> int:
+        """The pretraining warm-up in env steps: ``pretrain_learning_starts``, else the
+        ``learning_starts`` of ``pretrain_settings`` (a method's
+        :func:`~sb3_repmt.zoo.model_settings`), else SB3's default (100)."""
+        if self.pretrain_learning_starts is not None:
+            return self.pretrain_learning_starts
+        return int(pretrain_settings["model_kwargs"].get("learning_starts", 100))
+
     def finetune_warmup(self, finetune_settings: dict[str, Any]) -> int:
         """The fine-tuning warm-up in env steps: ``finetune_learning_starts``, else the
         ``learning_starts`` of ``finetune_settings`` (a method's fine-tuning
@@ -154,14 +162,11 @@ class ProtocolConfig:
                 settings = model_settings(
                     method, ENV_ID, finetune=stage == "finetune", conf_dir=self.conf_dir
                 )
-                # The warm-up each stage runs with: fine-tuning's from finetune_warmup (its
-                # fallback is 0), pretraining's the yaml's, else SB3's class default (100).
+                # The warm-up each stage runs with.
                 if stage == "finetune":
                     warmup = self.finetune_warmup(settings)
-                elif self.pretrain_learning_starts is not None:
-                    warmup = self.pretrain_learning_starts
                 else:
-                    warmup = settings["model_kwargs"].get("learning_starts", 100)
+                    warmup = self.pretrain_warmup(settings)
                 if steps <= int(warmup):
                     raise ValueError(
                         f"{stage}_steps {steps} is not more than {method}'s {stage} warm-up "

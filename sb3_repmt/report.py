@@ -446,11 +446,7 @@ def budget_markdown(
             schedule.get("train_freq", 1),
             schedule.get("gradient_steps", 1),
         )
-        if config.pretrain_learning_starts is not None:
-            pre_warmup = config.pretrain_learning_starts
-        else:
-            pre_warmup = int(schedule.get("learning_starts", 100))
-        ft_warmup = config.finetune_warmup(ft)
+        pre_warmup, ft_warmup = config.pretrain_warmup(pre), config.finetune_warmup(ft)
         pre_envs, ft_envs = int(pre.get("n_envs") or 1), int(ft.get("n_envs") or 1)
         pre_updates = stage_updates(
             config.pretrain_steps, pre_warmup, pre_envs, train_freq, gradient_steps

@@ -330,9 +330,7 @@ def _pretrain(
         # What this run trains with, written before it starts, so that the report can say which
         # settings each run had even after the yaml files changed.
         write_json(settings_file, {"pretrain": settings_record(pre)})
-        kwargs = dict(pre["model_kwargs"])
-        if config.pretrain_learning_starts is not None:
-            kwargs["learning_starts"] = config.pretrain_learning_starts
+        kwargs = {**pre["model_kwargs"], "learning_starts": config.pretrain_warmup(pre)}
         model = algo_class(pre["policy"], make_env(), seed=seed, device="cpu", **kwargs)
         model.set_logger(_logger(log_dir))
     curve = curve_callback(

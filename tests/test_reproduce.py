@@ -395,13 +395,17 @@ def test_fine_tune_stage_seeds_the_selection_apart_from_the_envs(tmp_path, monke
     ]
 
 
-def test_finetune_warmup_is_the_configs_else_the_yamls():
+def test_stage_warmups_are_the_configs_else_the_yamls():
     from sb3_repmt.zoo import model_settings
 
     ft = model_settings("repmt_sac", finetune=True)
     assert ProtocolConfig(out="x").finetune_warmup(ft) == ft["model_kwargs"]["learning_starts"]
     assert ProtocolConfig(out="x", finetune_learning_starts=7).finetune_warmup(ft) == 7
     assert ProtocolConfig(out="x").finetune_warmup({"model_kwargs": {}}) == 0
+    pre = model_settings("repmt_sac")
+    assert ProtocolConfig(out="x").pretrain_warmup(pre) == pre["model_kwargs"]["learning_starts"]
+    assert ProtocolConfig(out="x", pretrain_learning_starts=9).pretrain_warmup(pre) == 9
+    assert ProtocolConfig(out="x").pretrain_warmup({"model_kwargs": {}}) == 100  # SB3's default
 
 
 def test_budget_check_uses_the_warmup_the_stages_run_with(tmp_path):
