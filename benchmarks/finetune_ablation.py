@@ -84,7 +84,10 @@ evaluations (read from the folder's ``config.json``), so the only difference to 
   budget in env steps.) ``shipped_unfrozen_data8x``: the same data with phi and mu trained too
   (``shipped_unfrozen``'s options); ``sac_data8x``: the same data with the ``sac`` variant's
   options (phi frozen, the SAC actor step instead of AWAC, no head fit);
-  ``no_freeze_data8x``: the same data with ``no_freeze``'s (the SAC step, phi and mu trained).
+  ``no_freeze_data8x``: the same data with ``no_freeze``'s (the SAC step, phi and mu trained);
+  ``output_layer_sac_data8x``: the same data with the SAC step and only phi's output layer (and
+  its LayerNorm) trainable by TD, the rest of phi and mu frozen (``trainable_phi_layers=1``):
+  is a small trainable part of phi enough for the SAC step to learn what the frozen phi cannot?
 - ``zeroed``: no fine-tuning, but the first-layer weights of the task inputs that are 0 in every
   pretraining task set to 0 (``sb3_repmt.zero_unseen_inputs``: they never trained);
   ``zeroed_shipped``: that, then ``shipped``.
@@ -122,6 +125,7 @@ DATA_RICH_VARIANTS = (
     "shipped_unfrozen_data8x",
     "sac_data8x",
     "no_freeze_data8x",
+    "output_layer_sac_data8x",
 )
 VARIANTS = (
     "pretrained",
@@ -267,7 +271,7 @@ def variant_overrides(
         raise ValueError(f"unknown variant {variant!r}; accepted: {list(VARIANTS)}")
     overrides: dict[str, Any] = {}
     sac_step = ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac")
-    if variant in (*sac_step, "sac_data8x", "no_freeze_data8x"):
+    if variant in (*sac_step, "sac_data8x", "no_freeze_data8x", "output_layer_sac_data8x"):
         overrides.update(actor_loss="sac", fit_heads=False)
     awac_variants = (
         "awac",
@@ -314,7 +318,7 @@ def variant_overrides(
         overrides["selection_episodes"] = 4
     if variant == "shipped_select4_warm":
         overrides["selection_warmup"] = True
-    if variant == "shipped_output_layer":
+    if variant in ("shipped_output_layer", "output_layer_sac_data8x"):
         overrides["trainable_phi_layers"] = 1
     if variant == "random_warmup":
         overrides["warmup"] = "random"

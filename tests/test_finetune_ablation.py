@@ -48,6 +48,11 @@ def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
         "awac_advantage": "q",
         "awac_temperature": 0.03,
     }
+    assert finetune_ablation.variant_overrides("output_layer_sac_data8x", "repmt_sac") == {
+        "actor_loss": "sac",
+        "fit_heads": False,
+        "trainable_phi_layers": 1,
+    }
     assert finetune_ablation.variant_overrides("shipped_noise03", "repmt_sac") == {
         "action_noise": 0.3
     }
