@@ -155,19 +155,15 @@ class ProtocolConfig:
         from sb3_repmt.zoo import model_settings
 
         for method in self.methods:
-            for stage, steps in (
-                ("pretrain", self.pretrain_steps),
-                ("finetune", self.finetune_steps),
+            for stage, steps, stage_warmup in (
+                ("pretrain", self.pretrain_steps, self.pretrain_warmup),
+                ("finetune", self.finetune_steps, self.finetune_warmup),
             ):
                 settings = model_settings(
                     method, ENV_ID, finetune=stage == "finetune", conf_dir=self.conf_dir
                 )
-                # The warm-up each stage runs with.
-                if stage == "finetune":
-                    warmup = self.finetune_warmup(settings)
-                else:
-                    warmup = self.pretrain_warmup(settings)
-                if steps <= int(warmup):
+                warmup = stage_warmup(settings)  # the warm-up the stage runs with
+                if steps <= warmup:
                     raise ValueError(
                         f"{stage}_steps {steps} is not more than {method}'s {stage} warm-up "
                         f"(learning_starts {warmup}), so that stage would make no update; give "

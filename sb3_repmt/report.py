@@ -410,9 +410,10 @@ def speed_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> st
 def stage_updates(
     env_steps: int, warmup: int, n_envs: int, train_freq: Any, gradient_steps: Any
 ) -> int | None:
-    """The gradient updates SB3 makes in a stage of ``env_steps`` (counted over all envs) after
-    ``warmup`` env steps: ``gradient_steps`` per rollout of ``train_freq`` vector steps
-    (``gradient_steps=-1``: as many as the rollout's env steps). None when ``train_freq`` counts
+    """The gradient updates SB3 makes in a stage of ``env_steps`` (counted over all envs) with
+    ``learning_starts=warmup``: ``gradient_steps`` after each rollout of ``train_freq`` vector
+    steps that ends past the warm-up (``gradient_steps=-1``: as many as the rollout's env steps);
+    SB3 collects rollouts until ``env_steps`` is reached. None when ``train_freq`` counts
     episodes (the count then depends on the episodes' lengths)."""
     if isinstance(train_freq, list | tuple):
         frequency, unit = int(train_freq[0]), str(train_freq[1])
@@ -420,9 +421,15 @@ def stage_updates(
             return None
     else:
         frequency = int(train_freq)
-    rollouts = max(env_steps - warmup, 0) // (n_envs * frequency)
-    per_rollout = frequency * n_envs if int(gradient_steps) < 0 else int(gradient_steps)
-    return rollouts * per_rollout
+    per_rollout_steps = n_envs * frequency
+    rollouts = -(-env_steps // per_rollout_steps)  # the last one may pass env_steps
+    warmup_rollouts = warmup // per_rollout_steps  # they end at or before the warm-up
+    per_rollout = per_rollout_steps if int(gradient_steps) < 0 else int(gradient_steps)
+    return max(rollouts - warmup_rollouts, 0) * per_rollout
+
+
+def _count(value: int | None) -> str:
+    return "-" if value is None else f"{value:,}"
 
 
 def budget_markdown(
@@ -454,18 +461,14 @@ def budget_markdown(
         ft_updates = stage_updates(
             config.finetune_steps, ft_warmup, ft_envs, train_freq, gradient_steps
         )
-
-        def count(value: int | None) -> str:
-            return "-" if value is None else f"{value:,}"
-
         cells = [
             algorithms.label(method),
             f"{config.pretrain_steps:,} ({pre_envs})",
             f"{pre_warmup:,}",
-            count(pre_updates),
+            _count(pre_updates),
             f"{config.finetune_steps:,} ({ft_envs})",
             f"{ft_warmup:,}",
-            count(ft_updates),
+            _count(ft_updates),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -263,3 +263,7 @@ def test_stage_updates_follow_sb3s_schedule():
     assert stage_updates(1_000, 0, 4, [2, "step"], -1) == 1_000  # one update per env step
     assert stage_updates(100, 200, 4, 1, 1) == 0  # never past the warm-up
     assert stage_updates(1_000, 0, 4, [1, "episode"], 1) is None  # depends on episode lengths
+    # SB3 trains after a rollout that ends past learning_starts and stops at the first rollout
+    # that reaches the budget: a warm-up or budget that is not a multiple of the envs
+    assert stage_updates(15_000, 2_001, 4, 1, 2) == 6_500  # 2,004 > 2,001: trains
+    assert stage_updates(15_002, 2_000, 4, 1, 1) == 3_251  # the 3,751st vector step
