@@ -2,13 +2,13 @@
 
     python examples/finetune_ood.py --out demo_output                  # a few minutes on 2 cores
     python examples/finetune_ood.py --model demo_output/pretrained.zip  # skip pretraining
-    python examples/finetune_ood.py --model demo_output/pretrained.zip --trainable-phi-layers 1
+    python examples/finetune_ood.py --model demo_output/pretrained.zip --recipe trained_awac
 
 Uses the shipped hyperparameters (sb3_repmt/hyperparams/repmt_sac*.yml) at a shorter budget,
 prints source / in-distribution / OOD metrics before and after fine-tuning, and saves the models
 and the OOD path plots (before and after) in ``--out``. By default phi and mu are frozen and only
-the task heads w and the policy adapt (the paper's downstream phase); ``--trainable-phi-layers 1``
-also lets phi's output layer learn by TD (an option: see the README's "Results so far").
+the task heads w and the policy adapt (the paper's downstream phase, recipe ``frozen_awac``);
+``--recipe trained_awac`` trains phi and mu too.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 from stable_baselines3.common.env_util import make_vec_env
 
 from multitask_quad import ENV_ID, plot_episodes
-from sb3_repmt import RepMTSAC, evaluate
+from sb3_repmt import RECIPES, RepMTSAC, evaluate
 from sb3_repmt.zoo import model_settings
 
 
@@ -47,28 +47,22 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--progress", action="store_true", help="show progress bars")
     parser.add_argument(
-        "--trainable-phi-layers",
-        type=int,
+        "--recipe",
+        choices=list(RECIPES),
         default=None,
-        metavar="K",
-        help="phi's last K linear layers keep learning while fine-tuning (default: the "
-        "fine-tuning yaml's, 0: all of phi frozen)",
+        help="fine-tuning recipe (default: the fine-tuning yaml's, frozen_awac)",
     )
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
 
-    pre = model_settings("repmt_sac")
     if args.model:
         model = RepMTSAC.load(args.model)
         model.set_random_seed(args.seed)  # a loaded model's generators are not the saved ones
         print(f"loaded {args.model}")
     else:
-        env = make_vec_env(
-            ENV_ID, n_envs=pre["n_envs"], seed=args.seed, env_kwargs=pre["env_kwargs"]
-        )
-        model = RepMTSAC(pre["policy"], env, seed=args.seed, **pre["model_kwargs"])
+        model = RepMTSAC.from_hyperparams(seed=args.seed)  # the shipped settings
         print(f"pretraining RepMT-SAC on the source tasks for {args.pretrain_steps} steps ...")
         model.learn(args.pretrain_steps, progress_bar=args.progress)
         model.save(out / "pretrained.zip")
@@ -80,19 +74,14 @@ def main() -> None:
     ood_env = make_vec_env(
         ENV_ID, n_envs=ft["n_envs"], seed=args.seed + 1, env_kwargs=ft["env_kwargs"]
     )
-    options = dict(ft["fine_tune_kwargs"])  # the fine-tuning yaml's options (actor_loss, ...)
-    if args.trainable_phi_layers is not None:
-        options["trainable_phi_layers"] = args.trainable_phi_layers
-    k = options.get("trainable_phi_layers", 0)
-    model.freeze_representation(trainable_phi_layers=k)  # fine_tune() would do it too
-    what = "w and the policy" if k == 0 else f"w, phi's last {k} layer(s) and the policy"
-    print(f"fine-tuning {what} on OOD tasks for {args.finetune_steps} steps ...")
+    recipe = RECIPES[args.recipe or ft["recipe"]]
+    print(f"fine-tuning on OOD tasks for {args.finetune_steps} steps ({recipe.summary}) ...")
     model.fine_tune(
         ood_env,
-        total_timesteps=args.finetune_steps,
+        args.finetune_steps,
+        recipe=recipe.name,
         learning_starts=ft["model_kwargs"].get("learning_starts"),
         progress_bar=args.progress,
-        **options,
     )
     model.save(out / "finetuned_ood.zip")
     after, after_episodes = evaluate(model, "ood", return_episodes=True)

@@ -24,9 +24,7 @@ _LAZY = {
     "evaluate": "sb3_repmt.evaluation",
     "load_model": "sb3_repmt.algorithms",
     "fine_tune": "sb3_repmt.common.finetune",
-    "zero_unseen_inputs": "sb3_repmt.common.unseen_inputs",
-    "KeysExtractor": "sb3_repmt.common.networks",
-    "ActorKeysSACPolicy": "sb3_repmt.common.sac_policies",
+    "RECIPES": "sb3_repmt.common.recipes",
 }
 
 __all__ = ["CTRLSAC", "CTRLPolicy", "RepMTPolicy", "RepMTSAC", "__version__", *_LAZY]

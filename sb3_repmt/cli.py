@@ -29,6 +29,7 @@ from typing import Any
 from multitask_quad import ENV_ID
 from multitask_quad.trajectories import TASK_SETS, validate_task, validate_task_set
 from sb3_repmt import __version__, algorithms
+from sb3_repmt.common.recipes import RECIPES
 
 PICKLE_WARNING = (
     "MODEL is an SB3 zip, which holds pickled Python objects: loading it runs code from the "
@@ -246,16 +247,6 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
-def _non_negative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = -1.0
-    if not 0.0 <= value < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
-    return value
-
-
 def _task_sets(values: Sequence[str] | None) -> list[str]:
     names = list(values or ["source"])
     for name in names:
@@ -284,76 +275,65 @@ def _output_folder(path: str, option: str) -> Path:
     return out
 
 
+def _finetune_target(
+    args: argparse.Namespace, settings: dict[str, Any], env_kwargs: dict[str, Any]
+) -> str:
+    """Put the fine-tuning tasks (``--tasks``, else ``--task-set``, else the yaml's) into
+    ``env_kwargs``; return their name for the output file."""
+    if args.tasks:
+        env_kwargs["tasks"] = _parse_tasks(args.tasks)
+        return "tasks"
+    task_set = args.task_set or settings["env_kwargs"].get("task_set", "ood")
+    env_kwargs["task_set"] = _task_sets([task_set])[0]
+    return str(task_set)
+
+
+def _finetune_output(args: argparse.Namespace, model_path: Path, target: str) -> Path:
+    """Where the fine-tuned model goes (``--output``, a file or a folder; else beside MODEL)."""
+    default_name = f"{model_path.stem}_finetuned_{target}.zip"
+    if args.output:
+        output = Path(args.output)
+        if output.is_dir():  # a folder: save into it under the default name
+            output = output / default_name
+    else:
+        output = model_path.with_name(default_name)
+    if output.suffix != ".zip":  # what SB3's save does; say the real name
+        output = output.with_name(output.name + ".zip")
+    output.parent.mkdir(parents=True, exist_ok=True)
+    return output
+
+
 def cmd_finetune(args: argparse.Namespace) -> None:
-    """Load, freeze the representation (if the algorithm has one), train on new tasks, save."""
+    """Load, train on new tasks with a fine-tuning recipe, save."""
     from stable_baselines3.common.env_util import make_vec_env
 
-    from sb3_repmt.common.finetune import fine_tune
+    from sb3_repmt.common.finetune import fine_tune, model_recipe
     from sb3_repmt.zoo import model_settings
 
     model_path = Path(args.model)
     algo, model, env_kwargs = _model_and_env(args)
-    spec = algorithms.get(algo)
     settings = model_settings(algo, ENV_ID, finetune=True)
-    if args.tasks:
-        env_kwargs["tasks"] = _parse_tasks(args.tasks)
-        target = "tasks"
-    else:
-        task_set = args.task_set or settings["env_kwargs"].get("task_set", "ood")
-        env_kwargs["task_set"] = _task_sets([task_set])[0]
-        target = task_set
+    target = _finetune_target(args, settings, env_kwargs)
     steps = args.n_timesteps if args.n_timesteps is not None else settings["n_timesteps"]
     learning_starts = args.learning_starts
     if learning_starts is None:
         learning_starts = int(settings["model_kwargs"].get("learning_starts", 0))
-    options = dict(settings["fine_tune_kwargs"])
-    if args.critic_warmup:
-        options["critic_warmup_updates"] = args.critic_warmup
-    if args.actor_loss is not None:
-        options["actor_loss"] = args.actor_loss
-    if args.fit_heads is not None:
-        options["fit_heads"] = args.fit_heads
-    if args.awac_advantage is not None:
-        options["awac_advantage"] = args.awac_advantage
-    if args.n_steps is not None:
-        options["n_steps"] = args.n_steps
-    if args.action_noise is not None:
-        options["action_noise"] = args.action_noise
-    if args.selection_episodes is not None:
-        options["selection_episodes"] = args.selection_episodes
-    if args.selection_warmup:
-        options["selection_warmup"] = True
-    if args.trainable_phi_layers is not None:
-        options["trainable_phi_layers"] = args.trainable_phi_layers
-    representation_only = ("actor_loss", "fit_heads", "awac_advantage", "trainable_phi_layers")
-    if not spec.has_representation and any(options.get(k) for k in representation_only):
-        with_representation = [n for n, s in algorithms.ALGORITHMS.items() if s.has_representation]
-        raise CLIError(
-            "--actor-loss, --fit-heads, --awac-advantage and --trainable-phi-layers apply to "
-            f"{' and '.join(with_representation)} models, not {algo}"
-        )
     if steps <= learning_starts:
         raise CLIError(
             f"-n {steps} is not more than the {learning_starts} warm-up steps, so fine-tuning "
             "would make no update; give a larger -n or a smaller --learning-starts"
         )
-    # the yaml's ``freeze`` (default: freeze a representation if there is one), unless --no-freeze
-    freeze = bool(options.pop("freeze", spec.has_representation)) and not args.no_freeze
-    if args.output:
-        output = Path(args.output)
-        if output.is_dir():  # a folder: save into it under the default name
-            output = output / f"{model_path.stem}_finetuned_{target}.zip"
-    else:
-        output = model_path.with_name(f"{model_path.stem}_finetuned_{target}.zip")
-    if output.suffix != ".zip":  # what SB3's save does; say the real name
-        output = output.with_name(output.name + ".zip")
-    output.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        recipe = model_recipe(model, args.recipe or settings["recipe"])
+    except ValueError as error:
+        raise CLIError(str(error)) from None
+    output = _finetune_output(args, model_path, target)
     env = make_vec_env(
         ENV_ID,
         n_envs=settings["n_envs"],
         seed=args.seed,
         env_kwargs=env_kwargs,
-        wrapper_class=spec.env_wrapper(),
+        wrapper_class=algorithms.get(algo).env_wrapper(),
     )
     normalizer_file = vecnormalize_path(model_path)
     if normalizer_file is not None:
@@ -363,29 +343,9 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         model.tensorboard_log = args.tensorboard_log
     print(
         f"fine-tuning {algo} from {model_path} on {target} for {steps} steps "
-        f"({learning_starts} warm-up, representation {'frozen' if freeze else 'trained'})"
+        f"({learning_starts} warm-up, recipe {recipe.name}: {recipe.summary})"
     )
-    try:
-        fine_tune(
-            model,
-            env,
-            total_timesteps=steps,
-            learning_starts=learning_starts,
-            freeze=freeze,
-            progress_bar=args.progress,
-            **options,
-        )
-    except ValueError as error:  # a setting that fine_tune refuses, e.g. a too small budget
-        raise CLIError(str(error)) from None
-    if options.get("selection_episodes"):
-        report = model.selection_report  # type: ignore[attr-defined]
-        print(
-            f"selection on {len(report['before']['returns'])} episodes: mean return "
-            f"{report['before']['mean_return']:.1f} before, {report['after']['mean_return']:.1f} "
-            f"after fine-tuning: kept the "
-            f"{'fine-tuned' if report['kept_fine_tuned'] else 'pretrained (fine-tuning undone)'}"
-            f" policy ({report['training_steps']} training steps of {report['env_steps']})"
-        )
+    fine_tune(model, env, steps, recipe.name, learning_starts, progress_bar=args.progress)
     model.save(output)
     saved_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("task_set", "tasks")}
     output.with_suffix(".env.json").write_text(json.dumps(saved_kwargs))
@@ -572,7 +532,6 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             "episodes_per_task": args.episodes_per_task,
             "workers": args.workers,
             "conf_dir": args.conf_dir,
-            "finetune_critic_warmup": args.finetune_critic_warmup,
             "checkpoint_every": args.checkpoint_every,
         }.items()
         if v is not None
@@ -614,8 +573,166 @@ def cmd_report(args: argparse.Namespace) -> None:
     print(f"{len(results['runs'])} runs of {methods} in {out}/ (table.md, results.json, *.png)")
 
 
+# An argument: its flags and add_argument's keyword arguments.
+Argument = tuple[tuple[str, ...], dict[str, Any]]
+
+# Arguments of the commands that read a MODEL file.
+_MODEL_ARGUMENTS: list[Argument] = [
+    (("--seed",), dict(type=int, default=0)),
+    (("--device",), dict(default="auto", help="torch device (auto, cpu, cuda)")),
+    (
+        ("--env-kwargs",),
+        dict(
+            nargs="*",
+            metavar="KEY:VALUE",
+            help="MultiTaskQuad keyword arguments (default: those saved beside the model)",
+        ),
+    ),
+]
+
+
+def _recipe_help() -> str:
+    listed = "; ".join(f"{name}: {recipe.summary}" for name, recipe in RECIPES.items())
+    return f"fine-tuning recipe (default: the fine-tuning yaml's). {listed}"
+
+
+def _model_commands() -> list[tuple[str, str, list[Argument], str]]:
+    """(name, description, arguments, handler) of each command that reads a MODEL file."""
+    sets = list(TASK_SETS)
+    return [
+        (
+            "finetune",
+            "Fine-tune a model on a task set or on user tasks",
+            [
+                (("--task-set",), dict(help=f"one of {sets} (default: the yaml's, ood)")),
+                (("--tasks",), dict(help="user tasks instead: 'c0,...,c6;c0,...,c6'")),
+                (
+                    ("-n", "--n-timesteps"),
+                    dict(type=_positive_int, help="env steps, warm-up included (default: yaml)"),
+                ),
+                (
+                    ("--learning-starts",),
+                    dict(type=_non_negative_int, help="warm-up steps (default: yaml)"),
+                ),
+                (("--recipe",), dict(choices=list(RECIPES), help=_recipe_help())),
+                (("--output",), dict(help="file or folder (default: MODEL_finetuned_<set>.zip)")),
+                (("--progress",), dict(action="store_true", help="show a progress bar")),
+                (("-tb", "--tensorboard-log"), dict(default="", help="TensorBoard log folder")),
+            ],
+            "cmd_finetune",
+        ),
+        (
+            "evaluate",
+            "Evaluate a model on the fixed task suites",
+            [
+                (("--task-set",), dict(action="append", help=f"{sets}, repeatable")),
+                (("--episodes-per-task",), dict(type=_positive_int, default=1)),
+                (("--json",), dict(help="where to write the metrics (default: MODEL_eval.json)")),
+                (("--plot",), dict(metavar="DIR", help="also save path-versus-reference plots")),
+            ],
+            "cmd_evaluate",
+        ),
+        (
+            "render",
+            "Save a GIF/MP4 of episodes and the path-versus-reference plot",
+            [
+                (("--task-set",), dict(default="source", help=f"one of {sets}")),
+                (("--out",), dict(default="renders", help="output folder")),
+                (("--max-tasks",), dict(type=_positive_int, default=3, help="suite tasks")),
+                (
+                    ("--frame-skip",),
+                    dict(type=_positive_int, default=2, help="keep every k-th frame (k >= 1)"),
+                ),
+                (("--format",), dict(choices=["gif", "mp4"], default="gif")),
+            ],
+            "cmd_render",
+        ),
+        (
+            "push-to-hub",
+            "Upload a model to the Hugging Face Hub with its evaluation, model card and replay "
+            "video (log in first: huggingface-cli login)",
+            [
+                (("--repo-id",), dict(required=True, help="ORGANIZATION/NAME of the repository")),
+                (("--task-set",), dict(default="source", help=f"one of {sets}")),
+                (("--n-eval-episodes",), dict(type=_positive_int, default=10)),
+                (("--video-length",), dict(type=_positive_int, default=500, help="env steps")),
+                (("--commit-message",), dict(default="Upload a sb3-repmt model")),
+                (("--logs",), dict(metavar="DIR", help="a TensorBoard log folder to upload too")),
+            ],
+            "cmd_push_to_hub",
+        ),
+    ]
+
+
+_REPRODUCE_DESCRIPTION = (
+    "The paper's protocol: pretrain, evaluate, fine-tune on OOD, evaluate, for every method and "
+    "seed, in parallel workers. Rerun the same command to resume: finished runs are kept, a "
+    "pretraining goes on from its last checkpoint, a fine-tuning restarts, and the metrics are "
+    "those of an uninterrupted run. One call per --out at a time (a file lock). SIGTERM or "
+    "Ctrl-C stops every worker, keeps what finished and exits with status 143 or 130."
+)
+_REPORT_DESCRIPTION = (
+    "Rebuild the report of a protocol folder, or merge several folders run on different "
+    "machines (same budgets) into one table and one set of figures. A DIR may also be a report "
+    "folder that holds only its results.json (one committed or copied from another machine). "
+    "Trains nothing."
+)
+
+
+def _reproduce_arguments() -> list[Argument]:
+    return [
+        (("--out",), dict(required=True, help="results folder (rerun to resume)")),
+        (("--methods",), dict(nargs="+", help=f"default: {' '.join(algorithms.names())}")),
+        (
+            ("--seeds",),
+            dict(
+                nargs="+",
+                metavar="SEED",
+                help="a number of seeds (0..N-1, default 5), or a list: --seeds 0 3 7 or "
+                "--seeds 3,",
+            ),
+        ),
+        (("--pretrain-steps",), dict(type=int, help="default 250000, as the paper")),
+        (("--finetune-steps",), dict(type=int, help="default 25000 (10%% of pretraining)")),
+        (("--eval-every",), dict(type=int, help="steps between learning-curve evaluations")),
+        (("--finetune-eval-every",), dict(type=int, help="the same while fine-tuning")),
+        (("--episodes-per-task",), dict(type=int, help="final evaluations (default 2)")),
+        (("--workers",), dict(type=int, help="parallel runs (default: one per core)")),
+        (("--smoke",), dict(action="store_true", help="a budget of a couple of minutes")),
+        (
+            ("--backend",),
+            dict(
+                choices=["local", "ray"],
+                default="local",
+                help="local: worker processes here (default); ray: one Ray task per run "
+                "(the ray extra)",
+            ),
+        ),
+        (("--address",), dict(help="the Ray cluster (default: a local Ray of --workers CPUs)")),
+        (
+            ("--conf-dir",),
+            dict(help="folder of <method>[_finetune].yml files replacing the shipped ones"),
+        ),
+        (
+            ("--checkpoint-every",),
+            dict(
+                type=_non_negative_int,
+                metavar="STEPS",
+                help="pretraining steps between two checkpoints, from which an interrupted run "
+                "resumes bit for bit (default 25000; 0: none)",
+            ),
+        ),
+    ]
+
+
+def _add_arguments(parser: argparse.ArgumentParser, arguments: Sequence[Argument]) -> None:
+    for flags, options in arguments:
+        parser.add_argument(*flags, **options)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every command but ``train`` (which is rl-zoo3's)."""
+    """The argument parser of every command but ``train`` and ``enjoy`` (which are rl-zoo3's),
+    built from the command tables above."""
     parser = argparse.ArgumentParser(
         prog="sb3-repmt", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
@@ -623,202 +740,26 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("train", help="rl-zoo3's trainer with this package's algorithms (all its flags)")
     sub.add_parser("enjoy", help="rl-zoo3's enjoy script with this package's algorithms")
-    names = algorithms.names()
-
-    def model_command(name: str, help_text: str) -> argparse.ArgumentParser:
-        short = help_text.split(" (")[0]
+    handlers = globals()
+    for name, text, arguments, handler in _model_commands():
+        short = text.split(" (")[0]
         p = sub.add_parser(
-            name, help=short[0].lower() + short[1:], description=f"{help_text}. {PICKLE_WARNING}"
+            name, help=short[0].lower() + short[1:], description=f"{text}. {PICKLE_WARNING}"
         )
-        p.add_argument("model", help=f"an SB3 model zip of {', '.join(names)}")
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--device", default="auto", help="torch device (auto, cpu, cuda)")
-        p.add_argument(
-            "--env-kwargs",
-            nargs="*",
-            metavar="KEY:VALUE",
-            help="MultiTaskQuad keyword arguments (default: those saved beside the model)",
-        )
-        return p
-
-    p = model_command("finetune", "Fine-tune a model on a task set or on user tasks")
-    p.add_argument("--task-set", help=f"one of {list(TASK_SETS)} (default: the yaml's, ood)")
-    p.add_argument("--tasks", help="user tasks instead: 'c0,...,c6;c0,...,c6'")
-    p.add_argument(
-        "-n",
-        "--n-timesteps",
-        type=_positive_int,
-        help="env steps, warm-up included (default: yaml)",
-    )
-    p.add_argument(
-        "--learning-starts", type=_non_negative_int, help="warm-up steps (default: yaml)"
-    )
-    p.add_argument("--no-freeze", action="store_true", help="also train the representation")
-    p.add_argument(
-        "--trainable-phi-layers",
-        type=_non_negative_int,
-        default=None,
-        metavar="K",
-        help="keep phi's last K linear layers trainable (by TD) while the rest of the "
-        "representation is frozen (default: the yaml's, else 0)",
-    )
-    p.add_argument(
-        "--critic-warmup-updates",
-        "--critic-warmup",
-        dest="critic_warmup",
-        type=_non_negative_int,
-        default=0,
-        metavar="N",
-        help="first N updates train only the critic (default 0)",
-    )
-    p.add_argument(
-        "--actor-loss",
-        choices=["sac", "awac"],
-        help="RepMT/CTRL-SAC actor loss while fine-tuning (default: the fine-tuning yaml's)",
-    )
-    p.add_argument(
-        "--fit-heads",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="fit the critic heads in closed form after the warm-up (default: the yaml's)",
-    )
-    p.add_argument(
-        "--awac-advantage",
-        choices=["q", "target"],
-        help="what the AWAC weights rank the replay actions by (default: the yaml's)",
-    )
-    p.add_argument(
-        "--n-steps",
-        type=_positive_int,
-        default=None,
-        metavar="N",
-        help="n-step returns in the fine-tuning buffer (default: the yaml's, else 1)",
-    )
-    p.add_argument(
-        "--action-noise",
-        type=_non_negative_float,
-        default=None,
-        metavar="STD",
-        help="Gaussian exploration noise of this std on the actions, in [-1, 1] units "
-        "(default: the yaml's, else none)",
-    )
-    p.add_argument(
-        "--selection-episodes",
-        type=_non_negative_int,
-        default=None,
-        metavar="N",
-        help="fly N deterministic episodes before and after fine-tuning and keep the better "
-        "policy; their steps count in -n (default: the yaml's, else 0: no selection)",
-    )
-    p.add_argument(
-        "--selection-warmup",
-        action="store_true",
-        help="also store the first selection's episodes in the replay buffer as warm-up data "
-        "(training starts that many steps earlier); needs a selection",
-    )
-    p.add_argument(
-        "--output", help="file or folder to save to (default: MODEL_finetuned_<set>.zip)"
-    )
-    p.add_argument("--progress", action="store_true", help="show a progress bar")
-    p.add_argument("-tb", "--tensorboard-log", default="", help="TensorBoard log folder")
-    p.set_defaults(func=cmd_finetune)
-
-    p = model_command("evaluate", "Evaluate a model on the fixed task suites")
-    p.add_argument("--task-set", action="append", help=f"{list(TASK_SETS)}, repeatable")
-    p.add_argument("--episodes-per-task", type=_positive_int, default=1)
-    p.add_argument("--json", help="where to write the metrics (default: MODEL_eval.json)")
-    p.add_argument("--plot", metavar="DIR", help="also save path-versus-reference plots here")
-    p.set_defaults(func=cmd_evaluate)
-
-    p = model_command("render", "Save a GIF/MP4 of episodes and the path-versus-reference plot")
-    p.add_argument("--task-set", default="source", help=f"one of {list(TASK_SETS)}")
-    p.add_argument("--out", default="renders", help="output folder")
-    p.add_argument("--max-tasks", type=_positive_int, default=3, help="suite tasks to render")
-    p.add_argument(
-        "--frame-skip", type=_positive_int, default=2, help="keep every k-th frame (k >= 1)"
-    )
-    p.add_argument("--format", choices=["gif", "mp4"], default="gif")
-    p.set_defaults(func=cmd_render)
-
-    p = model_command(
-        "push-to-hub",
-        "Upload a model to the Hugging Face Hub with its evaluation, model card and replay video "
-        "(log in first: huggingface-cli login)",
-    )
-    p.add_argument("--repo-id", required=True, help="ORGANIZATION/NAME of the Hub repository")
-    p.add_argument("--task-set", default="source", help=f"one of {list(TASK_SETS)}")
-    p.add_argument("--n-eval-episodes", type=_positive_int, default=10)
-    p.add_argument("--video-length", type=_positive_int, default=500, help="env steps")
-    p.add_argument("--commit-message", default="Upload a sb3-repmt model")
-    p.add_argument("--logs", metavar="DIR", help="a TensorBoard log folder to upload too")
-    p.set_defaults(func=cmd_push_to_hub)
-
+        p.add_argument("model", help=f"an SB3 model zip of {', '.join(algorithms.names())}")
+        _add_arguments(p, [*_MODEL_ARGUMENTS, *arguments])
+        p.set_defaults(func=handlers[handler])
     p = sub.add_parser(
         "reproduce",
         help="the paper's protocol (Table 1, curves), resumable",
-        description=(
-            "The paper's protocol: pretrain, evaluate, fine-tune on OOD, evaluate, for every "
-            "method and seed, in parallel workers. Rerun the same command to resume: finished "
-            "runs are kept, a pretraining goes on from its last checkpoint, a fine-tuning "
-            "restarts, and the metrics are those of an uninterrupted run. One call per --out "
-            "at a time (a file lock). "
-            "SIGTERM or Ctrl-C stops every worker, keeps what finished and exits with status "
-            "143 or 130."
-        ),
+        description=_REPRODUCE_DESCRIPTION,
     )
-    p.add_argument("--out", required=True, help="results folder (rerun to resume)")
-    p.add_argument("--methods", nargs="+", help=f"default: {' '.join(names)}")
-    p.add_argument(
-        "--seeds",
-        nargs="+",
-        metavar="SEED",
-        help="a number of seeds (0..N-1, default 5), or a list: --seeds 0 3 7 or --seeds 3,",
-    )
-    p.add_argument("--pretrain-steps", type=int, help="default 250000, as the paper")
-    p.add_argument("--finetune-steps", type=int, help="default 25000 (10%% of pretraining)")
-    p.add_argument("--eval-every", type=int, help="steps between learning-curve evaluations")
-    p.add_argument("--finetune-eval-every", type=int, help="the same while fine-tuning")
-    p.add_argument("--episodes-per-task", type=int, help="final evaluations (default 2)")
-    p.add_argument("--workers", type=int, help="parallel runs (default: one per core)")
-    p.add_argument("--smoke", action="store_true", help="a budget of a couple of minutes")
-    p.add_argument(
-        "--backend",
-        choices=["local", "ray"],
-        default="local",
-        help="local: worker processes here (default); ray: one Ray task per run (the ray extra)",
-    )
-    p.add_argument(
-        "--address", help="the Ray cluster to use (default: a local Ray instance of --workers CPUs)"
-    )
-    p.add_argument(
-        "--conf-dir", help="folder of <method>[_finetune].yml files replacing the shipped ones"
-    )
-    p.add_argument(
-        "--finetune-critic-warmup-updates",
-        "--finetune-critic-warmup",
-        dest="finetune_critic_warmup",
-        type=_non_negative_int,
-        metavar="N",
-        help="first N fine-tuning updates train only the critic (default 0)",
-    )
-    p.add_argument(
-        "--checkpoint-every",
-        type=_non_negative_int,
-        metavar="STEPS",
-        help="pretraining steps between two checkpoints, from which an interrupted run resumes "
-        "bit for bit (default 25000; 0: none)",
-    )
+    _add_arguments(p, _reproduce_arguments())
     p.set_defaults(func=cmd_reproduce)
-
     p = sub.add_parser(
         "report",
         help="one table and set of figures from protocol folders (merges machines' runs)",
-        description=(
-            "Rebuild the report of a protocol folder, or merge several folders run on different "
-            "machines (same budgets) into one table and one set of figures. A DIR may also be "
-            "a report folder that holds only its results.json (one committed or copied from "
-            "another machine). Trains nothing."
-        ),
+        description=_REPORT_DESCRIPTION,
     )
     p.add_argument(
         "folders", nargs="+", metavar="DIR", help="protocol (--out) folders or report folders"

@@ -15,6 +15,7 @@ import numpy as np
 from multitask_quad.rollout import Episode, evaluate_suite
 from multitask_quad.trajectories import TASK_SETS, validate_task_set
 from sb3_repmt.algorithms import algorithm_classes, detect_algorithm, load_model
+from sb3_repmt.common.utils import check_int
 
 __all__ = [
     "FlattenedObservationPolicy",
@@ -69,8 +70,12 @@ class FlattenedObservationPolicy:
 
 
 def _is_batched(observation: dict[str, Any], flat_space: Any) -> bool:
+    """Whether ``observation`` is a batch: it holds more values than one flat observation, or
+    (a batch of one) every part has a batch axis before the env's 1-D part."""
     total = sum(int(np.prod(np.shape(v))) for v in observation.values())
-    return total != int(np.prod(flat_space.shape))
+    if total != int(np.prod(flat_space.shape)):
+        return True
+    return all(np.ndim(v) == 2 for v in observation.values())
 
 
 def as_dict_observation_policy(model: Any) -> Any:
@@ -105,6 +110,7 @@ def evaluate(
         ``mean_rms_error``, ``mean_max_error``, ``crash_rate``, ``episodes``, and per suite task
         ``task_success`` and ``task_reward`` (lists in the suite's order).
     """
+    check_int("episodes_per_task", episodes_per_task, 1)
     names = [task_set] if isinstance(task_set, str) else list(task_set)
     if not names:
         raise ValueError(f"give at least one task set; accepted: {list(TASK_SETS)}")

@@ -19,7 +19,6 @@ killed run never leaves half a file that a rerun would trust.
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_repmt import algorithms
-from sb3_repmt.common.utils import check_int
+from sb3_repmt.common.utils import check_int, json_safe
 
 ENV_ID = "MultiTaskQuad-v0"
 
@@ -49,8 +48,6 @@ class ProtocolConfig:
     :param workers: parallel worker processes (one torch thread each).
     :param conf_dir: a folder of rl-zoo yaml files (``<method>.yml``, ``<method>_finetune.yml``)
         that replace the shipped ones; None uses the shipped hyperparameters.
-    :param finetune_critic_warmup: first fine-tuning updates that train only the critic
-        (``critic_warmup_updates`` of :func:`sb3_repmt.common.finetune.fine_tune`).
     :param checkpoint_every: env steps between two checkpoints of a pretraining
         (:mod:`sb3_repmt.common.checkpoint`), from which an interrupted run resumes bit for bit;
         0: none (an interrupted pretraining starts again). Fine-tuning, 10% of the budget, has
@@ -69,7 +66,6 @@ class ProtocolConfig:
     finetune_learning_starts: int | None = None
     workers: int = 2
     conf_dir: str | None = None
-    finetune_critic_warmup: int = 0
     checkpoint_every: int = 25_000
 
     def pretrain_warmup(self, pretrain_settings: dict[str, Any]) -> int:
@@ -106,9 +102,9 @@ class ProtocolConfig:
 
     def seed_list(self) -> list[int]:
         """The seeds of the runs."""
-        if isinstance(self.seeds, int):
-            return list(range(self.seeds))
-        return list(self.seeds)
+        if isinstance(self.seeds, list | tuple):
+            return list(self.seeds)
+        return list(range(self.seeds))  # a number (numpy's integers too, as validate accepts)
 
     def runs(self) -> list[tuple[str, int]]:
         """Every (method, seed) of the protocol, in order."""
@@ -116,8 +112,13 @@ class ProtocolConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` for a budget, method or folder that cannot run."""
+        if isinstance(self.methods, str) or not self.methods:
+            raise ValueError(
+                f"methods must be a non-empty list of names, got {self.methods!r}; accepted: "
+                f"{algorithms.names()}"
+            )
         unknown = sorted(set(self.methods) - set(algorithms.names()))
-        if unknown or not self.methods:
+        if unknown:
             raise ValueError(f"unknown method(s) {unknown}; accepted: {algorithms.names()}")
         if len(set(self.methods)) != len(self.methods):
             raise ValueError(f"methods {self.methods} name a method twice")
@@ -144,7 +145,6 @@ class ProtocolConfig:
         for name in ("pretrain_learning_starts", "finetune_learning_starts"):
             if getattr(self, name) is not None:
                 check_int(name, getattr(self, name), 0)
-        check_int("finetune_critic_warmup", self.finetune_critic_warmup, 0)
         check_int("checkpoint_every", self.checkpoint_every, 0)
         self._check_budgets_make_updates()
 
@@ -190,17 +190,6 @@ def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
-
-
-def json_safe(data: Any) -> Any:
-    """``data`` with every NaN or infinite float replaced by None, so that it is valid JSON."""
-    if isinstance(data, float):
-        return data if math.isfinite(data) else None
-    if isinstance(data, dict):
-        return {key: json_safe(value) for key, value in data.items()}
-    if isinstance(data, list | tuple):
-        return [json_safe(value) for value in data]
-    return data
 
 
 def write_json(path: Path, data: Any) -> None:

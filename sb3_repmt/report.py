@@ -626,7 +626,6 @@ _BUDGET_FIELDS = (
     "episodes_per_task",
     "pretrain_learning_starts",
     "finetune_learning_starts",
-    "finetune_critic_warmup",
 )
 
 

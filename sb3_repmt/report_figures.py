@@ -28,7 +28,8 @@ def _curves(runs: Sequence[dict[str, Any]], method: str, key: str) -> list[list[
 def _plot_mean_spread(
     ax: Any, curves: list[list[dict[str, Any]]], metric: str, method: str
 ) -> None:
-    """Mean over seeds and min-max band, on the steps all seeds share, in the method's colour."""
+    """Mean over seeds and a band of ± the sample std, on the steps all seeds share, in the
+    method's colour."""
     spec = algorithms.get(method)
     n = min(len(c) for c in curves)
     steps = np.array([row["steps"] for row in curves[0][:n]])
@@ -217,7 +218,13 @@ def training_diagnostics(
                 log = run.get("train_log_pretrain") or {}
                 if run["method"] != method or key not in log:
                     continue
-                points = [(s, v) for s, v in zip(log["steps"], log[key], strict=True) if v]
+                # None: not logged at that row; a log-scale panel cannot draw v <= 0, but a
+                # linear one must (an accuracy of 0, a collapsed phi's spread of 0).
+                points = [
+                    (s, v)
+                    for s, v in zip(log["steps"], log[key], strict=True)
+                    if v is not None and (scale == "linear" or v > 0)
+                ]
                 if points:
                     steps, values = zip(*points, strict=True)
                     label = algorithms.label(method) if first else None

@@ -80,9 +80,6 @@ __all__ = [
 FINETUNE_SEED_OFFSET = 2000
 # Seed shift of each further fine-tuning replicate of one pretrained model (fine_tune_stage).
 REPLICATE_SEED_STRIDE = 10_000
-# Seed of the first selection episodes of a fine-tuning with ``selection_episodes`` (plus the
-# run's seed and the replicate's shift): other episodes than the fine-tuning envs' own.
-SELECTION_SEED_OFFSET = 5000
 LOCK_NAME = ".protocol.lock"
 # A run's pretraining checkpoint (sb3_repmt.common.checkpoint), removed when the stage ends.
 CHECKPOINT_NAME = "checkpoint"
@@ -198,18 +195,18 @@ def fine_tune_stage(
     model: Any,
     folder: Path,
     replicate: int = 0,
-    **overrides: Any,
+    recipe: str | None = None,
 ) -> float:
     """The protocol's fine-tuning of ``model`` on the OOD set; returns its wall time in s.
 
     Every random generator is seeded with ``FINETUNE_SEED_OFFSET + seed`` first, the OOD envs
     with ``1000 + seed`` (``replicate`` > 0, for repeated fine-tuning of one pretrained model,
     adds ``REPLICATE_SEED_STRIDE * replicate`` to both; the protocol uses 0); the fine-tuning
-    yaml's envs, warm-up and options (``actor_loss``, ``fit_heads``); SB3's logs in
-    ``folder/log_finetune`` and the OOD curve in ``folder/curve_finetune.jsonl``.
-    ``overrides`` replace arguments of :func:`sb3_repmt.common.finetune.fine_tune` (``freeze``,
-    ``warmup``, ``critic_warmup_updates``, ...), which is how the fine-tuning ablation varies
-    this stage and nothing else.
+    yaml's envs, warm-up and recipe; SB3's logs in ``folder/log_finetune`` and the OOD curve in
+    ``folder/curve_finetune.jsonl``.
+
+    :param recipe: the fine-tuning recipe (None: the fine-tuning yaml's, else the model class's
+        default), which is how the fine-tuning ablation varies this stage and nothing else
     """
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -227,23 +224,19 @@ def fine_tune_stage(
         env_kwargs=ft["env_kwargs"],
         wrapper_class=algorithms.get(method).env_wrapper(),
     )
-    if config.finetune_critic_warmup:  # the command line's, over the yaml's
-        overrides = {"critic_warmup_updates": config.finetune_critic_warmup, **overrides}
     model.set_logger(_logger(folder / "log_finetune"))
-    kwargs: dict[str, Any] = {
-        "learning_starts": learning_starts,
-        "freeze": algorithms.get(method).has_representation,
-        "critic_warmup_updates": config.finetune_critic_warmup,
-        **ft["fine_tune_kwargs"],
-        "callback": curve_callback(
-            folder, "finetune", "ood", config.finetune_eval_every, config.finetune_steps, 1
-        ),
-        **overrides,
-    }
-    if kwargs.get("selection_episodes") and "selection_seed" not in kwargs:
-        kwargs["selection_seed"] = SELECTION_SEED_OFFSET + seed + shift  # not the envs' seeds
+    callback = curve_callback(
+        folder, "finetune", "ood", config.finetune_eval_every, config.finetune_steps, 1
+    )
     start = time.time()
-    fine_tune(model, ood_env, total_timesteps=config.finetune_steps, **kwargs)
+    fine_tune(
+        model,
+        ood_env,
+        config.finetune_steps,
+        recipe=recipe or ft["recipe"],
+        learning_starts=learning_starts,
+        callback=callback,
+    )
     return time.time() - start
 
 

@@ -14,14 +14,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from sb3_repmt.algorithms import ALGORITHMS
+from sb3_repmt.algorithms import ALGORITHMS, get
 from sb3_repmt.common.config_files import read_zoo_config, safe_load_yaml, safe_policy_kwargs
+from sb3_repmt.common.recipes import get_recipe
 
 __all__ = [
     "FINE_TUNE_KEYS",
     "ZOO_ALGOS",
     "enjoy",
     "hyperparams_path",
+    "make_model",
     "model_settings",
     "read_hyperparams",
     "read_zoo_config",
@@ -72,9 +74,6 @@ def _sample_representation_params(trial: Any, params: dict[str, Any]) -> dict[st
     params["policy_kwargs"] = {**params.get("policy_kwargs", {}), "feature_dim": feature_dim}
     params["feature_coef"] = trial.suggest_float("feature_coef", 0.1, 10.0, log=True)
     params["feature_steps"] = trial.suggest_int("feature_steps", 1, 2)
-    params["contrastive_temperature"] = trial.suggest_float(
-        "contrastive_temperature", 0.1, 1.0, log=True
-    )
     return params
 
 
@@ -82,7 +81,7 @@ def sample_representation_sac_params(
     trial: Any, n_actions: int, n_envs: int, additional_args: dict[str, Any]
 ) -> dict[str, Any]:
     """rl-zoo3 Optuna sampler: SAC's hyperparameters plus the representation ones
-    (``feature_dim``, ``feature_coef``, ``feature_steps``, ``contrastive_temperature``)."""
+    (``feature_dim``, ``feature_coef``, ``feature_steps``)."""
     from rl_zoo3.hyperparams_opt import sample_sac_params
 
     params = sample_sac_params(trial, n_actions, n_envs, additional_args)
@@ -90,17 +89,10 @@ def sample_representation_sac_params(
 
 
 def convert_representation_sac_params(sampled: dict[str, Any]) -> dict[str, Any]:
-    """rl-zoo3 converter from the raw Optuna parameters of a trial to hyperparameters.
-
-    A trial of a study sampled before the rename holds ``temperature``: it becomes
-    ``contrastive_temperature``.
-    """
+    """rl-zoo3 converter from the raw Optuna parameters of a trial to hyperparameters."""
     from rl_zoo3.hyperparams_opt import convert_offpolicy_params
 
-    sampled = dict(sampled)
-    if "temperature" in sampled:
-        sampled.setdefault("contrastive_temperature", sampled.pop("temperature"))
-    extra = ("feature_dim", "feature_coef", "feature_steps", "contrastive_temperature")
+    extra = ("feature_dim", "feature_coef", "feature_steps")
     params = convert_offpolicy_params({k: v for k, v in sampled.items() if k not in extra})
     if "feature_dim" in sampled:
         params["policy_kwargs"] = {
@@ -237,24 +229,9 @@ def enjoy(argv: Sequence[str]) -> None:
 # Keys of an rl-zoo entry that are not constructor arguments of the model.
 _ZOO_ONLY_KEYS = ("n_timesteps", "n_envs", "env_kwargs", "policy", "normalize", "env_wrapper")
 # Keys of a *_finetune.yml entry that are arguments of sb3_repmt.fine_tune, not of the model.
-FINE_TUNE_KEYS = (
-    "freeze",
-    "trainable_phi_layers",
-    "actor_loss",
-    "awac_temperature",
-    "fit_heads",
-    "awac_advantage",
-    "n_steps",
-    "critic_warmup_updates",
-    "warmup",
-    "learning_rate",
-    "action_noise",
-    "selection_episodes",
-    "selection_seed",
-    "selection_warmup",
-)
+FINE_TUNE_KEYS = ("recipe",)
 # Entry keys that may hold an rl-zoo schedule string ("lin_<initial value>").
-_SCHEDULE_KEYS = ("learning_rate", "actor_learning_rate")
+_SCHEDULE_KEYS = ("learning_rate",)
 
 
 def zoo_schedule(value: Any, where: str) -> Any:
@@ -279,13 +256,6 @@ def zoo_schedule(value: Any, where: str) -> Any:
     return LinearSchedule(start, 0.0, 1.0)
 
 
-def _package_policies() -> dict[str, type[Any]]:
-    """Policies of this package that a yaml file may name (``policy: 'ActorKeysSACPolicy'``)."""
-    from sb3_repmt.common.sac_policies import POLICY_CLASSES
-
-    return POLICY_CLASSES
-
-
 def model_settings(
     algo: str,
     env_id: str = "MultiTaskQuad-v0",
@@ -295,14 +265,14 @@ def model_settings(
     """The shipped yaml entry of ``algo`` split as a Python user needs it.
 
     :param conf_dir: a folder whose ``<algo>[_finetune].yml`` replaces the shipped file.
-    :return: ``{"policy", "n_timesteps", "n_envs", "env_kwargs", "model_kwargs",
-        "fine_tune_kwargs"}`` where ``policy`` is the yaml's name, or the class for a policy of
-        this package (``ActorKeysSACPolicy``), ``model_kwargs`` the constructor arguments
+    :return: ``{"policy", "n_timesteps", "n_envs", "env_kwargs", "model_kwargs", "recipe"}``
+        where ``policy`` is the yaml's policy name, ``model_kwargs`` the constructor arguments
         (``policy_kwargs`` evaluated as rl-zoo does, with ``nn``, ``th`` and ``np`` in scope) and
-        ``fine_tune_kwargs`` the arguments of :func:`sb3_repmt.fine_tune` that a fine-tuning
-        yaml (``finetune=True``) sets (``FINE_TUNE_KEYS``: ``actor_loss``, ``fit_heads``,
-        ``learning_rate``, ...). A ``learning_rate`` or ``actor_learning_rate`` of the form
-        ``"lin_<value>"`` (rl-zoo's linear schedule) becomes an SB3 schedule (:func:`zoo_schedule`).
+        ``recipe`` the fine-tuning recipe a fine-tuning yaml (``finetune=True``) names
+        (:mod:`sb3_repmt.common.recipes`; None when it names none). A ``learning_rate`` of the
+        form ``"lin_<value>"`` (rl-zoo's linear schedule) becomes an SB3 schedule
+        (:func:`zoo_schedule`).
+    :raises ValueError: for a file without an entry of ``env_id``, or an unknown recipe.
     """
     entry = read_hyperparams(algo, env_id, finetune, conf_dir)
     path = hyperparams_path(algo, finetune, conf_dir)
@@ -314,17 +284,53 @@ def model_settings(
     if isinstance(model_kwargs.get("policy_kwargs"), str):
         where = f"{path}: {env_id}: policy_kwargs"
         model_kwargs["policy_kwargs"] = safe_policy_kwargs(model_kwargs["policy_kwargs"], where)
-    policy = entry.get("policy")
-    if isinstance(policy, str):  # a class SB3 takes in place of an alias, for this package's
-        policy = _package_policies().get(policy, policy)
+    recipe = entry.get("recipe") if finetune else None
+    if recipe is not None:
+        try:
+            get_recipe(recipe)
+        except ValueError as error:
+            raise ValueError(f"{path}: {env_id}: recipe: {error}") from None
     return {
-        "policy": policy,
+        "policy": entry.get("policy"),
         "n_timesteps": int(float(entry.get("n_timesteps", 0))),
         "n_envs": int(entry.get("n_envs", 1)),
         "env_kwargs": dict(entry.get("env_kwargs") or {}),
         "model_kwargs": model_kwargs,
-        "fine_tune_kwargs": {k: entry[k] for k in FINE_TUNE_KEYS if finetune and k in entry},
+        "recipe": recipe,
     }
+
+
+def make_model(
+    algo: str,
+    env_id: str = "MultiTaskQuad-v0",
+    seed: int | None = None,
+    n_envs: int | None = None,
+    conf_dir: str | Path | None = None,
+    **overrides: Any,
+) -> Any:
+    """A model of ``algo`` at its shipped settings (:func:`model_settings`), on a vectorised env
+    of ``env_id`` made as the yaml says (``n_envs``, ``env_kwargs``, and for CrossQ the
+    ``FlattenObservation`` wrapper), both seeded with ``seed``.
+
+    ``RepMTSAC.from_hyperparams()`` and ``CTRLSAC.from_hyperparams()`` call this.
+
+    :param n_envs: the number of envs (None: the yaml's)
+    :param conf_dir: a folder whose ``<algo>.yml`` replaces the shipped file
+    :param overrides: constructor arguments that replace the yaml's
+    """
+    from stable_baselines3.common.env_util import make_vec_env
+
+    spec = get(algo)
+    settings = model_settings(algo, env_id, conf_dir=conf_dir)
+    env = make_vec_env(
+        env_id,
+        n_envs=settings["n_envs"] if n_envs is None else n_envs,
+        seed=seed,
+        env_kwargs=settings["env_kwargs"],
+        wrapper_class=spec.env_wrapper(),
+    )
+    kwargs = {**settings["model_kwargs"], **overrides}
+    return spec.algorithm_class()(settings["policy"], env, seed=seed, **kwargs)
 
 
 def settings_record(settings: Any) -> Any:
@@ -336,7 +342,7 @@ def settings_record(settings: Any) -> Any:
     """
     import json
 
-    from sb3_repmt.protocol import json_safe
+    from sb3_repmt.common.utils import json_safe
 
     def name(value: Any) -> str:
         if isinstance(value, type):

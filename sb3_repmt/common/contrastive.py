@@ -4,11 +4,9 @@ import torch as th
 from torch.nn import functional as F
 
 
-def contrastive_loss(
-    phi: th.Tensor, mu: th.Tensor, temperature: float = 1.0
-) -> tuple[th.Tensor, th.Tensor]:
+def contrastive_loss(phi: th.Tensor, mu: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
     """
-    Cross-entropy over the B x B logits ``<phi(s_i, a_i), mu(s'_j)> / temperature``.
+    Cross-entropy over the B x B logits ``<phi(s_i, a_i), mu(s'_j)>``.
 
     Row i's positive is its own next state s'_i (the diagonal); the other next states of the batch
     are the negatives. This is the sampled form of fitting P(s'|s,a) ~ <phi(s,a), mu(s')>.
@@ -18,15 +16,11 @@ def contrastive_loss(
     :param phi: features phi(s, a), shape (B, d), or (n, B, d) for an ensemble of n feature
         maps, each fitted against the same mu (the loss and accuracy are then their means)
     :param mu: next-state features mu(s'), shape (B, d)
-    :param temperature: divides the logits
     :return: the loss and the top-1 accuracy (fraction of rows whose largest logit is the
         diagonal)
     """
     with th.autocast(device_type=phi.device.type, enabled=False):
-        # Scaling mu (B x d) instead of the logits (B x B, or n x B x B) is the same product
-        # and cheaper; at temperature 1 nothing is divided.
-        mu = mu.float() if temperature == 1.0 else mu.float() / temperature
-        logits = phi.float() @ mu.T  # (B, B) or (n, B, B)
+        logits = phi.float() @ mu.float().T  # (B, B) or (n, B, B)
         batch_size = logits.shape[-1]
         logits = logits.reshape(-1, batch_size)
         labels = th.arange(batch_size, device=logits.device).repeat(logits.shape[0] // batch_size)

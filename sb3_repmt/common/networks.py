@@ -1,8 +1,7 @@
 """Network building blocks shared by RepMT-SAC and CTRL-SAC.
 
 ``ObsKeys`` picks the observation keys a network sees (phi and mu see the state, w sees the task
-descriptor), ``KeysExtractor`` is the same as an SB3 features extractor (an actor that does not
-read the task); ``mlp`` builds the fully connected trunks, ``ensemble_mlp`` several independent
+descriptor); ``mlp`` builds the fully connected trunks, ``ensemble_mlp`` several independent
 trunks evaluated as one batched network (one phi per twin critic).
 """
 
@@ -12,7 +11,6 @@ from collections.abc import Sequence
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import get_flattened_obs_dim, preprocess_obs
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 from torch.nn import functional as F
@@ -57,34 +55,6 @@ def check_observation_keys(
     return keys
 
 
-def block_columns(
-    observation_space: spaces.Space, keys: Sequence[str] | None, block_keys: Sequence[str]
-) -> list[int]:
-    """
-    The columns of ``block_keys`` in the flat input that :class:`ObsKeys` makes of ``keys``.
-
-    :param observation_space: the observation space (Dict)
-    :param keys: the keys of the flat input, in order (None: every key of the space)
-    :param block_keys: the keys to locate, each one of ``keys``
-    :return: the column indices, in the order of ``block_keys``
-    :raises ValueError: if a key of ``block_keys`` is not one of ``keys``
-    """
-    assert isinstance(observation_space, spaces.Dict)
-    keys = tuple(observation_space.spaces) if keys is None else tuple(keys)
-    offsets, start = {}, 0
-    for key in keys:
-        size = get_flattened_obs_dim(observation_space[key])
-        offsets[key] = range(start, start + size)
-        start += size
-    missing = [key for key in block_keys if key not in offsets]
-    if missing or not block_keys:
-        raise ValueError(
-            f"the keys of phi's second block must be some of the keys phi sees {keys}; "
-            f"got {tuple(block_keys)}"
-        )
-    return [column for key in block_keys for column in offsets[key]]
-
-
 class ObsKeys(nn.Module):
     """
     Select keys of an observation, preprocess them as SB3 does and concatenate them flat.
@@ -122,57 +92,12 @@ class ObsKeys(nn.Module):
         return f"keys={self.keys}, output_dim={self.output_dim}"
 
 
-class KeysExtractor(BaseFeaturesExtractor):
-    """
-    SB3 features extractor that flattens and concatenates some keys of a Dict observation.
-
-    ``CombinedExtractor`` (SB3's default for Dict observations) reads every key; this one reads
-    only ``keys``, in the order given, so that a network cannot depend on the others. An example
-    is an actor that does not read the task descriptor (``actor_keys`` of RepMT-SAC's and
-    CTRL-SAC's policies): inputs that are zero on every pretraining task keep their random
-    initial weights, which then act on new tasks (``sb3_repmt.zero_unseen_inputs``). With SB3's
-    SAC, ``policy_kwargs=dict(features_extractor_class=KeysExtractor,
-    features_extractor_kwargs=dict(keys=(...)))`` restricts the actor and the critics alike.
-
-    :param observation_space: a Dict observation space
-    :param keys: the keys to read (at least one, each a key of ``observation_space``)
-    """
-
-    def __init__(self, observation_space: spaces.Space, keys: Sequence[str]):
-        if not isinstance(observation_space, spaces.Dict):
-            raise ValueError(
-                "KeysExtractor reads keys of a Dict observation space; got "
-                f"{type(observation_space).__name__}. Use SB3's FlattenExtractor for other spaces."
-            )
-        keys = (keys,) if isinstance(keys, str) else tuple(keys)
-        available = list(observation_space.spaces)
-        missing = [key for key in keys if key not in observation_space.spaces]
-        if not keys or missing:
-            raise ValueError(
-                "KeysExtractor: keys must name at least one key of the observation space, "
-                f"got {keys} (not in it: {missing}). Available keys: {available}."
-            )
-        select = ObsKeys(observation_space, keys)
-        super().__init__(observation_space, select.output_dim)
-        self.select = select
-        self.keys = keys
-
-    def forward(self, observations: PyTorchObs) -> th.Tensor:
-        return self.select(observations)
-
-
-def hidden_layers(
-    widths: Sequence[int], activation_fn: type[nn.Module], layer_norm: bool = False
-) -> list[nn.Module]:
-    """``Linear(widths[k], widths[k + 1])`` [+ ``LayerNorm``] + activation for each consecutive
-    pair of ``widths`` (SB3's ``create_mlp`` without its output layer, with an optional
-    LayerNorm before each activation)."""
+def hidden_layers(widths: Sequence[int], activation_fn: type[nn.Module]) -> list[nn.Module]:
+    """``Linear(widths[k], widths[k + 1])`` + activation for each consecutive pair of ``widths``
+    (SB3's ``create_mlp`` without its output layer)."""
     layers: list[nn.Module] = []
     for width_in, width_out in itertools.pairwise(widths):
-        layers.append(nn.Linear(width_in, width_out))
-        if layer_norm:
-            layers.append(nn.LayerNorm(width_out))
-        layers.append(activation_fn())
+        layers.extend((nn.Linear(width_in, width_out), activation_fn()))
     return layers
 
 
@@ -182,7 +107,6 @@ def mlp(
     net_arch: Sequence[int],
     activation_fn: type[nn.Module] = nn.ReLU,
     output_module: nn.Module | None = None,
-    hidden_layer_norm: bool = False,
 ) -> nn.Sequential:
     """
     A fully connected network ``input_dim -> net_arch... -> output_dim``.
@@ -192,11 +116,10 @@ def mlp(
     :param net_arch: widths of the hidden layers
     :param activation_fn: activation after each hidden layer
     :param output_module: optional module applied to the output (e.g. LayerNorm, Tanh)
-    :param hidden_layer_norm: LayerNorm each hidden layer before its activation
     :return: the network
     """
     widths = [input_dim, *net_arch]
-    layers = hidden_layers(widths, activation_fn, hidden_layer_norm)
+    layers = hidden_layers(widths, activation_fn)
     layers.append(nn.Linear(widths[-1], output_dim))
     if output_module is not None:
         layers.append(output_module)
@@ -267,7 +190,6 @@ def ensemble_mlp(
     net_arch: Sequence[int],
     activation_fn: type[nn.Module] = nn.ReLU,
     layer_norm_output: bool = False,
-    hidden_layer_norm: bool = False,
 ) -> nn.Sequential:
     """
     ``n`` independent MLPs ``input_dim -> net_arch... -> output_dim`` as one batched network.
@@ -280,45 +202,16 @@ def ensemble_mlp(
     :param net_arch: widths of the hidden layers
     :param activation_fn: activation after each hidden layer
     :param layer_norm_output: LayerNorm the output (one affine map per member)
-    :param hidden_layer_norm: LayerNorm each hidden layer before its activation (one affine map
-        per member)
     :return: the network
     """
     widths = [input_dim, *net_arch]
     layers: list[nn.Module] = []
     for width_in, width_out in itertools.pairwise(widths):
-        layers.append(EnsembleLinear(n, width_in, width_out))
-        if hidden_layer_norm:
-            layers.append(EnsembleLayerNorm(n, width_out))
-        layers.append(activation_fn())
+        layers.extend((EnsembleLinear(n, width_in, width_out), activation_fn()))
     layers.append(EnsembleLinear(n, widths[-1], output_dim))
     if layer_norm_output:
         layers.append(EnsembleLayerNorm(n, output_dim))
     return nn.Sequential(*layers)
-
-
-class BlockPhi(nn.Module):
-    """
-    phi as two feature blocks: ``[phi_main(x), phi_block(x[..., columns])]``.
-
-    Both are networks built by :func:`mlp` or :func:`ensemble_mlp` (each with its own output
-    LayerNorm); ``phi_block`` sees only some input columns (for RepMT-SAC's ``state_block_dim``:
-    the vehicle state and the action, not the reference window). The output is the two blocks
-    concatenated along the last dimension, so ``phi_main``'s features come first.
-
-    :param main: the network of the first block (all input columns)
-    :param block: the network of the second block
-    :param columns: the input columns the second block sees
-    """
-
-    def __init__(self, main: nn.Sequential, block: nn.Sequential, columns: Sequence[int]):
-        super().__init__()
-        self.main = main
-        self.block = block
-        self.register_buffer("columns", th.as_tensor(list(columns), dtype=th.long))
-
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        return th.cat([self.main(x), self.block(x.index_select(-1, self.columns))], dim=-1)
 
 
 def unique_rows(x: th.Tensor, max_fraction: float = 0.5) -> tuple[th.Tensor, th.Tensor | None]:

@@ -24,18 +24,8 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 
-from sb3_repmt.common.networks import (
-    BlockPhi,
-    KeysExtractor,
-    ObsKeys,
-    block_columns,
-    check_observation_keys,
-    ensemble_mlp,
-    hidden_layers,
-    last_linear,
-    mlp,
-)
-from sb3_repmt.common.utils import check_float, check_int, check_net_arch, check_widths
+from sb3_repmt.common.networks import ObsKeys, ensemble_mlp, last_linear, mlp
+from sb3_repmt.common.utils import check_float, check_int, check_net_arch
 
 # Scale of mu's output layer at initialisation: logits <phi, mu> start near 0, so the contrastive
 # loss starts near log(B) instead of saturating on random features.
@@ -57,7 +47,7 @@ class RepresentationCritic(BaseModel):
     phi is an MLP of (observation keys, action) whose output is LayerNorm'd (the paper authors
     needed the normalisation for stability). With a shared phi the clipped double-Q minimum
     cannot hedge phi's own extrapolation error, and RepMT-SAC's critic ran away in pretraining
-    (``shared/REFERENCE.md`` section 9); independent phis are computed as one batched ensemble
+    (``docs/results/indep_phi_150k/``); independent phis are computed as one batched ensemble
     (:func:`~sb3_repmt.common.networks.ensemble_mlp`). Subclasses build ``w_heads`` and define
     :meth:`w`.
 
@@ -69,15 +59,6 @@ class RepresentationCritic(BaseModel):
     :param activation_fn: activation function
     :param n_critics: number of critics (task heads)
     :param independent_phi: one phi per critic (True) or one phi shared by all (False)
-    :param shared_phi_layers: with ``independent_phi``, the number of phi's first hidden layers
-        that the critics share (0: fully independent phis; ``len(phi_arch)``: only the output
-        layer and its LayerNorm are per critic), a cheaper middle ground
-    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi too, before its activation
-        (phi's output is LayerNorm'd in any case)
-    :param state_block_dim: 0 (the default): phi is one network; > 0: the last
-        ``state_block_dim`` of phi's ``feature_dim`` features are a second network of
-        ``state_block_keys`` and the action only (:class:`~sb3_repmt.common.networks.BlockPhi`)
-    :param state_block_keys: the observation keys (among ``state_keys``) of that second block
     """
 
     w_heads: nn.ModuleList
@@ -92,68 +73,23 @@ class RepresentationCritic(BaseModel):
         activation_fn: type[nn.Module] = nn.ReLU,
         n_critics: int = 2,
         independent_phi: bool = False,
-        shared_phi_layers: int = 0,
-        phi_hidden_layer_norm: bool = False,
-        state_block_dim: int = 0,
-        state_block_keys: Sequence[str] = (),
     ):
         super().__init__(observation_space, action_space)
         self.feature_dim = feature_dim
         self.n_critics = n_critics
         self.independent_phi = independent_phi
-        self.shared_phi_layers = shared_phi_layers
         self.n_phi = n_critics if independent_phi else 1
         self.phi_input = ObsKeys(observation_space, state_keys)
-        self.state_block_dim = state_block_dim
         phi_in = self.phi_input.output_dim + get_action_dim(action_space)
-        main = self._phi_network(
-            phi_in, feature_dim - state_block_dim, phi_arch, activation_fn, phi_hidden_layer_norm
-        )
-        self.phi_net: nn.Module
-        if state_block_dim:
-            columns = [
-                *block_columns(observation_space, self.phi_input.keys, state_block_keys),
-                *range(self.phi_input.output_dim, phi_in),  # the action
-            ]
-            block = self._phi_network(
-                len(columns), state_block_dim, phi_arch, activation_fn, phi_hidden_layer_norm
+        self.phi_net: nn.Sequential
+        if independent_phi:
+            self.phi_net = ensemble_mlp(
+                n_critics, phi_in, feature_dim, phi_arch, activation_fn, layer_norm_output=True
             )
-            self.phi_net = BlockPhi(main, block, columns)
         else:
-            self.phi_net = main
-
-    def _phi_network(
-        self,
-        input_dim: int,
-        output_dim: int,
-        phi_arch: Sequence[int],
-        activation_fn: type[nn.Module],
-        hidden_layer_norm: bool,
-    ) -> nn.Sequential:
-        """One phi network ``input_dim -> phi_arch -> output_dim`` with a LayerNorm'd output:
-        a batched ensemble (first ``shared_phi_layers`` shared) with ``independent_phi``."""
-        if self.independent_phi:
-            widths = [input_dim, *phi_arch]
-            shared = self.shared_phi_layers
-            trunk = hidden_layers(widths[: shared + 1], activation_fn, hidden_layer_norm)
-            members = ensemble_mlp(
-                self.n_critics,
-                widths[shared],
-                output_dim,
-                phi_arch[shared:],
-                activation_fn,
-                layer_norm_output=True,
-                hidden_layer_norm=hidden_layer_norm,
+            self.phi_net = mlp(
+                phi_in, feature_dim, phi_arch, activation_fn, nn.LayerNorm(feature_dim)
             )
-            return nn.Sequential(*trunk, *members)
-        return mlp(
-            input_dim,
-            output_dim,
-            phi_arch,
-            activation_fn,
-            nn.LayerNorm(output_dim),
-            hidden_layer_norm=hidden_layer_norm,
-        )
 
     def phi(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """The features phi_k(s, a), shape (n_phi, B, feature_dim): n_phi is 1 for a shared
@@ -181,29 +117,6 @@ class RepresentationCritic(BaseModel):
 
     def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         return self.q_values(self.phi(obs, actions), self.w(obs))
-
-    # What the closed-form head fit (sb3_repmt.common.head_fit) needs: critic i is
-    # Q_i = [phi_i; 1]^T P_i [h_i; 1] with P_i the output layer of head i.
-
-    @abstractmethod
-    def head_has_bias(self, i: int) -> bool:
-        """Whether critic i has a bias b_i (then phi_i is extended by a constant 1)."""
-
-    @abstractmethod
-    def head_inputs(self, obs: PyTorchObs, i: int) -> th.Tensor:
-        """``[h_i(x); 1]``: the last hidden layer of head i and a constant 1, shape (B, H + 1)."""
-
-    @abstractmethod
-    def head_output_size(self, i: int) -> int:
-        """H + 1 for head i (its last hidden width plus the bias input)."""
-
-    @abstractmethod
-    def set_head_parameters(self, i: int, theta: th.Tensor) -> None:
-        """Set the output layer P_i of head i from ``vec(P_i)`` (row-major, (d [+ 1]) x (H + 1))."""
-
-    def head_dimension(self, i: int) -> int:
-        """Number of parameters of head i's output layer (the size of its closed-form fit)."""
-        return (self.feature_dim + int(self.head_has_bias(i))) * self.head_output_size(i)
 
 
 class MuNetwork(nn.Module):
@@ -241,16 +154,16 @@ class RepresentationSACPolicy(SACPolicy):
     """
     SAC policy whose critic is linear in learned features phi, plus the contrastive network mu.
 
-    The actor is SAC's, over the whole observation (or over ``actor_keys``). Optimizers:
-    ``actor.optimizer`` (actor), ``critic.optimizer`` (the heads w, trained by the TD loss) and
-    ``representation_optimizer`` (phi and mu, trained by the contrastive loss and, for phi, also
-    by the TD loss).
+    The actor is SAC's, over the whole observation. Optimizers: ``actor.optimizer`` (actor),
+    ``critic.optimizer`` (the heads w, trained by the TD loss) and ``representation_optimizer``
+    (phi and mu, trained by the contrastive loss and, for phi, also by the TD loss). mu has the
+    hidden widths of phi.
 
     :param observation_space: observation space
     :param action_space: action space
     :param lr_schedule: learning rate schedule (could be constant)
     :param net_arch: hidden widths, SAC style: a list for both, or ``dict(pi=[...], qf=[...])``;
-        ``qf`` gives the hidden layers of phi
+        ``qf`` gives the hidden layers of phi (and mu)
     :param activation_fn: activation function
     :param use_sde: whether to use State Dependent Exploration
     :param log_std_init: initial value of the log standard deviation
@@ -267,17 +180,7 @@ class RepresentationSACPolicy(SACPolicy):
     :param n_critics: number of critics
     :param state_keys: observation keys that phi (with the action) and mu see
     :param feature_dim: dimension d of phi and mu
-    :param mu_arch: hidden widths of mu (None: the same as phi's)
     :param independent_phi: one phi per critic (a batched ensemble) instead of one shared phi
-    :param shared_phi_layers: with ``independent_phi``, how many of phi's first hidden layers
-        the critics share (0, the default: none)
-    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
-        (False, the default: only phi's output is LayerNorm'd)
-    :param actor_keys: the observation keys the actor reads (a :class:`KeysExtractor` of them);
-        None, the default: all of them (``features_extractor_class``). For example
-        ``("state", "reference")``: an actor that does not read the task descriptor, so that no
-        weight of it can act on task inputs the pretraining never switched on. Not together with
-        ``features_extractor_class``.
     """
 
     critic: RepresentationCritic
@@ -304,53 +207,20 @@ class RepresentationSACPolicy(SACPolicy):
         n_critics: int = 2,
         state_keys: Sequence[str] | None = None,
         feature_dim: int = 128,
-        mu_arch: list[int] | None = None,
         independent_phi: bool = False,
-        shared_phi_layers: int = 0,
-        phi_hidden_layer_norm: bool = False,
-        actor_keys: Sequence[str] | None = None,
     ):
         # Set before SACPolicy.__init__, which builds the networks (make_critic, _build).
         owner = type(self).__name__
-        feature_dim = check_int(f"{owner}: policy_kwargs['feature_dim']", feature_dim, 1)
+        self.feature_dim = check_int(f"{owner}: policy_kwargs['feature_dim']", feature_dim, 1)
         n_critics = check_int(f"{owner}: policy_kwargs['n_critics']", n_critics, 1)
         log_std_init = check_float(f"{owner}: policy_kwargs['log_std_init']", log_std_init)
         clip_mean = check_float(f"{owner}: policy_kwargs['clip_mean']", clip_mean)
         net_arch = check_net_arch(
             f"{owner}: policy_kwargs['net_arch']", [256, 256] if net_arch is None else net_arch
         )
-        if mu_arch is not None:
-            mu_arch = check_widths(f"{owner}: policy_kwargs['mu_arch']", mu_arch)
-        self.feature_dim = feature_dim  # before the check, which may compare with it
         self.state_keys = self._check_observation_space(observation_space, state_keys)
         self.independent_phi = bool(independent_phi)
-        self.phi_hidden_layer_norm = bool(phi_hidden_layer_norm)
         self.phi_arch = list(get_actor_critic_arch(net_arch)[1])
-        self.shared_phi_layers = check_int(
-            f"{owner}: policy_kwargs['shared_phi_layers']", shared_phi_layers, 0
-        )
-        if self.shared_phi_layers > len(self.phi_arch) or (
-            self.shared_phi_layers and not self.independent_phi
-        ):
-            raise ValueError(
-                f"{owner}: policy_kwargs['shared_phi_layers'] must be between 0 and the number "
-                f"of phi's hidden layers ({len(self.phi_arch)}), and needs independent_phi=True; "
-                f"got {shared_phi_layers}"
-            )
-        self.mu_arch = list(self.phi_arch if mu_arch is None else mu_arch)
-        self.actor_keys: tuple[str, ...] | None = None
-        if actor_keys is not None:
-            if features_extractor_class is not None:
-                raise ValueError(
-                    f"{owner}: policy_kwargs['actor_keys'] builds the actor's features extractor "
-                    "(a KeysExtractor of those keys); pass it or features_extractor_class, not "
-                    f"both (got {features_extractor_class.__name__})"
-                )
-            self.actor_keys = check_observation_keys(
-                observation_space, actor_keys, "actor_keys", owner
-            )
-            features_extractor_class = KeysExtractor
-            features_extractor_kwargs = dict(keys=self.actor_keys)
         if features_extractor_class is None:
             is_dict = isinstance(observation_space, spaces.Dict)
             features_extractor_class = CombinedExtractor if is_dict else FlattenExtractor
@@ -383,31 +253,22 @@ class RepresentationSACPolicy(SACPolicy):
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.actor = self.make_actor()
-        self.actor.optimizer = self.optimizer_class(
-            self.actor.parameters(),
-            lr=lr_schedule(1),  # type: ignore[call-arg]
-            **self.optimizer_kwargs,
-        )
-
+        self.actor.optimizer = self._optimizer(self.actor.parameters(), lr_schedule)
         self.critic = self.make_critic()
         self.critic_target = self.make_critic()
         self.critic_target.load_state_dict(self.critic.state_dict())
         # Target networks are always in eval mode
         self.critic_target.set_training_mode(False)
         self.mu = self.make_mu()
-
         # The TD loss trains the heads w; phi and mu (the representation) have their own optimizer,
         # which also applies the TD gradient of phi (see RepresentationSAC.train).
-        self.critic.optimizer = self.optimizer_class(
-            self.critic.w_heads.parameters(),
-            lr=lr_schedule(1),  # type: ignore[call-arg]
-            **self.optimizer_kwargs,
+        self.critic.optimizer = self._optimizer(self.critic.w_heads.parameters(), lr_schedule)
+        self.representation_optimizer = self._optimizer(
+            [*self.critic.phi_net.parameters(), *self.mu.parameters()], lr_schedule
         )
-        self.representation_optimizer = self.optimizer_class(
-            [*self.critic.phi_net.parameters(), *self.mu.parameters()],
-            lr=lr_schedule(1),  # type: ignore[call-arg]
-            **self.optimizer_kwargs,
-        )
+
+    def _optimizer(self, parameters: Any, lr_schedule: Schedule) -> th.optim.Optimizer:
+        return self.optimizer_class(parameters, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 
     @abstractmethod
     def make_critic(
@@ -420,7 +281,7 @@ class RepresentationSACPolicy(SACPolicy):
             self.observation_space,
             self.state_keys,
             self.feature_dim,
-            self.mu_arch,
+            self.phi_arch,
             self.activation_fn,
         ).to(self.device)
 
@@ -430,17 +291,12 @@ class RepresentationSACPolicy(SACPolicy):
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
+        data.pop("share_features_extractor", None)  # always False here
         data.update(
             state_keys=self.state_keys,
             feature_dim=self.feature_dim,
-            mu_arch=self.mu_arch,
             independent_phi=self.independent_phi,
-            shared_phi_layers=self.shared_phi_layers,
-            phi_hidden_layer_norm=self.phi_hidden_layer_norm,
-            actor_keys=self.actor_keys,
         )
-        if self.actor_keys is not None:  # rebuilt from actor_keys on load
-            data.update(features_extractor_class=None, features_extractor_kwargs=None)
         return data
 
     def _critic_kwargs(self) -> dict[str, Any]:
@@ -454,8 +310,6 @@ class RepresentationSACPolicy(SACPolicy):
             activation_fn=self.activation_fn,
             n_critics=self.critic_kwargs["n_critics"],
             independent_phi=self.independent_phi,
-            shared_phi_layers=self.shared_phi_layers,
-            phi_hidden_layer_norm=self.phi_hidden_layer_norm,
         )
 
     def representation_modules(self) -> list[nn.Module]:

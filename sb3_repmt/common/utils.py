@@ -1,5 +1,6 @@
 """Helpers shared by the algorithms."""
 
+import math
 import numbers
 from collections.abc import Sequence
 from typing import Any
@@ -159,3 +160,14 @@ def check_net_arch(name: str, value: Any) -> list[int] | dict[str, list[int]]:
             )
         return {key: check_widths(f"{name}[{key!r}]", widths) for key, widths in value.items()}
     return check_widths(name, value)
+
+
+def json_safe(data: Any) -> Any:
+    """``data`` with every NaN or infinite float replaced by None, so that it is valid JSON."""
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {key: json_safe(value) for key, value in data.items()}
+    if isinstance(data, list | tuple):
+        return [json_safe(value) for value in data]
+    return data

@@ -22,11 +22,12 @@ class CTRLSAC(RepresentationSAC):
     learned by the same contrastive loss as in RepMT-SAC; mu sees the whole next observation x',
     since without a task decomposition the augmented state x is CTRL's MDP state.
     Hyperparameters mean the same as in :class:`~sb3_repmt.RepMTSAC`.
-    Dict and Box observations are both accepted.
+    Dict and Box observations are both accepted. The shipped settings of MultiTaskQuad-v0 are
+    one call: ``CTRLSAC.from_hyperparams(seed=0)``.
     """
 
     __doc__ = (__doc__ or "") + PARAMETERS_DOC.format(
-        policy="CTRLPolicy", algo="CTRLSAC", task_keys_doc=""
+        policy="CTRLPolicy", algo="CTRLSAC", task_keys_doc=", ``independent_phi``"
     )
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -35,6 +36,9 @@ class CTRLSAC(RepresentationSAC):
         "MlpPolicy": CTRLPolicy,
     }
     default_policy: ClassVar[str] = "CTRLPolicy"
+    # phi and mu frozen, SAC's actor step.
+    default_recipe: ClassVar[str] = "frozen_sac"
+    algo_name: ClassVar[str] = "ctrl_sac"
     policy: CTRLPolicy
     critic: CTRLCritic
     critic_target: CTRLCritic

@@ -7,7 +7,6 @@ mu sees the whole next observation x', and each critic head is a task-agnostic l
 
 from collections.abc import Sequence
 
-import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
@@ -29,8 +28,6 @@ class CTRLCritic(RepresentationCritic):
     :param activation_fn: activation function
     :param n_critics: number of critics
     :param independent_phi: one phi per critic instead of one shared phi
-    :param shared_phi_layers: with ``independent_phi``, phi's first hidden layers the critics share
-    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi too
     """
 
     def __init__(
@@ -43,8 +40,6 @@ class CTRLCritic(RepresentationCritic):
         activation_fn: type[nn.Module] = nn.ReLU,
         n_critics: int = 2,
         independent_phi: bool = False,
-        shared_phi_layers: int = 0,
-        phi_hidden_layer_norm: bool = False,
     ):
         super().__init__(
             observation_space,
@@ -55,31 +50,12 @@ class CTRLCritic(RepresentationCritic):
             activation_fn,
             n_critics,
             independent_phi,
-            shared_phi_layers,
-            phi_hidden_layer_norm,
         )
         self.w_heads = nn.ModuleList(nn.Linear(feature_dim, 1) for _ in range(n_critics))
 
     def w(self, obs: PyTorchObs) -> TaskWeights:
         # Shapes (1, d) and (1, 1) broadcast over the batch.
         return [(head.weight, head.bias.view(1, 1)) for head in self.w_heads]
-
-    def head_has_bias(self, i: int) -> bool:
-        return True
-
-    def head_inputs(self, obs: PyTorchObs, i: int) -> th.Tensor:
-        # A task-agnostic head: its only "input" is the constant 1.
-        batch_size = self.phi_input(obs).shape[0]
-        return th.ones(batch_size, 1, device=self.device)
-
-    def head_output_size(self, i: int) -> int:
-        return 1
-
-    def set_head_parameters(self, i: int, theta: th.Tensor) -> None:
-        head = self.w_heads[i]
-        with th.no_grad():
-            head.weight.copy_(theta[:-1].reshape(1, -1))
-            head.bias.copy_(theta[-1:])
 
 
 class CTRLPolicy(RepresentationSACPolicy):
@@ -111,11 +87,8 @@ class CTRLPolicy(RepresentationSACPolicy):
     :param n_critics: number of critics, each with its own linear head
     :param state_keys: the Dict keys phi and mu see (None: all keys, CTRL's choice)
     :param feature_dim: dimension d of phi and mu
-    :param mu_arch: hidden widths of mu (None: the same as phi's)
     :param independent_phi: one phi per critic (a batched ensemble); False (the default, CTRL's
         own form and what the committed CTRL-SAC results ran with) shares one phi
-    :param phi_hidden_layer_norm: LayerNorm each hidden layer of phi before its activation
-    :param actor_keys: the observation keys the actor reads (None, the default: all of them)
     """
 
     critic: CTRLCritic

@@ -6,3 +6,4 @@ MultiTaskQuad-v0:
   n_envs: 4
   env_kwargs:
     task_set: ood
+  recipe: trained_sac

@@ -1,24 +1,15 @@
 # Fine-tuning a pretrained repmt_sac model on the OOD task set, read by `sb3-repmt finetune`
 # and `sb3-repmt reproduce`. 10% of the pretraining budget, as in the paper; the warm-up
-# refills the (empty) buffer. actor_loss, awac_temperature and fit_heads are arguments of
-# sb3_repmt.fine_tune (RepMTSAC.fine_tune_defaults, written out here): the actor learns by
-# advantage-weighted regression on the replay actions, not by the SAC step (which collapsed the
-# OOD policy in every seed); the closed-form head fit made it worse here, so it is off. The
-# choice was made on validation OOD tasks: docs/results/indep_phi_150k/README.md.
-# awac_advantage: target ranks the replay actions by their TD targets (observed reward, then the
-# target critics' value), not by the frozen critic's Q(s, a), which orders the policy's actions
-# at chance on the OOD tasks: docs/results/advantage_probe/README.md (chosen there by a rule
-# written before the runs, on validation OOD tasks).
-# An option, not the default: trainable_phi_layers: 1 (phi's output layer keeps learning by TD,
-# the rest of phi and mu frozen) gained more on average than this recipe (20 runs: mean +9.4
-# against +5.6) but did not improve more runs (16 of 20 each): docs/results/unfrozen_select_150k/.
+# refills the (empty) buffer. The recipe (sb3_repmt.common.recipes): phi and mu frozen, the
+# actor learns by advantage-weighted regression on the replay actions (weights from their TD
+# targets), not by the SAC step, which collapsed the OOD policy in every seed; chosen on
+# validation OOD tasks: docs/results/indep_phi_150k/ and docs/results/advantage_probe/.
+# The alternative `recipe: trained_awac` trains phi and mu too (19 of 20 validation runs
+# improved at 150k, one collapse in 10 at 250k): docs/results/new_seeds_150k/.
 MultiTaskQuad-v0:
   n_timesteps: 15000
   learning_starts: 2000
   n_envs: 4
   env_kwargs:
     task_set: ood
-  actor_loss: awac
-  awac_temperature: 0.1
-  awac_advantage: target
-  fit_heads: false
+  recipe: frozen_awac

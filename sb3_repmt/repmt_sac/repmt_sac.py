@@ -1,6 +1,6 @@
 """RepMT-SAC: representation-based multi-task SAC."""
 
-from typing import Any, ClassVar, TypeVar
+from typing import ClassVar, TypeVar
 
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import MaybeCallback
@@ -26,6 +26,9 @@ class RepMTSAC(RepresentationSAC):
     Downstream (Algorithm 2): :meth:`freeze_representation` then train w and the actor on the new
     tasks, e.g. with :meth:`fine_tune`.
 
+    The shipped settings of MultiTaskQuad-v0 (those of the published results) are one call:
+    ``RepMTSAC.from_hyperparams(seed=0)``.
+
     The observation must be a ``spaces.Dict``: ``policy_kwargs=dict(state_keys=..., task_keys=...)``
     says which keys are the state (phi, mu) and the task (w); the defaults
     (``("state", "reference")``, ``("task",)``) match MultiTaskQuad-v0.
@@ -34,7 +37,7 @@ class RepMTSAC(RepresentationSAC):
     __doc__ = (__doc__ or "") + PARAMETERS_DOC.format(
         policy="RepMTPolicy",
         algo="RepMTSAC",
-        task_keys_doc=", ``task_keys``, ``w_arch``, ``task_bias``",
+        task_keys_doc=", ``task_keys``, ``independent_phi``",
     )
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -42,14 +45,10 @@ class RepMTSAC(RepresentationSAC):
         "MultiInputPolicy": RepMTPolicy,
     }
     default_policy: ClassVar[str] = "RepMTPolicy"
-    # What fine_tune() does unless told otherwise (docs/results/indep_phi_150k: the ablation;
-    # awac_advantage: docs/results/advantage_probe, by a rule written before its runs).
-    fine_tune_defaults: ClassVar[dict[str, Any]] = {
-        "actor_loss": "awac",
-        "awac_temperature": 0.1,
-        "awac_advantage": "target",
-        "fit_heads": False,
-    }
+    # phi and mu frozen, the AWAC actor step: chosen on validation OOD tasks
+    # (docs/results/indep_phi_150k/, docs/results/advantage_probe/).
+    default_recipe: ClassVar[str] = "frozen_awac"
+    algo_name: ClassVar[str] = "repmt_sac"
     policy: RepMTPolicy
     critic: RepMTCritic
     critic_target: RepMTCritic
