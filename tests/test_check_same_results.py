@@ -1,0 +1,109 @@
+"""benchmarks/check_same_results.py's comparison (not its git worktrees or subprocesses)."""
+
+import copy
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "check_same_results.py"
+
+
+@pytest.fixture(scope="module")
+def check():
+    spec = importlib.util.spec_from_file_location("check_same_results", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    yield module
+    del sys.modules[spec.name]
+
+
+def suite(reward: float) -> dict:
+    return {
+        "episodes": 2.0,
+        "mean_reward": reward,
+        "success_rate": 0.5,
+        "mean_rms_error": 0.25,
+        "task_success": [1.0, 0.0],
+    }
+
+
+def results() -> dict:
+    run = {
+        "method": "sac",
+        "seed": 0,
+        "source": suite(10.5),
+        "id": suite(9.25),
+        "ood_before": suite(7.0),
+        "ood_after": suite(8.0),
+        "timings": {"pretrain_s": 12.3, "finetune_s": 4.5},
+        "curve_pretrain": [{"steps": 400, "wall_s": 1.5, **suite(3.0)}],
+        "train_log_pretrain": {"steps": [100.0, 200.0], "train/critic_loss": [None, 0.125]},
+    }
+    return {
+        "config": {"out": "/tmp/a", "seeds": [0], "pretrain_steps": 800},
+        "versions": {"platform": "here"},
+        "wall_s_last_call": 30.0,
+        "unfinished": [],
+        "intervals": {"sac": {"source": {"runs": 1, "success": {"iqm": 50.0}}}},
+        "runs": [run],
+    }
+
+
+def rows_by_stage(groups, check) -> dict:
+    return {(r["method"], r["stage"]): r for r in check.table_rows(groups)}
+
+
+def test_equal_results_are_same(check):
+    groups = check.compare_results(results(), results())
+    summary = check.summary(groups)
+    assert summary["same"] and summary["differ"] == 0
+    # 6 values per suite (a list of 2), the curve's row has steps too (wall_s left out)
+    rows = rows_by_stage(groups, check)
+    assert rows[("sac", "source")]["compared"] == 6
+    assert rows[("sac", "curve_pretrain")]["compared"] == 7
+    assert rows[("sac", "train_log_pretrain")]["compared"] == 4
+    assert ("sac", "timings") not in rows
+
+
+def test_one_changed_float_is_different(check):
+    new = results()
+    new["runs"][0]["ood_after"]["mean_reward"] = 8.0 + 2**-40
+    groups = check.compare_results(results(), new)
+    summary = check.summary(groups)
+    assert not summary["same"] and summary["differ"] == 1
+    row = rows_by_stage(groups, check)[("sac", "ood_after")]
+    assert row["differ"] == 1 and row["max_abs_diff"] == pytest.approx(2**-40)
+    (group,) = summary["groups"]
+    assert group["differences"][0]["path"] == "ood_after.mean_reward"
+
+
+def test_timings_paths_and_versions_are_ignored(check):
+    new = copy.deepcopy(results())
+    new["runs"][0]["timings"]["pretrain_s"] = 99.0
+    new["runs"][0]["curve_pretrain"][0]["wall_s"] = 2.5
+    new["wall_s_last_call"] = 31.0
+    new["config"]["out"] = "/tmp/b"
+    new["versions"]["platform"] = "there"
+    assert check.summary(check.compare_results(results(), new))["same"]
+
+
+def test_missing_value_and_type_change_differ(check):
+    new = results()
+    del new["runs"][0]["id"]["episodes"]
+    new["runs"][0]["source"]["episodes"] = 2  # int, not the float 2.0
+    summary = check.summary(check.compare_results(results(), new))
+    assert summary["differ"] == 2
+
+
+def test_tensors_compared_exactly(check):
+    groups = check.Groups()
+    group = groups.get_group("sac", 0, "finetuned.zip")
+    a = {"policy.pth.w": torch.tensor([1.0, 2.0, float("nan")])}
+    check.compare_leaves(group, a, {"policy.pth.w": torch.tensor([1.0, 2.0, float("nan")])})
+    assert (group.compared, group.differ) == (3, 0)
+    check.compare_leaves(group, a, {"policy.pth.w": torch.tensor([1.0, 2.5, float("nan")])})
+    assert (group.compared, group.differ, group.max_abs_diff) == (6, 1, 0.5)
