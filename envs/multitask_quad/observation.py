@@ -115,7 +115,25 @@ class ObservationLayout:
         reference_velocities_m_s: np.ndarray,
     ) -> dict[str, np.ndarray]:
         """The observation dict of one state (the arguments as in :class:`DecodedObservation`;
-        the quaternion may have either sign, it is flipped to w >= 0 here)."""
+        the quaternion may have either sign, it is flipped to w >= 0 here).
+
+        :raises ValueError: if an argument does not have its shape in this layout (e.g. a
+            window of another length).
+        """
+        shapes = {
+            "position_m": (np.shape(position_m), (3,)),
+            "velocity_m_s": (np.shape(velocity_m_s), (3,)),
+            "quaternion": (np.shape(quaternion), (4,)),
+            "body_rates_rad_s": (np.shape(body_rates_rad_s), (3,)),
+            "task": (np.shape(task), (NUM_COEFFS,)),
+            "waypoint_offsets_m": (np.shape(waypoint_offsets_m), (self.window, 3)),
+            "reference_velocities_m_s": (np.shape(reference_velocities_m_s), (self.window, 3)),
+        }
+        for name, (shape, expected) in shapes.items():
+            if shape != expected:
+                raise ValueError(
+                    f"{name} has shape {shape}, expected {expected} (window={self.window})"
+                )
         scale = self.scale
         q = quaternion if quaternion[3] >= 0.0 else -quaternion
         offsets = waypoint_offsets_m / scale.waypoint_offset_m
