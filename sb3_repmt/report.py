@@ -20,16 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_repmt import algorithms
-from sb3_repmt.protocol import (
-    METRICS_KEYS,
-    PATHS_FILE,
-    ProtocolConfig,
-    atomic_write,
-    read_json,
-    run_dir,
-    write_json,
-)
+from sb3_repmt import algorithms, protocol
 
 
 def read_curve(path: Path) -> list[dict[str, Any]]:
@@ -48,7 +39,7 @@ def read_curve(path: Path) -> list[dict[str, Any]]:
 def load_run(folder: Path) -> dict[str, Any] | None:
     """A finished run read from its folder (metrics, curves, training logs), or None when the
     run has no readable ``metrics.json`` (not finished)."""
-    run = read_json(folder / "metrics.json", required=METRICS_KEYS)
+    run = protocol.read_json(folder / "metrics.json", required=protocol.METRICS_KEYS)
     if run is None:
         return None
     for stage in ("pretrain", "finetune"):
@@ -59,11 +50,11 @@ def load_run(folder: Path) -> dict[str, Any] | None:
     return run
 
 
-def load_runs(config: ProtocolConfig) -> list[dict[str, Any]]:
+def load_runs(config: protocol.ProtocolConfig) -> list[dict[str, Any]]:
     """The finished runs of ``config`` (its methods and seeds), in order."""
     runs = []
     for method, seed in config.runs():
-        run = load_run(run_dir(config, method, seed))
+        run = load_run(protocol.run_dir(config, method, seed))
         if run is not None:
             runs.append(run)
     return runs
@@ -433,7 +424,7 @@ def _count(value: int | None) -> str:
 
 
 def budget_markdown(
-    runs: Sequence[dict[str, Any]], methods: Sequence[str], config: ProtocolConfig
+    runs: Sequence[dict[str, Any]], methods: Sequence[str], config: protocol.ProtocolConfig
 ) -> str:
     """Per method, what each stage's budget is made of: env steps (all envs together), envs,
     warm-up, and the gradient updates it gives (from the settings of the method's first run;
@@ -529,7 +520,7 @@ def _versions() -> dict[str, str]:
 
 
 def write_report(
-    config: ProtocolConfig,
+    config: protocol.ProtocolConfig,
     wall_s: float | None = None,
     unfinished: Sequence[str] = (),
     runs: Sequence[dict[str, Any]] | None = None,
@@ -554,7 +545,7 @@ def write_report(
         for method in config.methods:
             seeds = sorted(r["seed"] for r in runs if r["method"] == method)
             if seeds:
-                folders[method] = run_dir(config, method, seeds[0])
+                folders[method] = protocol.run_dir(config, method, seeds[0])
     estimates = intervals(runs, config.methods)
     controller = controller_reference()
     for run in runs:
@@ -570,7 +561,7 @@ def write_report(
         "controller": controller,
         "runs": runs,
     }
-    write_json(out / "results.json", results)
+    protocol.write_json(out / "results.json", results)
     table = table_markdown(runs, config.methods)
     speed = speed_markdown(runs, config.methods)
     reference = " | ".join(
@@ -601,7 +592,7 @@ def write_report(
             else ""
         )
     )
-    atomic_write(out / "table.md", lambda tmp: tmp.write_text(text))
+    protocol.atomic_write(out / "table.md", lambda tmp: tmp.write_text(text))
     from sb3_repmt import report_figures
 
     if runs:
@@ -652,10 +643,10 @@ def source_runs(
 
     :raises ValueError: for a folder that is neither.
     """
-    config = read_json(folder / "config.json")
+    config = protocol.read_json(folder / "config.json")
     if config is not None:
         return config, folder_runs(folder)
-    results = read_json(folder / "results.json", required=("config", "runs"))
+    results = protocol.read_json(folder / "results.json", required=("config", "runs"))
     if results is None:
         raise ValueError(
             f"{folder} has no readable config.json (a protocol folder) or results.json with "
@@ -663,8 +654,10 @@ def source_runs(
         )
     runs = {}
     for run in results["runs"]:
-        if not isinstance(run, dict) or any(k not in run for k in METRICS_KEYS):
-            raise ValueError(f"{folder / 'results.json'} has a run without {list(METRICS_KEYS)}")
+        if not isinstance(run, dict) or any(k not in run for k in protocol.METRICS_KEYS):
+            raise ValueError(
+                f"{folder / 'results.json'} has a run without {list(protocol.METRICS_KEYS)}"
+            )
         runs[(run["method"], int(run["seed"]))] = (folder, run)
     return results["config"], runs
 
@@ -723,7 +716,7 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
     seeds = sorted({seed for _, seed in merged})
     if not merged:
         raise ValueError(f"no finished run in {[str(f) for f in folders]}")
-    config = ProtocolConfig(
+    config = protocol.ProtocolConfig(
         out=str(out),
         methods=methods,
         seeds=seeds,
@@ -739,7 +732,8 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
     for method, seed in ordered:
         folder = merged[(method, seed)][0]
         if method not in figures or (
-            not (figures[method] / PATHS_FILE).is_file() and (folder / PATHS_FILE).is_file()
+            not (figures[method] / protocol.PATHS_FILE).is_file()
+            and (folder / protocol.PATHS_FILE).is_file()
         ):
             figures[method] = folder
     Path(out).mkdir(parents=True, exist_ok=True)

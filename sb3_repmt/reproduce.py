@@ -255,6 +255,47 @@ def _load_saved(algo_class: Any, path: Path, note: Callable[[str], None]) -> Any
         return None
 
 
+def _resume_pretraining(
+    config: ProtocolConfig,
+    algo_class: Any,
+    pre: dict[str, Any],
+    folder: Path,
+    make_env: Callable[[], Any],
+    notes: list[str],
+) -> tuple[Any, dict[str, Any] | None]:
+    """The model of the run's pretraining checkpoint and its saved extras, or ``(None, None)``
+    (with a note why) when there is none to resume from."""
+    from sb3_repmt.common.checkpoint import checkpoint_steps, has_checkpoint, load_checkpoint
+    from sb3_repmt.zoo import settings_record
+
+    checkpoint = folder / CHECKPOINT_NAME
+    if not has_checkpoint(checkpoint):
+        return None, None
+    recorded = read_json(folder / "settings.json", ("pretrain",))
+    steps = checkpoint_steps(checkpoint)
+    if recorded is None or recorded["pretrain"] != settings_record(pre):
+        notes.append("the checkpoint's settings are not today's; pretraining from the start")
+        return None, None
+    if steps >= config.pretrain_steps:
+        notes.append(
+            f"the checkpoint is at {steps} steps, not before {config.pretrain_steps}; "
+            "pretraining from the start"
+        )
+        return None, None
+    log_dir = folder / "log_pretrain"
+    _keep_log_rows(log_dir, steps)  # before the new logger starts progress.csv anew
+    try:
+        model, resume = load_checkpoint(algo_class, checkpoint, make_env(), logger=_logger(log_dir))
+    except Exception as error:
+        notes.append(
+            f"the checkpoint is unreadable ({type(error).__name__}: {error}); "
+            "pretraining from the start"
+        )
+        return None, None
+    notes.append(f"pretraining resumed at its checkpoint ({steps})")
+    return model, resume
+
+
 def _pretrain(
     config: ProtocolConfig,
     method: str,
@@ -271,12 +312,7 @@ def _pretrain(
     """
     from stable_baselines3.common.env_util import make_vec_env
 
-    from sb3_repmt.common.checkpoint import (
-        checkpoint_steps,
-        has_checkpoint,
-        load_checkpoint,
-        save_checkpoint,
-    )
+    from sb3_repmt.common.checkpoint import save_checkpoint
     from sb3_repmt.zoo import settings_record
 
     algo_class = algorithms.get(method).algorithm_class()
@@ -293,30 +329,7 @@ def _pretrain(
         )
 
     log_dir = folder / "log_pretrain"
-    model, resume = None, None
-    if has_checkpoint(checkpoint):
-        recorded = read_json(settings_file, ("pretrain",))
-        steps = checkpoint_steps(checkpoint)
-        if recorded is None or recorded["pretrain"] != settings_record(pre):
-            notes.append("the checkpoint's settings are not today's; pretraining from the start")
-        elif steps >= config.pretrain_steps:
-            notes.append(
-                f"the checkpoint is at {steps} steps, not before {config.pretrain_steps}; "
-                "pretraining from the start"
-            )
-        else:
-            _keep_log_rows(log_dir, steps)  # before the new logger starts progress.csv anew
-            try:
-                model, resume = load_checkpoint(
-                    algo_class, checkpoint, make_env(), logger=_logger(log_dir)
-                )
-            except Exception as error:
-                notes.append(
-                    f"the checkpoint is unreadable ({type(error).__name__}: {error}); "
-                    "pretraining from the start"
-                )
-            else:
-                notes.append(f"pretraining resumed at its checkpoint ({steps})")
+    model, resume = _resume_pretraining(config, algo_class, pre, folder, make_env, notes)
     if model is None:
         shutil.rmtree(checkpoint, ignore_errors=True)
         (log_dir / KEPT_LOG).unlink(missing_ok=True)

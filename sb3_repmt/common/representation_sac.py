@@ -19,7 +19,12 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, Schedule, TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import (
+    GymEnv,
+    MaybeCallback,
+    Schedule,
+    TrainFrequencyUnit,
+)
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
@@ -206,8 +211,8 @@ class RepresentationSAC(SAC):
     policy: RepresentationSACPolicy
     critic: RepresentationCritic
     critic_target: RepresentationCritic
-    mu: MuNetwork
     representation_optimizer: th.optim.Optimizer
+    mu: MuNetwork
 
     def __init__(
         self,
@@ -382,6 +387,26 @@ class RepresentationSAC(SAC):
         super()._setup_model()
         # After load() the saved flag is back in __dict__ but requires_grad is not saved: re-apply.
         self._apply_representation_freeze()
+
+    def learn(
+        self: SelfRepresentationSAC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfRepresentationSAC:
+        """SB3's ``learn``; the TensorBoard run is named after the class unless ``tb_log_name``
+        says otherwise."""
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name or type(self).__name__,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
 
     def _create_aliases(self) -> None:
         super()._create_aliases()

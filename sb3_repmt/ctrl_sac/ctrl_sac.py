@@ -1,14 +1,11 @@
 """CTRL-SAC: SAC with a critic linear in contrastively learned features, without task structure."""
 
-from typing import ClassVar, TypeVar
+from typing import ClassVar
 
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_repmt.common.representation_sac import PARAMETERS_DOC, RepresentationSAC
 from sb3_repmt.ctrl_sac.policies import CTRLCritic, CTRLPolicy
-
-SelfCTRLSAC = TypeVar("SelfCTRLSAC", bound="CTRLSAC")
 
 
 class CTRLSAC(RepresentationSAC):
@@ -42,21 +39,3 @@ class CTRLSAC(RepresentationSAC):
     policy: CTRLPolicy
     critic: CTRLCritic
     critic_target: CTRLCritic
-
-    def learn(
-        self: SelfCTRLSAC,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str = "CTRLSAC",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfCTRLSAC:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )

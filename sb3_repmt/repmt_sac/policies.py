@@ -6,7 +6,7 @@ from typing import Any
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
 from sb3_repmt.common.networks import (
@@ -60,45 +60,18 @@ class RepMTCritic(RepresentationCritic):
     (:func:`~sb3_repmt.common.networks.unique_rows`) and their output is copied to its rows: the
     same values and gradients, less work when the batch repeats a few tasks.
 
-    :param observation_space: observation space (Dict)
-    :param action_space: action space
-    :param state_keys: the state keys phi sees, with the action
     :param task_keys: the task-descriptor keys the heads w_i see
-    :param feature_dim: dimension d of phi
-    :param phi_arch: hidden widths of phi
     :param w_arch: hidden widths of each head w_i
-    :param activation_fn: activation function
-    :param n_critics: number of critics
-    :param independent_phi: one phi per critic instead of one shared phi
+    :param kwargs: the arguments of :class:`~sb3_repmt.common.policies.RepresentationCritic`
+        (``observation_space``, a Dict; ``state_keys``, the keys phi sees; ...)
     """
 
-    def __init__(
-        self,
-        observation_space: spaces.Dict,
-        action_space: spaces.Box,
-        state_keys: Sequence[str],
-        task_keys: Sequence[str],
-        feature_dim: int,
-        phi_arch: Sequence[int],
-        w_arch: Sequence[int],
-        activation_fn: type[nn.Module] = nn.ReLU,
-        n_critics: int = 2,
-        independent_phi: bool = False,
-    ):
-        super().__init__(
-            observation_space,
-            action_space,
-            state_keys,
-            feature_dim,
-            phi_arch,
-            activation_fn,
-            n_critics,
-            independent_phi,
-        )
-        self.task_input = ObsKeys(observation_space, task_keys)
+    def __init__(self, task_keys: Sequence[str], w_arch: Sequence[int], **kwargs: Any):
+        super().__init__(**kwargs)
+        self.task_input = ObsKeys(kwargs["observation_space"], task_keys)
         self.w_heads = nn.ModuleList(
-            TaskHead(self.task_input.output_dim, feature_dim, w_arch, activation_fn)
-            for _ in range(n_critics)
+            TaskHead(self.task_input.output_dim, self.feature_dim, w_arch, kwargs["activation_fn"])
+            for _ in range(self.n_critics)
         )
 
     def w(self, obs: PyTorchObs) -> TaskWeights:
@@ -116,27 +89,15 @@ class RepMTPolicy(RepresentationSACPolicy):
 
     The observation must be a ``spaces.Dict``; the default keys match MultiTaskQuad-v0.
 
-    :param observation_space: observation space (Dict)
-    :param action_space: action space
-    :param lr_schedule: learning rate schedule (could be constant)
-    :param net_arch: hidden widths, SAC style: a list for both, or ``dict(pi=[...], qf=[...])``;
-        ``qf`` gives the hidden layers of phi (and mu)
-    :param activation_fn: activation function
-    :param use_sde: whether to use State Dependent Exploration
-    :param log_std_init: initial value of the log standard deviation
-    :param use_expln: use ``expln()`` instead of ``exp()`` for a positive std with gSDE
-    :param clip_mean: clip the mean output when using gSDE
-    :param features_extractor_class: the actor's features extractor (None: ``CombinedExtractor``)
-    :param features_extractor_kwargs: keyword arguments for the actor's features extractor
-    :param normalize_images: whether to divide image observations by 255
-    :param optimizer_class: the optimizer class, ``th.optim.Adam`` by default
-    :param optimizer_kwargs: extra keyword arguments of the optimizers, except the learning rate
-        (None: ``{"fused": True}`` for Adam with PyTorch >= 2.4, faster on CPU; ``{}``: PyTorch's
-        default)
-    :param n_critics: number of critics, each with its own head w_i
+    :param args: the positional arguments of
+        :class:`~sb3_repmt.common.policies.RepresentationSACPolicy` (observation space, a Dict;
+        action space; learning rate schedule)
     :param state_keys: the task-invariant state keys, seen by phi (with the action) and mu
     :param task_keys: the task-descriptor keys, seen by the heads w_i
     :param feature_dim: dimension d of phi, mu and w
+    :param kwargs: the other arguments of
+        :class:`~sb3_repmt.common.policies.RepresentationSACPolicy` (``net_arch``,
+        ``feature_dim``, ``n_critics``, SAC's policy arguments ...)
     :param independent_phi: give each critic its own phi_i (one batched ensemble), so that the
         twin minimum hedges phi's extrapolation error too (True, the default:
         ``docs/results/indep_phi_150k/``); False shares one phi between the critics, as the paper
@@ -148,48 +109,15 @@ class RepMTPolicy(RepresentationSACPolicy):
 
     def __init__(
         self,
-        observation_space: spaces.Space,
-        action_space: spaces.Box,
-        lr_schedule: Schedule,
-        net_arch: list[int] | dict[str, list[int]] | None = None,
-        activation_fn: type[nn.Module] = nn.ReLU,
-        use_sde: bool = False,
-        log_std_init: float = -3,
-        use_expln: bool = False,
-        clip_mean: float = 2.0,
-        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
-        features_extractor_kwargs: dict[str, Any] | None = None,
-        normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        n_critics: int = 2,
+        *args: Any,
         state_keys: Sequence[str] = DEFAULT_STATE_KEYS,
         task_keys: Sequence[str] = DEFAULT_TASK_KEYS,
-        feature_dim: int = 128,
         independent_phi: bool = True,
+        **kwargs: Any,
     ):
         # Set before the base class builds the networks (checked in _check_observation_space).
         self.task_keys = tuple(task_keys)
-        super().__init__(
-            observation_space,
-            action_space,
-            lr_schedule,
-            net_arch=net_arch,
-            activation_fn=activation_fn,
-            use_sde=use_sde,
-            log_std_init=log_std_init,
-            use_expln=use_expln,
-            clip_mean=clip_mean,
-            features_extractor_class=features_extractor_class,
-            features_extractor_kwargs=features_extractor_kwargs,
-            normalize_images=normalize_images,
-            optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
-            n_critics=n_critics,
-            state_keys=state_keys,
-            feature_dim=feature_dim,
-            independent_phi=independent_phi,
-        )
+        super().__init__(*args, state_keys=state_keys, independent_phi=independent_phi, **kwargs)
 
     def _check_observation_space(
         self, observation_space: spaces.Space, state_keys: Sequence[str] | None

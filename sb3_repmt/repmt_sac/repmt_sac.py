@@ -1,14 +1,11 @@
 """RepMT-SAC: representation-based multi-task SAC."""
 
-from typing import ClassVar, TypeVar
+from typing import ClassVar
 
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_repmt.common.representation_sac import PARAMETERS_DOC, RepresentationSAC
 from sb3_repmt.repmt_sac.policies import RepMTCritic, RepMTPolicy
-
-SelfRepMTSAC = TypeVar("SelfRepMTSAC", bound="RepMTSAC")
 
 
 class RepMTSAC(RepresentationSAC):
@@ -52,21 +49,3 @@ class RepMTSAC(RepresentationSAC):
     policy: RepMTPolicy
     critic: RepMTCritic
     critic_target: RepMTCritic
-
-    def learn(
-        self: SelfRepMTSAC,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str = "RepMTSAC",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfRepMTSAC:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
