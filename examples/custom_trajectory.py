@@ -42,11 +42,7 @@ def main() -> None:
     if args.model:
         model = RepMTSAC.load(args.model)
     else:
-        pre = model_settings("repmt_sac")
-        env = make_vec_env(
-            ENV_ID, n_envs=pre["n_envs"], seed=args.seed, env_kwargs=pre["env_kwargs"]
-        )
-        model = RepMTSAC(pre["policy"], env, seed=args.seed, **pre["model_kwargs"])
+        model = RepMTSAC.from_hyperparams(seed=args.seed)  # the shipped settings
         model.learn(args.pretrain_steps)
 
     eval_env = MultiTaskQuadEnv(tasks=[task])

@@ -1,10 +1,11 @@
-"""The one-liner: RepMT-SAC on MultiTaskQuad-v0 with default settings, then evaluation.
+"""RepMT-SAC on MultiTaskQuad-v0 at the shipped settings, a short training, then evaluation.
 
-    python examples/quickstart.py [--steps 5000]
+    python examples/quickstart.py [--steps 8000]
 
-The default budget only shows the API (a few minutes on 2 CPU cores); for a policy that flies,
-train with the shipped hyperparameters (``sb3-repmt train --algo repmt_sac --env
-MultiTaskQuad-v0``) or see ``examples/finetune_ood.py``.
+``RepMTSAC.from_hyperparams()`` builds the model of the published results (the shipped yaml,
+``sb3_repmt/hyperparams/repmt_sac.yml``: 4 source-task envs, 5,000 warm-up steps); the default
+budget only shows the API (a minute or two on 2 CPU cores). For a policy that flies, train for
+about 30,000 steps, or see ``examples/finetune_ood.py``.
 """
 
 from __future__ import annotations
@@ -16,10 +17,10 @@ from sb3_repmt import RepMTSAC, evaluate
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--steps", type=int, default=5_000)
+    parser.add_argument("--steps", type=int, default=8_000)
     args = parser.parse_args()
 
-    model = RepMTSAC("MultiTaskQuad-v0", seed=0).learn(args.steps)
+    model = RepMTSAC.from_hyperparams(seed=0).learn(args.steps)
 
     metrics = evaluate(model, ["source", "id"])
     for task_set, m in metrics.items():
