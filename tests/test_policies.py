@@ -1,0 +1,150 @@
+"""The shared networks of RepMT-SAC and CTRL-SAC (``sb3_repmt.common.policies``): the critic
+linear in phi, mu, and the policy base that builds them and their optimizers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from sb3_repmt.common.networks import EnsembleLinear
+from sb3_repmt.common.policies import MU_OUTPUT_INIT_SCALE
+from sb3_repmt.ctrl_sac.policies import CTRLPolicy
+from sb3_repmt.repmt_sac.policies import RepMTPolicy
+
+BOX = spaces.Box(-np.inf, np.inf, (4,), np.float32)
+DICT = spaces.Dict(
+    {
+        "state": spaces.Box(-np.inf, np.inf, (4,), np.float32),
+        "task": spaces.Box(-np.inf, np.inf, (2,), np.float32),
+        "reference": spaces.Box(-np.inf, np.inf, (2,), np.float32),
+    }
+)
+ACTIONS = spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+def constant(_: float) -> float:
+    return 1e-3
+
+
+def batch(size: int = 8, seed: int = 0) -> tuple[dict[str, th.Tensor], th.Tensor]:
+    """A batch of Dict observations (tasks repeated, as in a multi-task buffer) and actions."""
+    rng = np.random.default_rng(seed)
+    obs = {
+        "state": th.as_tensor(rng.normal(size=(size, 4)), dtype=th.float32),
+        "task": th.as_tensor(np.repeat(rng.normal(size=(2, 2)), size // 2, 0), dtype=th.float32),
+        "reference": th.as_tensor(rng.normal(size=(size, 2)), dtype=th.float32),
+    }
+    return obs, th.as_tensor(rng.uniform(-1, 1, (size, 2)), dtype=th.float32)
+
+
+@pytest.mark.parametrize("independent_phi", [True, False])
+def test_q_values_are_inner_products_of_phi_and_the_heads(independent_phi):
+    """Each Q_i is <phi_i, w_i> + b_i: recomputed from phi and w by hand."""
+    policy = RepMTPolicy(
+        DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, independent_phi=independent_phi
+    )
+    obs, actions = batch()
+    phi = policy.critic.phi(obs, actions)
+    assert phi.shape == ((2 if independent_phi else 1), 8, 8)
+    q = policy.critic(obs, actions)
+    for i, (w_i, b_i) in enumerate(policy.critic.w(obs)):
+        phi_i = phi[i if independent_phi else 0]
+        assert th.allclose(q[i], (phi_i * w_i).sum(1, keepdim=True) + b_i, atol=1e-6)
+    assert isinstance(policy.critic.phi_net[0], EnsembleLinear) is independent_phi
+
+
+def test_phi_sees_the_state_keys_and_the_heads_only_the_task():
+    """Changing the task changes w but not phi; changing the state changes phi but not w."""
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)
+    obs, actions = batch()
+    other_task = {**obs, "task": obs["task"] + 1.0}
+    other_state = {**obs, "state": obs["state"] + 1.0}
+    critic = policy.critic
+    assert th.equal(critic.phi(obs, actions), critic.phi(other_task, actions))
+    assert not th.equal(critic.w(obs)[0][0], critic.w(other_task)[0][0])
+    assert not th.equal(critic.phi(obs, actions), critic.phi(other_state, actions))
+    assert th.equal(critic.w(obs)[0][0], critic.w(other_state)[0][0])
+
+
+def test_heads_once_per_task_give_the_same_values_as_per_row():
+    """The heads run once per distinct task of a batch: the same values as on every row."""
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)
+    obs, _ = batch(size=16)
+    for head, (w_i, b_i) in zip(policy.critic.w_heads, policy.critic.w(obs), strict=True):
+        w_rows, b_rows = head(obs["task"])
+        assert th.allclose(w_i, w_rows) and th.allclose(b_i, b_rows)
+
+
+def test_ctrl_heads_are_task_agnostic_and_phi_sees_everything():
+    """CTRL-SAC: one constant head per critic; phi reads the whole observation (Box too)."""
+    for space, dim in ((DICT, 8), (BOX, 4)):
+        policy = CTRLPolicy(space, ACTIONS, constant, net_arch=[16], feature_dim=8)
+        assert policy.critic.phi_input.output_dim == dim
+        assert [tuple(w.shape) for w, _ in policy.critic.w({})] == [(1, 8), (1, 8)]
+        assert policy.critic.n_phi == 1  # CTRL's own form: one shared phi
+
+
+def test_mu_starts_near_zero_and_has_phi_s_widths():
+    """mu's output layer starts scaled down (logits <phi, mu> near 0) and mirrors phi's widths."""
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[32, 16], feature_dim=8)
+    linears = [m for m in policy.mu.mu_net if isinstance(m, th.nn.Linear)]
+    assert [m.out_features for m in linears] == [32, 16, 8]
+    assert linears[-1].weight.abs().max() < 3 * MU_OUTPUT_INIT_SCALE
+    assert th.count_nonzero(linears[-1].bias) == 0
+    obs, _ = batch()
+    assert policy.mu(obs).abs().max() < 0.1
+
+
+def test_optimizers_split_the_heads_from_the_representation():
+    """critic.optimizer holds the heads w only; representation_optimizer phi and mu; the target
+    critic starts equal to the critic and stays in eval mode."""
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)
+
+    def ids(optimizer: th.optim.Optimizer) -> set[int]:
+        return {id(p) for group in optimizer.param_groups for p in group["params"]}
+
+    heads = {id(p) for p in policy.critic.w_heads.parameters()}
+    representation = {id(p) for p in (*policy.critic.phi_net.parameters(), *policy.mu.parameters())}
+    assert ids(policy.critic.optimizer) == heads
+    assert ids(policy.representation_optimizer) == representation
+    assert policy.representation_modules() == [policy.critic.phi_net, policy.mu]
+    for key, value in policy.critic.state_dict().items():
+        assert th.equal(value, policy.critic_target.state_dict()[key])
+    assert not policy.critic_target.training
+
+
+def test_constructor_parameters_rebuild_the_same_policy():
+    """What SB3 saves of a policy (its constructor parameters) builds an equal one."""
+    policy = RepMTPolicy(
+        DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, state_keys=("state",)
+    )
+    params = policy._get_constructor_parameters()
+    assert params["state_keys"] == ("state",) and params["task_keys"] == ("task",)
+    assert params["feature_dim"] == 8 and params["independent_phi"] is True
+    rebuilt = RepMTPolicy(**params)
+    assert rebuilt.critic.phi_input.output_dim == policy.critic.phi_input.output_dim == 4
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(feature_dim=0), "feature_dim"),
+        (dict(n_critics=0), "n_critics"),
+        (dict(net_arch=[16, -1]), "net_arch"),
+        (dict(state_keys=("velocity",)), "velocity"),
+        (dict(task_keys=()), "task_keys"),
+        (dict(state_block_dim=8), "state_block_dim"),
+    ],
+)
+def test_bad_policy_arguments_name_what_was_wrong(kwargs, message):
+    """Bad or removed policy arguments raise an error that names them."""
+    with pytest.raises((ValueError, TypeError), match=message):
+        RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], **kwargs)
+
+
+def test_repmt_policy_needs_a_dict_observation():
+    """A Box observation cannot be split into state and task: the error says what to do."""
+    with pytest.raises(ValueError, match=r"spaces\.Dict"):
+        RepMTPolicy(BOX, ACTIONS, constant)
