@@ -17,33 +17,22 @@ arithmetic of the networks and what to the per-operation overhead).
 - "RepMT-taskref": RepMTSAC with the keys of its default before 2026-12-18: phi and mu see the
   state only, the heads the task and the 60-d reference window (today: phi sees state and
   reference, the heads only the task).
-- "RepMT-lastlayer": RepMTSAC whose twin phis share every hidden layer
-  (``shared_phi_layers``); only the output layer and its LayerNorm are per critic.
-- "RepMT-hiddenLN": RepMTSAC with a LayerNorm in each hidden layer of phi
-  (``phi_hidden_layer_norm``).
-- "RepMT-stateblock": RepMTSAC with half of phi's features a second phi block of the state and
-  the action alone, weighed by heads of task + reference (``state_block_dim``).
-- "RepMT-everyrow": RepMTSAC whose heads run on every row of the batch instead of once per
-  distinct task (``unique_task_heads=False``, the only way before 2026-12-21).
 - "RepMT-one" / "RepMT-all": RepMTSAC whose contrastive loss fits one of the twin phis per
   update, in turn, or both at every update (``contrastive_members``).
-- "RepMT-feature2" / "RepMT-feature4": RepMTSAC whose contrastive loss (and mu's update) runs
-  on one gradient step in every 2 / 4 (``feature_interval``).
 - TQC and CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation
   (as the package trains it) and is also timed with each critic width of ``--crossq-qf`` (its
   library default is 1024, its paper's 2048).
 
     python benchmarks/bench_updates.py                  # default sizes, 1 thread
     python benchmarks/bench_updates.py --net-arch 64 64 --feature-dim 64
-    python benchmarks/bench_updates.py --net-arch 128 128 --feature-dim 64 --mu-arch 128 \
-        --only RepMTSAC CTRLSAC
+    python benchmarks/bench_updates.py --net-arch 128 128 --feature-dim 64 --only RepMTSAC CTRLSAC
     python benchmarks/bench_updates.py --net-arch 128 128 --crossq-qf 256 1024 2048
 """
 
 import argparse
-import inspect
 import statistics
 import time
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -56,7 +45,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
 
-from sb3_repmt import CTRLSAC, RepMTPolicy, RepMTSAC
+from sb3_repmt import CTRLSAC, RepMTSAC
 
 PREVIOUS_KEYS: dict[str, tuple[str, ...]] = dict(
     state_keys=("state",), task_keys=("task", "reference")
@@ -113,8 +102,8 @@ def fill_buffer(
         model.replay_buffer.add(obs, next_obs, action, rng.uniform(0, 1, 1), np.zeros(1), [{}])  # type: ignore[union-attr]
 
 
-# Updates the floating point operations are averaged over: a multiple of every feature_interval
-# timed here, so that a model whose contrastive loss runs one step in k is counted fairly.
+# Updates the floating point operations are averaged over: even, so that a model whose
+# contrastive loss fits one of the twin phis per update, in turn, is counted fairly.
 FLOP_UPDATES = 4
 
 
@@ -129,6 +118,90 @@ def update_flops(model: BaseAlgorithm, batch_size: int) -> float:
     return counter.get_total_flops() / FLOP_UPDATES
 
 
+def model_factories(args: argparse.Namespace) -> dict[str, Callable[[], BaseAlgorithm]]:
+    """The rows of the table: a name and how to build its model (built for the rows timed)."""
+    rep_kwargs: dict[str, Any] = dict(net_arch=args.net_arch)
+    if args.feature_dim is not None:
+        rep_kwargs["feature_dim"] = args.feature_dim
+    env = QuadSizedEnv()
+    common = dict(buffer_size=10_000, batch_size=args.batch_size, seed=0, device=args.device)
+    sac_kwargs = dict(net_arch=args.net_arch)
+    sac_fused = dict(net_arch=args.net_arch, optimizer_kwargs=dict(fused=True))
+
+    def repmt(policy_kwargs: dict[str, Any] | None = None, **kwargs: Any) -> BaseAlgorithm:
+        policy_kwargs = {**rep_kwargs, **(policy_kwargs or {})}
+        return RepMTSAC("RepMTPolicy", env, policy_kwargs=policy_kwargs, **kwargs, **common)
+
+    def crossq(net_arch: Any) -> BaseAlgorithm:
+        policy_kwargs = dict(net_arch=net_arch)
+        return CrossQ("MlpPolicy", FlattenObservation(env), policy_kwargs=policy_kwargs, **common)
+
+    factories: dict[str, Callable[[], BaseAlgorithm]] = {
+        "SAC": lambda: SAC("MultiInputPolicy", env, policy_kwargs=sac_kwargs, **common),
+        "SAC-fused": lambda: SAC("MultiInputPolicy", env, policy_kwargs=sac_fused, **common),
+        "RepMTSAC": lambda: repmt(),
+        "RepMT-one": lambda: repmt(contrastive_members="one"),
+        "RepMT-all": lambda: repmt(contrastive_members="all"),
+        "RepMT-shared": lambda: repmt({"independent_phi": False}),
+        "RepMT-taskref": lambda: repmt(PREVIOUS_KEYS),
+        "CTRLSAC": lambda: CTRLSAC("CTRLPolicy", env, policy_kwargs=rep_kwargs, **common),
+        "TQC": lambda: TQC("MultiInputPolicy", env, policy_kwargs=sac_kwargs, **common),
+        "CrossQ": lambda: crossq(args.net_arch),
+    }
+    for width in args.crossq_qf:
+        arch = dict(pi=args.net_arch, qf=[width, width])
+        factories[f"CrossQ-qf{width}"] = lambda arch=arch: crossq(arch)
+    return factories
+
+
+def time_updates(
+    models: dict[str, BaseAlgorithm], args: argparse.Namespace
+) -> tuple[dict[str, float], dict[str, list[float]], dict[str, list[float]]]:
+    """FLOP per update, and wall and CPU ms per update of every repeat, of every model."""
+    rng = np.random.default_rng(0)
+    for model in models.values():
+        model.set_logger(Logger(folder=None, output_formats=[]))
+        fill_buffer(model, 5_000, rng, args.tasks)
+        model.train(gradient_steps=5, batch_size=args.batch_size)  # warm-up
+    flops = {name: update_flops(model, args.batch_size) for name, model in models.items()}
+    wall: dict[str, list[float]] = {name: [] for name in models}
+    cpu: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(args.repeats):
+        for name, model in models.items():
+            start, start_cpu = time.perf_counter(), time.process_time()
+            model.train(gradient_steps=args.steps, batch_size=args.batch_size)
+            wall[name].append((time.perf_counter() - start) / args.steps * 1e3)
+            cpu[name].append((time.process_time() - start_cpu) / args.steps * 1e3)
+    return flops, wall, cpu
+
+
+def print_table(
+    models: dict[str, BaseAlgorithm],
+    args: argparse.Namespace,
+    timings: tuple[dict[str, float], dict[str, list[float]], dict[str, list[float]]],
+) -> None:
+    """The settings, then per row the median ms per update (wall, CPU), MFLOP, and ratios to SAC."""
+    flops, wall, cpu = timings
+    print(
+        f"net_arch={args.net_arch} feature_dim={args.feature_dim or 'default'} "
+        f"batch_size={args.batch_size} tasks={args.tasks} threads={args.threads} "
+        f"device={args.device} "
+        f"steps={args.steps} repeats={args.repeats}"
+    )
+    print(
+        f"{'algorithm':<16} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
+        f"{'cpu ms':>7} {'x SAC':>7} {'MFLOP':>7} {'x SAC':>7}"
+    )
+    sac_ms, sac_cpu = statistics.median(wall["SAC"]), statistics.median(cpu["SAC"])
+    for name in models:
+        ms, cpu_ms = statistics.median(wall[name]), statistics.median(cpu[name])
+        print(
+            f"{name:<16} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
+            f"{cpu_ms:>7.2f} {cpu_ms / sac_cpu:>7.2f} "
+            f"{flops[name] / 1e6:>7.1f} {flops[name] / flops['SAC']:>7.2f}"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -138,10 +211,6 @@ def main() -> None:
     )
     parser.add_argument(
         "--feature-dim", type=int, default=None, help="phi dimension (default: the policy's)"
-    )
-    parser.add_argument("--w-arch", type=int, nargs="*", default=None, help="RepMT w hidden widths")
-    parser.add_argument(
-        "--mu-arch", type=int, nargs="*", default=None, help="RepMT mu hidden widths"
     )
     parser.add_argument(
         "--crossq-qf", type=int, nargs="*", default=[], help="more CrossQ critic widths to time"
@@ -163,123 +232,17 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(args.threads)
 
-    representation_kwargs: dict[str, Any] = dict(net_arch=args.net_arch)
-    if args.feature_dim is not None:
-        representation_kwargs["feature_dim"] = args.feature_dim
-    repmt_kwargs = dict(representation_kwargs)
-    if args.w_arch is not None:
-        repmt_kwargs["w_arch"] = args.w_arch
-    if args.mu_arch is not None:
-        repmt_kwargs["mu_arch"] = args.mu_arch
-    # half of phi's features as a second block of the state alone (state_block_dim)
-    default_dim = inspect.signature(RepMTPolicy).parameters["feature_dim"].default
-    feature_dim = default_dim if args.feature_dim is None else args.feature_dim
-    env = QuadSizedEnv()
-    common = dict(buffer_size=10_000, batch_size=args.batch_size, seed=0, device=args.device)
-    sac_fused = dict(net_arch=args.net_arch, optimizer_kwargs=dict(fused=True))
-    models: dict[str, BaseAlgorithm] = {
-        "SAC": SAC("MultiInputPolicy", env, policy_kwargs=dict(net_arch=args.net_arch), **common),
-        "SAC-fused": SAC("MultiInputPolicy", env, policy_kwargs=sac_fused, **common),
-        "RepMTSAC": RepMTSAC("RepMTPolicy", env, policy_kwargs=repmt_kwargs, **common),
-        "RepMT-everyrow": RepMTSAC(
-            "RepMTPolicy",
-            env,
-            policy_kwargs={**repmt_kwargs, "unique_task_heads": False},
-            **common,
-        ),
-        "RepMT-hiddenLN": RepMTSAC(
-            "RepMTPolicy",
-            env,
-            policy_kwargs={**repmt_kwargs, "phi_hidden_layer_norm": True},
-            **common,
-        ),
-        "RepMT-one": RepMTSAC(
-            "RepMTPolicy", env, contrastive_members="one", policy_kwargs=repmt_kwargs, **common
-        ),
-        "RepMT-all": RepMTSAC(
-            "RepMTPolicy", env, contrastive_members="all", policy_kwargs=repmt_kwargs, **common
-        ),
-        "RepMT-shared": RepMTSAC(
-            "RepMTPolicy", env, policy_kwargs={**repmt_kwargs, "independent_phi": False}, **common
-        ),
-        "RepMT-feature2": RepMTSAC(
-            "RepMTPolicy", env, feature_interval=2, policy_kwargs=repmt_kwargs, **common
-        ),
-        "RepMT-feature4": RepMTSAC(
-            "RepMTPolicy", env, feature_interval=4, policy_kwargs=repmt_kwargs, **common
-        ),
-        "RepMT-taskref": RepMTSAC(
-            "RepMTPolicy",
-            env,
-            policy_kwargs={**repmt_kwargs, **PREVIOUS_KEYS},
-            **common,
-        ),
-        "RepMT-stateblock": RepMTSAC(
-            "RepMTPolicy",
-            env,
-            policy_kwargs={**repmt_kwargs, "state_block_dim": feature_dim // 2},
-            **common,
-        ),
-        "RepMT-lastlayer": RepMTSAC(
-            "RepMTPolicy",
-            env,
-            policy_kwargs={**repmt_kwargs, "shared_phi_layers": len(args.net_arch)},
-            **common,
-        ),
-        "CTRLSAC": CTRLSAC("CTRLPolicy", env, policy_kwargs=representation_kwargs, **common),
-        "TQC": TQC("MultiInputPolicy", env, policy_kwargs=dict(net_arch=args.net_arch), **common),
-        "CrossQ": CrossQ(
-            "MlpPolicy",
-            FlattenObservation(env),
-            policy_kwargs=dict(net_arch=args.net_arch),
-            **common,
-        ),
-    }
-    for width in args.crossq_qf:
-        arch = dict(pi=args.net_arch, qf=[width, width])
-        models[f"CrossQ-qf{width}"] = CrossQ(
-            "MlpPolicy", FlattenObservation(env), policy_kwargs=dict(net_arch=arch), **common
-        )
+    factories = model_factories(args)
     if args.only is not None:
-        unknown = sorted(set(args.only) - set(models))
+        unknown = sorted(set(args.only) - set(factories))
         if unknown:
-            parser.error(f"--only: unknown rows {unknown}; accepted: {sorted(models)}")
-        models = {name: m for name, m in models.items() if name == "SAC" or name in args.only}
-    rng = np.random.default_rng(0)
-    for model in models.values():
-        model.set_logger(Logger(folder=None, output_formats=[]))
-        fill_buffer(model, 5_000, rng, args.tasks)
-        model.train(gradient_steps=5, batch_size=args.batch_size)  # warm-up
-
-    flops = {name: update_flops(model, args.batch_size) for name, model in models.items()}
-    wall: dict[str, list[float]] = {name: [] for name in models}
-    cpu: dict[str, list[float]] = {name: [] for name in models}
-    for _ in range(args.repeats):
-        for name, model in models.items():
-            start, start_cpu = time.perf_counter(), time.process_time()
-            model.train(gradient_steps=args.steps, batch_size=args.batch_size)
-            wall[name].append((time.perf_counter() - start) / args.steps * 1e3)
-            cpu[name].append((time.process_time() - start_cpu) / args.steps * 1e3)
-
-    print(
-        f"net_arch={args.net_arch} feature_dim={args.feature_dim or 'default'} "
-        f"w_arch={args.w_arch or 'default'} mu_arch={args.mu_arch or 'default'} "
-        f"batch_size={args.batch_size} tasks={args.tasks} threads={args.threads} "
-        f"device={args.device} "
-        f"steps={args.steps} repeats={args.repeats}"
-    )
-    print(
-        f"{'algorithm':<16} {'ms/update':>10} {'updates/s':>10} {'x SAC':>7} "
-        f"{'cpu ms':>7} {'x SAC':>7} {'MFLOP':>7} {'x SAC':>7}"
-    )
-    sac_ms, sac_cpu = statistics.median(wall["SAC"]), statistics.median(cpu["SAC"])
-    for name in models:
-        ms, cpu_ms = statistics.median(wall[name]), statistics.median(cpu[name])
-        print(
-            f"{name:<16} {ms:>10.2f} {1e3 / ms:>10.1f} {ms / sac_ms:>7.2f} "
-            f"{cpu_ms:>7.2f} {cpu_ms / sac_cpu:>7.2f} "
-            f"{flops[name] / 1e6:>7.1f} {flops[name] / flops['SAC']:>7.2f}"
-        )
+            parser.error(f"--only: unknown rows {unknown}; accepted: {sorted(factories)}")
+    models = {
+        name: build()
+        for name, build in factories.items()
+        if args.only is None or name == "SAC" or name in args.only
+    }
+    print_table(models, args, time_updates(models, args))
 
 
 if __name__ == "__main__":

@@ -1,96 +1,29 @@
-"""Fine-tuning variants on the pretrained models of a protocol run: what causes the OOD dip?
+"""Fine-tuning recipes on the pretrained models of a protocol run: which adaptation works?
 
     python benchmarks/finetune_ablation.py --protocol docs/results/cpu_150k \
         --out docs/results/cpu_150k/finetune_ablation [--methods repmt_sac ctrl_sac] \
-        [--variants critic_warmup no_freeze] [--workers 2]
+        [--variants pretrained shipped trained_awac] [--replicates 0 1 2] [--workers 2]
 
 Every ``runs/<method>_seed<k>/pretrained.zip`` of the protocol folder is fine-tuned on the OOD
 set once per variant, with the protocol's own fine-tuning budget, warm-up, env seed and OOD
 evaluations (read from the folder's ``config.json``), so the only difference to the protocol's
-"OOD after" is the variant:
+"OOD after" is the variant. A variant (:data:`VARIANTS`) is a fine-tuning recipe and an amount of
+fine-tuning data:
 
 - ``pretrained``: no fine-tuning at all (the "before" of the validation tasks);
-- ``shipped``: what the protocol does now (the fine-tuning yaml's options, else the class's
-  ``fine_tune_defaults``: for RepMT-SAC the head fit, then AWAC at temperature 0.1);
-- ``sac``: frozen representation, policy warm-up, the SAC actor step, no head fit (what the
-  protocol did before, ``docs/results/cpu_150k``);
-- ``critic_warmup``: ``sac``, but the first ``--critic-warmup`` updates train only the critic;
-- ``low_lr``: ``sac``, with every learning rate at ``--low-lr`` (the paper's code: 1e-4);
-- ``no_freeze``: ``sac`` with phi and mu trained too;
-- ``random_warmup``: ``sac`` with uniform random actions during the warm-up;
-- ``awac``: frozen, the actor trained by advantage-weighted regression on the replay actions
-  (``actor_loss="awac"``, temperature 1.0) instead of the SAC step, no head fit;
-- ``fit_sac``: frozen, the critic heads fitted in closed form on the warm-up data
-  (``fit_heads=True``), then the SAC step;
-- ``fit_awac``: both: closed-form head fit, then the AWAC actor (temperature 1.0);
-- ``awac_t01``, ``fit_awac_t01``: ``awac`` and ``fit_awac`` at temperature
-  ``--awac-temperature-low`` (default 0.1);
-- ``critic_warmup_awac_t01``: ``awac_t01``, but the first ``--critic-warmup`` updates train only
-  the critic (so that the first advantages come from heads fitted to the new tasks);
-- ``shipped_utd4``: ``shipped`` with 4 gradient steps per env step instead of the pretraining's
-  (more updates of the heads and the actor on the same fine-tuning data; same env steps);
-- ``shipped_high_lr``: ``shipped`` with every learning rate at ``--high-lr`` (default 1e-3)
-  during fine-tuning (``fine_tune(learning_rate=...)``);
-- ``shipped_low_lr``: ``shipped`` with every learning rate at ``--low-lr`` (default 1e-4, the
-  paper's code) during fine-tuning: smaller steps of the heads and the AWAC actor;
-- ``shipped_unfrozen``: ``shipped`` (AWAC at the fine-tuning yaml's temperature) with phi and mu
-  trained too (not the paper's frozen downstream phase; the comparison it needs);
-- ``shipped_target_adv``: ``shipped`` with ``awac_advantage="target"``: the AWAC weights rank the
-  replay actions by their TD targets (observed reward, then the target critics' value) instead of
-  the critics' value of the action (``benchmarks/advantage_probe.py``: the latter does not rank
-  the policy's own actions on the OOD tasks);
-- ``shipped_q_adv``: ``shipped`` with ``awac_advantage="q"`` (RepMT-SAC's default before
-  2026-12-18): the AWAC weights rank the replay actions by the critics' Q(s, a), which needs a
-  critic that orders actions on the new tasks (``state_block_dim``:
-  ``docs/results/state_block_150k/``);
-- ``shipped_q_adv_t003``: ``shipped_q_adv`` at AWAC temperature 0.03 instead of the fine-tuning
-  yaml's (0.1): sharper weights on the critic's advantages, which the two-block critic makes safe
-  to follow but flat;
-- ``shipped_noise03``, ``shipped_q_adv_noise03``: ``shipped`` and ``shipped_q_adv`` with Gaussian
-  exploration noise of std 0.3 on the fine-tuning's actions (``fine_tune(action_noise=0.3)``, in
-  [-1, 1] units, the advantage probe's perturbation scale): replay actions that differ from the
-  nearly deterministic pretrained policy's, for the advantage weights to rank;
-- ``shipped_noise005``, ``shipped_q_adv_noise005``: the same with noise of std 0.05 (0.3 on
-  every step crashed the fine-tuning's episodes within a few steps);
-- ``shipped_nstep``: ``shipped`` with an n-step fine-tuning buffer (``--n-steps``, default 5):
-  n-step TD targets for the heads, the AWAC advantage as shipped;
-- ``shipped_nstep_target_adv``: both: AWAC weights from n observed rewards, then the critic.
-- ``awac_t01_target``: RepMT-SAC's fine-tuning default written out, for any method: phi and mu
-  frozen, AWAC at temperature ``--awac-temperature-low`` with ``awac_advantage="target"``, no
-  head fit (for CTRL-SAC, whose fine-tuning yaml keeps the SAC step).
-- ``shipped_select4``: ``shipped`` with ``selection_episodes=4``: the deterministic policy flies
-  the same 4 episodes of the fine-tuning env (random OOD-family tasks, seeded apart from the
-  suite's and the validation tasks) before and after, and the fine-tuning is undone if they
-  earn less after; their env steps come out of the fine-tuning budget.
-- ``shipped_nstep_select4``: ``shipped_nstep_target_adv`` with the same selection (the n-step
-  recipe gained more but collapsed one run in ten at 250k: ``docs/results/advantage_probe/``).
-- ``shipped_select4_warm``: ``shipped_select4`` whose first selection's episodes also go into
-  the replay buffer as warm-up data (``selection_warmup=True``), so training starts that many
-  steps earlier.
-- ``shipped_unfrozen_td_only`` / ``shipped_unfrozen_contrastive_only``: ``shipped_unfrozen``
-  with phi trained by the TD loss alone (``feature_steps=0``: no contrastive loss, mu unchanged)
-  or by the contrastive loss alone (``td_updates_phi=False``): which of the two losses on the new
-  tasks' data makes the unfrozen recipe's gain.
-- ``shipped_output_layer``: ``shipped`` with phi's output layer (and its LayerNorm) trainable by
-  TD, the rest of phi and mu frozen (``trainable_phi_layers=1``).
-- ``shipped_unfrozen_select4``: ``shipped_unfrozen`` with the same selection (training phi too
-  raised the OOD reward in 9 of 10 runs at 250k and collapsed one:
-  ``docs/results/task_only_heads_250k/``).
-- ``shipped_data8x``: ``shipped`` on ``DATA_RICH_ENVS`` (32) fine-tuning envs instead of the
-  yaml's 4, for 8x the env steps after the same warm-up, so the same number of gradient updates
-  sees 8x as many OOD transitions (episodes, tasks, starts): is the frozen phase short of data
-  rather than of updates? (The paper's code steps 32 envs per trainer step; its "25,000
-  iterations" would be 800,000 transitions. This exceeds the protocol's 10%-of-pretraining
-  budget in env steps.) ``shipped_unfrozen_data8x``: the same data with phi and mu trained too
-  (``shipped_unfrozen``'s options); ``sac_data8x``: the same data with the ``sac`` variant's
-  options (phi frozen, the SAC actor step instead of AWAC, no head fit);
-  ``no_freeze_data8x``: the same data with ``no_freeze``'s (the SAC step, phi and mu trained);
-  ``output_layer_sac_data8x``: the same data with the SAC step and only phi's output layer (and
-  its LayerNorm) trainable by TD, the rest of phi and mu frozen (``trainable_phi_layers=1``):
-  is a small trainable part of phi enough for the SAC step to learn what the frozen phi cannot?
-- ``zeroed``: no fine-tuning, but the first-layer weights of the task inputs that are 0 in every
-  pretraining task set to 0 (``sb3_repmt.zero_unseen_inputs``: they never trained);
-  ``zeroed_shipped``: that, then ``shipped``.
+- ``shipped``: the method's fine-tuning yaml's recipe (what the protocol does: RepMT-SAC
+  ``frozen_awac``, CTRL-SAC ``frozen_sac``, SAC, TQC and CrossQ ``trained_sac``);
+- ``frozen_awac``, ``trained_awac``, ``frozen_sac``, ``trained_sac``: that recipe of
+  :data:`sb3_repmt.common.recipes.RECIPES` for every method (a frozen or AWAC recipe needs a
+  representation: SAC, TQC and CrossQ skip it, with a note);
+- ``<x>_data8x`` for ``shipped`` and each recipe: the same recipe on ``DATA_RICH_ENVS`` (32)
+  fine-tuning envs instead of the yaml's 4, for 8x the env steps after the same warm-up, so the
+  same number of gradient updates sees 8x as many OOD transitions (episodes, tasks, starts): is
+  the fine-tuning short of data rather than of updates? (The paper's code steps 32 envs per
+  trainer step. This exceeds the protocol's 10%-of-pretraining budget in env steps.)
+- ``no_freeze``, ``no_freeze_data8x``: the names of ``trained_sac`` and ``trained_sac_data8x``
+  in the results of sb3-repmt 0.1 (the other variants of 0.1 need options removed in 1.0: rerun
+  them at commit a271630).
 
 Every variant is also evaluated on a validation set of OOD tasks (``VALIDATION_TASKS`` tasks drawn
 from the OOD family with ``VALIDATION_SEED``, not the fixed evaluation suite's seed), and the
@@ -112,6 +45,7 @@ its curve and SB3's CSV log in ``<out>/runs/``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -120,55 +54,68 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-DATA_RICH_VARIANTS = (
-    "shipped_data8x",
-    "shipped_unfrozen_data8x",
-    "sac_data8x",
-    "no_freeze_data8x",
-    "output_layer_sac_data8x",
-)
-VARIANTS = (
-    "pretrained",
-    "shipped",
-    "sac",
-    "critic_warmup",
-    "low_lr",
-    "no_freeze",
-    "random_warmup",
-    "awac",
-    "fit_sac",
-    "fit_awac",
-    "awac_t01",
-    "fit_awac_t01",
-    "critic_warmup_awac_t01",
-    "shipped_utd4",
-    "shipped_high_lr",
-    "shipped_low_lr",
-    "shipped_unfrozen",
-    "shipped_target_adv",
-    "shipped_q_adv",
-    "shipped_q_adv_t003",
-    "shipped_noise03",
-    "shipped_q_adv_noise03",
-    "shipped_noise005",
-    "shipped_q_adv_noise005",
-    "shipped_nstep",
-    "shipped_nstep_target_adv",
-    "awac_t01_target",
-    "shipped_select4",
-    "shipped_nstep_select4",
-    "shipped_unfrozen_select4",
-    "shipped_select4_warm",
-    "shipped_unfrozen_td_only",
-    "shipped_unfrozen_contrastive_only",
-    "shipped_output_layer",
-    *DATA_RICH_VARIANTS,
-    "zeroed",
-    "zeroed_shipped",
-)
+from sb3_repmt.common.recipes import get_recipe
+
+SHIPPED = "shipped"  # Variant.recipe: the method's fine-tuning yaml's recipe
 DATA_RICH_ENVS = 32
+DATA_SCALE = 8  # DATA_RICH_ENVS over the shipped fine-tuning yamls' 4 envs
 VALIDATION_SEED = 777
 VALIDATION_TASKS = 10
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One fine-tuning of the ablation.
+
+    :param recipe: None (no fine-tuning), :data:`SHIPPED` (the fine-tuning yaml's recipe) or a
+        name of :data:`sb3_repmt.common.recipes.RECIPES`
+    :param data_scale: 1 (the protocol's fine-tuning data) or :data:`DATA_SCALE`
+        (:func:`data_rich_config`: ``DATA_RICH_ENVS`` envs, as many updates)
+    """
+
+    recipe: str | None
+    data_scale: int = 1
+
+
+# name: (recipe, data_scale); one per recipe of RECIPES, each also with 8x the data
+VARIANTS: dict[str, Variant] = {
+    "pretrained": Variant(None),
+    "shipped": Variant(SHIPPED),
+    "frozen_awac": Variant("frozen_awac"),
+    "trained_awac": Variant("trained_awac"),
+    "frozen_sac": Variant("frozen_sac"),
+    "trained_sac": Variant("trained_sac"),
+    "shipped_data8x": Variant(SHIPPED, DATA_SCALE),
+    "frozen_awac_data8x": Variant("frozen_awac", DATA_SCALE),
+    "trained_awac_data8x": Variant("trained_awac", DATA_SCALE),
+    "frozen_sac_data8x": Variant("frozen_sac", DATA_SCALE),
+    "trained_sac_data8x": Variant("trained_sac", DATA_SCALE),
+    # sb3-repmt 0.1's names of trained_sac (freeze=False, actor_loss="sac", fit_heads=False)
+    "no_freeze": Variant("trained_sac"),
+    "no_freeze_data8x": Variant("trained_sac", DATA_SCALE),
+}
+
+
+def get_variant(name: str) -> Variant:
+    """The variant called ``name``.
+
+    :raises ValueError: for an unknown name (the message lists the accepted ones).
+    """
+    try:
+        return VARIANTS[name]
+    except KeyError:
+        raise ValueError(f"unknown variant {name!r}; accepted: {list(VARIANTS)}") from None
+
+
+def applies_to(variant: str, method: str) -> bool:
+    """Whether ``method`` can be fine-tuned with ``variant``: a frozen or AWAC recipe needs a
+    representation (RepMT-SAC, CTRL-SAC); the yaml's recipe and no fine-tuning fit all."""
+    from sb3_repmt.evaluation import algorithm_classes
+
+    recipe = get_variant(variant).recipe
+    if recipe is None or recipe == SHIPPED or not get_recipe(recipe).needs_representation:
+        return True
+    return hasattr(algorithm_classes()[method], "freeze_representation")
 
 
 def validation_tasks() -> Any:
@@ -197,46 +144,45 @@ def evaluate_validation(model: Any, episodes_per_task: int = 1) -> dict[str, flo
     return summarize(episodes)
 
 
-def zero_pretraining_unseen_inputs(model: Any, method: str, conf_dir: str | None) -> Any:
-    """Zero the model's weights on the task inputs that no pretraining task uses
-    (``sb3_repmt.zero_unseen_inputs``, the tasks drawn from the pretraining yaml's task set)."""
-    import numpy as np
-
-    from multitask_quad.trajectories import sample_task
-    from sb3_repmt.common.unseen_inputs import zero_unseen_inputs
-    from sb3_repmt.zoo import model_settings
-
-    task_set = model_settings(method, conf_dir=conf_dir)["env_kwargs"].get("task_set", "source")
-    rng = np.random.default_rng(0)
-    tasks = np.stack([sample_task(task_set, rng) for _ in range(1000)])
-    return zero_unseen_inputs(model, {"task": tasks})
-
-
 def load_config(protocol: str) -> Any:
-    """The ``ProtocolConfig`` of a protocol folder (which may have moved since the run)."""
+    """The ``ProtocolConfig`` of a protocol folder (which may have moved since the run).
+
+    The ``finetune_critic_warmup`` of a config.json of sb3-repmt 0.1 is dropped when it is 0
+    (no critic warm-up, today's fine-tuning).
+
+    :raises ValueError: when it is not 0: that fine-tuning needs commit a271630.
+    """
     from sb3_repmt.reproduce import ProtocolConfig
 
     saved = json.loads((Path(protocol) / "config.json").read_text())
+    warmup = saved.pop("finetune_critic_warmup", 0)
+    if warmup:
+        raise ValueError(
+            f"{protocol}/config.json has finetune_critic_warmup {warmup}, which sb3-repmt 1.0 "
+            "removed: rerun this ablation at commit a271630 (`git checkout a271630`)"
+        )
     return ProtocolConfig(**{**saved, "out": protocol})
 
 
-def data_rich_config(config: Any, method: str, out: str) -> Any:
-    """``config`` for the ``DATA_RICH_VARIANTS``: the method's fine-tuning yaml (the
+def data_rich_config(config: Any, method: str, out: str, data_scale: int = DATA_SCALE) -> Any:
+    """``config`` for a variant of ``data_scale`` > 1: the method's fine-tuning yaml (the
     protocol's own, or the shipped one) with ``n_envs: DATA_RICH_ENVS``, written to
     ``<out>/conf_data_rich/``, and the fine-tuning steps after the warm-up scaled by
-    ``DATA_RICH_ENVS / n_envs``, so the number of gradient updates stays the same (SB3 trains
-    once per vector step); OOD evaluations as often, counted in updates."""
-    import dataclasses
+    ``data_scale``, so the number of gradient updates stays the same (SB3 trains once per vector
+    step); OOD evaluations as often, counted in updates.
 
+    :raises ValueError: when the yaml's ``n_envs`` times ``data_scale`` is not
+        ``DATA_RICH_ENVS``, or its ``n_envs`` line cannot be found.
+    """
     from sb3_repmt.zoo import hyperparams_path, model_settings
 
     ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
     n_envs = ft["n_envs"]
     starts = config.finetune_warmup(ft)
-    if DATA_RICH_ENVS % n_envs:
+    if n_envs * data_scale != DATA_RICH_ENVS:
         raise ValueError(
-            f"{method}'s fine-tuning yaml has n_envs {n_envs}, which does not divide "
-            f"{DATA_RICH_ENVS}: the data-rich variants would not keep the number of updates"
+            f"{method}'s fine-tuning yaml has n_envs {n_envs}: {data_scale}x its data would not "
+            f"be the {DATA_RICH_ENVS} envs of the data-rich variants with as many updates"
         )
     text = hyperparams_path(method, True, config.conf_dir).read_text()
     line = f"  n_envs: {n_envs}\n"
@@ -247,166 +193,85 @@ def data_rich_config(config: Any, method: str, out: str) -> Any:
     (folder / f"{method}_finetune.yml").write_text(
         text.replace(line, f"  n_envs: {DATA_RICH_ENVS}\n")
     )
-    scale = DATA_RICH_ENVS // n_envs
     return dataclasses.replace(
         config,
         conf_dir=str(folder),
-        finetune_steps=starts + (config.finetune_steps - starts) * scale,
-        finetune_eval_every=config.finetune_eval_every * scale,
+        finetune_steps=starts + (config.finetune_steps - starts) * data_scale,
+        finetune_eval_every=config.finetune_eval_every * data_scale,
     )
-
-
-def variant_overrides(
-    variant: str,
-    method: str,
-    critic_warmup: int = 0,
-    low_lr: float = 1e-4,
-    awac_temperature_low: float = 0.1,
-    high_lr: float = 1e-3,
-    n_steps: int = 5,
-) -> dict[str, Any]:
-    """The options a variant passes to the protocol's fine-tuning stage (``fine_tune_stage``) on
-    top of the fine-tuning yaml's; ``shipped_utd4`` also sets the model's gradient steps."""
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; accepted: {list(VARIANTS)}")
-    overrides: dict[str, Any] = {}
-    sac_step = ("sac", "critic_warmup", "low_lr", "no_freeze", "random_warmup", "fit_sac")
-    if variant in (*sac_step, "sac_data8x", "no_freeze_data8x", "output_layer_sac_data8x"):
-        overrides.update(actor_loss="sac", fit_heads=False)
-    awac_variants = (
-        "awac",
-        "fit_awac",
-        "awac_t01",
-        "fit_awac_t01",
-        "critic_warmup_awac_t01",
-        "awac_t01_target",
-    )
-    if variant in awac_variants:
-        overrides.update(actor_loss="awac", awac_temperature=1.0, fit_heads=False)
-    if variant in ("fit_sac", "fit_awac", "fit_awac_t01"):
-        overrides["fit_heads"] = True
-    if variant in ("awac_t01", "fit_awac_t01", "critic_warmup_awac_t01", "awac_t01_target"):
-        overrides["awac_temperature"] = awac_temperature_low
-    unfrozen = ("shipped_unfrozen", "shipped_unfrozen_td_only", "shipped_unfrozen_contrastive_only")
-    unfrozen_data = ("shipped_unfrozen_data8x", "no_freeze_data8x")
-    if variant in ("no_freeze", *unfrozen, "shipped_unfrozen_select4", *unfrozen_data):
-        overrides["freeze"] = False
-    if variant in ("shipped_target_adv", "shipped_nstep_target_adv", "awac_t01_target"):
-        overrides["awac_advantage"] = "target"
-    if variant in ("shipped_q_adv", "shipped_q_adv_t003"):
-        overrides["awac_advantage"] = "q"
-    if variant == "shipped_q_adv_t003":
-        overrides["awac_temperature"] = 0.03
-    noise = {
-        "shipped_noise03": 0.3,
-        "shipped_q_adv_noise03": 0.3,
-        "shipped_noise005": 0.05,
-        "shipped_q_adv_noise005": 0.05,
-    }
-    if variant in noise:
-        overrides["action_noise"] = noise[variant]
-    if variant in ("shipped_q_adv_noise03", "shipped_q_adv_noise005"):
-        overrides["awac_advantage"] = "q"
-    if variant in ("shipped_nstep", "shipped_nstep_target_adv", "shipped_nstep_select4"):
-        overrides["n_steps"] = n_steps
-    if variant == "shipped_nstep_select4":
-        overrides["awac_advantage"] = "target"
-    if variant in ("low_lr", "shipped_low_lr", "shipped_high_lr"):
-        overrides["learning_rate"] = high_lr if variant == "shipped_high_lr" else low_lr
-    selection = ("shipped_select4", "shipped_nstep_select4", "shipped_unfrozen_select4")
-    if variant in (*selection, "shipped_select4_warm"):
-        overrides["selection_episodes"] = 4
-    if variant == "shipped_select4_warm":
-        overrides["selection_warmup"] = True
-    if variant in ("shipped_output_layer", "output_layer_sac_data8x"):
-        overrides["trainable_phi_layers"] = 1
-    if variant == "random_warmup":
-        overrides["warmup"] = "random"
-    if variant in ("critic_warmup", "critic_warmup_awac_t01"):
-        overrides["critic_warmup_updates"] = critic_warmup
-    if method == "sac":  # plain SAC has no representation options
-        representation_only = ("awac_advantage", "trainable_phi_layers")
-        for key in ("actor_loss", "awac_temperature", "fit_heads", *representation_only):
-            overrides.pop(key, None)
-    return overrides
 
 
 def run_variant(
-    protocol: str,
-    out: str,
-    method: str,
-    seed: int,
-    variant: str,
-    critic_warmup: int,
-    low_lr: float,
-    awac_temperature_low: float = 0.1,
-    replicate: int = 0,
-    high_lr: float = 1e-3,
-    n_steps: int = 5,
+    protocol: str, out: str, method: str, seed: int, name: str, replicate: int = 0
 ) -> dict[str, Any]:
-    """Fine-tune one pretrained model with one variant; return its OOD curve and result."""
+    """Fine-tune one pretrained model with the variant ``name``; return its OOD curve and
+    result."""
     import torch as th
 
+    from sb3_repmt.common.finetune import model_recipe
     from sb3_repmt.evaluation import algorithm_classes, evaluate
     from sb3_repmt.report import read_train_log
     from sb3_repmt.reproduce import fine_tune_stage, run_dir
+    from sb3_repmt.zoo import model_settings
 
     th.set_num_threads(1)
+    variant = get_variant(name)
     config = load_config(protocol)
-    if variant in DATA_RICH_VARIANTS:
-        config = data_rich_config(config, method, out)
+    if variant.data_scale != 1:
+        config = data_rich_config(config, method, out, variant.data_scale)
     model = algorithm_classes()[method].load(
         run_dir(config, method, seed) / "pretrained.zip", device="cpu"
     )
-    overrides = variant_overrides(
-        variant, method, critic_warmup, low_lr, awac_temperature_low, high_lr, n_steps
-    )
-    if variant == "shipped_utd4":
-        model.gradient_steps = 4
-    if variant == "shipped_unfrozen_td_only":
-        model.feature_steps = 0  # type: ignore[attr-defined]
-    if variant == "shipped_unfrozen_contrastive_only":
-        model.td_updates_phi = False  # type: ignore[attr-defined]
-    unseen = None
-    if variant in ("zeroed", "zeroed_shipped"):
-        unseen = zero_pretraining_unseen_inputs(model, method, config.conf_dir)
     suffix = f"_r{replicate}" if replicate else ""
-    folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}{suffix}"
+    folder = Path(out) / "runs" / f"{method}_seed{seed}_{name}{suffix}"
     folder.mkdir(parents=True, exist_ok=True)
-    wall_s = 0.0
-    if variant not in ("pretrained", "zeroed"):
+    wall_s, recipe = 0.0, None
+    if variant.recipe is not None:
+        stage_recipe = None if variant.recipe == SHIPPED else variant.recipe
+        ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
+        recipe = model_recipe(model, stage_recipe or ft["recipe"]).name
         wall_s = fine_tune_stage(
-            config, method, seed, model, folder, replicate=replicate, **overrides
+            config, method, seed, model, folder, replicate=replicate, recipe=stage_recipe
         )
     curve_file = folder / "curve_finetune.jsonl"
-    after = evaluate(model, "ood", episodes_per_task=config.episodes_per_task)["ood"]
-    validation = evaluate_validation(model)
     return {
         "method": method,
         "seed": seed,
-        "variant": variant,
+        "variant": name,
         "replicate": replicate,
-        "fine_tune_options": overrides,
-        "critic_warmup_updates": overrides.get("critic_warmup_updates", 0),
-        "learning_rate": overrides.get("learning_rate", model.lr_schedule(1.0)),
+        "recipe": recipe,
+        "data_scale": variant.data_scale,
+        "finetune_steps": config.finetune_steps if recipe else 0,
         "gradient_steps": model.gradient_steps,
-        "ood_after": after,
-        "ood_validation_after": validation,
-        "head_fit": getattr(model, "head_fit_report", None),
-        "selection": getattr(model, "selection_report", None),
-        "unseen_inputs": unseen,
+        "ood_after": evaluate(model, "ood", episodes_per_task=config.episodes_per_task)["ood"],
+        "ood_validation_after": evaluate_validation(model),
         "train_log": read_train_log(folder / "log_finetune" / "progress.csv"),
         "curve": [json.loads(line) for line in curve_file.open()] if curve_file.is_file() else [],
         "wall_s": wall_s,
     }
 
 
-def table(rows: list[dict[str, Any]], protocol: str) -> str:
-    """Markdown: OOD reward and success after fine-tuning, mean and sample std over every seed
-    and replicate, beside the protocol's own "OOD before" and "OOD after" of the same pretrained
-    models; "improved" counts the fine-tuning runs whose validation reward (and success) beat
-    the pretrained policy's on the same validation tasks, and on the OOD suite (against the
-    protocol's "OOD before" of the same seed)."""
+def _stat(values: list[float], digits: int = 1) -> str:
+    spread = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{statistics.fmean(values):.{digits}f} ± {spread:.{digits}f}"
+
+
+def _gain_cell(gains: list[tuple[bool, bool]] | None) -> str:
+    if not gains:
+        return "-"
+    n = len(gains)
+    return f"{sum(r for r, _ in gains)}/{n} / {sum(s for _, s in gains)}/{n}"
+
+
+def _beats(after: dict[str, Any], before: dict[str, Any]) -> tuple[bool, bool]:
+    return (
+        after["mean_reward"] > before["mean_reward"],
+        after["success_rate"] > before["success_rate"],
+    )
+
+
+def _protocol_metrics(rows: list[dict[str, Any]], protocol: str) -> dict[tuple[str, int], Any]:
+    """The protocol's ``metrics.json`` of every (method, seed) of ``rows`` that has one."""
     from sb3_repmt.reproduce import run_dir
 
     config = load_config(protocol)
@@ -416,17 +281,18 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
         path = run_dir(config, *key) / "metrics.json"
         if key not in metrics and path.is_file():
             metrics[key] = json.loads(path.read_text())
+    return metrics
+
+
+def _group_rows(
+    rows: list[dict[str, Any]], metrics: dict[tuple[str, int], Any]
+) -> tuple[dict[Any, list[Any]], ...]:
+    """Per (method, variant): the OOD suite results, the validation results, and the runs'
+    gains over the pretrained policy on the validation tasks and on the suite."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for key, m in sorted(metrics.items()):
         groups.setdefault((key[0], "(protocol) before"), []).append(m["ood_before"])
         groups.setdefault((key[0], "(protocol) after"), []).append(m["ood_after"])
-    for row in rows:
-        groups.setdefault((row["method"], row["variant"]), []).append(row["ood_after"])
-
-    def stat(values: list[float], digits: int = 1) -> str:
-        spread = statistics.stdev(values) if len(values) > 1 else 0.0
-        return f"{statistics.fmean(values):.{digits}f} ± {spread:.{digits}f}"
-
     before = {
         (r["method"], r["seed"]): r["ood_validation_after"]
         for r in rows
@@ -436,77 +302,62 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
     improved: dict[tuple[str, str], list[tuple[bool, bool]]] = {}
     improved_suite: dict[tuple[str, str], list[tuple[bool, bool]]] = {}
     for row in rows:
-        suite_before = metrics.get((row["method"], row["seed"]), {}).get("ood_before")
+        key, run = (row["method"], row["variant"]), (row["method"], row["seed"])
+        groups.setdefault(key, []).append(row["ood_after"])
+        suite_before = metrics.get(run, {}).get("ood_before")
         if suite_before is not None and row["variant"] != "pretrained":
-            improved_suite.setdefault((row["method"], row["variant"]), []).append(
-                (
-                    row["ood_after"]["mean_reward"] > suite_before["mean_reward"],
-                    row["ood_after"]["success_rate"] > suite_before["success_rate"],
-                )
-            )
-        if row.get("ood_validation_after"):
-            key = (row["method"], row["variant"])
-            after = row["ood_validation_after"]
+            improved_suite.setdefault(key, []).append(_beats(row["ood_after"], suite_before))
+        after = row.get("ood_validation_after")
+        if after:
             validation.setdefault(key, []).append(after)
-            base = before.get((row["method"], row["seed"]))
-            if base is not None and row["variant"] != "pretrained":
-                improved.setdefault(key, []).append(
-                    (
-                        after["mean_reward"] > base["mean_reward"],
-                        after["success_rate"] > base["success_rate"],
-                    )
-                )
+            if before.get(run) is not None and row["variant"] != "pretrained":
+                improved.setdefault(key, []).append(_beats(after, before[run]))
+    return groups, validation, improved, improved_suite
 
+
+def table(rows: list[dict[str, Any]], protocol: str) -> str:
+    """Markdown: OOD reward and success after fine-tuning, mean and sample std over every seed
+    and replicate, beside the protocol's own "OOD before" and "OOD after" of the same pretrained
+    models; "improved" counts the fine-tuning runs whose validation reward (and success) beat
+    the pretrained policy's on the same validation tasks, and on the OOD suite (against the
+    protocol's "OOD before" of the same seed)."""
+    metrics = _protocol_metrics(rows, protocol)
+    groups, validation, improved, improved_suite = _group_rows(rows, metrics)
     lines = [
         "| method | fine-tuning | runs | validation R | validation S (%) "
         "| improved R / S (validation) | OOD suite R | OOD suite S (%) "
         "| OOD suite RMS error (m) | improved R / S (suite) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-
-    def gain_cell(gains: list[tuple[bool, bool]] | None) -> str:
-        if not gains:
-            return "-"
-        n = len(gains)
-        return f"{sum(r for r, _ in gains)}/{n} / {sum(s for _, s in gains)}/{n}"
-
-    for (method, variant), group in sorted(groups.items()):
-        val = validation.get((method, variant))
+    for key, group in sorted(groups.items()):
+        val = validation.get(key)
         val_cells = (
-            f"{stat([v['mean_reward'] for v in val])} "
-            f"| {stat([100 * v['success_rate'] for v in val])}"
+            f"{_stat([v['mean_reward'] for v in val])} "
+            f"| {_stat([100 * v['success_rate'] for v in val])}"
             if val
             else "- | -"
         )
         lines.append(
-            f"| {method} | {variant} | {len(group)} | {val_cells} "
-            f"| {gain_cell(improved.get((method, variant)))} "
-            f"| {stat([g['mean_reward'] for g in group])} "
-            f"| {stat([100 * g['success_rate'] for g in group])} "
-            f"| {stat([g['mean_rms_error'] for g in group], 3)} "
-            f"| {gain_cell(improved_suite.get((method, variant)))} |"
+            f"| {key[0]} | {key[1]} | {len(group)} | {val_cells} "
+            f"| {_gain_cell(improved.get(key))} "
+            f"| {_stat([g['mean_reward'] for g in group])} "
+            f"| {_stat([100 * g['success_rate'] for g in group])} "
+            f"| {_stat([g['mean_rms_error'] for g in group], 3)} "
+            f"| {_gain_cell(improved_suite.get(key))} |"
         )
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line, checked (``seeds``: the protocol's when none is given)."""
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--protocol", required=True, help="a finished `sb3-repmt reproduce` folder")
     parser.add_argument("--out", required=True)
     parser.add_argument("--methods", nargs="+", default=["repmt_sac", "ctrl_sac"])
-    parser.add_argument("--variants", nargs="+", default=["critic_warmup", "no_freeze"])
-    parser.add_argument("--critic-warmup", type=int, default=2500, help="updates (critic_warmup)")
     parser.add_argument(
-        "--low-lr", type=float, default=1e-4, help="learning rate (low_lr, shipped_low_lr)"
-    )
-    parser.add_argument(
-        "--high-lr", type=float, default=1e-3, help="learning rate (shipped_high_lr)"
-    )
-    parser.add_argument(
-        "--awac-temperature-low", type=float, default=0.1, help="AWAC temperature (awac_t01)"
-    )
-    parser.add_argument(
-        "--n-steps", type=int, default=5, help="n of the n-step buffer (shipped_nstep*)"
+        "--variants", nargs="+", default=["pretrained", SHIPPED], help=f"of {list(VARIANTS)}"
     )
     parser.add_argument(
         "--seeds", type=int, nargs="+", default=None, help="seeds to run (default: the protocol's)"
@@ -519,9 +370,7 @@ def main() -> None:
         help="replicate indices r: fine-tuning runs per pretrained model, seeds shifted by r",
     )
     parser.add_argument("--workers", type=int, default=2)
-    args = parser.parse_args()
-    if args.n_steps < 1:
-        parser.error(f"--n-steps must be an integer >= 1, got {args.n_steps}")
+    args = parser.parse_args(argv)
     if min(args.replicates) < 0:
         parser.error(f"--replicates must be integers >= 0, got {args.replicates}")
     unknown = sorted(set(args.variants) - set(VARIANTS))
@@ -530,62 +379,59 @@ def main() -> None:
     protocol = Path(args.protocol)
     if not (protocol / "config.json").is_file():
         parser.error(f"{protocol} has no config.json: it is not a `sb3-repmt reproduce` folder")
+    try:
+        config = load_config(str(protocol))
+    except ValueError as error:
+        parser.error(str(error))
     from sb3_repmt.reproduce import run_dir
 
-    config = load_config(str(protocol))
-    seeds = config.seed_list() if args.seeds is None else args.seeds
+    args.seeds = config.seed_list() if args.seeds is None else args.seeds
     missing = [
         f"{m}_seed{s}"
         for m in args.methods
-        for s in seeds
+        for s in args.seeds
         if not (run_dir(config, m, s) / "pretrained.zip").is_file()
     ]
     if missing:
         parser.error(f"no pretrained.zip yet for {missing}: let the protocol pretrain them first")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    results_file = out / "results.jsonl"
-    rows = (
-        [json.loads(line) for line in results_file.read_text().splitlines()]
-        if (results_file.is_file())
-        else []
-    )
-    done = {(r["method"], r["seed"], r["variant"], r.get("replicate", 0)) for r in rows}
-    todo = [
+    return args
+
+
+def todo_runs(args: argparse.Namespace, done: set[tuple[Any, ...]]) -> list[tuple[Any, ...]]:
+    """The (method, seed, variant, replicate) still to run, in order; notes the variants a
+    method cannot use (skipped)."""
+    skipped = sorted({(m, v) for v in args.variants for m in args.methods if not applies_to(v, m)})
+    for method, variant in skipped:
+        print(f"note: {method} has no representation: {variant} skipped", flush=True)
+    return [
         (m, s, v, k)
         for v in args.variants
-        for k in ([0] if v in ("pretrained", "zeroed") else sorted(set(args.replicates)))
+        for k in ([0] if VARIANTS[v].recipe is None else sorted(set(args.replicates)))
         for m in args.methods
-        for s in seeds
-        if (m, s, v, k) not in done
+        for s in args.seeds
+        if (m, s, v, k) not in done and (m, v) not in skipped
     ]
-    print(f"{len(done)} done, {len(todo)} to run with {args.workers} worker(s)", flush=True)
+
+
+def run_all(
+    arguments: list[tuple[Any, ...]], workers: int, results_file: Path, rows: list[dict[str, Any]]
+) -> None:
+    """Run :func:`run_variant` on every tuple of ``arguments`` in ``workers`` processes, each
+    row appended to ``rows`` and ``results_file`` as soon as its run ends.
+
+    :raises SystemExit: 128 + the signal number, on SIGTERM or SIGINT (the finished rows kept).
+    """
     from sb3_repmt.reproduce import ProtocolInterrupted, _signals_raise_interrupt, _worker_init
 
-    arguments = [
-        (
-            str(protocol),
-            str(out),
-            m,
-            s,
-            v,
-            args.critic_warmup,
-            args.low_lr,
-            args.awac_temperature_low,
-            k,
-            args.high_lr,
-            args.n_steps,
-        )
-        for m, s, v, k in todo
-    ]
+    if not arguments:
+        return
     # As the protocol runner: a fresh spawned process per run, and on SIGTERM / SIGINT every
     # worker is terminated with the main process (none is left writing into a run folder).
-    pool = get_context("spawn").Pool(args.workers, initializer=_worker_init, maxtasksperchild=1)
+    pool = get_context("spawn").Pool(workers, initializer=_worker_init, maxtasksperchild=1)
     finished = 0
     try:
         with _signals_raise_interrupt():
-            # Every run is queued at once, so that the workers run them side by side; each
-            # result is kept as soon as its run ends.
+            # Every run is queued at once, so that the workers run them side by side.
             pending = [pool.apply_async(run_variant, a) for a in arguments]
             while pending:
                 ready = next((r for r in pending if r.ready()), None)
@@ -610,7 +456,7 @@ def main() -> None:
         pool.terminate()
         pool.join()
         print(
-            f"interrupted by {interrupt}: {finished} of {len(todo)} runs finished "
+            f"interrupted by {interrupt}: {finished} of {len(arguments)} runs finished "
             f"and kept in {results_file}; rerun the same command to resume",
             file=sys.stderr,
         )
@@ -620,7 +466,24 @@ def main() -> None:
         raise
     finally:
         pool.join()
-    (out / "table.md").write_text(table(rows, str(protocol)))
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results_file = out / "results.jsonl"
+    rows = (
+        [json.loads(line) for line in results_file.read_text().splitlines()]
+        if results_file.is_file()
+        else []
+    )
+    done = {(r["method"], r["seed"], r["variant"], r.get("replicate", 0)) for r in rows}
+    todo = todo_runs(args, done)
+    print(f"{len(done)} done, {len(todo)} to run with {args.workers} worker(s)", flush=True)
+    arguments = [(args.protocol, str(out), m, s, v, k) for m, s, v, k in todo]
+    run_all(arguments, args.workers, results_file, rows)
+    (out / "table.md").write_text(table(rows, args.protocol))
     print((out / "table.md").read_text())
 
 

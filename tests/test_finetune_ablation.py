@@ -1,109 +1,70 @@
-"""benchmarks/finetune_ablation.py: what each variant changes, and a stopped ablation takes its
-worker processes with it."""
+"""benchmarks/finetune_ablation.py: its variant table, the data-rich config, old protocol configs,
+the results table, and a stopped ablation takes its worker processes with it."""
 
 from __future__ import annotations
 
-import inspect
 import json
-import signal
-import subprocess
+import shutil
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from sb3_repmt import RepMTSAC
-from sb3_repmt.common.finetune import fine_tune
+from sb3_repmt.common.recipes import RECIPES
+from sb3_repmt.reproduce import ProtocolConfig, run_dir
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "finetune_ablation.py"
 sys.path.insert(0, str(SCRIPT.parent))
 import finetune_ablation  # noqa: E402
+from finetune_ablation import DATA_SCALE, SHIPPED, VARIANTS, Variant  # noqa: E402
 
 
-def test_every_variant_passes_only_arguments_of_fine_tune():
-    accepted = set(inspect.signature(fine_tune).parameters)
-    for variant in finetune_ablation.VARIANTS:
-        for method in ("repmt_sac", "ctrl_sac", "sac"):
-            overrides = finetune_ablation.variant_overrides(variant, method)
-            assert set(overrides) <= accepted, (variant, method, overrides)
-    assert finetune_ablation.variant_overrides("shipped", "repmt_sac") == {}
-    assert finetune_ablation.variant_overrides("pretrained", "repmt_sac") == {}
-    with pytest.raises(ValueError, match="unknown variant 'nope'; accepted"):
-        finetune_ablation.variant_overrides("nope", "repmt_sac")
+def test_the_variants_are_no_fine_tuning_the_shipped_recipe_and_every_recipe_with_8x_data():
+    assert VARIANTS["pretrained"] == Variant(None)
+    assert VARIANTS["shipped"] == Variant(SHIPPED)
+    assert VARIANTS["shipped_data8x"] == Variant(SHIPPED, 8)
+    for name in RECIPES:
+        assert VARIANTS[name] == Variant(name)
+        assert VARIANTS[f"{name}_data8x"] == Variant(name, 8)
+    # 0.1's names of trained_sac
+    assert VARIANTS["no_freeze"] == VARIANTS["trained_sac"]
+    assert VARIANTS["no_freeze_data8x"] == VARIANTS["trained_sac_data8x"]
+    assert len(VARIANTS) == 2 + 1 + 2 * len(RECIPES) + 2
+    for variant in VARIANTS.values():
+        assert variant.recipe in (None, SHIPPED, *RECIPES)
+        assert variant.data_scale in (1, DATA_SCALE)
+    assert DATA_SCALE * 4 == finetune_ablation.DATA_RICH_ENVS
 
 
-def test_awac_t01_target_is_repmt_sacs_fine_tuning_default_for_any_method():
-    # The variant gives CTRL-SAC RepMT-SAC's recipe: it must stay equal to that default.
+def test_unknown_variant_names_are_refused_with_the_accepted_ones(tmp_path):
+    for old in ("critic_warmup", "shipped_select4", "sac", "zeroed"):
+        with pytest.raises(ValueError, match=rf"unknown variant '{old}'; accepted: .*'shipped'"):
+            finetune_ablation.get_variant(old)
+        with pytest.raises(ValueError, match=f"unknown variant '{old}'"):
+            finetune_ablation.applies_to(old, "repmt_sac")
+    with pytest.raises(SystemExit):
+        finetune_ablation.parse_args(
+            ["--protocol", str(tmp_path), "--out", str(tmp_path / "o"), "--variants", "low_lr"]
+        )
+
+
+def test_frozen_and_awac_recipes_apply_only_to_methods_with_a_representation():
     for method in ("repmt_sac", "ctrl_sac"):
-        overrides = finetune_ablation.variant_overrides("awac_t01_target", method)
-        assert overrides == RepMTSAC.fine_tune_defaults
-    # Plain SAC has no representation options: nothing of the recipe applies.
-    assert finetune_ablation.variant_overrides("awac_t01_target", "sac") == {}
-    # Other variants keep their own meaning.
-    assert finetune_ablation.variant_overrides("shipped_target_adv", "ctrl_sac") == {
-        "awac_advantage": "target"
-    }
-    assert finetune_ablation.variant_overrides("shipped_q_adv_t003", "repmt_sac") == {
-        "awac_advantage": "q",
-        "awac_temperature": 0.03,
-    }
-    assert finetune_ablation.variant_overrides("output_layer_sac_data8x", "repmt_sac") == {
-        "actor_loss": "sac",
-        "fit_heads": False,
-        "trainable_phi_layers": 1,
-    }
-    assert finetune_ablation.variant_overrides("shipped_noise03", "repmt_sac") == {
-        "action_noise": 0.3
-    }
-    assert finetune_ablation.variant_overrides("shipped_q_adv_noise03", "sac") == {
-        "action_noise": 0.3
-    }
-    assert finetune_ablation.variant_overrides("shipped_q_adv_noise005", "repmt_sac") == {
-        "action_noise": 0.05,
-        "awac_advantage": "q",
-    }
-    assert finetune_ablation.variant_overrides("shipped_select4", "repmt_sac") == {
-        "selection_episodes": 4
-    }
-    assert finetune_ablation.variant_overrides("shipped_nstep_select4", "repmt_sac") == {
-        "n_steps": 5,
-        "awac_advantage": "target",
-        "selection_episodes": 4,
-    }
-    assert finetune_ablation.variant_overrides("shipped_unfrozen_select4", "repmt_sac") == {
-        "freeze": False,
-        "selection_episodes": 4,
-    }
-    assert finetune_ablation.variant_overrides("shipped_select4_warm", "repmt_sac") == {
-        "selection_episodes": 4,
-        "selection_warmup": True,
-    }
-    for variant in ("shipped_unfrozen_td_only", "shipped_unfrozen_contrastive_only"):
-        assert finetune_ablation.variant_overrides(variant, "repmt_sac") == {"freeze": False}
-    assert finetune_ablation.variant_overrides("shipped_output_layer", "repmt_sac") == {
-        "trainable_phi_layers": 1
-    }
-    assert finetune_ablation.variant_overrides("zeroed_shipped", "repmt_sac") == {}
-    assert finetune_ablation.variant_overrides("low_lr", "repmt_sac", low_lr=3e-5) == {
-        "actor_loss": "sac",
-        "fit_heads": False,
-        "learning_rate": 3e-5,
-    }
+        assert all(finetune_ablation.applies_to(v, method) for v in VARIANTS)
+    for method in ("sac", "tqc", "crossq"):
+        usable = {v for v in VARIANTS if finetune_ablation.applies_to(v, method)}
+        assert usable == {
+            "pretrained",
+            "shipped",
+            "shipped_data8x",
+            "trained_sac",
+            "trained_sac_data8x",
+            "no_freeze",
+            "no_freeze_data8x",
+        }
 
 
-def test_zeroed_variants_zero_the_task_coefficients_no_source_task_uses():
-    """The source tasks P_0..P_2 are one-hot in coefficients 0-2: 3-6 are never seen."""
-    model = RepMTSAC("RepMTPolicy", "MultiTaskQuad-v0", learning_starts=10)
-    report = finetune_ablation.zero_pretraining_unseen_inputs(model, "repmt_sac", None)
-    assert report["unseen"] == {"task": [3, 4, 5, 6]}
-    assert report["zeroed"]["actor.latent_pi.0"] == 4
-    assert len(report["zeroed"]) == 5  # the actor, two heads, two target heads
-    assert model.actor.latent_pi[0].weight[:, -4:].abs().sum() == 0
-
-
-def test_data_rich_variant_keeps_the_updates_and_multiplies_the_data(tmp_path):
-    from sb3_repmt.reproduce import ProtocolConfig
+def test_data_rich_config_keeps_the_updates_and_multiplies_the_data(tmp_path):
     from sb3_repmt.zoo import hyperparams_path, model_settings
 
     config = ProtocolConfig(
@@ -113,7 +74,7 @@ def test_data_rich_variant_keeps_the_updates_and_multiplies_the_data(tmp_path):
     shipped = model_settings("repmt_sac", finetune=True)
     settings = model_settings("repmt_sac", finetune=True, conf_dir=rich.conf_dir)
     assert shipped["n_envs"] == 4 and settings["n_envs"] == finetune_ablation.DATA_RICH_ENVS
-    # everything else of the fine-tuning yaml is the shipped one
+    # everything else of the fine-tuning yaml (the recipe too) is the shipped one
     assert {k: v for k, v in settings.items() if k != "n_envs"} == {
         k: v for k, v in shipped.items() if k != "n_envs"
     }
@@ -123,75 +84,141 @@ def test_data_rich_variant_keeps_the_updates_and_multiplies_the_data(tmp_path):
     assert (rich.finetune_steps - starts) // settings["n_envs"] == calls
     assert rich.finetune_eval_every == config.finetune_eval_every * 8
     assert rich.pretrain_steps == config.pretrain_steps and rich.seeds == config.seeds
-    # a fine-tuning env count that does not divide 32 would change the updates: refused
+    # a fine-tuning env count that 8x would not bring to 32 would change the updates: refused
     conf = tmp_path / "conf"
     conf.mkdir()
     shipped_text = hyperparams_path("repmt_sac", True).read_text()
     (conf / "repmt_sac_finetune.yml").write_text(shipped_text.replace("n_envs: 4", "n_envs: 3"))
     odd = ProtocolConfig(out=str(tmp_path / "q"), conf_dir=str(conf))
-    with pytest.raises(ValueError, match="n_envs 3, which does not divide 32"):
+    with pytest.raises(ValueError, match="n_envs 3: 8x its data would not be the 32 envs"):
         finetune_ablation.data_rich_config(odd, "repmt_sac", str(tmp_path / "ab2"))
 
 
-def _children(pid: int) -> list[int]:
-    """Every descendant of ``pid`` (Linux /proc)."""
-    found: list[int] = []
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        children = (task / "children").read_text().split()
-        for child in map(int, children):
-            found += [child, *_children(child)]
-    return found
+def _write_config(folder: Path, **extra: object) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    saved = {"out": "elsewhere", "seeds": [0, 1], "finetune_steps": 1000, **extra}
+    (folder / "config.json").write_text(json.dumps(saved))
+    return folder
 
 
-def _alive(pid: int) -> bool:
-    stat = Path(f"/proc/{pid}/stat")
-    try:
-        return stat.read_text().split(")")[-1].split()[0] != "Z"
-    except OSError:
-        return False
+def test_load_config_reads_a_moved_folder_and_drops_a_zero_critic_warmup_of_01(tmp_path):
+    folder = _write_config(tmp_path / "p")
+    config = finetune_ablation.load_config(str(folder))
+    assert config.out == str(folder) and config.seed_list() == [0, 1]
+    old = _write_config(tmp_path / "old", finetune_critic_warmup=0)
+    assert finetune_ablation.load_config(str(old)) == ProtocolConfig(
+        out=str(old), seeds=[0, 1], finetune_steps=1000
+    )
+    warm = _write_config(tmp_path / "warm", finetune_critic_warmup=2500)
+    with pytest.raises(ValueError, match=r"finetune_critic_warmup 2500.*a271630"):
+        finetune_ablation.load_config(str(warm))
+    with pytest.raises(SystemExit):
+        finetune_ablation.parse_args(["--protocol", str(warm), "--out", str(tmp_path / "o")])
 
 
-@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
-def test_sigterm_stops_the_workers_and_a_rerun_resumes(smoke, tmp_path):
-    out = tmp_path / "ablation"
-    command = [
-        sys.executable,
-        str(SCRIPT),
-        "--protocol",
-        str(smoke),
-        "--out",
-        str(out),
-        "--methods",
-        "repmt_sac",
-        "--variants",
-        "pretrained",
-        "shipped",
-        "--workers",
-        "1",
+def _result(reward: float, success: float, rms: float = 0.5) -> dict[str, float]:
+    return {"mean_reward": reward, "success_rate": success, "mean_rms_error": rms}
+
+
+def _row(seed: int, variant: str, suite: float, validation: float, replicate: int = 0) -> dict:
+    return {
+        "method": "repmt_sac",
+        "seed": seed,
+        "variant": variant,
+        "replicate": replicate,
+        "ood_after": _result(suite, suite / 100),
+        "ood_validation_after": _result(validation, validation / 100),
+    }
+
+
+def test_table_compares_each_variant_with_the_pretrained_policy_and_the_protocol(tmp_path):
+    protocol = _write_config(tmp_path / "p")
+    for seed, (before, after) in enumerate([(10.0, 20.0), (30.0, 25.0)]):
+        folder = run_dir(str(protocol), "repmt_sac", seed)
+        folder.mkdir(parents=True)
+        metrics = {"ood_before": _result(before, 0.1), "ood_after": _result(after, 0.2)}
+        (folder / "metrics.json").write_text(json.dumps(metrics))
+    rows = [
+        _row(0, "pretrained", 10.0, 40.0),
+        _row(1, "pretrained", 30.0, 50.0),
+        _row(0, "trained_awac", 20.0, 45.0),
+        _row(0, "trained_awac", 5.0, 35.0, replicate=1),
+        _row(1, "trained_awac", 40.0, 60.0),
     ]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300
-    # The second run (fine-tuning) has started once its folder exists.
-    while not (out / "runs" / "repmt_sac_seed0_shipped").is_dir():
-        assert process.poll() is None, process.communicate()
-        assert time.time() < deadline, "the fine-tuning run did not start"
-        time.sleep(0.2)
-    workers = _children(process.pid)
-    assert workers
-    process.send_signal(signal.SIGTERM)
-    _, err = process.communicate(timeout=60)
-    assert process.returncode == 128 + signal.SIGTERM, err
-    assert "interrupted by SIGTERM: 1 of 2 runs finished" in err
-    assert "Traceback" not in err
-    deadline = time.time() + 20
-    while any(map(_alive, workers)) and time.time() < deadline:
-        time.sleep(0.2)
-    assert not [pid for pid in workers if _alive(pid)], "a worker outlived the ablation"
-    # The finished run is kept; the same command runs only the interrupted one.
-    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    assert [r["variant"] for r in rows] == ["pretrained"]
-    finished = subprocess.run(command, capture_output=True, text=True, timeout=600)
-    assert finished.returncode == 0, finished.stderr
-    assert finished.stdout.startswith("1 done, 1 to run")
-    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    assert [r["variant"] for r in rows] == ["pretrained", "shipped"]
+    lines = finetune_ablation.table(rows, str(protocol)).splitlines()
+    assert lines[0].startswith("| method | fine-tuning | runs | validation R |")
+    body = {line.split(" | ")[1]: line for line in lines[2:]}
+    assert list(body) == ["(protocol) after", "(protocol) before", "pretrained", "trained_awac"]
+    assert body["(protocol) before"] == (
+        "| repmt_sac | (protocol) before | 2 | - | - | - | 20.0 ± 14.1 | 10.0 ± 0.0 "
+        "| 0.500 ± 0.000 | - |"
+    )
+    # validation: 2 of 3 runs beat the pretrained policy of their seed (reward and success);
+    # the suite: 2 of 3 beat the protocol's "OOD before" of their seed (20 > 10, 40 > 30; in
+    # success 0.2 and 0.4 against 0.1)
+    assert body["trained_awac"] == (
+        "| repmt_sac | trained_awac | 3 | 46.7 ± 12.6 | 46.7 ± 12.6 | 2/3 / 2/3 | 21.7 ± 17.6 "
+        "| 21.7 ± 17.6 | 0.500 ± 0.000 | 2/3 / 2/3 |"
+    )
+    assert body["pretrained"].endswith("| - |")
+
+
+def test_todo_runs_skips_what_is_done_and_what_a_method_cannot_use(capsys):
+    args = finetune_ablation.argparse.Namespace(
+        methods=["repmt_sac", "sac"],
+        seeds=[0],
+        variants=["pretrained", "frozen_awac"],
+        replicates=[1, 0, 1],
+    )
+    todo = finetune_ablation.todo_runs(args, {("repmt_sac", 0, "frozen_awac", 0)})
+    assert todo == [
+        ("repmt_sac", 0, "pretrained", 0),
+        ("sac", 0, "pretrained", 0),
+        ("repmt_sac", 0, "frozen_awac", 1),
+    ]
+    assert "sac has no representation: frozen_awac skipped" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_a_tiny_ablation_fine_tunes_evaluates_and_a_rerun_skips_what_is_done(
+    smoke, tmp_path, capsys
+):
+    import torch as th
+
+    # a tiny protocol folder: the smoke run's pretrained RepMT-SAC, a 160-step fine-tuning
+    protocol = tmp_path / "protocol"
+    run = run_dir(str(protocol), "repmt_sac", 0)
+    run.mkdir(parents=True)
+    for name in ("pretrained.zip", "metrics.json"):
+        shutil.copy(run_dir(str(smoke), "repmt_sac", 0) / name, run)
+    saved = json.loads((smoke / "config.json").read_text())
+    saved.update(methods=["repmt_sac"], seeds=1, finetune_steps=160, finetune_eval_every=80)
+    (protocol / "config.json").write_text(json.dumps(saved))
+    out = tmp_path / "ablation"
+    threads = th.get_num_threads()
+    try:  # in this process: spawning workers would take longer than the runs
+        rows = [
+            finetune_ablation.run_variant(str(protocol), str(out), "repmt_sac", 0, variant)
+            for variant in ("pretrained", "shipped")
+        ]
+    finally:
+        th.set_num_threads(threads)
+    pretrained, shipped = rows
+    assert pretrained["recipe"] is None and pretrained["curve"] == []
+    # no fine-tuning: the protocol's "OOD before" of the same model, on the same suite
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert pretrained["ood_after"]["mean_reward"] == pytest.approx(
+        metrics["ood_before"]["mean_reward"]
+    )
+    assert (shipped["recipe"], shipped["finetune_steps"]) == ("frozen_awac", 160)
+    assert [point["steps"] for point in shipped["curve"]] == [80, 160]
+    assert shipped["train_log"] and shipped["wall_s"] > 0
+    assert set(shipped["ood_validation_after"]) >= {"mean_reward", "success_rate"}
+    # the rows are kept: the same command runs nothing and writes the table
+    (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    finetune_ablation.main(
+        ["--protocol", str(protocol), "--out", str(out), "--methods", "repmt_sac"]
+    )
+    assert capsys.readouterr().out.startswith("2 done, 0 to run")
+    table = (out / "table.md").read_text()
+    assert "| repmt_sac | shipped | 1 |" in table and "| repmt_sac | pretrained | 1 |" in table
