@@ -9,6 +9,7 @@ user gives one.
 
 from __future__ import annotations
 
+import inspect
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -281,6 +282,23 @@ def model_settings(
             entry[key] = zoo_schedule(entry[key], f"{path}: {env_id}: {key}")
     not_model = (*_ZOO_ONLY_KEYS, *(FINE_TUNE_KEYS if finetune else ()))
     model_kwargs = {k: v for k, v in entry.items() if k not in not_model}
+    if finetune:
+        unknown = sorted(set(model_kwargs) - {"learning_starts"})
+    else:
+        accepted = inspect.signature(get(algo).algorithm_class().__init__).parameters
+        unknown = sorted(set(model_kwargs) - set(accepted))
+    if unknown and not finetune:
+        raise ValueError(
+            f"{path}: {env_id}: {unknown} are not arguments of {algo}'s constructor (options "
+            "that sb3-repmt 1.0 removed are in commit a271630)"
+        )
+    if unknown:
+        raise ValueError(
+            f"{path}: {env_id}: {unknown} are not fine-tuning settings (a fine-tuning file sets "
+            f"{[*_ZOO_ONLY_KEYS[:3], 'learning_starts', *FINE_TUNE_KEYS]}; the other options of "
+            "sb3-repmt 0.1 are fine-tuning recipes in 1.0, or were removed: commit a271630 has "
+            "them)"
+        )
     if isinstance(model_kwargs.get("policy_kwargs"), str):
         where = f"{path}: {env_id}: policy_kwargs"
         model_kwargs["policy_kwargs"] = safe_policy_kwargs(model_kwargs["policy_kwargs"], where)
