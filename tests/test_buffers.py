@@ -2,14 +2,18 @@
 
 import numpy as np
 import pytest
+import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import (
     DictReplayBuffer,
     NStepReplayBuffer,
     ReplayBuffer,
 )
+from stable_baselines3.common.logger import configure
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
+from toy_envs import SMALL, PointMassTasks
 
+from sb3_repmt import RepMTSAC
 from sb3_repmt.common.buffers import DictNStepReplayBuffer, n_step_buffer_class
 
 GAMMA = 0.9
@@ -90,3 +94,45 @@ def test_n_step_buffer_class():
     assert n_step_buffer_class(DictNStepReplayBuffer) is DictNStepReplayBuffer
     with pytest.raises(ValueError, match="HerReplayBuffer"):
         n_step_buffer_class(HerReplayBuffer)
+
+
+def test_repmt_sac_learns_from_dict_n_step_samples():
+    """Given as the replay buffer class, DictNStepReplayBuffer feeds RepMT-SAC's updates: the TD
+    target of each sample is its n-step return plus its own discount gamma^m times the target
+    critic's soft value."""
+    model = RepMTSAC(
+        "RepMTPolicy",
+        PointMassTasks(),
+        replay_buffer_class=DictNStepReplayBuffer,
+        replay_buffer_kwargs={"n_steps": 3, "gamma": 0.9},
+        gamma=0.9,
+        ent_coef=0.0,
+        learning_starts=50,
+        batch_size=32,
+        policy_kwargs=SMALL,
+        seed=0,
+    )
+    heads = [p.detach().clone() for p in model.critic.w_heads.parameters()]
+    model.learn(100)
+    assert model._n_updates == 50
+    trained = model.critic.w_heads.parameters()
+    assert any(not th.equal(a, b) for a, b in zip(heads, trained, strict=True))
+    m = np.log(model.replay_buffer.sample(256).discounts.numpy()) / np.log(0.9)
+    assert set(np.round(m).ravel()) <= {1, 2, 3} and (np.round(m) == 3).mean() > 0.5
+
+    # A target critic that says about 1e3 everywhere: the targets follow each sample's discount
+    # (not gamma = 0.9); with discounts 0 they are the summed rewards (at most 1 + 0.9 + 0.81).
+    with th.no_grad():
+        for head in model.critic_target.w_heads:
+            head.net[-1].bias.fill_(1e3)
+    model.set_logger(configure(None, []))
+    sample = model.replay_buffer.sample
+    for discount, low, high in ((0.5, 480, 520), (0.0, 0.0, 2.71 + 1e-4)):
+
+        def with_discount(*args, _discount=discount, **kwargs):
+            samples = sample(*args, **kwargs)
+            return samples._replace(discounts=th.full_like(samples.discounts, _discount))
+
+        model.replay_buffer.sample = with_discount
+        model.train(gradient_steps=1, batch_size=32)
+        assert low <= model.logger.name_to_value["train/q_target_max"] <= high, discount

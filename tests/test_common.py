@@ -1,5 +1,7 @@
-"""sb3_repmt.common: the contrastive loss, observation key selection, the one-liner resolution."""
+"""sb3_repmt.common: the contrastive loss, observation key selection, ensembles, unique rows,
+the one-liner resolution."""
 
+import inspect
 import math
 
 import gymnasium as gym
@@ -11,14 +13,10 @@ from toy_envs import TOY_ENV_ID, PointMassTasks
 
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
 from sb3_repmt.common.networks import (
-    BlockPhi,
     EnsembleLinear,
-    KeysExtractor,
     ObsKeys,
-    block_columns,
     check_observation_keys,
     ensemble_mlp,
-    mlp,
     unique_rows,
 )
 from sb3_repmt.common.utils import resolve_policy_and_env
@@ -28,9 +26,9 @@ from sb3_repmt.common.utils import resolve_policy_and_env
 # ----------------------------------------------------------------------------------------------
 
 
-def reference_contrastive_loss(phi: th.Tensor, mu: th.Tensor, temperature: float) -> float:
+def reference_contrastive_loss(phi: th.Tensor, mu: th.Tensor) -> float:
     """The loss written out, in float64."""
-    logits = phi.double() @ mu.double().T / temperature
+    logits = phi.double() @ mu.double().T
     log_softmax = logits - th.logsumexp(logits, dim=1, keepdim=True)
     return -log_softmax.diagonal().mean().item()
 
@@ -41,12 +39,22 @@ def test_uninformative_features_give_log_batch_size():
         assert loss.item() == pytest.approx(math.log(batch_size), rel=1e-6)
 
 
-@pytest.mark.parametrize("temperature", [1.0, 0.3])
-def test_matches_the_written_out_loss(temperature):
+def test_matches_the_written_out_loss():
     gen = th.Generator().manual_seed(0)
     phi, mu = th.randn(32, 8, generator=gen), th.randn(32, 8, generator=gen)
-    loss, _ = contrastive_loss(phi, mu, temperature)
-    assert loss.item() == pytest.approx(reference_contrastive_loss(phi, mu, temperature), rel=1e-5)
+    loss, _ = contrastive_loss(phi, mu)
+    assert loss.item() == pytest.approx(reference_contrastive_loss(phi, mu), rel=1e-5)
+
+
+def test_the_logits_are_plain_inner_products():
+    """No temperature: the logits are <phi, mu> as given (scaling phi by 3 sharpens the loss
+    exactly as the written-out loss says)."""
+    assert list(inspect.signature(contrastive_loss).parameters) == ["phi", "mu"]
+    gen = th.Generator().manual_seed(2)
+    phi, mu = th.randn(32, 8, generator=gen), th.randn(32, 8, generator=gen)
+    sharper, _ = contrastive_loss(3.0 * phi, mu)
+    assert sharper.item() == pytest.approx(reference_contrastive_loss(3.0 * phi, mu), rel=1e-5)
+    assert sharper.item() != pytest.approx(contrastive_loss(phi, mu)[0].item(), rel=1e-3)
 
 
 def test_accuracy_counts_rows_whose_diagonal_wins():
@@ -64,7 +72,7 @@ def test_float32_and_stable_for_low_precision_and_large_logits():
     loss, _ = contrastive_loss(phi, mu)
     assert loss.dtype == th.float32
     assert th.isfinite(loss)
-    assert loss.item() == pytest.approx(reference_contrastive_loss(phi, mu, 1.0), rel=1e-3)
+    assert loss.item() == pytest.approx(reference_contrastive_loss(phi, mu), rel=1e-3)
 
 
 def test_gradients_reach_phi_and_mu():
@@ -116,27 +124,6 @@ def test_missing_keys_error_names_missing_and_available_keys():
     with pytest.raises(ValueError, match="at least one"):
         check_observation_keys(DICT_SPACE, (), "task_keys", "SomePolicy")
     assert check_observation_keys(DICT_SPACE, "state", "state_keys", "SomePolicy") == ("state",)
-
-
-def test_keys_extractor_reads_only_its_keys():
-    extractor = KeysExtractor(DICT_SPACE, ("state", "reference"))
-    assert extractor.features_dim == 7
-    obs = {
-        "state": th.tensor([[1.0, 2.0, 3.0]]),
-        "task": th.tensor([[4.0, 5.0]]),
-        "reference": th.tensor([[[6.0, 7.0], [8.0, 9.0]]]),
-    }
-    assert extractor(obs).tolist() == [[1.0, 2.0, 3.0, 6.0, 7.0, 8.0, 9.0]]
-    assert th.equal(extractor({**obs, "task": obs["task"] * 100}), extractor(obs))
-
-
-def test_keys_extractor_bad_input_is_a_clear_error():
-    with pytest.raises(ValueError, match=r"Dict observation space; got Box.*FlattenExtractor"):
-        KeysExtractor(spaces.Box(-1, 1, (3,)), ("state",))
-    with pytest.raises(ValueError, match=r"not in it: \['goal'\]\). Available keys: \['reference'"):
-        KeysExtractor(DICT_SPACE, ("goal",))
-    with pytest.raises(ValueError, match="at least one key"):
-        KeysExtractor(DICT_SPACE, ())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -216,34 +203,6 @@ def test_ensemble_mlp_members_are_independent_mlps():
         assert th.allclose(out[k], expected, atol=1e-6)
     assert th.allclose(net(x.expand(3, 6, 5)), out, atol=1e-6)
     assert not th.allclose(linears[0].weight[0], linears[0].weight[1])
-
-
-def test_block_columns_locate_keys_in_the_flat_input():
-    space = PointMassTasks().observation_space  # state 4, task 2, reference 2
-    obs = {key: th.as_tensor(space[key].sample())[None] for key in space.spaces}
-    keys = ("state", "reference")
-    flat = ObsKeys(space, keys)(obs)
-    assert block_columns(space, keys, ("state",)) == [0, 1, 2, 3]
-    assert block_columns(space, keys, ("reference",)) == [4, 5]
-    assert th.equal(flat[:, block_columns(space, keys, ("reference",))], obs["reference"])
-    every_key = ObsKeys(space)(obs)  # None: every key, in the space's order
-    assert th.equal(every_key[:, block_columns(space, None, ("task",))], obs["task"])
-    with pytest.raises(ValueError, match="some of the keys phi sees"):
-        block_columns(space, keys, ("task",))
-    with pytest.raises(ValueError, match="some of the keys phi sees"):
-        block_columns(space, keys, ())
-
-
-def test_block_phi_concatenates_a_network_of_some_columns():
-    th.manual_seed(0)
-    main, block = mlp(5, 3, [8]), mlp(2, 4, [8])
-    phi = BlockPhi(main, block, [1, 4])
-    x = th.randn(6, 5)
-    out = phi(x)
-    assert out.shape == (6, 7)
-    assert th.equal(out[:, :3], main(x)) and th.equal(out[:, 3:], block(x[:, [1, 4]]))
-    members = BlockPhi(ensemble_mlp(2, 5, 3, [8]), ensemble_mlp(2, 2, 4, [8]), [0, 2])
-    assert members(x).shape == (2, 6, 7)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,7 +14,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from toy_envs import SMALL, TOY_ENV_ID, PointMassTasks
 
-from sb3_repmt import CTRLSAC, CTRLPolicy, RepMTSAC
+from sb3_repmt import CTRLSAC, CTRLPolicy, RepMTPolicy, RepMTSAC
+from sb3_repmt.common.policies import RepresentationSACPolicy
 from sb3_repmt.ctrl_sac.policies import CTRLCritic
 
 
@@ -41,13 +42,32 @@ def test_one_liner_with_a_registered_env_id():
 
 def test_same_hyperparameter_names_as_repmt_sac():
     assert inspect.signature(CTRLSAC.__init__) == inspect.signature(RepMTSAC.__init__)
-    for name in ("feature_coef", "feature_steps", "td_updates_phi", "contrastive_temperature"):
+    for name in ("feature_coef", "feature_steps", "contrastive_members", "n_steps"):
         assert f":param {name}:" in CTRLSAC.__doc__
-    assert set(inspect.signature(CTRLPolicy.__init__).parameters) < set(
-        inspect.signature(
-            type(RepMTSAC("RepMTPolicy", PointMassTasks()).policy).__init__
-        ).parameters
+    # RepMT-SAC's policy adds the task keys to the arguments both policies share
+    assert set(inspect.signature(CTRLPolicy.__init__).parameters) == set(
+        inspect.signature(RepresentationSACPolicy.__init__).parameters
     )
+    assert "task_keys" in inspect.signature(RepMTPolicy.__init__).parameters
+    assert "task_keys" not in inspect.signature(CTRLPolicy.__init__).parameters
+
+
+def test_ctrl_policy_arguments_are_saved_and_loaded(tmp_path):
+    model = CTRLSAC(
+        "CTRLPolicy",
+        PointMassTasks(),
+        policy_kwargs=dict(SMALL, state_keys=["state", "task"], independent_phi=True),
+    )
+    model.save(tmp_path / "ctrl.zip")
+    loaded = CTRLSAC.load(tmp_path / "ctrl.zip")
+    assert loaded.policy.state_keys == ("state", "task") and loaded.critic.n_phi == 2
+    assert loaded.critic.phi_net[0].in_features == 4 + 2 + 2  # state, task and the action
+    obs, actions = batch_of_observations(), th.rand(8, 2) * 2 - 1
+    with th.no_grad():
+        for q, q_loaded in zip(
+            model.critic(obs, actions), loaded.critic(obs, actions), strict=True
+        ):
+            assert th.equal(q, q_loaded)
 
 
 def test_phi_and_mu_see_the_whole_observation():
@@ -96,42 +116,32 @@ def test_state_keys_select_what_phi_and_mu_see():
         )
 
 
-def test_actor_keys_select_what_the_actor_reads():
-    model = CTRLSAC(
-        "CTRLPolicy", PointMassTasks(), policy_kwargs=dict(SMALL, actor_keys=("state",))
-    )
-    assert model.actor.latent_pi[0].in_features == 4
-    env = PointMassTasks()
-    env.observation_space.seed(0)
-    sample = env.observation_space.sample()
-    obs, _ = model.policy.obs_to_tensor(sample)
-    changed, _ = model.policy.obs_to_tensor({**sample, "task": sample["task"] + 1.0})
-    with th.no_grad():
-        assert th.equal(
-            model.actor(obs, deterministic=True), model.actor(changed, deterministic=True)
-        )
+# One goal, five steps of 0.5 s: a short horizon learned in a few hundred updates (return <= 5).
+EASY_TASK = dict(goals=[(0.5, 0.5)], max_steps=5, dt=0.5)
 
 
+@pytest.mark.slow
 def test_learns_an_easy_task():
-    """One goal, 30-step episodes: after 2,000 steps the return clearly beats the untrained one."""
-    goals = [(0.5, 0.5)]
+    """After 800 steps (700 updates) the return clearly beats the untrained one (untrained
+    ~0.4-0.9 over seeds 0-4, trained ~3.7-4.1)."""
     model = CTRLSAC(
         "CTRLPolicy",
-        PointMassTasks(goals=goals, max_steps=30),
-        learning_rate=1e-3,
-        learning_starts=300,
-        batch_size=128,
-        policy_kwargs=dict(net_arch=[64, 64], feature_dim=32),
+        PointMassTasks(**EASY_TASK),
+        learning_rate=3e-3,
+        learning_starts=100,
+        batch_size=64,
+        gamma=0.8,
+        policy_kwargs=SMALL,
         seed=0,
     )
 
     def evaluate() -> float:
-        env = Monitor(PointMassTasks(goals=goals, max_steps=30))
+        env = Monitor(PointMassTasks(**EASY_TASK))
         env.reset(seed=123)
         return float(evaluate_policy(model, env, n_eval_episodes=10, deterministic=True)[0])
 
     untrained = evaluate()
-    model.learn(2_000)
+    model.learn(800)
     trained = evaluate()
-    assert trained > untrained + 5.0, (untrained, trained)
-    assert trained > 2 * untrained, (untrained, trained)
+    assert trained > untrained + 2.0, (untrained, trained)
+    assert trained > 3 * untrained, (untrained, trained)

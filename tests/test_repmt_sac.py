@@ -4,6 +4,7 @@ What they share with CTRLSAC (run, save/load, determinism, freeze, fine-tune) is
 test_representation_sac.py.
 """
 
+import inspect
 import math
 
 import numpy as np
@@ -12,11 +13,12 @@ import torch as th
 from gymnasium.wrappers import FlattenObservation
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.sac.policies import SACPolicy
 from toy_envs import SMALL, TOY_ENV_ID, PointMassTasks
 
 from sb3_repmt import RepMTPolicy, RepMTSAC
 from sb3_repmt.common.contrastive import contrastive_loss
-from sb3_repmt.common.networks import KeysExtractor
+from sb3_repmt.common.policies import RepresentationSACPolicy
 from sb3_repmt.repmt_sac.policies import RepMTCritic
 
 
@@ -192,243 +194,114 @@ def test_shared_phi_option(tmp_path):
     assert not RepMTSAC.load(tmp_path / "shared.zip").critic.independent_phi
 
 
-def test_phis_sharing_their_hidden_layers(tmp_path):
-    """``shared_phi_layers``: the twins' phis share their first layers, differ after them."""
-    layers = len(SMALL["net_arch"])
-    model = small_model(policy_kwargs={**SMALL, "shared_phi_layers": layers})
-    obs = batch_of_observations()
-    actions = th.rand(8, 2) * 2 - 1
-    critic = model.critic
-    shared = [m for m in critic.phi_net if isinstance(m, th.nn.Linear)]
-    assert len(shared) == layers  # every hidden layer is one network for both phis
-    q = critic(obs, actions)
-    q[1].sum().backward()  # critic 1 reaches the shared layers and only its own output member
-    assert all(m.weight.grad.abs().sum() > 0 for m in shared)
-    (member,) = [m for m in critic.phi_net if type(m).__name__ == "EnsembleLinear"]
-    assert member.weight.grad[0].abs().sum() == 0 and member.weight.grad[1].abs().sum() > 0
-    with th.no_grad():
-        phi = critic.phi(obs, actions)
-    assert phi.shape == (2, 8, SMALL["feature_dim"]) and not th.allclose(phi[0], phi[1])
-    model.learn(80)
-    model.save(tmp_path / "m.zip")
-    assert RepMTSAC.load(tmp_path / "m.zip").policy.shared_phi_layers == layers
-    for bad in (layers + 1, -1, 1.0):
-        with pytest.raises(ValueError, match="shared_phi_layers"):
-            small_model(policy_kwargs={**SMALL, "shared_phi_layers": bad})
-    with pytest.raises(ValueError, match="needs independent_phi=True"):
-        small_model(policy_kwargs={**SMALL, "shared_phi_layers": 1, "independent_phi": False})
-
-
-@pytest.mark.parametrize("independent_phi", [True, False])
-def test_phi_hidden_layer_norm_normalises_every_hidden_layer(independent_phi, tmp_path):
-    """``phi_hidden_layer_norm``: what each hidden activation of phi receives is normalised per
-    sample (mean 0, std 1 at initialisation); off (the default), it is not."""
-    obs, actions = batch_of_observations(), th.rand(8, 2) * 2 - 1
-
-    def activation_inputs(model: RepMTSAC) -> list[th.Tensor]:
-        seen: list[th.Tensor] = []
-        hooks = [
-            m.register_forward_hook(lambda _m, args, _out: seen.append(args[0].detach()))
-            for m in model.critic.phi_net
-            if isinstance(m, th.nn.ReLU)
+def test_each_head_has_one_hidden_layer_half_as_wide_as_phis_first():
+    model = small_model(policy_kwargs=dict(SMALL, net_arch=[32, 24]))
+    for head in model.critic.w_heads:
+        linears = [m for m in head.net if isinstance(m, th.nn.Linear)]
+        assert [(m.in_features, m.out_features) for m in linears] == [
+            (2, 16),  # the task (2) -> half of phi's first width
+            (16, SMALL["feature_dim"] + 1),  # -> w (d) and the bias b
         ]
-        with th.no_grad():
-            model.critic.phi(obs, actions)
-        for hook in hooks:
-            hook.remove()
-        return seen
-
-    kwargs = {**SMALL, "independent_phi": independent_phi}
-    on = small_model(policy_kwargs={**kwargs, "phi_hidden_layer_norm": True})
-    inputs = activation_inputs(on)
-    assert len(inputs) == len(SMALL["net_arch"])
-    for x in inputs:
-        assert th.allclose(x.mean(-1), th.zeros(()), atol=1e-5)
-        assert th.allclose(x.std(-1, unbiased=False), th.ones(()), atol=1e-3)
-    off = small_model(policy_kwargs=kwargs)
-    assert not any(
-        th.allclose(x.std(-1, unbiased=False), th.ones(())) for x in activation_inputs(off)
-    )
-    on.learn(80)
-    phi = [p.detach().clone() for p in on.critic.phi_net.parameters()]
-    on.fine_tune(PointMassTasks(), total_timesteps=100, learning_starts=20)
-    # the LayerNorms' affine maps are part of phi: frozen with it
-    assert all(th.equal(a, b) for a, b in zip(phi, on.critic.phi_net.parameters(), strict=True))
-    on.save(tmp_path / "ln.zip")
-    loaded = RepMTSAC.load(tmp_path / "ln.zip")
-    assert loaded.policy.phi_hidden_layer_norm and loaded.representation_frozen
-    with th.no_grad():
-        assert th.equal(loaded.critic.phi(obs, actions), on.critic.phi(obs, actions))
 
 
-def test_without_task_bias():
-    model = small_model(policy_kwargs=dict(SMALL, task_bias=False, w_arch=[8]))
-    head = model.critic.w_heads[0]
-    assert head.net[-1].out_features == SMALL["feature_dim"]
-    assert head.net[0].out_features == 8
-    obs = batch_of_observations()
-    with th.no_grad():
-        _, b = model.critic.w(obs)[0]
-        assert th.equal(b, th.zeros(8, 1))
-    model.learn(80)
-
-
-# ----------------------------------------------------------------------------------------------
-# unique_task_heads: the heads run once per distinct task of the batch
-# ----------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("policy_kwargs", [SMALL, dict(SMALL, state_block_dim=6)])
-def test_unique_task_heads_give_the_values_and_gradients_of_every_row(policy_kwargs):
-    on = small_model(policy_kwargs=policy_kwargs)
-    off = small_model(policy_kwargs=dict(policy_kwargs, unique_task_heads=False))
-    off.critic.load_state_dict(on.critic.state_dict())
+def test_heads_run_once_per_distinct_task_with_the_values_and_gradients_of_every_row():
+    """A batch of three tasks, each four times: the heads see 3 rows, and Q and the heads'
+    gradients are those of the heads run on every row."""
+    model = small_model()
     obs = batch_of_observations(12)
-    obs["task"] = obs["task"][th.tensor([0, 1, 2] * 4)]  # three tasks, each four times
+    obs["task"] = obs["task"][th.tensor([0, 1, 2] * 4)]
     actions = th.rand(12, 2) * 2 - 1
-    values, grads = [], []
-    for model in (on, off):
-        model.critic.zero_grad()
-        q = model.critic(obs, actions)
-        sum(q_i.square().sum() for q_i in q).backward()
-        values.append(th.cat(q, dim=1).detach())
-        grads.append([p.grad.clone() for p in model.critic.w_heads.parameters()])
-    assert th.allclose(values[0], values[1], atol=1e-6)
-    for g_on, g_off in zip(*grads, strict=True):
-        assert th.allclose(g_on, g_off, atol=1e-5)
-    assert g_on.abs().sum() > 0
-    assert on.policy.unique_task_heads and not off.policy.unique_task_heads
-
-
-def test_unique_task_heads_is_saved_and_old_models_load_with_it(tmp_path):
-    model = small_model(policy_kwargs=dict(SMALL, unique_task_heads=False))
-    model.save(tmp_path / "off.zip")
-    assert RepMTSAC.load(tmp_path / "off.zip").policy.unique_task_heads is False
-    data = RepMTSAC("RepMTPolicy", PointMassTasks()).policy._get_constructor_parameters()
-    data.pop("unique_task_heads")  # a model saved before the option existed
-    assert RepMTPolicy(**data).unique_task_heads is True
-
-
-# ----------------------------------------------------------------------------------------------
-# actor_keys: an actor that reads only some observation keys
-# ----------------------------------------------------------------------------------------------
-
-
-def deterministic_actions(model: RepMTSAC, obs: dict[str, th.Tensor]) -> th.Tensor:
-    with th.no_grad():
-        return model.actor(obs, deterministic=True)
-
-
-def test_actor_keys_give_an_actor_that_does_not_read_the_task(tmp_path):
-    obs = batch_of_observations()
-    other_task = {**obs, "task": obs["task"] + 1.0}
-    default = small_model()
-    assert not th.equal(
-        deterministic_actions(default, obs), deterministic_actions(default, other_task)
-    )
-
-    model = small_model(policy_kwargs=dict(SMALL, actor_keys=("state", "reference")))
-    assert model.actor.latent_pi[0].in_features == 4 + 2  # state + reference, no task
-    before = [p.detach().clone() for p in model.actor.parameters()]
-    model.learn(300)
-    assert any(not th.equal(a, p) for a, p in zip(before, model.actor.parameters(), strict=True))
-    actions = deterministic_actions(model, obs)
-    assert th.equal(actions, deterministic_actions(model, other_task))
-    # the critic still reads the task through its heads
-    q, q_task = model.critic(obs, actions), model.critic(other_task, actions)
-    assert not th.equal(q[0], q_task[0])
-
-    model.save(tmp_path / "actor_keys.zip")
-    loaded = RepMTSAC.load(tmp_path / "actor_keys.zip")
-    assert loaded.policy.actor_keys == ("state", "reference")
-    assert th.equal(deterministic_actions(loaded, obs), actions)
-
-
-def test_actor_keys_bad_options_are_clear_errors():
-    with pytest.raises(ValueError, match=r"\['goal'\].*actor_keys"):
-        small_model(policy_kwargs=dict(SMALL, actor_keys=("state", "goal")))
-    with pytest.raises(ValueError, match="not both"):
-        small_model(
-            policy_kwargs=dict(SMALL, actor_keys=("state",), features_extractor_class=KeysExtractor)
-        )
-
-
-# ----------------------------------------------------------------------------------------------
-# state_block_dim: a second phi block of the state alone, weighed by heads of task + reference
-# ----------------------------------------------------------------------------------------------
-
-BLOCK = dict(SMALL, state_block_dim=6)  # 10 features of (state, reference, a), 6 of (state, a)
-
-
-def test_state_block_sees_only_the_state_and_its_heads_the_reference():
-    model = small_model(policy_kwargs=BLOCK)
     critic = model.critic
-    obs = batch_of_observations()
-    actions = th.rand(8, 2) * 2 - 1
-    other_reference = {**obs, "reference": obs["reference"] + 1.0}
-    other_state = {**obs, "state": obs["state"] + 1.0}
-    main, block = slice(0, 10), slice(10, 16)
-    with th.no_grad():
-        phi = critic.phi(obs, actions)
-        assert phi.shape == (2, 8, 16)
-        # each block LayerNorm'd on its own
-        assert th.allclose(phi[..., main].mean(dim=2), th.zeros(2, 8), atol=1e-5)
-        assert th.allclose(phi[..., block].mean(dim=2), th.zeros(2, 8), atol=1e-5)
-        phi_ref = critic.phi(other_reference, actions)
-        assert th.equal(phi_ref[..., block], phi[..., block])
-        assert not th.allclose(phi_ref[..., main], phi[..., main])
-        phi_state = critic.phi(other_state, actions)
-        assert not th.allclose(phi_state[..., block], phi[..., block])
-        phi_action = critic.phi(obs, -actions)
-        assert not th.allclose(phi_action[..., block], phi[..., block])
-        for (w, b), (w_ref, b_ref) in zip(critic.w(obs), critic.w(other_reference), strict=True):
-            assert th.equal(w[:, main], w_ref[:, main]) and th.equal(b, b_ref)
-            assert not th.allclose(w[:, block], w_ref[:, block])
-        # Q_i = <phi_i, [w_i(task), w_s,i(task, reference)]> + b_i(task)
-        for i, (q_i, head) in enumerate(zip(critic(obs, actions), critic.w_heads, strict=True)):
-            out = head.main.net(obs["task"])
-            w_s = head.block.net(th.cat([obs["task"], obs["reference"]], dim=1))
-            expected = (phi[i, :, main] * out[:, :-1]).sum(1) + (phi[i, :, block] * w_s).sum(1)
-            assert th.allclose(q_i[:, 0], expected + out[:, -1], atol=1e-6)
+    rows_seen = []
+    hooks = [
+        head.net.register_forward_hook(lambda _m, args, _out: rows_seen.append(len(args[0])))
+        for head in critic.w_heads
+    ]
+    critic.zero_grad()
+    q = critic(obs, actions)
+    for hook in hooks:
+        hook.remove()
+    assert rows_seen == [3, 3]
+    sum(q_i.square().sum() for q_i in q).backward()
+    grads = [p.grad.clone() for p in critic.w_heads.parameters()]
+
+    critic.zero_grad()
+    phi = critic.phi(obs, actions)
+    tau = critic.task_input(obs)
+    reference = []
+    for i, head in enumerate(critic.w_heads):
+        out = head.net(tau)  # every row, no deduplication
+        reference.append((phi[i] * out[:, :-1]).sum(dim=1, keepdim=True) + out[:, -1:])
+    sum(q_i.square().sum() for q_i in reference).backward()
+    assert th.allclose(th.cat(q, dim=1), th.cat(reference, dim=1).detach(), atol=1e-6)
+    for g, g_reference in zip(grads, critic.w_heads.parameters(), strict=True):
+        assert th.allclose(g, g_reference.grad, atol=1e-5)
+    assert all(g.abs().sum() > 0 for g in grads)
 
 
-def test_state_block_trains_and_stays_frozen_through_fine_tuning_save_and_load(tmp_path):
-    model = small_model(policy_kwargs=BLOCK)
-    model.learn(120)
-    model.save(tmp_path / "pretrained.zip")
-    loaded = RepMTSAC.load(tmp_path / "pretrained.zip", env=PointMassTasks())
-    assert loaded.policy.state_block_dim == 6
-    assert loaded.policy.state_block_keys == ("state",)
-    assert loaded.policy.state_block_task_keys == ("task", "reference")
-    before, after = model.policy.state_dict(), loaded.policy.state_dict()
-    assert all(th.equal(before[key], after[key]) for key in before)
-    phi = [p.detach().clone() for p in loaded.critic.phi_net.state_dict().values()]
-    heads = [p.detach().clone() for p in loaded.critic.w_heads.parameters()]
-    loaded.fine_tune(PointMassTasks(goals=[(0.3, -0.3)]), 150, learning_starts=50)
-    after = list(loaded.critic.phi_net.state_dict().values())
-    assert all(th.equal(a, b) for a, b in zip(phi, after, strict=True))
-    trained = loaded.critic.w_heads.parameters()
-    assert not all(th.equal(a, b) for a, b in zip(heads, trained, strict=True))
-    loaded.save(tmp_path / "finetuned.zip")
-    again = RepMTSAC.load(tmp_path / "finetuned.zip")
-    assert all(
-        th.equal(a, b) for a, b in zip(phi, again.critic.phi_net.state_dict().values(), strict=True)
+# ----------------------------------------------------------------------------------------------
+# policy_kwargs: SAC's policy arguments, plus the keys, the feature size and independent_phi
+# ----------------------------------------------------------------------------------------------
+
+OWN_POLICY_ARGUMENTS = {"state_keys", "task_keys", "feature_dim", "independent_phi"}
+
+
+def test_policy_arguments_are_sacs_and_four_of_its_own():
+    sac = set(inspect.signature(SACPolicy.__init__).parameters)
+    base = set(inspect.signature(RepresentationSACPolicy.__init__).parameters)
+    assert base == (sac - {"share_features_extractor"}) | (OWN_POLICY_ARGUMENTS - {"task_keys"})
+    own = inspect.signature(RepMTPolicy.__init__).parameters
+    assert {name for name in own if name not in ("self", "args", "kwargs")} == {
+        "state_keys",
+        "task_keys",
+        "independent_phi",
+    }
+    assert (own["state_keys"].default, own["task_keys"].default) == (
+        ("state", "reference"),
+        ("task",),
     )
+    assert own["independent_phi"].default is True  # the base class's (CTRL-SAC's) is False
+    # every argument of the base class reaches it through **kwargs
+    model = small_model(
+        policy_kwargs=dict(
+            SMALL,
+            n_critics=3,
+            log_std_init=-1.0,
+            activation_fn=th.nn.Tanh,
+            optimizer_kwargs={"eps": 1e-5},
+        )
+    )
+    assert len(model.critic.w_heads) == 3 and model.critic.n_phi == 3
+    assert any(isinstance(m, th.nn.Tanh) for m in model.critic.phi_net)
+    assert model.representation_optimizer.defaults["eps"] == 1e-5
 
 
-def test_state_block_bad_options_are_clear_errors():
-    with pytest.raises(ValueError, match=r"state_block_dim.*between 0 and 15"):
-        small_model(policy_kwargs=dict(SMALL, state_block_dim=16))
-    with pytest.raises(ValueError, match="state_block_dim"):
-        small_model(policy_kwargs=dict(SMALL, state_block_dim=-1))
-    with pytest.raises(ValueError, match=r"state_block_keys.*some of the observation keys"):
-        small_model(policy_kwargs=dict(BLOCK, state_block_keys=("task",)))
-    with pytest.raises(ValueError, match="state_block_task_keys"):
-        small_model(policy_kwargs=dict(BLOCK, state_block_task_keys=("goal",)))
-    model = small_model(policy_kwargs=BLOCK)
-    model.learn(80)
-    with pytest.raises(ValueError, match="closed-form head fit needs one linear output layer"):
-        model.fit_task_heads()
+def test_policy_arguments_are_saved_and_loaded(tmp_path):
+    kwargs = dict(
+        SMALL, state_keys=["state"], task_keys=["task", "reference"], independent_phi=False
+    )
+    model = small_model(policy_kwargs=kwargs)
+    saved = model.policy._get_constructor_parameters()
+    assert {name: saved[name] for name in OWN_POLICY_ARGUMENTS} == {
+        "state_keys": ("state",),
+        "task_keys": ("task", "reference"),
+        "feature_dim": SMALL["feature_dim"],
+        "independent_phi": False,
+    }
+    assert "share_features_extractor" not in saved
+    model.save(tmp_path / "m.zip")
+    loaded = RepMTSAC.load(tmp_path / "m.zip")
+    assert loaded.policy.state_keys == ("state",)
+    assert loaded.policy.task_keys == ("task", "reference")
+    assert loaded.critic.task_input.output_dim == 4 and loaded.critic.n_phi == 1
+    obs, actions = batch_of_observations(), th.rand(8, 2) * 2 - 1
+    with th.no_grad():
+        for q, q_loaded in zip(
+            model.critic(obs, actions), loaded.critic(obs, actions), strict=True
+        ):
+            assert th.equal(q, q_loaded)
+    policy = type(model.policy)(**saved)  # the saved parameters rebuild the same networks
+    assert policy.state_dict().keys() == model.policy.state_dict().keys()
 
 
 def test_mu_is_bounded():
@@ -501,31 +374,38 @@ def test_contrastive_loss_is_log_batch_size_at_init_and_falls_with_training():
 # ----------------------------------------------------------------------------------------------
 
 
-def evaluate(model, goals, episodes: int = 10) -> float:
-    env = Monitor(PointMassTasks(goals=goals, max_steps=30))
+# One goal, five steps of 0.5 s: a short horizon that SAC-style learning gets in a few hundred
+# updates (the return is at most 5).
+EASY_TASK = dict(goals=[(0.5, 0.5)], max_steps=5, dt=0.5)
+
+
+def evaluate(model, episodes: int = 10) -> float:
+    env = Monitor(PointMassTasks(**EASY_TASK))
     env.reset(seed=123)
     mean_return, _ = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True)
     return float(mean_return)
 
 
+@pytest.mark.slow
 def test_learns_an_easy_task():
-    """One goal, 30-step episodes: after 2,500 steps the return clearly beats the untrained one.
+    """After 800 steps (700 updates) the return clearly beats the untrained one.
 
-    Untrained, the deterministic policy barely moves (return ~4-5 of at most 30); trained runs
-    reach ~15-20. Broken learning (actor, critic or target) stays near the untrained return.
+    Untrained, the deterministic policy barely moves (return ~0.4-0.9 of at most 5 over seeds
+    0-4); trained runs reach ~3.7-4.2. Broken learning (actor, critic or target) stays near the
+    untrained return.
     """
-    goals = [(0.5, 0.5)]
     model = RepMTSAC(
         "RepMTPolicy",
-        PointMassTasks(goals=goals, max_steps=30),
-        learning_rate=1e-3,
-        learning_starts=300,
-        batch_size=128,
-        policy_kwargs=dict(net_arch=[64, 64], feature_dim=32),
+        PointMassTasks(**EASY_TASK),
+        learning_rate=3e-3,
+        learning_starts=100,
+        batch_size=64,
+        gamma=0.8,
+        policy_kwargs=SMALL,
         seed=0,
     )
-    untrained = evaluate(model, goals)
-    model.learn(2_500)
-    trained = evaluate(model, goals)
-    assert trained > untrained + 5.0, (untrained, trained)
-    assert trained > 2 * untrained, (untrained, trained)
+    untrained = evaluate(model)
+    model.learn(800)
+    trained = evaluate(model)
+    assert trained > untrained + 2.0, (untrained, trained)
+    assert trained > 3 * untrained, (untrained, trained)

@@ -1,9 +1,10 @@
 """Behaviour RepMTSAC and CTRLSAC share (sb3_repmt/common/representation_sac.py).
 
-Mirrors SB3's own algorithm tests (run, save/load, determinism), plus the frozen representation,
-fine-tuning, the training-step options and the logged values.
+Mirrors SB3's own algorithm tests (run, save/load, determinism), plus SAC's parameters, the
+frozen representation, fine-tuning, the training step and the logged values.
 """
 
+import inspect
 import json
 import os
 import re
@@ -12,11 +13,13 @@ import zipfile
 import numpy as np
 import pytest
 import torch as th
-from gymnasium.wrappers import TimeLimit
+from gymnasium.wrappers import FlattenObservation, TimeLimit
 from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import NStepReplayBuffer
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.noise import NormalActionNoise
 from toy_envs import SMALL, PointMassTasks
 
 from sb3_repmt import CTRLSAC, RepMTSAC
@@ -71,6 +74,138 @@ def sample_observations(n: int = 16, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 # ----------------------------------------------------------------------------------------------
+# SAC's parameters, and the algorithms' own
+# ----------------------------------------------------------------------------------------------
+
+SAC_PARAMETERS = [name for name in inspect.signature(SAC.__init__).parameters if name != "self"]
+OWN_PARAMETERS = ["feature_coef", "feature_steps", "contrastive_members"]
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_every_sac_parameter_is_accepted_with_sacs_default_and_at_most_six_are_added(algo):
+    parameters = inspect.signature(algo.__init__).parameters
+    names = [name for name in parameters if name != "self"]
+    assert set(SAC_PARAMETERS) <= set(names)
+    added = [name for name in names if name not in SAC_PARAMETERS]
+    assert len(added) <= 6
+    assert added == OWN_PARAMETERS  # (a new one is an API change: add it here)
+    # in SAC's order, so that positional arguments mean what they mean for SAC
+    assert [name for name in names if name in SAC_PARAMETERS] == SAC_PARAMETERS
+    sac = inspect.signature(SAC.__init__).parameters
+    for name in SAC_PARAMETERS:
+        if name not in ("policy", "env"):  # optional here: Algo("EnvId-v0")
+            assert parameters[name].default == sac[name].default, name
+    for name in (*SAC_PARAMETERS, *OWN_PARAMETERS):
+        if not name.startswith("_"):
+            assert f":param {name}:" in algo.__doc__, name
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_sacs_parameters_reach_the_model_as_they_reach_sac(algo, tmp_path):
+    noise = NormalActionNoise(np.zeros(2), 0.1 * np.ones(2))
+    kwargs = dict(
+        learning_rate=1e-3,
+        buffer_size=2_000,
+        learning_starts=20,
+        batch_size=16,
+        tau=0.02,
+        gamma=0.9,
+        train_freq=(2, "step"),
+        gradient_steps=3,
+        action_noise=noise,
+        replay_buffer_kwargs={"handle_timeout_termination": False},
+        ent_coef=0.05,
+        target_update_interval=2,
+        target_entropy=-1.5,
+        use_sde=True,
+        sde_sample_freq=4,
+        use_sde_at_warmup=True,
+        stats_window_size=7,
+        tensorboard_log=str(tmp_path),
+        verbose=0,
+        seed=3,
+        device="cpu",
+    )
+    ours = algo("MultiInputPolicy", PointMassTasks(), policy_kwargs=SMALL, **kwargs)
+    sac = SAC("MultiInputPolicy", PointMassTasks(), **kwargs)
+    attributes = {"stats_window_size": "_stats_window_size"}  # (SB3's attribute names)
+    for name in ["train_freq", "replay_buffer_class", "action_noise", "target_entropy"] + [
+        name for name in kwargs if name not in ("train_freq", "device", "replay_buffer_kwargs")
+    ]:
+        name = attributes.get(name, name)
+        assert getattr(ours, name) == getattr(sac, name), name
+    assert ours.device == sac.device == th.device("cpu")
+    assert not ours.replay_buffer.handle_timeout_termination
+    assert ours.actor.use_sde
+    assert float(ours.ent_coef_tensor) == pytest.approx(0.05) and ours.ent_coef_optimizer is None
+    ours.learn(40)
+    assert ours._n_updates == 3 * (40 - 20) // 2  # gradient_steps per train_freq after the warm-up
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="library bug: n_steps > 1 with a Dict observation space reaches SB3's assertion "
+    "'N-step returns are not supported for Dict observation spaces yet'; "
+    "sb3_repmt.common.buffers.DictNStepReplayBuffer is not wired in",
+)
+def test_n_steps_on_dict_observations(algo):
+    model = make_model(algo, n_steps=3, gamma=0.9)
+    model.learn(100)
+    assert model._n_updates > 0
+    assert model.replay_buffer.n_steps == 3
+
+
+def test_n_steps_on_box_observations():
+    """n_steps=3 sets up SB3's n-step buffer, and the model learns from its samples (the use of
+    each sample's discount gamma^m: test_buffers.py)."""
+    env = FlattenObservation(PointMassTasks())
+    model = CTRLSAC(
+        "MlpPolicy",
+        env,
+        n_steps=3,
+        gamma=0.9,
+        learning_starts=50,
+        batch_size=32,
+        policy_kwargs=SMALL,
+        seed=0,
+    )
+    assert model.n_steps == 3
+    assert isinstance(model.replay_buffer, NStepReplayBuffer) and model.replay_buffer.n_steps == 3
+    critic = snapshot(model.critic)
+    model.learn(120)
+    assert model._n_updates == 120 - 50 and not unchanged(model.critic, critic)
+    discounts = model.replay_buffer.sample(256).discounts.numpy().ravel()
+    m = np.log(discounts) / np.log(0.9)  # the number of rewards each sample sums
+    assert np.allclose(m, np.round(m), atol=1e-4) and set(np.round(m)) <= {1, 2, 3}
+    assert (np.round(m) == 3).mean() > 0.5  # most windows end neither an episode nor the data
+
+
+# (a removed option, a value): the lean API refuses them like any unknown argument.
+REMOVED_OPTIONS = [
+    ("td_updates_phi", False),
+    ("contrastive_temperature", 0.5),
+    ("temperature", 0.5),
+    ("q_target_bounds", (0.0, 10.0)),
+    ("actor_loss", "awac"),
+    ("awac_temperature", 1.0),
+    ("awac_advantage", "target"),
+    ("max_grad_norm", 10.0),
+    ("policy_delay", 2),
+    ("feature_interval", 2),
+    ("actor_learning_rate", 1e-4),
+]
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("name, value", REMOVED_OPTIONS)
+def test_removed_constructor_options_are_unknown_arguments(algo, name, value):
+    with pytest.raises(TypeError, match=rf"unexpected keyword argument '{name}'"):
+        make_model(algo, **{name: value})
+
+
+# ----------------------------------------------------------------------------------------------
 # test_run (as SB3)
 # ----------------------------------------------------------------------------------------------
 
@@ -79,7 +214,7 @@ def sample_observations(n: int = 16, seed: int = 0) -> dict[str, np.ndarray]:
 @pytest.mark.parametrize("ent_coef", ["auto", 0.01, "auto_0.1"])
 def test_run_ent_coef(algo, ent_coef):
     model = make_model(algo, ent_coef=ent_coef)
-    model.learn(total_timesteps=150)
+    model.learn(total_timesteps=70)
     assert model._n_updates > 0
 
 
@@ -89,8 +224,9 @@ def test_run_ent_coef(algo, ent_coef):
     [(4, 2), ((1, "episode"), -1), ((2, "step"), 1)],
 )
 def test_run_train_freq(algo, train_freq, gradient_steps):
-    model = make_model(algo, train_freq=train_freq, gradient_steps=gradient_steps)
-    model.learn(total_timesteps=150)
+    env = PointMassTasks(max_steps=20)  # episodes end at 20, 40, 60 steps
+    model = make_model(algo, env, train_freq=train_freq, gradient_steps=gradient_steps)
+    model.learn(total_timesteps=70)
     assert model._n_updates > 0
 
 
@@ -98,17 +234,17 @@ def test_run_train_freq(algo, train_freq, gradient_steps):
 def test_run_n_envs(algo):
     env = make_vec_env(PointMassTasks, n_envs=2, seed=0)
     model = make_model(algo, env, train_freq=2, gradient_steps=2)
-    model.learn(total_timesteps=200)
-    assert model.num_timesteps == 200
+    model.learn(total_timesteps=120)
+    assert model.num_timesteps == 120
     assert model._n_updates > 0
 
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_learning_starts(algo):
-    model = make_model(algo, learning_starts=200)
-    model.learn(total_timesteps=150)
+    model = make_model(algo, learning_starts=100)
+    model.learn(total_timesteps=80)
     assert model._n_updates == 0
-    model.learn(total_timesteps=100, reset_num_timesteps=False)
+    model.learn(total_timesteps=40, reset_num_timesteps=False)
     assert model._n_updates > 0
 
 
@@ -117,10 +253,10 @@ def test_callbacks_progress_bar_tensorboard(algo, tmp_path):
     model = make_model(algo, tensorboard_log=str(tmp_path / "tb"))
     eval_env = TimeLimit(PointMassTasks(max_steps=10), 10)
     callbacks = [
-        EvalCallback(eval_env, eval_freq=60, n_eval_episodes=2, log_path=str(tmp_path / "eval")),
-        CheckpointCallback(save_freq=100, save_path=str(tmp_path / "ckpt")),
+        EvalCallback(eval_env, eval_freq=50, n_eval_episodes=2, log_path=str(tmp_path / "eval")),
+        CheckpointCallback(save_freq=80, save_path=str(tmp_path / "ckpt")),
     ]
-    model.learn(total_timesteps=120, callback=callbacks, progress_bar=True)
+    model.learn(total_timesteps=100, callback=callbacks, progress_bar=True)
     assert (tmp_path / "eval" / "evaluations.npz").exists()
     assert list((tmp_path / "ckpt").glob("*.zip"))
     runs = os.listdir(tmp_path / "tb")
@@ -130,20 +266,40 @@ def test_callbacks_progress_bar_tensorboard(algo, tmp_path):
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_logged_values(algo, tmp_path):
-    model = make_model(algo)
+    model = make_model(algo, PointMassTasks(max_steps=20))  # logs at every episode's end
     model.set_logger(configure(str(tmp_path), ["csv"]))
-    model.learn(total_timesteps=150, log_interval=1)
+    model.learn(total_timesteps=70, log_interval=1)
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
     for key in [
         "train/feature_loss",
         "train/feature_accuracy",
         "train/phi_spread",
         "train/critic_loss",
+        "train/q_target_max",
+        "train/q_pi",
+        "train/policy_std",
         "train/actor_loss",
         "train/ent_coef",
         "train/ent_coef_loss",
     ]:
         assert key in header
+    # the removed options' logs are gone
+    assert not [key for key in header if "grad_norm" in key or "q_target_clipped" in key]
+
+
+def test_q_target_max_is_the_largest_td_target_of_the_batch():
+    """Nothing bounds the TD targets: a target critic that overestimates wildly (every next Q
+    about 1e3) shows in the logged maximum."""
+    model = make_model(RepMTSAC, gamma=0.9, ent_coef=0.0)
+    model.learn(total_timesteps=60)
+    with th.no_grad():
+        for head in model.critic_target.w_heads:
+            head.net[-1].bias.fill_(1e3)
+    model.set_logger(configure(None, []))
+    model.train(gradient_steps=1, batch_size=16)
+    logged = model.logger.name_to_value
+    assert 0.9 * 1e3 - 50 < logged["train/q_target_max"] < 0.9 * 1e3 + 50
+    assert logged["train/policy_std"] > 0
 
 
 NAN, INF = float("nan"), float("inf")
@@ -151,19 +307,9 @@ NAN, INF = float("nan"), float("inf")
 # (hyperparameter, a value it refuses): every class of bad input of the constructor.
 BAD_HYPERPARAMETERS = [
     # finite floats, in range
-    ("contrastive_temperature", NAN),
-    ("contrastive_temperature", INF),
-    ("contrastive_temperature", 0.0),
-    ("contrastive_temperature", -1.0),
     ("feature_coef", NAN),
     ("feature_coef", INF),
     ("feature_coef", -0.5),
-    ("awac_temperature", NAN),
-    ("awac_temperature", 0.0),
-    ("awac_advantage", "mc"),
-    ("max_grad_norm", 0.0),
-    ("max_grad_norm", -1.0),
-    ("max_grad_norm", NAN),
     ("tau", -0.1),
     ("tau", 1.5),
     ("tau", NAN),
@@ -196,128 +342,14 @@ BAD_HYPERPARAMETERS = [
     ("train_freq", 1.5),
     ("train_freq", (0, "step")),
     ("train_freq", (1, "epoch")),
+    ("n_steps", 0),
+    ("n_steps", 3.0),
     ("target_update_interval", 0),
-    ("policy_delay", 0),
-    ("policy_delay", 2.0),
-    ("feature_interval", 0),
-    ("feature_interval", 1.5),
     ("sde_sample_freq", -2),
     ("stats_window_size", 0),
-    # choices and ranges
-    ("actor_loss", "ppo"),
+    # choices
     ("contrastive_members", "two"),
-    ("q_target_bounds", (1.0, 0.0)),
-    ("q_target_bounds", (NAN, 1.0)),
-    ("q_target_bounds", "tight"),
 ]
-
-
-@pytest.mark.parametrize("algo", ALGOS)
-def test_max_grad_norm_clips_what_each_optimizer_steps_with(algo):
-    """Every optimizer steps with gradients of norm <= max_grad_norm, and the norms before
-    clipping (above it here: the bound is tiny) are logged; without the option they are larger."""
-
-    def step_norms(model):
-        norms = {}
-        for name, optimizer in (
-            ("critic", model.critic.optimizer),
-            ("representation", model.representation_optimizer),
-            ("actor", model.actor.optimizer),
-        ):
-            original = optimizer.step
-
-            def step(*args, _name=name, _opt=optimizer, _original=original, **kwargs):
-                grads = [
-                    p.grad for g in _opt.param_groups for p in g["params"] if p.grad is not None
-                ]
-                norms.setdefault(_name, []).append(
-                    th.linalg.vector_norm(
-                        th.stack([th.linalg.vector_norm(g) for g in grads])
-                    ).item()
-                )
-                return _original(*args, **kwargs)
-
-            optimizer.step = step
-        model.learn(120)
-        return norms
-
-    bound = 1e-3
-    clipped_model = make_model(algo, max_grad_norm=bound)
-    clipped = step_norms(clipped_model)
-    free = step_norms(make_model(algo))
-    for name in ("critic", "representation", "actor"):
-        assert clipped[name] and max(clipped[name]) <= bound * (1 + 1e-4), name
-        assert max(free[name]) > 10 * bound, name
-    clipped_model.train(gradient_steps=1, batch_size=32)
-    for name in ("critic", "representation", "actor"):
-        assert clipped_model.logger.name_to_value[f"train/grad_norm_{name}"] > bound, name
-
-
-@pytest.mark.parametrize("algo", ALGOS)
-def test_policy_delay_updates_the_actor_once_every_k_critic_steps(algo, tmp_path):
-    """policy_delay=3: the critic and phi/mu step at every gradient step, the actor and alpha at
-    every third (counted across train() calls); the setting survives save and load."""
-    model = make_model(algo, policy_delay=3)
-    model.learn(60)  # fills the buffer past learning_starts
-    counts = {"critic": 0, "representation": 0, "actor": 0, "ent_coef": 0}
-    optimizers = {
-        "critic": model.critic.optimizer,
-        "representation": model.representation_optimizer,
-        "actor": model.actor.optimizer,
-        "ent_coef": model.ent_coef_optimizer,
-    }
-    for name, optimizer in optimizers.items():
-        original = optimizer.step
-
-        def step(*args, _name=name, _original=original, **kwargs):
-            counts[_name] += 1
-            return _original(*args, **kwargs)
-
-        optimizer.step = step
-    start = model._n_updates
-    for _ in range(4):
-        model.train(gradient_steps=3, batch_size=32)
-    assert counts["critic"] == counts["representation"] == 12
-    assert counts["actor"] == counts["ent_coef"] == 4
-    assert model._n_updates == start + 12
-    actor_before = snapshot(model.actor)
-    # one gradient step off the actor's turn: the actor does not move, the critic does
-    model._n_updates = 3 * (model._n_updates // 3) + 1
-    critic_before = snapshot(model.critic)
-    model.train(gradient_steps=1, batch_size=32)
-    assert unchanged(model.actor, actor_before) and not unchanged(model.critic, critic_before)
-    model.save(tmp_path / "model.zip")
-    assert algo.load(tmp_path / "model.zip").policy_delay == 3
-
-
-@pytest.mark.parametrize("algo", ALGOS)
-def test_feature_interval_fits_the_contrastive_loss_once_every_k_steps(algo, tmp_path):
-    """feature_interval=2: mu moves and the contrastive loss is fitted at every second gradient
-    step (counted across train() calls), phi and the heads at every step; the phis take their
-    contrastive turns in order over those steps; the setting survives save and load."""
-    model = make_model(algo, feature_interval=2)
-    model.learn(60)  # fills the buffer past learning_starts
-    moved = []
-    members = []
-    original = model._contrastive_member
-
-    def member(update, _original=original):
-        members.append(_original(update))
-        return members[-1]
-
-    model._contrastive_member = member
-    model._n_updates = 0
-    for _ in range(6):
-        mu_before, phi_before = snapshot(model.mu), snapshot(model.critic.phi_net)
-        model.train(gradient_steps=1, batch_size=32)
-        assert not unchanged(model.critic.phi_net, phi_before)
-        moved.append(not unchanged(model.mu, mu_before))
-    assert moved == [True, False, True, False, True, False]
-    if model.critic.n_phi > 1 and model.contrastive_members == "one":
-        # the next phi's turn at each contrastive step, not the same phi every time
-        assert members[0] != members[2] and members[2] != members[4]
-    model.save(tmp_path / "model.zip")
-    assert algo.load(tmp_path / "model.zip").feature_interval == 2
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -331,24 +363,16 @@ def test_bad_hyperparameters_are_refused_at_construction(algo, name, value):
 
 def test_bad_hyperparameter_messages_name_the_value_and_the_range():
     cases = [
-        (
-            {"contrastive_temperature": NAN},
-            "contrastive_temperature must be a finite number > 0, got nan",
-        ),
         ({"feature_coef": INF}, "feature_coef must be a finite number >= 0, got inf"),
         ({"feature_steps": 1.5}, "feature_steps must be an integer >= 0, got 1.5"),
         ({"batch_size": 0}, "batch_size must be an integer >= 1, got 0"),
         ({"tau": 2.0}, "tau must be a finite number in [0, 1], got 2.0"),
         ({"gradient_steps": 0}, "gradient_steps must be an integer >= 1 or -1, got 0"),
+        ({"contrastive_members": "two"}, "contrastive_members must be one of ['all', 'one']"),
     ]
     for kwargs, expected in cases:
         with pytest.raises(ValueError, match=re.escape(expected)):
             make_model(RepMTSAC, **kwargs)
-
-
-def test_auto_q_target_bounds_need_gamma_below_one():
-    with pytest.raises(ValueError, match=r"q_target_bounds='auto'.*gamma < 1, got gamma=1.0"):
-        make_model(RepMTSAC, q_target_bounds="auto", gamma=1.0)
 
 
 BAD_POLICY_KWARGS = [
@@ -363,7 +387,6 @@ BAD_POLICY_KWARGS = [
     ("net_arch", "big"),
     ("net_arch", {"pi": [32]}),
     ("net_arch", {"pi": [32], "qf": [-1]}),
-    ("mu_arch", [0]),
     ("log_std_init", NAN),
     ("clip_mean", INF),
 ]
@@ -377,9 +400,17 @@ def test_bad_policy_kwargs_are_refused_at_construction(algo, name, value):
         make_model(algo, policy_kwargs={**SMALL, name: value})
 
 
-def test_bad_w_arch_is_refused():
-    with pytest.raises(ValueError, match=r"RepMTPolicy: policy_kwargs\['w_arch'\] must"):
-        make_model(RepMTSAC, policy_kwargs={**SMALL, "w_arch": [16, 0]})
+@pytest.mark.parametrize("algo", ALGOS)
+def test_removed_policy_kwargs_are_refused_at_construction(algo):
+    # an unknown key is the policy's TypeError; a key 0.1 had, at another value than its 0.1
+    # default, names the option (sb3_repmt.common.compat)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'no_such_option'"):
+        make_model(algo, policy_kwargs={**SMALL, "no_such_option": 1})
+    for name, value in [("state_block_dim", 6), ("actor_keys", ("state",)), ("mu_arch", [8])]:
+        with pytest.raises(
+            ValueError, match=rf"policy_kwargs\['{name}'\]={re.escape(repr(value))}"
+        ):
+            make_model(algo, policy_kwargs={**SMALL, name: value})
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -391,14 +422,12 @@ def test_numpy_and_edge_values_are_accepted(algo):
         learning_starts=np.int64(50),
         feature_steps=np.int64(2),
         feature_coef=np.float32(0.5),
-        contrastive_temperature=np.float64(0.5),
         tau=1.0,
         gamma=0.0,
         train_freq=[np.int64(2), "step"],  # a yaml list
         gradient_steps=-1,
         ent_coef="auto_0.5",
         target_entropy=np.float32(-1.0),
-        q_target_bounds=(-INF, 1e6),
         policy_kwargs={**SMALL, "feature_dim": np.int64(8), "net_arch": (16,), "n_critics": 3},
     )
     assert type(model.batch_size) is int and model.feature_steps == 2
@@ -416,7 +445,7 @@ def test_numpy_and_edge_values_are_accepted(algo):
 @pytest.mark.parametrize("algo", ALGOS)
 def test_save_load(algo, tmp_path):
     model = make_model(algo)
-    model.learn(total_timesteps=150)
+    model.learn(total_timesteps=80)
     obs = sample_observations()
     actions, _ = model.predict(obs, deterministic=True)
     params = model.get_parameters()
@@ -434,8 +463,57 @@ def test_save_load(algo, tmp_path):
 
     # set_env, then training goes on with the restored optimizer states.
     loaded.set_env(PointMassTasks())
-    loaded.learn(total_timesteps=60, reset_num_timesteps=False)
+    loaded.learn(total_timesteps=40, reset_num_timesteps=False)
     assert loaded._n_updates > model._n_updates
+
+
+def critic_values(model, obs: dict[str, np.ndarray], actions: np.ndarray) -> th.Tensor:
+    obs_tensor, _ = model.policy.obs_to_tensor(obs)
+    with th.no_grad():
+        actions_tensor = th.as_tensor(actions)
+        return th.cat(
+            [
+                *model.critic(obs_tensor, actions_tensor),
+                *model.critic_target(obs_tensor, actions_tensor),
+            ],
+            dim=1,
+        )
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("fine_tuned", [False, True], ids=["pretrained", "fine_tuned"])
+def test_a_saved_and_loaded_model_predicts_the_same(algo, fine_tuned, tmp_path):
+    """The loaded model acts as the saved one (deterministic actions, and stochastic ones from
+    the same seed), its critics and target critics give the same values, and its own
+    hyperparameters and frozen state are the saved ones; again after a second save."""
+    model = make_model(algo, feature_coef=0.5, feature_steps=2, contrastive_members="all")
+    model.learn(total_timesteps=80)
+    if fine_tuned:
+        model.fine_tune(PointMassTasks(goals=[(0.3, -0.3)]), 80, learning_starts=50)
+    obs = sample_observations(64, seed=1)
+    actions = np.random.default_rng(0).uniform(-1, 1, (64, 2)).astype(np.float32)
+
+    def behaviour(m):
+        th.manual_seed(5)
+        stochastic = m.predict(obs, deterministic=False)[0]
+        return m.predict(obs, deterministic=True)[0], stochastic, critic_values(m, obs, actions)
+
+    expected = behaviour(model)
+    model.save(tmp_path / "first.zip")
+    loaded = algo.load(tmp_path / "first.zip")
+    loaded.save(tmp_path / "second.zip")
+    for again in (loaded, algo.load(tmp_path / "second.zip")):
+        deterministic, stochastic, q = behaviour(again)
+        np.testing.assert_array_equal(deterministic, expected[0])
+        np.testing.assert_array_equal(stochastic, expected[1])
+        assert th.equal(q, expected[2])
+        assert (again.feature_coef, again.feature_steps, again.contrastive_members) == (
+            0.5,
+            2,
+            "all",
+        )
+        assert again.representation_frozen is fine_tuned and again.awac_temperature is None
+    assert not np.array_equal(expected[0], expected[1])  # the stochastic actions are sampled
 
 
 @pytest.fixture(scope="module")
@@ -503,72 +581,14 @@ def test_load_validates_the_hyperparameters_it_replaces(algo, saved_models):
     name = {RepMTSAC: "repmt_sac", CTRLSAC: "ctrl_sac"}[algo]
     with pytest.raises(ValueError, match="batch_size must be an integer >= 1, got 0"):
         algo.load(saved_models[name], batch_size=0)
-    with pytest.raises(ValueError, match="contrastive_temperature must be a finite number > 0"):
-        algo.load(saved_models[name], contrastive_temperature=NAN)
+    with pytest.raises(ValueError, match="feature_coef must be a finite number >= 0"):
+        algo.load(saved_models[name], feature_coef=NAN)
     assert algo.load(saved_models[name], batch_size=np.int64(8)).batch_size == 8
-
-
-# ----------------------------------------------------------------------------------------------
-# temperature -> contrastive_temperature (the deprecated name)
-# ----------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("algo", ALGOS)
-def test_deprecated_temperature_argument(algo):
-    with pytest.warns(DeprecationWarning, match="use contrastive_temperature"):
-        model = make_model(algo, temperature=0.5)
-    assert model.contrastive_temperature == 0.5
-    with pytest.warns(DeprecationWarning, match="use contrastive_temperature"):
-        assert model.temperature == 0.5
-    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="give contrastive_te"):
-        make_model(algo, temperature=0.5, contrastive_temperature=0.2)
-    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="contrastive_temp"):
-        make_model(algo, temperature=NAN)
 
 
 def saved_data(path) -> dict:
     with zipfile.ZipFile(path) as archive:
         return json.loads(archive.read("data"))
-
-
-@pytest.mark.parametrize("algo", ALGOS)
-def test_model_saved_before_the_rename_loads_and_trains(algo, tmp_path, monkeypatch):
-    from sb3_repmt.common import representation_sac
-
-    model = make_model(algo, contrastive_temperature=0.5)
-    model.learn(total_timesteps=60)
-    model.save(tmp_path / "new.zip")
-    assert "contrastive_temperature" in saved_data(tmp_path / "new.zip")
-    assert "temperature" not in saved_data(tmp_path / "new.zip")
-    # A file written before the rename: its attributes hold "temperature".
-    model.__dict__["temperature"] = model.__dict__.pop("contrastive_temperature")
-    model.save(tmp_path / "old.zip")
-    assert saved_data(tmp_path / "old.zip")["temperature"] == 0.5
-    assert "contrastive_temperature" not in saved_data(tmp_path / "old.zip")
-
-    loaded = algo.load(tmp_path / "old.zip", env=PointMassTasks())
-    assert loaded.contrastive_temperature == 0.5
-    assert "temperature" not in loaded.__dict__
-    used = []
-    original = representation_sac.contrastive_loss
-    monkeypatch.setattr(
-        representation_sac,
-        "contrastive_loss",
-        lambda phi, mu, temperature: used.append(temperature) or original(phi, mu, temperature),
-    )
-    updates = loaded._n_updates
-    loaded.learn(total_timesteps=20, reset_num_timesteps=False)
-    assert loaded._n_updates > updates and set(used) == {0.5}
-    loaded.save(tmp_path / "resaved.zip")
-    assert saved_data(tmp_path / "resaved.zip")["contrastive_temperature"] == 0.5
-    assert "temperature" not in saved_data(tmp_path / "resaved.zip")
-
-    # load(..., temperature=...) is the deprecated name too; the given value wins.
-    with pytest.warns(DeprecationWarning, match="use contrastive_temperature"):
-        assert algo.load(tmp_path / "old.zip", temperature=0.25).contrastive_temperature == 0.25
-    assert (
-        algo.load(tmp_path / "old.zip", contrastive_temperature=0.2).contrastive_temperature == 0.2
-    )
 
 
 def test_model_saved_before_contrastive_members_keeps_fitting_every_phi(tmp_path):
@@ -592,7 +612,7 @@ def test_model_saved_before_contrastive_members_keeps_fitting_every_phi(tmp_path
 @pytest.mark.parametrize("algo", ALGOS)
 def test_get_set_parameters(algo):
     model = make_model(algo)
-    model.learn(total_timesteps=100)
+    model.learn(total_timesteps=70)
     other = make_model(algo, seed=1)
     obs = sample_observations()
     assert not np.array_equal(
@@ -608,7 +628,7 @@ def test_get_set_parameters(algo):
 @pytest.mark.parametrize("algo", ALGOS)
 def test_policy_save_load(algo, tmp_path):
     model = make_model(algo)
-    model.learn(total_timesteps=100)
+    model.learn(total_timesteps=70)
     obs = sample_observations()
     model.policy.save(tmp_path / "policy.pth")
     policy = type(model.policy).load(tmp_path / "policy.pth")
@@ -627,7 +647,7 @@ def test_deterministic_training(algo):
     results = []
     for _ in range(2):
         model = make_model(algo, seed=7)
-        model.learn(total_timesteps=150)
+        model.learn(total_timesteps=80)
         env = PointMassTasks()
         obs, _ = env.reset(seed=0)
         actions = [model.predict(obs, deterministic=False)[0] for _ in range(5)]
@@ -645,7 +665,7 @@ def test_deterministic_training(algo):
 @pytest.mark.parametrize("algo", ALGOS)
 def test_frozen_representation_stays_frozen(algo, tmp_path):
     model = make_model(algo)
-    model.learn(total_timesteps=100)
+    model.learn(total_timesteps=70)
     assert not unchanged(model.critic_target.phi_net, snapshot(model.critic.phi_net))  # lags phi
 
     model.freeze_representation()
@@ -662,7 +682,7 @@ def test_frozen_representation_stays_frozen(algo, tmp_path):
         "actor": (model.actor, snapshot(model.actor)),
     }
     updates = model._n_updates
-    model.learn(total_timesteps=150, reset_num_timesteps=False)
+    model.learn(total_timesteps=70, reset_num_timesteps=False)
     assert model._n_updates > updates
     assert unchanged(model.critic.phi_net, frozen["phi"])
     assert unchanged(model.mu, frozen["mu"])
@@ -676,14 +696,14 @@ def test_frozen_representation_stays_frozen(algo, tmp_path):
     assert loaded.representation_frozen
     assert not any(p.requires_grad for p in loaded.critic.phi_net.parameters())
     assert not any(p.requires_grad for p in loaded.mu.parameters())
-    loaded.learn(total_timesteps=100)
+    loaded.learn(total_timesteps=60)
     assert unchanged(loaded.critic.phi_net, frozen["phi"])
     assert unchanged(loaded.mu, frozen["mu"])
     assert unchanged(loaded.critic_target.phi_net, frozen["phi_target"])
 
     loaded.unfreeze_representation()
     assert all(p.requires_grad for p in loaded.critic.phi_net.parameters())
-    loaded.learn(total_timesteps=100)
+    loaded.learn(total_timesteps=60)
     assert not unchanged(loaded.critic.phi_net, frozen["phi"])
     assert not unchanged(loaded.mu, frozen["mu"])
     assert not unchanged(loaded.critic_target.phi_net, frozen["phi_target"])
@@ -692,7 +712,7 @@ def test_frozen_representation_stays_frozen(algo, tmp_path):
 @pytest.mark.parametrize("algo", ALGOS)
 def test_frozen_representation_turns_the_feature_loss_off(algo):
     model = make_model(algo)
-    model.learn(total_timesteps=100)
+    model.learn(total_timesteps=60)
     model.freeze_representation()
     model.set_logger(configure(None, []))
     model.train(gradient_steps=2, batch_size=16)
@@ -709,8 +729,8 @@ def test_frozen_representation_turns_the_feature_loss_off(algo):
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_fine_tune_after_load_gets_fresh_warmup(algo, tmp_path):
-    model = make_model(algo, learning_starts=100)
-    model.learn(total_timesteps=200)
+    model = make_model(algo, learning_starts=60)
+    model.learn(total_timesteps=100)
     model.save(tmp_path / "pretrained.zip")
 
     new_tasks = PointMassTasks(goals=[(1.0, -1.0)])
@@ -720,76 +740,106 @@ def test_fine_tune_after_load_gets_fresh_warmup(algo, tmp_path):
     phi = snapshot(loaded.critic.phi_net)
     updates = loaded._n_updates
 
-    loaded.fine_tune(None, total_timesteps=150, learning_starts=120)
+    loaded.fine_tune(None, total_timesteps=90, learning_starts=70)  # the default recipe
     assert loaded.representation_frozen
-    assert loaded.num_timesteps == 150
-    assert loaded.replay_buffer.size() == 150
-    assert loaded._n_updates - updates == 150 - 120  # one update per step after the warm-up
-    assert loaded.learning_starts == 100  # restored
+    assert loaded.num_timesteps == 90
+    assert loaded.replay_buffer.size() == 90
+    assert loaded._n_updates - updates == 90 - 70  # one update per step after the warm-up
+    assert loaded.learning_starts == 60  # restored
     assert unchanged(loaded.critic.phi_net, phi)
     assert np.all(
-        loaded.replay_buffer.observations["task"][:150] == np.array([1.0, -1.0], np.float32)
+        loaded.replay_buffer.observations["task"][:90] == np.array([1.0, -1.0], np.float32)
     )
 
 
-@pytest.mark.parametrize("warmup, expected_predict_calls", [("policy", 40), ("random", 0)])
-def test_fine_tune_warmup_actor(warmup, expected_predict_calls):
+def test_fine_tune_warmup_is_the_policy_acting():
     model = make_model(RepMTSAC)
     model.learn(total_timesteps=60)
     calls = []
     predict = model.predict
     model.predict = lambda *args, **kwargs: calls.append(1) or predict(*args, **kwargs)
-    model.fine_tune(PointMassTasks(), total_timesteps=40, learning_starts=40, warmup=warmup)
-    assert len(calls) == expected_predict_calls
+    model.fine_tune(PointMassTasks(), total_timesteps=40, learning_starts=40)
+    assert len(calls) == 40  # every warm-up action comes from the pretrained policy
     assert type(model) is RepMTSAC  # the warm-up subclass is gone again
 
 
 def test_fine_tune_new_env_resets_buffer_and_allows_other_n_envs():
     model = make_model(RepMTSAC)
-    model.learn(total_timesteps=100)
+    model.learn(total_timesteps=60)
     model.fine_tune(
         make_vec_env(PointMassTasks, n_envs=2),
-        total_timesteps=100,
+        total_timesteps=80,
         learning_starts=50,
-        freeze=False,
+        recipe="trained_awac",
     )
     assert model.n_envs == 2
     assert not model.representation_frozen
-    assert model.replay_buffer.size() == 50  # 100 steps in 2 envs
-    with pytest.raises(ValueError, match="warmup"):
-        model.fine_tune(None, total_timesteps=10, warmup="expert")
+    assert model.replay_buffer.size() == 40  # 80 steps in 2 envs
+    with pytest.raises(ValueError, match=r"unknown fine-tuning recipe 'expert'.*frozen_awac"):
+        model.fine_tune(None, total_timesteps=10, recipe="expert")
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="library bug: fine_tune applies the recipe (freeze, awac_temperature) and sets n_envs "
+    "before it makes and sets the new env, outside its try/finally, so a bad env leaves them",
+)
+def test_a_fine_tuning_refused_for_its_env_leaves_the_model_as_it_was():
+    model = make_model(RepMTSAC)
+    with pytest.raises(Exception, match="NoSuchEnv"):
+        model.fine_tune("NoSuchEnv-v0", total_timesteps=100)
+    assert model.awac_temperature is None and not model.representation_frozen
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("recipe", ["frozen_awac", "frozen_sac"])
+def test_frozen_recipes_keep_the_representation_bit_identical(algo, recipe, tmp_path):
+    model = make_model(algo, learning_starts=50)
+    model.learn(total_timesteps=70)
+    model.save(tmp_path / "pretrained.zip")
+    loaded = algo.load(tmp_path / "pretrained.zip", env=PointMassTasks(goals=[(1.0, -1.0)]))
+    frozen = {
+        "phi": snapshot(loaded.critic.phi_net),
+        "mu": snapshot(loaded.mu),
+        "phi_target": snapshot(loaded.critic.phi_net),
+    }
+    heads = snapshot(loaded.critic.w_heads)
+    actor = snapshot(loaded.actor)
+    loaded.fine_tune(None, total_timesteps=90, recipe=recipe, learning_starts=60)
+    assert loaded.awac_temperature is None  # the model's own actor step is restored
+    assert not unchanged(loaded.critic.w_heads, heads) and not unchanged(loaded.actor, actor)
+    loaded.save(tmp_path / "finetuned.zip")
+    reloaded = algo.load(tmp_path / "finetuned.zip")
+    for model_ in (loaded, reloaded):
+        assert model_.representation_frozen
+        assert unchanged(model_.critic.phi_net, frozen["phi"])
+        assert unchanged(model_.mu, frozen["mu"])
+        assert unchanged(model_.critic_target.phi_net, frozen["phi_target"])
 
 
 # ----------------------------------------------------------------------------------------------
-# Training-step options
+# The training step
 # ----------------------------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("algo", ALGOS)
-def test_td_updates_phi(algo):
-    """Without the feature loss, phi learns only through the TD loss, and only if allowed."""
-    for td_updates_phi in (False, True):
-        model = make_model(algo, feature_steps=0, td_updates_phi=td_updates_phi)
-        model.learn(total_timesteps=50)  # fill the buffer, no update yet
-        phi, mu, w = (
-            snapshot(model.critic.phi_net),
-            snapshot(model.mu),
-            snapshot(model.critic.w_heads),
-        )
-        model.train(gradient_steps=5, batch_size=32)
-        assert unchanged(model.critic.phi_net, phi) is not td_updates_phi
-        assert unchanged(model.mu, mu)  # mu is trained by the contrastive loss only
-        assert not unchanged(model.critic.w_heads, w)
-
-
-@pytest.mark.parametrize("algo", ALGOS)
-def test_stop_gradient_keeps_td_out_of_phi(algo):
-    """td_updates_phi=False: only the contrastive loss (here weighted 0) updates phi."""
-    model = make_model(algo, feature_coef=0.0, td_updates_phi=False)
-    model.learn(total_timesteps=50)
-    phi = snapshot(model.critic.phi_net)
+def test_without_the_feature_loss_phi_learns_from_the_td_loss_alone(algo):
+    """feature_steps=0: the TD loss still trains phi (and the heads); mu, trained by the
+    contrastive loss only, does not move, and no feature loss is logged."""
+    model = make_model(algo, feature_steps=0)
+    model.learn(total_timesteps=50)  # fill the buffer, no update yet
+    phi, mu, w = (
+        snapshot(model.critic.phi_net),
+        snapshot(model.mu),
+        snapshot(model.critic.w_heads),
+    )
+    model.set_logger(configure(None, []))
     model.train(gradient_steps=5, batch_size=32)
-    assert unchanged(model.critic.phi_net, phi)
+    assert not unchanged(model.critic.phi_net, phi)
+    assert unchanged(model.mu, mu)
+    assert not unchanged(model.critic.w_heads, w)
+    assert "train/feature_loss" not in model.logger.name_to_value
 
 
 @pytest.mark.parametrize("feature_steps", [1, 3])
@@ -802,71 +852,62 @@ def test_feature_steps_per_gradient_step(feature_steps):
 
 
 @pytest.mark.parametrize("members", ["all", "one"])
-def test_contrastive_members(members):
-    """With one phi per critic, "all" fits every phi at each step, "one" one phi per step in
-    turn (the TD loss is kept out of phi so that only the contrastive loss moves it)."""
-    model = make_model(RepMTSAC, td_updates_phi=False, contrastive_members=members)
+def test_contrastive_members(members, monkeypatch):
+    """With one phi per critic, "all" fits every phi at each step, "one" one phi per step, in
+    turn (the TD loss trains every phi at every step either way)."""
+    from sb3_repmt.common import representation_sac
+
+    model = make_model(RepMTSAC, contrastive_members=members)
     assert model.critic.n_phi == 2
     model.learn(total_timesteps=50)  # fill the buffer, no update yet
-    weight = model.critic.phi_net[0].weight  # (members, in, out)
-    moved = []
-    for _ in range(2):
-        before = weight.detach().clone()
+    seen = []
+    original = representation_sac.contrastive_loss
+
+    def spy(phi, mu):
+        with th.no_grad():  # the (n_phi, B, d) features of this step's batch
+            full = model.critic.phi(batch["obs"], batch["actions"])
+        if phi.shape == full.shape:
+            seen.append("all" if th.equal(phi, full) else None)
+        else:
+            seen.append([k for k in range(2) if th.equal(phi, full[k])])
+        return original(phi, mu)
+
+    batch = {}
+    sample = model.replay_buffer.sample
+
+    def record(*args, **kwargs):
+        samples = sample(*args, **kwargs)
+        batch.update(obs=samples.observations, actions=samples.actions)
+        return samples
+
+    model.replay_buffer.sample = record
+    monkeypatch.setattr(representation_sac, "contrastive_loss", spy)
+    for _ in range(4):
         model.train(gradient_steps=1, batch_size=32)
-        moved.append([not th.equal(weight[k], before[k]) for k in range(2)])
     if members == "all":
-        assert moved == [[True, True], [True, True]]
+        assert seen == ["all"] * 4
     else:
-        # step 1: only phi_0 (its Adam state of phi_1 is still zero); step 2: phi_1 moves, and
-        # phi_0 too, by Adam's momentum from step 1
-        assert moved[0] == [True, False] and moved[1][1]
+        assert seen == [[0], [1], [0], [1]]
+
+
+def test_contrastive_members_has_no_effect_with_a_shared_phi():
+    model = make_model(
+        RepMTSAC, contrastive_members="one", policy_kwargs={**SMALL, "independent_phi": False}
+    )
+    assert model.critic.n_phi == 1
+    assert [model._contrastive_member(update) for update in range(3)] == [None] * 3
 
 
 def test_learning_rate_schedule_reaches_every_optimizer():
     model = make_model(RepMTSAC, learning_rate=lambda progress: 1e-3 * progress)
-    model.learn(total_timesteps=100)
+    model.learn(total_timesteps=70)
     for optimizer in (
         model.actor.optimizer,
         model.critic.optimizer,
         model.representation_optimizer,
+        model.ent_coef_optimizer,
     ):
         assert optimizer.param_groups[0]["lr"] < 1e-3
-
-
-def test_actor_learning_rate_reaches_the_actor_only(tmp_path):
-    """``actor_learning_rate`` (a number or a schedule) is the actor's; every other optimizer
-    keeps ``learning_rate``; it is logged, saved, loaded, and checked."""
-    model = make_model(RepMTSAC, actor_learning_rate=lambda progress: 1e-4 * (1 + progress))
-    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
-    model.learn(total_timesteps=100)
-    actor_lr = model.actor.optimizer.param_groups[0]["lr"]
-    assert 1e-4 <= actor_lr < 1.1e-4  # the schedule, at the progress of the last update
-    for optimizer in (model.critic.optimizer, model.representation_optimizer):
-        assert optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
-    assert model.ent_coef_optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
-    model.logger.dump(model.num_timesteps)
-    log = (tmp_path / "log" / "progress.csv").read_text()
-    assert "train/actor_learning_rate" in log.splitlines()[0]
-
-    model = make_model(RepMTSAC, actor_learning_rate=2e-5)
-    model.learn(total_timesteps=60)
-    assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(2e-5)
-    model.save(tmp_path / "model.zip")
-    loaded = RepMTSAC.load(tmp_path / "model.zip", env=PointMassTasks())
-    loaded.learn(total_timesteps=60, reset_num_timesteps=False)
-    assert loaded.actor_learning_rate == 2e-5
-    assert loaded.actor.optimizer.param_groups[0]["lr"] == pytest.approx(2e-5)
-    assert loaded.critic.optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
-    with pytest.raises(ValueError, match="actor_learning_rate must be a finite number >= 0"):
-        make_model(RepMTSAC, actor_learning_rate=-1e-4)
-
-
-def test_a_model_without_actor_learning_rate_trains_every_network_at_learning_rate():
-    """Model files saved before the option existed do not hold the attribute."""
-    model = make_model(RepMTSAC)
-    del model.actor_learning_rate
-    model.learn(total_timesteps=60)
-    assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
 
 
 def test_one_batch_per_gradient_step():
@@ -885,7 +926,7 @@ def test_one_batch_per_gradient_step():
 @pytest.mark.parametrize("algo", ALGOS)
 def test_cuda(algo, tmp_path):
     model = make_model(algo, device="cuda")
-    model.learn(total_timesteps=100)
+    model.learn(total_timesteps=70)
     assert model.critic.phi_net[0].weight.is_cuda and model.mu.mu_net[0].weight.is_cuda
     model.save(tmp_path / "cuda.zip")
     loaded = algo.load(tmp_path / "cuda.zip", device="cpu")
@@ -897,198 +938,75 @@ def test_cuda(algo, tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------
-# TD-target bounds, q_pi, the AWAC actor loss
+# The AWAC actor step (awac_temperature, set by the fine-tuning recipes)
 # ----------------------------------------------------------------------------------------------
 
 
-def inflate_critic_target(model, bias: float = 1e3) -> None:
-    """Make the target critic overestimate wildly: every next Q is about ``bias``."""
-    with th.no_grad():
-        for head in model.critic_target.w_heads:
-            output = head.net[-1] if hasattr(head, "net") else head
-            output.bias.fill_(bias)
-
-
-@pytest.mark.parametrize("bounds", [(0.0, 10.0), "auto"])
-def test_q_target_bounds_hold(bounds):
-    env = PointMassTasks()
-    env.reward_bounds = (0.0, 1.0)  # the toy's reward is exp(-error) in (0, 1]
-    model = make_model(RepMTSAC, env=env, q_target_bounds=bounds, gamma=0.9)
-    unbounded = make_model(RepMTSAC, env=PointMassTasks(), gamma=0.9)
-    for m in (model, unbounded):
-        m.learn(total_timesteps=60)
-        inflate_critic_target(m)
-        m.set_logger(configure(None, []))
-        m.train(gradient_steps=1, batch_size=16)
-    # Without a bound the targets follow the inflated critic far above any possible return.
-    assert unbounded.logger.name_to_value["train/q_target_max"] > 100
-    logged = model.logger.name_to_value
-    if bounds == "auto":
-        # (r_max + gamma alpha |A| log 2) / (1 - gamma), with this step's alpha
-        alpha = logged["train/ent_coef"]
-        high = (1.0 + 0.9 * alpha * 2 * np.log(2.0)) / (1 - 0.9)
-    else:
-        high = 10.0
-    assert logged["train/q_target_max"] <= high + 1e-4
-    assert logged["train/q_target_clipped"] == 1.0
-    assert "train/q_pi" in logged
-    assert logged["train/policy_std"] > 0
-
-
-def test_q_target_bounds_validation():
-    with pytest.raises(ValueError, match="q_target_bounds"):
-        make_model(RepMTSAC, q_target_bounds=(5.0, 1.0))
-    with pytest.raises(ValueError, match="q_target_bounds"):
-        make_model(RepMTSAC, q_target_bounds="tight")
-    model = make_model(RepMTSAC, q_target_bounds="auto")  # the toy has no reward_bounds
-    with pytest.raises(ValueError, match="reward_bounds"):
-        model.learn(total_timesteps=60)
-
-
-def test_actor_loss_validation():
-    with pytest.raises(ValueError, match="actor_loss"):
-        make_model(RepMTSAC, actor_loss="ppo")
-    with pytest.raises(ValueError, match="awac_temperature"):
-        make_model(RepMTSAC, awac_temperature=0.0)
-    with pytest.raises(ValueError, match="actor_loss"):
-        make_model(RepMTSAC).fine_tune(None, total_timesteps=10, actor_loss="ppo")
-
-
-def two_actions_by_critic(model):
-    """One observation, and the actions (0.5, 0.5) and (-0.5, -0.5) ordered by the critic
-    (preferred first), with the gap of their min_i Q_i."""
+def awac_gap_after_training(rewards: tuple[float, float]) -> tuple[float, dict]:
+    """One state, two replay actions that end the episode with the given rewards; after 20 AWAC
+    steps (temperature 1, a frozen representation, the critic's learning rate 0), the
+    log-likelihood of the second action minus that of the first, and the last logs."""
+    model = make_model(RepMTSAC, learning_rate=1e-2)
+    model.learn(total_timesteps=60)
+    model.freeze_representation()
+    model.awac_temperature = 1.0
     obs = sample_observations(1)
     obs_tensor, _ = model.policy.obs_to_tensor(obs)
-    good, bad = th.tensor([[0.5, 0.5]]), th.tensor([[-0.5, -0.5]])
-    with th.no_grad():
-        q_good = min(q.item() for q in model.critic(obs_tensor, good))
-        q_bad = min(q.item() for q in model.critic(obs_tensor, bad))
-    order = (good, bad) if q_good > q_bad else (bad, good)
-    return obs, obs_tensor, order, abs(q_good - q_bad)
-
-
-def test_awac_actor_moves_towards_high_advantage_replay_actions(monkeypatch):
-    # One state, two replay actions, a critic held fixed: AWAC raises the likelihood of the
-    # action the critic prefers, relative to the other. (Unclipped weights: with both weights at
-    # the clip, AWAC would be plain behaviour cloning of the two actions.)
-    from sb3_repmt.common import representation_sac
-
-    monkeypatch.setattr(representation_sac, "AWAC_MAX_WEIGHT", 1e12)
-    model = make_model(RepMTSAC, actor_loss="awac", learning_rate=1e-2)
-    model.learn(total_timesteps=60)
-    model.freeze_representation()
-    for group in model.critic.optimizer.param_groups:
-        group["lr"] = 0.0  # (_update_learning_rate resets it: see below)
-    obs, obs_tensor, (better, worse), q_gap = two_actions_by_critic(model)
-    # A temperature that makes the weights of the two actions differ by a factor e^3.
-    model.awac_temperature = q_gap / 3
-
-    def log_likelihood(action: th.Tensor) -> float:
-        with th.no_grad():
-            mean, log_std, kwargs = model.actor.get_action_dist_params(obs_tensor)
-            dist = model.actor.action_dist.proba_distribution(mean, log_std, **kwargs)
-            return dist.log_prob(action).item()
-
-    gap = log_likelihood(better) - log_likelihood(worse)
+    first, second = th.tensor([[0.5, 0.5]]), th.tensor([[-0.5, -0.5]])
     buffer = model.replay_buffer
     buffer.reset()
-    for action in (better, worse):
-        buffer.add(obs, obs, action.numpy(), np.zeros(1), np.zeros(1), [{}])
-    model.set_logger(configure(None, []))
-    critic = snapshot(model.critic)
-    model._update_learning_rate = lambda optimizers: None  # keep the critic's lr at 0
-    for _ in range(20):
-        model.train(gradient_steps=1, batch_size=2)
-    assert unchanged(model.critic, critic)
-    assert log_likelihood(better) - log_likelihood(worse) > gap
-    assert "train/awac_weight" in model.logger.name_to_value
-
-
-def awac_gap_after_training(awac_advantage: str, rewards: tuple[float, float]) -> float:
-    """One state, two replay actions (the one the frozen critic prefers first) that end the
-    episode with the given rewards; after 20 AWAC steps with the critic held fixed, the
-    log-likelihood of the second action minus that of the first."""
-    model = make_model(
-        RepMTSAC,
-        actor_loss="awac",
-        awac_advantage=awac_advantage,
-        awac_temperature=1.0,
-        learning_rate=1e-2,
-    )
-    model.learn(total_timesteps=60)
-    model.freeze_representation()
-    obs, obs_tensor, (preferred, other), _ = two_actions_by_critic(model)
-    buffer = model.replay_buffer
-    buffer.reset()
-    for action, reward in zip((preferred, other), rewards, strict=True):
+    for action, reward in zip((first, second), rewards, strict=True):
         buffer.add(obs, obs, action.numpy(), np.array([reward]), np.ones(1), [{}])
     model.set_logger(configure(None, []))
     model._update_learning_rate = lambda optimizers: None  # (lr 1e-2 for every network)
     for group in model.critic.optimizer.param_groups:
         group["lr"] = 0.0
+    critic = snapshot(model.critic)
     np.random.seed(0)  # the same minibatches for every call
     for _ in range(20):
         model.train(gradient_steps=1, batch_size=2)
+    assert unchanged(model.critic, critic)
     with th.no_grad():
         mean, log_std, kwargs = model.actor.get_action_dist_params(obs_tensor)
         dist = model.actor.action_dist.proba_distribution(mean, log_std, **kwargs)
-        return (dist.log_prob(other) - dist.log_prob(preferred)).item()
+        gap = (dist.log_prob(second) - dist.log_prob(first)).item()
+    return gap, dict(model.logger.name_to_value)
 
 
-@pytest.mark.parametrize("awac_advantage", ["q", "target"])
-def test_target_advantage_ranks_replay_actions_by_what_they_earned(monkeypatch, awac_advantage):
-    # Rewards (0, 3) against (3, 0) for the same two replay actions (weights e^3 apart): with
-    # awac_advantage="target" the rewarded action gains likelihood; with "q" AWAC only sees the
-    # (fixed) critic, so the rewards change nothing.
+def test_awac_ranks_replay_actions_by_what_they_earned(monkeypatch):
+    # Rewards (0, 3) against (3, 0) for the same two terminal replay actions: the advantage is
+    # the TD target (here the reward) minus min_i Q_i(s, a_pi), so the rewarded action gains
+    # likelihood whatever the (fixed) critic thinks of it. (Unclipped weights: with both at the
+    # clip, AWAC would be plain behaviour cloning of the two actions.)
     from sb3_repmt.common import representation_sac
 
     monkeypatch.setattr(representation_sac, "AWAC_MAX_WEIGHT", 1e12)
-    other_rewarded = awac_gap_after_training(awac_advantage, (0.0, 3.0))
-    preferred_rewarded = awac_gap_after_training(awac_advantage, (3.0, 0.0))
-    if awac_advantage == "target":
-        assert other_rewarded > preferred_rewarded + 1.0
-    else:
-        assert other_rewarded == preferred_rewarded
+    second_rewarded, logs = awac_gap_after_training((0.0, 3.0))
+    first_rewarded, _ = awac_gap_after_training((3.0, 0.0))
+    assert second_rewarded > first_rewarded + 1.0
+    assert "train/awac_weight" in logs and "train/advantage" in logs
 
 
-@pytest.mark.parametrize("algo", ALGOS)
-@pytest.mark.parametrize(
-    "actor_loss, fit_heads, extra",
-    [
-        ("awac", True, {}),
-        ("awac", False, {}),
-        ("sac", True, {}),
-        ("awac", False, {"awac_advantage": "target", "n_steps": 3}),
-    ],
-)
-def test_new_fine_tuning_paths_keep_the_representation_bit_identical(
-    algo, actor_loss, fit_heads, extra, tmp_path
-):
-    model = make_model(algo, learning_starts=50)
-    model.learn(total_timesteps=100)
-    model.save(tmp_path / "pretrained.zip")
-    loaded = algo.load(tmp_path / "pretrained.zip", env=PointMassTasks(goals=[(1.0, -1.0)]))
-    frozen = {
-        "phi": snapshot(loaded.critic.phi_net),
-        "mu": snapshot(loaded.mu),
-        "phi_target": snapshot(loaded.critic.phi_net),
-    }
-    heads = snapshot(loaded.critic.w_heads)
-    actor = snapshot(loaded.actor)
-    loaded.fine_tune(
-        None,
-        total_timesteps=120,
-        learning_starts=60,
-        actor_loss=actor_loss,
-        fit_heads=fit_heads,
-        **extra,
+def test_awac_weights_are_clipped():
+    from sb3_repmt.common.recipes import AWAC_MAX_WEIGHT
+
+    model = make_model(RepMTSAC)
+    model.learn(total_timesteps=60)
+    model.awac_temperature = 1e-6  # every positive advantage would give an enormous weight
+    model.set_logger(configure(None, []))
+    model.train(gradient_steps=1, batch_size=32)
+    weight = model.logger.name_to_value["train/awac_weight"]
+    assert 0 <= weight <= AWAC_MAX_WEIGHT and np.isfinite(
+        model.logger.name_to_value["train/actor_loss"]
     )
-    assert loaded.actor_loss == "sac"  # the model's own setting is restored
-    assert (getattr(loaded, "head_fit_report", None) is not None) is fit_heads
-    assert not unchanged(loaded.critic.w_heads, heads) and not unchanged(loaded.actor, actor)
-    loaded.save(tmp_path / "finetuned.zip")
-    reloaded = algo.load(tmp_path / "finetuned.zip")
-    for model_ in (loaded, reloaded):
-        assert unchanged(model_.critic.phi_net, frozen["phi"])
-        assert unchanged(model_.mu, frozen["mu"])
-        assert unchanged(model_.critic_target.phi_net, frozen["phi_target"])
+
+
+def test_the_sac_actor_step_is_used_without_an_awac_temperature(monkeypatch):
+    model = make_model(RepMTSAC)
+    assert model.awac_temperature is None
+    model.learn(total_timesteps=50)
+    calls = []
+    monkeypatch.setattr(model, "_awac_loss", lambda *args: calls.append(1))
+    model.set_logger(configure(None, []))
+    model.train(gradient_steps=2, batch_size=32)
+    assert calls == [] and "train/awac_weight" not in model.logger.name_to_value
