@@ -5,16 +5,13 @@ import pytest
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import (
-    DictReplayBuffer,
     NStepReplayBuffer,
-    ReplayBuffer,
 )
 from stable_baselines3.common.logger import configure
-from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 from toy_envs import SMALL, PointMassTasks
 
 from sb3_repmt import RepMTSAC
-from sb3_repmt.common.buffers import DictNStepReplayBuffer, n_step_buffer_class
+from sb3_repmt.common.buffers import DictNStepReplayBuffer
 
 GAMMA = 0.9
 OBS = spaces.Dict({"a": spaces.Box(-10, 10, (2,)), "b": spaces.Box(-10, 10, (1,))})
@@ -86,14 +83,6 @@ def test_bad_arguments_are_refused():
         DictNStepReplayBuffer(10, OBS, ACT, device="cpu", n_steps=0)
     with pytest.raises(ValueError, match="gamma"):
         DictNStepReplayBuffer(10, OBS, ACT, device="cpu", gamma=1.5)
-
-
-def test_n_step_buffer_class():
-    assert n_step_buffer_class(DictReplayBuffer) is DictNStepReplayBuffer
-    assert n_step_buffer_class(ReplayBuffer) is NStepReplayBuffer
-    assert n_step_buffer_class(DictNStepReplayBuffer) is DictNStepReplayBuffer
-    with pytest.raises(ValueError, match="HerReplayBuffer"):
-        n_step_buffer_class(HerReplayBuffer)
 
 
 def test_repmt_sac_learns_from_dict_n_step_samples():

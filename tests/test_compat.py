@@ -10,6 +10,7 @@ they load as the 1.0 model; at any other value the load fails with one line nami
 import json
 import re
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -291,3 +292,21 @@ def test_drop_removed_attributes():
     with pytest.raises(ValueError) as error:
         drop_removed_attributes({"actor_loss": "awac", "awac_temperature": 1.0}, "CTRLSAC")
     assert_one_line_naming(error, "CTRLSAC", "actor_loss='awac'")
+
+
+DATA = Path(__file__).parent / "data"
+
+
+def test_real_0_1_files_load_or_name_their_removed_option():
+    """Files written by sb3-repmt 0.1 itself (commit a271630, toy env, tiny networks): a frozen
+    model at 0.1's defaults loads frozen and acts as it did; one trained with a removed option
+    at another value fails with one line naming it."""
+    model = RepMTSAC.load(DATA / "repmt_sac_0.1_frozen.zip")
+    assert model.representation_frozen and model.awac_temperature is None
+    obs, _ = PointMassTasks().reset(seed=1)
+    action, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(action, np.load(DATA / "repmt_sac_0.1_frozen_action.npy"))
+    for name, option in (("policy_delay2", "policy_delay=2"), ("state_block", "state_block_dim")):
+        with pytest.raises(ValueError, match=re.escape(option)) as error:
+            RepMTSAC.load(DATA / f"repmt_sac_0.1_{name}.zip")
+        assert "\n" not in str(error.value) and "a271630" in str(error.value)

@@ -143,13 +143,6 @@ def test_sacs_parameters_reach_the_model_as_they_reach_sac(algo, tmp_path):
 
 
 @pytest.mark.parametrize("algo", ALGOS)
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="library bug: n_steps > 1 with a Dict observation space reaches SB3's assertion "
-    "'N-step returns are not supported for Dict observation spaces yet'; "
-    "sb3_repmt.common.buffers.DictNStepReplayBuffer is not wired in",
-)
 def test_n_steps_on_dict_observations(algo):
     model = make_model(algo, n_steps=3, gamma=0.9)
     model.learn(100)
@@ -402,14 +395,12 @@ def test_bad_policy_kwargs_are_refused_at_construction(algo, name, value):
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_removed_policy_kwargs_are_refused_at_construction(algo):
-    # an unknown key is the policy's TypeError; a key 0.1 had, at another value than its 0.1
-    # default, names the option (sb3_repmt.common.compat)
+    # an unknown key is the policy's TypeError; a key 0.1 had is refused at any value, even
+    # its 0.1 default, naming the option (sb3_repmt.common.compat)
     with pytest.raises(TypeError, match="unexpected keyword argument 'no_such_option'"):
         make_model(algo, policy_kwargs={**SMALL, "no_such_option": 1})
-    for name, value in [("state_block_dim", 6), ("actor_keys", ("state",)), ("mu_arch", [8])]:
-        with pytest.raises(
-            ValueError, match=rf"policy_kwargs\['{name}'\]={re.escape(repr(value))}"
-        ):
+    for name, value in [("state_block_dim", 6), ("actor_keys", None), ("mu_arch", None)]:
+        with pytest.raises(ValueError, match=rf"policy_kwargs\['{name}'\] is an option .* removed"):
             make_model(algo, policy_kwargs={**SMALL, name: value})
 
 
@@ -779,12 +770,6 @@ def test_fine_tune_new_env_resets_buffer_and_allows_other_n_envs():
         model.fine_tune(None, total_timesteps=10, recipe="expert")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="library bug: fine_tune applies the recipe (freeze, awac_temperature) and sets n_envs "
-    "before it makes and sets the new env, outside its try/finally, so a bad env leaves them",
-)
 def test_a_fine_tuning_refused_for_its_env_leaves_the_model_as_it_was():
     model = make_model(RepMTSAC)
     with pytest.raises(Exception, match="NoSuchEnv"):

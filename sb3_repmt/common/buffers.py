@@ -14,10 +14,9 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
-from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_repmt.common.utils import check_float, check_int
 
@@ -72,19 +71,3 @@ class DictNStepReplayBuffer(DictReplayBuffer):
             rewards=self.to_torch(returns.astype(np.float32)),
             discounts=self.to_torch((self.gamma ** (last + 1)).reshape(-1, 1).astype(np.float32)),
         )
-
-
-def n_step_buffer_class(buffer_class: type[ReplayBuffer]) -> type[ReplayBuffer]:
-    """The n-step counterpart of an SB3 replay-buffer class (``ReplayBuffer`` or
-    ``DictReplayBuffer``, or a subclass of either that samples one-step transitions)."""
-    if issubclass(buffer_class, (NStepReplayBuffer, DictNStepReplayBuffer)):
-        return buffer_class
-    if issubclass(buffer_class, HerReplayBuffer):
-        raise ValueError("n-step returns are not supported with HerReplayBuffer")
-    if issubclass(buffer_class, DictReplayBuffer):
-        return DictNStepReplayBuffer
-    if issubclass(buffer_class, ReplayBuffer):
-        return NStepReplayBuffer
-    raise ValueError(
-        f"n-step returns need a ReplayBuffer or DictReplayBuffer, not {buffer_class.__name__}"
-    )

@@ -86,3 +86,17 @@ def drop_removed_policy_options(policy_kwargs: dict[str, Any], where: str) -> di
     for name in IGNORED_POLICY_OPTIONS:
         kept.pop(name, None)
     return kept
+
+
+def refuse_removed_policy_options(policy_kwargs: dict[str, Any] | None, where: str) -> None:
+    """A new model: refuse every removed policy option, whatever its value.
+
+    :raises ValueError: naming the first removed option found in ``policy_kwargs``.
+    """
+    for name in (*REMOVED_POLICY_OPTIONS, *IGNORED_POLICY_OPTIONS):
+        if policy_kwargs and name in policy_kwargs:
+            raise ValueError(
+                f"{where}: policy_kwargs[{name!r}] is an option that sb3-repmt 1.0 removed; "
+                f"use sb3-repmt 0.1 (commit {LAST_COMMIT_WITH_REMOVED_OPTIONS}) for a model "
+                "that needs it"
+            )

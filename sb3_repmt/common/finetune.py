@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.utils import check_for_correct_spaces
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_repmt.common.recipes import DEFAULT_RECIPE, Recipe, get_recipe
@@ -131,9 +132,12 @@ def fine_tune(
     total_timesteps = check_int("total_timesteps", total_timesteps, 1)
     if learning_starts is not None:
         learning_starts = check_int("learning_starts", learning_starts, 0)
-    saved_awac_temperature = _apply_recipe(model, chosen)
-    if env is not None:
+    vec_env = None
+    if env is not None:  # made and checked before the model changes at all
         vec_env = model._wrap_env(maybe_make_env(env, model.verbose), model.verbose)  # type: ignore[arg-type]
+        check_for_correct_spaces(vec_env, model.observation_space, model.action_space)
+    saved_awac_temperature = _apply_recipe(model, chosen)
+    if vec_env is not None:
         model.n_envs = vec_env.num_envs  # the new buffer may have another number of envs
         model.set_env(vec_env)
     reset_replay_buffer(model)

@@ -15,6 +15,7 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
@@ -28,7 +29,12 @@ from stable_baselines3.common.type_aliases import (
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
-from sb3_repmt.common.compat import drop_removed_attributes, drop_removed_policy_options
+from sb3_repmt.common.buffers import DictNStepReplayBuffer
+from sb3_repmt.common.compat import (
+    drop_removed_attributes,
+    drop_removed_policy_options,
+    refuse_removed_policy_options,
+)
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
 from sb3_repmt.common.finetune import fine_tune
 from sb3_repmt.common.policies import MuNetwork, RepresentationCritic, RepresentationSACPolicy
@@ -258,6 +264,7 @@ class RepresentationSAC(SAC):
             )
         given = locals()
         hp = check_hyperparameters({k: given[k] for k in CHECKED_HYPERPARAMETERS})
+        refuse_removed_policy_options(policy_kwargs, name)
         # Set before SAC.__init__, which calls _setup_model().
         self.feature_coef = hp.pop("feature_coef")
         self.feature_steps = hp.pop("feature_steps")
@@ -384,7 +391,18 @@ class RepresentationSAC(SAC):
         where = type(self).__name__
         drop_removed_attributes(self.__dict__, where)
         self.policy_kwargs = drop_removed_policy_options(self.policy_kwargs, where)
-        super()._setup_model()
+        n_steps = self.n_steps
+        dict_space = isinstance(self.observation_space, spaces.Dict)
+        if n_steps > 1 and dict_space and self.replay_buffer_class in (None, DictNStepReplayBuffer):
+            # SB3 2.9 sets n-step returns up for Box observations only.
+            self.replay_buffer_class = DictNStepReplayBuffer
+            kwargs = {"n_steps": n_steps, "gamma": self.gamma}
+            self.replay_buffer_kwargs = {**self.replay_buffer_kwargs, **kwargs}
+            self.n_steps = 1  # (so that SB3 neither refuses nor warns)
+        try:
+            super()._setup_model()
+        finally:
+            self.n_steps = n_steps
         # After load() the saved flag is back in __dict__ but requires_grad is not saved: re-apply.
         self._apply_representation_freeze()
 
