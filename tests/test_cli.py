@@ -42,13 +42,25 @@ def test_params_overrides_reach_the_model(trained):
     assert model.num_timesteps == 300
 
 
-def test_finetune_then_evaluate_round_trip(trained, tmp_path):
+def _phi(model):
+    return [p.detach().clone() for p in model.critic.phi_net.parameters()]
+
+
+def _same(a, b):
+    return all(x.equal(y) for x, y in zip(a, b, strict=True))
+
+
+def test_finetune_then_evaluate_round_trip(trained, tmp_path, capsys):
     source = trained["repmt_sac"]
     out = tmp_path / "ft.zip"
     argv = ["finetune", str(source), "--task-set", "ood", "-n", "200", "--learning-starts", "100"]
     assert main([*argv, "--output", str(out)]) == 0
-    _, model = load_model(out)
-    assert model.representation_frozen
+    # the fine-tuning yaml's recipe, said before the run
+    assert "recipe frozen_awac: phi and mu frozen, AWAC actor" in capsys.readouterr().out
+    (_, before), (_, model) = load_model(source), load_model(out)
+    assert model.representation_frozen and _same(_phi(before), _phi(model))
+    assert model.awac_temperature is None  # the model's own actor step is saved, not AWAC's
+    assert model.num_timesteps == 200
     metrics_file = tmp_path / "m.json"
     argv = ["evaluate", str(out), "--task-set", "source", "--task-set", "ood"]
     assert main([*argv, "--json", str(metrics_file), "--env-kwargs", "episode_s:1.0"]) == 0
@@ -58,96 +70,81 @@ def test_finetune_then_evaluate_round_trip(trained, tmp_path):
     assert 0.0 <= result["metrics"]["source"]["success_rate"] <= 1.0
 
 
-def test_sac_finetune_trains_everything(trained, tmp_path):
+def test_sac_finetune_trains_everything(trained, tmp_path, capsys):
     out = tmp_path / "sac_ft.zip"
     argv = ["finetune", str(trained["sac"]), "-n", "150", "--learning-starts", "100"]
     assert main([*argv, "--output", str(out)]) == 0
+    assert "recipe trained_sac" in capsys.readouterr().out
     assert detect_algorithm(out) == "sac"
+    (_, before), (_, after) = load_model(trained["sac"]), load_model(out)
+    for name in ("actor", "critic"):
+        old, new = getattr(before, name).parameters(), getattr(after, name).parameters()
+        assert not _same(old, new), name
 
 
-def test_finetune_critic_warmup_keeps_the_actor(trained, tmp_path):
-    out = tmp_path / "warm.zip"
-    argv = ["finetune", str(trained["ctrl_sac"]), "-n", "150", "--learning-starts", "100"]
-    assert main([*argv, "--critic-warmup", "1000", "--output", str(out)]) == 0
-    (_, before), (_, after) = load_model(trained["ctrl_sac"]), load_model(out)
-    actor = zip(before.actor.parameters(), after.actor.parameters(), strict=True)
-    assert all(a.equal(b) for a, b in actor)
-    critic = zip(before.critic.parameters(), after.critic.parameters(), strict=True)
-    assert not all(a.equal(b) for a, b in critic)
+@pytest.mark.parametrize(
+    "algo, recipe, frozen",
+    [("repmt_sac", "trained_awac", False), ("ctrl_sac", "frozen_awac", True)],
+)
+def test_finetune_recipe_flag_replaces_the_yamls(trained, tmp_path, capsys, algo, recipe, frozen):
+    from sb3_repmt import RECIPES
+
+    out = tmp_path / "recipe.zip"
+    argv = ["finetune", str(trained[algo]), "-n", "150", "--learning-starts", "100"]
+    assert main([*argv, "--recipe", recipe, "--output", str(out)]) == 0
+    assert f"recipe {recipe}: {RECIPES[recipe].summary}" in capsys.readouterr().out
+    (_, before), (_, after) = load_model(trained[algo]), load_model(out)
+    assert after.representation_frozen == frozen
+    assert _same(_phi(before), _phi(after)) == frozen  # trained: phi moved
+    assert after.awac_temperature is None
 
 
-def test_finetune_adaptation_options(trained, tmp_path, capsys):
-    # The shipped yaml's options for repmt_sac (head fit, AWAC) and the flags that override them.
-    out = tmp_path / "awac.zip"
-    argv = ["finetune", str(trained["ctrl_sac"]), "-n", "150", "--learning-starts", "100"]
-    assert main([*argv, "--actor-loss", "awac", "--fit-heads", "--output", str(out)]) == 0
-    _, model = load_model(out)
-    assert model.actor_loss == "sac"  # the model's own setting is restored after fine-tuning
-    assert model.head_fit_report["n_transitions"] >= 100  # fitted on the warm-up transitions
-    assert main(["finetune", str(trained["sac"]), "--fit-heads", "-n", "10"]) == 2
-    assert "apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
+@pytest.mark.parametrize("recipe", ["frozen_awac", "trained_awac", "frozen_sac"])
+def test_a_recipe_sac_cannot_use_is_one_line_and_exit_2(trained, tmp_path, capsys, recipe):
+    out = tmp_path / "never.zip"
+    argv = ["finetune", str(trained["sac"]), "-n", "150", "--learning-starts", "100"]
+    assert main([*argv, "--recipe", recipe, "--output", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"recipe '{recipe}'" in err and "SAC has no representation" in err
+    assert "use 'trained_sac'" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
 
 
-def test_finetune_with_phi_output_layer_trainable(trained, tmp_path, capsys):
-    out = tmp_path / "partly.zip"
-    argv = ["finetune", str(trained["repmt_sac"]), "-n", "150", "--learning-starts", "100"]
-    assert main([*argv, "--trainable-phi-layers", "1", "--output", str(out)]) == 0
-    _, model = load_model(out)
-    assert model.representation_frozen and model.trainable_phi_layers == 1
-    assert main([*argv, "--trainable-phi-layers", "1", "--no-freeze"]) == 2
-    assert "needs freeze=True" in capsys.readouterr().err
-    assert main(["finetune", str(trained["sac"]), "--trainable-phi-layers", "1", "-n", "10"]) == 2
-    assert "--trainable-phi-layers apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
-
-
-def test_finetune_advantage_and_n_step_flags(trained, tmp_path, capsys, monkeypatch):
-    from sb3_repmt.common import finetune
-
-    seen = {}
-    real = finetune.fine_tune
-
-    def recording(model, env, total_timesteps, **kwargs):
-        seen.update(kwargs)
-        return real(model, env, total_timesteps, **kwargs)
-
-    monkeypatch.setattr(finetune, "fine_tune", recording)
-    out = tmp_path / "nstep.zip"
-    argv = ["finetune", str(trained["ctrl_sac"]), "-n", "150", "--learning-starts", "100"]
-    flags = ["--awac-advantage", "target", "--n-steps", "3", "--action-noise", "0.2"]
-    assert main([*argv, *flags, "--output", str(out)]) == 0
-    assert seen["awac_advantage"] == "target" and seen["n_steps"] == 3
-    assert seen["action_noise"] == 0.2
-    _, model = load_model(out)
-    assert model.awac_advantage == "q"  # the model's own settings are restored
-    assert model.action_noise is None
-    assert main(["finetune", str(trained["sac"]), "--awac-advantage", "target", "-n", "10"]) == 2
-    assert "apply to repmt_sac and ctrl_sac" in capsys.readouterr().err
-
-
-def test_finetune_selection_flag_reaches_fine_tune_and_a_too_small_budget_is_a_clear_error(
-    trained, capsys
-):
-    # 4 envs fly one selection round before training: more than -n 150 leaves for training.
-    argv = ["finetune", str(trained["repmt_sac"]), "-n", "150", "--learning-starts", "100"]
-    assert main([*argv, "--selection-episodes", "1"]) == 2
-    error = capsys.readouterr().err
-    assert "selection_episodes=1 costs" in error and "total_timesteps=150" in error
-    with pytest.raises(SystemExit):
-        main([*argv, "--selection-episodes", "-1"])
-    assert "expected a non-negative integer" in capsys.readouterr().err
-    assert main([*argv, "--selection-warmup"]) == 2  # without a selection
-    assert "needs selection_episodes > 0" in capsys.readouterr().err
-
-
-def test_negative_critic_warmup_is_refused(trained, capsys):
+def test_an_unknown_recipe_is_refused_by_argparse(trained, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        main(["finetune", str(trained["sac"]), "--critic-warmup", "-1"])
+        main(["finetune", str(trained["sac"]), "--recipe", "frozen"])
     assert exit_info.value.code == 2
-    assert "expected a non-negative integer" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "invalid choice: 'frozen'" in err
+    assert all(name in err for name in ("frozen_awac", "trained_awac", "frozen_sac", "trained_sac"))
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--no-freeze"],
+        ["--trainable-phi-layers", "1"],
+        ["--critic-warmup", "10"],
+        ["--actor-loss", "awac"],
+        ["--fit-heads"],
+        ["--awac-advantage", "target"],
+        ["--n-steps", "3"],
+        ["--action-noise", "0.2"],
+        ["--selection-episodes", "1"],
+    ],
+)
+def test_removed_finetune_flags_are_refused(trained, capsys, flags):
     with pytest.raises(SystemExit) as exit_info:
-        main(["finetune", str(trained["sac"]), "--action-noise", "-0.5"])
+        main(["finetune", str(trained["repmt_sac"]), *flags])
     assert exit_info.value.code == 2
-    assert "expected a non-negative number, got '-0.5'" in capsys.readouterr().err
+    assert f"unrecognized arguments: {flags[0]}" in capsys.readouterr().err
+
+
+def test_negative_learning_starts_is_refused(trained, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["finetune", str(trained["sac"]), "--learning-starts", "-1"])
+    assert exit_info.value.code == 2
+    assert "expected a non-negative integer, got '-1'" in capsys.readouterr().err
 
 
 def test_user_tasks_finetune(trained, tmp_path):
@@ -234,6 +231,13 @@ def test_help_of_model_commands_warns_about_pickles(command, capsys):
         main([command, "-h"])
     out = capsys.readouterr().out
     assert "pickled" in out and "trust" in out and "``" not in out
+    if command == "finetune":  # every recipe, with what it does
+        from sb3_repmt import RECIPES
+
+        def squeeze(text):  # argparse wraps lines, at hyphens too
+            return "".join(text.split())
+
+        assert all(squeeze(f"{n}: {r.summary}") in squeeze(out) for n, r in RECIPES.items())
 
 
 def test_version_flag(capsys):
@@ -328,6 +332,7 @@ def test_gif_frames_last_as_long_as_the_simulated_time(trained, tmp_path):
         assert image.info["duration"] == pytest.approx(1000 * 5 / 50, abs=1)  # 50 Hz control
 
 
+@pytest.mark.slow
 def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
     from sb3_repmt.cli import NormalizedPolicy
 
@@ -355,6 +360,7 @@ def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
     assert recorder.seen == {"state": 2.0}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["tqc", "crossq"])
 def test_sb3_contrib_baselines_through_every_command(algo, tmp_path):
     argv = ["train", "--algo", algo, "--env", "MultiTaskQuad-v0", "-n", "200", "-f", str(tmp_path)]

@@ -25,6 +25,7 @@ def run(script: str, *args: str, cwd: Path) -> str:
     return result.stdout
 
 
+@pytest.mark.slow
 def test_controller_demo(tmp_path):
     out = run("controller_demo.py", "--out", str(tmp_path), cwd=tmp_path)
     assert "thrust_rates   source       3     100%" in out
@@ -39,6 +40,8 @@ def test_quickstart(tmp_path):
 
 @pytest.fixture(scope="module")
 def demo_dir(tmp_path_factory):
+    from sb3_repmt import RECIPES
+
     out = tmp_path_factory.mktemp("demo")
     text = run(
         "finetune_ood.py",
@@ -46,44 +49,64 @@ def demo_dir(tmp_path_factory):
         cwd=out,
     )
     assert "OOD after fine-tuning" in text
+    # the fine-tuning yaml's recipe by default
+    assert f"fine-tuning on OOD tasks for 200 steps ({RECIPES['frozen_awac'].summary})" in text
     return out
 
 
+@pytest.mark.slow
 def test_finetune_ood(demo_dir):
+    from sb3_repmt import RepMTSAC
+
     for name in ("pretrained.zip", "finetuned_ood.zip", "ood_before.png", "ood_after.png"):
         assert (demo_dir / name).is_file(), name
+    # pretrained with the shipped settings (RepMTSAC.from_hyperparams): repmt_sac.yml's
+    model = RepMTSAC.load(demo_dir / "pretrained.zip", device="cpu")
+    assert model.gamma == 0.98 and model.n_envs == 4 and model.policy.net_arch == [128, 128]
+    assert model.num_timesteps == 400
 
 
-def test_finetune_ood_trainable_phi_layers(demo_dir, tmp_path):
-    """The demo's --trainable-phi-layers reaches fine_tune: the output layer of phi moved, the
-    rest of phi and mu stayed as pretrained, and the saved model keeps the setting (2,400 steps:
-    past the fine-tuning yaml's 2,000 steps of warm-up, so that some updates happen)."""
+@pytest.mark.slow
+def test_finetune_ood_recipe(demo_dir, tmp_path):
+    """The demo's --recipe reaches fine_tune: with trained_awac, phi and mu move and the saved
+    model is not frozen (2,400 steps: past the fine-tuning yaml's 2,000 steps of warm-up, so
+    that some updates happen)."""
     import torch as th
 
-    from sb3_repmt import RepMTSAC
-    from sb3_repmt.common.representation_sac import phi_output_parameters
+    from sb3_repmt import RECIPES, RepMTSAC
 
     pretrained = demo_dir / "pretrained.zip"
     text = run(
         "finetune_ood.py",
         *("--model", str(pretrained), "--out", str(tmp_path), "--finetune-steps", "2400"),
-        *("--trainable-phi-layers", "1"),
+        *("--recipe", "trained_awac"),
         cwd=tmp_path,
     )
-    assert "fine-tuning w, phi's last 1 layer(s) and the policy" in text
+    assert f"({RECIPES['trained_awac'].summary})" in text
     before = RepMTSAC.load(pretrained, device="cpu")
     after = RepMTSAC.load(tmp_path / "finetuned_ood.zip", device="cpu")
-    assert after._trainable_phi_layers == 1 and after._representation_frozen
-    n_out = len(phi_output_parameters(after.critic, 1))
-    old = list(before.critic.phi_net.parameters())
-    new = list(after.critic.phi_net.parameters())
-    assert 0 < n_out < len(new)
-    assert all(th.equal(a, b) for a, b in zip(old[:-n_out], new[:-n_out], strict=True))
-    assert not all(th.equal(a, b) for a, b in zip(old[-n_out:], new[-n_out:], strict=True))
-    mu_old, mu_new = before.policy.mu.parameters(), after.policy.mu.parameters()
-    assert all(th.equal(a, b) for a, b in zip(mu_old, mu_new, strict=True))
+    assert not after.representation_frozen and after.awac_temperature is None
+    for name in ("critic", "mu", "actor"):
+        old = getattr(before.policy, name).parameters()
+        new = getattr(after.policy, name).parameters()
+        assert not all(th.equal(a, b) for a, b in zip(old, new, strict=True)), name
+    old, new = before.critic.phi_net.parameters(), after.critic.phi_net.parameters()
+    assert not all(th.equal(a, b) for a, b in zip(old, new, strict=True))
 
 
+def test_finetune_ood_refuses_an_unknown_recipe(tmp_path):
+    result = subprocess.run(
+        [sys.executable, str(EXAMPLES / "finetune_ood.py"), "--recipe", "frozen"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert result.returncode == 2 and "invalid choice: 'frozen'" in result.stderr
+    assert not (tmp_path / "demo_output").exists()  # refused before anything was written
+
+
+@pytest.mark.slow
 def test_custom_trajectory(demo_dir):
     model = demo_dir / "pretrained.zip"
     out = run(

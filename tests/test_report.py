@@ -36,6 +36,7 @@ def split_copy(smoke, tmp_path, parts):
     return folders
 
 
+@pytest.mark.slow
 def test_merged_folders_give_the_table_of_one_run(smoke, tmp_path, capsys):
     folders = split_copy(
         smoke, tmp_path, {"a": ["repmt_sac", "sac"], "b": ["ctrl_sac", "sac", "tqc", "crossq"]}
@@ -57,6 +58,7 @@ def test_merged_folders_give_the_table_of_one_run(smoke, tmp_path, capsys):
         assert (out / name).is_file()
 
 
+@pytest.mark.slow
 def test_a_report_folder_merges_like_the_protocol_folder_it_came_from(smoke, tmp_path):
     # A report committed from another machine keeps only results.json: its runs merge with a
     # protocol folder's as if its run folders were still there.
@@ -151,6 +153,7 @@ def test_report_has_intervals_and_the_controller_reference(smoke):
     assert "## OOD success per suite task" in table and "| P3 | P4 | P5 | P6 | mix 1 |" in table
 
 
+@pytest.mark.slow
 def test_merge_compares_the_settings_each_run_recorded(smoke, tmp_path):
     folders = split_copy(smoke, tmp_path, {"a": ["sac"], "b": ["tqc"], "c": ["sac"]})
     # Another conf_dir is no obstacle when the runs recorded the same settings ...
@@ -171,6 +174,18 @@ def test_merge_compares_the_settings_each_run_recorded(smoke, tmp_path):
     merged = merge_reports([folders["c"]], tmp_path / "c")
     assert merged["hyperparameters"]["sac"]["resolved_at_report"] is True
     assert merged["hyperparameters"]["sac"]["pretrain"]["model_kwargs"]["batch_size"] == 256
+
+
+def test_runs_fine_tuned_with_another_recipe_cannot_share_a_table(smoke, tmp_path):
+    folders = split_copy(smoke, tmp_path, {"a": ["repmt_sac"], "b": ["repmt_sac"]})
+    metrics = run_dir(folders["b"], "repmt_sac", 0) / "metrics.json"
+    data = json.loads(metrics.read_text())
+    assert data["settings"]["finetune"]["recipe"] == "frozen_awac"  # the shipped yaml's
+    data["settings"]["finetune"]["recipe"] = "trained_awac"
+    metrics.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=r"repmt_sac ran other settings in .*seed0 than in"):
+        merge_reports([folders["a"], folders["b"]], tmp_path / "ab")
+    assert not (tmp_path / "ab" / "results.json").exists()
 
 
 def fake_run(method, seed, success, reward=400.0, pretrain_s=None):

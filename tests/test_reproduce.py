@@ -3,6 +3,7 @@ killed, corrupted or doubly started protocol ends with the metrics of an uninter
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -60,18 +61,42 @@ def test_smoke_protocol_writes_every_report_file(smoke):
         for row in r["curve_pretrain"]:
             assert row["mc_return_s0"] > 0 and abs(row["q_s0"]) < 1e3
     assert "train/q_pi" in log
-    # The fine-tuning yaml's options reach fine_tune and are recorded with the hyperparameters.
-    options = results["hyperparameters"]["repmt_sac"]["finetune"]["fine_tune_kwargs"]
-    assert options == {
-        "actor_loss": "awac",
-        "awac_temperature": 0.1,
-        "awac_advantage": "target",
-        "fit_heads": False,
-    }
-    # ... as each run recorded them when it ran (not read again from the yaml files).
-    settings = json.loads((run_dir(smoke, "repmt_sac", 0) / "metrics.json").read_text())["settings"]
-    assert settings["finetune"]["fine_tune_kwargs"] == options
-    assert not results["hyperparameters"]["repmt_sac"]["resolved_at_report"]
+    # Each method's fine-tuning yaml names its recipe; it is recorded with the hyperparameters,
+    # as each run recorded it when it ran (not read again from the yaml files).
+    recipes = {"repmt_sac": "frozen_awac", "ctrl_sac": "frozen_sac"}
+    for method in algorithms.names():
+        recipe = results["hyperparameters"][method]["finetune"]["recipe"]
+        assert recipe == recipes.get(method, "trained_sac"), method
+        metrics = json.loads((run_dir(smoke, method, 0) / "metrics.json").read_text())
+        assert metrics["settings"]["finetune"]["recipe"] == recipe
+        assert not results["hyperparameters"][method]["resolved_at_report"]
+
+
+@pytest.mark.parametrize("method", ["repmt_sac", "ctrl_sac"])
+def test_the_protocol_fine_tunes_with_the_yamls_recipe(smoke, method):
+    """The frozen recipes of the shipped fine-tuning yamls: phi and mu of the fine-tuned model
+    are the pretrained ones, the heads and the actor learned, and the saved model has its own
+    actor step back (no AWAC temperature)."""
+    from sb3_repmt.evaluation import load_model
+
+    folder = run_dir(smoke, method, 0)
+    (_, pretrained), (_, finetuned) = (
+        load_model(folder / name) for name in ("pretrained.zip", "finetuned.zip")
+    )
+    assert finetuned.representation_frozen and finetuned.awac_temperature is None
+    assert finetuned._n_updates > pretrained._n_updates
+
+    def same(prefix):
+        old, new = (dict(m.policy.named_parameters()) for m in (pretrained, finetuned))
+        keys = [k for k in old if k.startswith(prefix)]
+        assert keys, prefix
+        return all(old[k].equal(new[k]) for k in keys)
+
+    assert same("critic.phi_net.") and same("mu.")
+    assert not same("critic.w_heads.") and not same("actor.")
+    # phi's target was set to phi at the freeze and stayed there (no Polyak average of it)
+    phi, target = finetuned.critic.phi_net, finetuned.critic_target.phi_net
+    assert all(a.equal(b) for a, b in zip(phi.parameters(), target.parameters(), strict=True))
 
 
 METRIC_KEYS = ("source", "id", "ood_before", "ood_after")
@@ -87,10 +112,22 @@ def same_metrics(run, reference):
         assert strip == [{k: v for k, v in row.items() if k != "wall_s"} for row in reference[key]]
 
 
-def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke):
-    config = ProtocolConfig.smoke(str(smoke), methods=["sac"])
+def copy_protocol(smoke, out, methods):
+    """A protocol folder holding the smoke runs of ``methods`` and the smoke config, so that a
+    test that damages and reruns runs leaves the shared smoke folder (and its report) alone."""
+    (out / "runs").mkdir(parents=True)
+    shutil.copy(smoke / "config.json", out / "config.json")
+    for method in methods:
+        shutil.copytree(run_dir(smoke, method, 0), run_dir(out, method, 0))
+    return out
+
+
+@pytest.mark.slow
+def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke, tmp_path):
+    out = copy_protocol(smoke, tmp_path / "out", ["sac", "repmt_sac"])
+    config = ProtocolConfig.smoke(str(out), methods=["sac"])
     folder = run_dir(config, "sac", 0)
-    reference = load_run(folder)
+    reference = load_run(run_dir(smoke, "sac", 0))
     pretrained_mtime = (folder / "pretrained.zip").stat().st_mtime_ns
     finetuned_mtime = (folder / "finetuned.zip").stat().st_mtime_ns
     repmt_metrics = (run_dir(config, "repmt_sac", 0) / "metrics.json").stat().st_mtime_ns
@@ -114,10 +151,12 @@ def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke):
     assert (run_dir(config, "repmt_sac", 0) / "metrics.json").stat().st_mtime_ns == repmt_metrics
 
 
-def test_a_truncated_model_redoes_its_stage(smoke):
-    config = ProtocolConfig.smoke(str(smoke), methods=["sac"])
+@pytest.mark.slow
+def test_a_truncated_model_redoes_its_stage(smoke, tmp_path):
+    out = copy_protocol(smoke, tmp_path / "out", ["sac"])
+    config = ProtocolConfig.smoke(str(out), methods=["sac"])
     folder = run_dir(config, "sac", 0)
-    reference = load_run(folder)
+    reference = load_run(run_dir(smoke, "sac", 0))
     data = (folder / "pretrained.zip").read_bytes()
     (folder / "pretrained.zip").write_bytes(data[: len(data) // 3])
     (folder / "metrics.json").unlink()
@@ -143,6 +182,7 @@ def _wait_for(condition, process, timeout=300.0):
         time.sleep(0.02)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "kill_point, signal_number",
     [
@@ -252,7 +292,6 @@ def test_bad_protocol_arguments(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path / "file"), "--smoke"]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
     for name, value in [
-        ("finetune_critic_warmup", -5),
         ("episodes_per_task", 0),
         ("pretrain_steps", 2.5),
         ("finetune_eval_every", 0),
@@ -267,6 +306,7 @@ def test_bad_protocol_arguments(tmp_path, capsys):
         ProtocolConfig.smoke(str(tmp_path), finetune_steps=100).validate()
 
 
+@pytest.mark.slow
 def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
     from sb3_repmt.evaluation import load_model
     from sb3_repmt.reproduce import run_one
@@ -276,9 +316,7 @@ def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
     conf.mkdir()
     text = hyperparams_path("sac").read_text().replace("batch_size: 256", "batch_size: 64")
     (conf / "sac.yml").write_text(text.replace("gradient_steps: 2", "gradient_steps: 3"))
-    config = ProtocolConfig.smoke(
-        str(tmp_path / "out"), methods=["sac"], conf_dir=str(conf), finetune_critic_warmup=10**6
-    )
+    config = ProtocolConfig.smoke(str(tmp_path / "out"), methods=["sac"], conf_dir=str(conf))
     run_one(config, "sac", 0)
     _, model = load_model(run_dir(config, "sac", 0) / "finetuned.zip")
     assert model.batch_size == 64 and model.gradient_steps == 3
@@ -287,10 +325,7 @@ def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
     assert recorded["pretrain"]["model_kwargs"]["batch_size"] == 64
     metrics = json.loads((run_dir(config, "sac", 0) / "metrics.json").read_text())
     assert metrics["settings"]["pretrain"] == recorded["pretrain"]
-    # every fine-tuning update was a critic warm-up update: the actor is the pretrained one
-    _, pretrained = load_model(run_dir(config, "sac", 0) / "pretrained.zip")
-    actors = zip(pretrained.actor.parameters(), model.actor.parameters(), strict=True)
-    assert all(a.equal(b) for a, b in actors)
+    assert metrics["settings"]["finetune"]["recipe"] == "trained_sac"  # the shipped file's
     with pytest.raises(ValueError, match="not a folder"):
         ProtocolConfig.smoke(str(tmp_path), conf_dir=str(tmp_path / "missing")).validate()
 
@@ -322,6 +357,7 @@ def test_value_estimates_compare_the_critic_with_the_episodes_returns():
         value_estimates(model, [e])
 
 
+@pytest.mark.slow
 def test_ray_backend_gives_the_process_pool_metrics(smoke, tmp_path):
     """Each run as a Ray task on a local instance (2 CPUs): the same --out layout and the same
     metrics as the process pool, and resume works across the backends."""
@@ -344,55 +380,98 @@ def test_ray_backend_gives_the_process_pool_metrics(smoke, tmp_path):
     assert main([*argv, "--address", "auto"]) == 2  # an address is for the ray backend
 
 
-def _fine_tune_stage_calls(tmp_path, monkeypatch, yaml_lines, seed, replicates=(0,)):
-    """The keyword arguments that ``fine_tune_stage`` gives fine_tune (recorded, not run) for
-    repmt_sac's shipped fine-tuning yaml plus ``yaml_lines``, one call per replicate."""
+def _fine_tune_stage_calls(tmp_path, monkeypatch, edit_yaml, seed, replicates=(0,), recipe=None):
+    """What ``fine_tune_stage`` gives fine_tune (recorded, not run) and the seeds it gives the
+    model, for repmt_sac's shipped fine-tuning yaml changed by ``edit_yaml``, one call per
+    replicate."""
     from sb3_repmt.common import finetune
     from sb3_repmt.reproduce import ProtocolConfig, fine_tune_stage
     from sb3_repmt.zoo import hyperparams_path
 
     (tmp_path / "repmt_sac_finetune.yml").write_text(
-        hyperparams_path("repmt_sac", True).read_text() + yaml_lines
+        edit_yaml(hyperparams_path("repmt_sac", True).read_text())
     )
     config = ProtocolConfig(out=str(tmp_path / "out"), conf_dir=str(tmp_path))
-    seen = []
-    monkeypatch.setattr(finetune, "fine_tune", lambda model, env, **kwargs: seen.append(kwargs))
+    seen, seeds = [], []
+
+    def recording(model, env, total_timesteps, **kwargs):
+        seen.append({"total_timesteps": total_timesteps, "n_envs": env.num_envs, **kwargs})
+
+    monkeypatch.setattr(finetune, "fine_tune", recording)
 
     class Model:
         def set_random_seed(self, seed):
-            pass
+            seeds.append(seed)
 
         def set_logger(self, logger):
             pass
 
     for replicate in replicates:
-        fine_tune_stage(config, "repmt_sac", seed, Model(), tmp_path / "run", replicate=replicate)
-    return seen
+        fine_tune_stage(
+            config, "repmt_sac", seed, Model(), tmp_path / "run", replicate=replicate, recipe=recipe
+        )
+    return seen, seeds
+
+
+def test_fine_tune_stage_runs_the_yamls_recipe_and_budget(tmp_path, monkeypatch):
+    seen, _ = _fine_tune_stage_calls(tmp_path, monkeypatch, lambda text: text, seed=0)
+    (call,) = seen
+    assert call["recipe"] == "frozen_awac" and call["learning_starts"] == 2000
+    assert call["total_timesteps"] == ProtocolConfig(out="x").finetune_steps
+    assert call["n_envs"] == 4 and call["callback"] is not None
 
 
 def test_a_fine_tuning_yaml_can_train_the_representation_too(tmp_path, monkeypatch):
-    """``freeze: false`` and ``trainable_phi_layers`` in a fine-tuning yaml reach fine_tune (the
-    protocol's default for a method with a representation is to freeze it)."""
-    seen = _fine_tune_stage_calls(tmp_path, monkeypatch, "  freeze: false\n", seed=0)
-    assert seen[0]["freeze"] is False
-    seen = _fine_tune_stage_calls(tmp_path, monkeypatch, "  trainable_phi_layers: 1\n", seed=0)
-    assert seen[0]["freeze"] is True and seen[0]["trainable_phi_layers"] == 1
+    """``recipe: trained_awac`` in a fine-tuning yaml reaches fine_tune; a ``recipe`` argument
+    (the fine-tuning ablation's) replaces the yaml's; a yaml without one leaves the choice to
+    the model class (None)."""
+
+    def trained(text):
+        return text.replace("recipe: frozen_awac", "recipe: trained_awac")
+
+    def no_recipe(text):
+        return "\n".join(line for line in text.splitlines() if "recipe:" not in line) + "\n"
+
+    seen, _ = _fine_tune_stage_calls(tmp_path, monkeypatch, trained, seed=0)
+    assert seen[0]["recipe"] == "trained_awac"
+    seen, _ = _fine_tune_stage_calls(tmp_path, monkeypatch, trained, 0, recipe="frozen_sac")
+    assert seen[0]["recipe"] == "frozen_sac"
+    seen, _ = _fine_tune_stage_calls(tmp_path, monkeypatch, no_recipe, seed=0)
+    assert seen[0]["recipe"] is None
 
 
-def test_fine_tune_stage_seeds_the_selection_apart_from_the_envs(tmp_path, monkeypatch):
-    """A fine-tuning yaml's ``selection_episodes`` reaches fine_tune with a selection seed of its
-    own per run and replicate (not the fine-tuning envs' 1000 + seed)."""
-    from sb3_repmt.reproduce import REPLICATE_SEED_STRIDE, SELECTION_SEED_OFFSET
+def test_fine_tune_stage_seeds_each_replicate_apart(tmp_path, monkeypatch):
+    from sb3_repmt.reproduce import FINETUNE_SEED_OFFSET, REPLICATE_SEED_STRIDE
 
-    seen = _fine_tune_stage_calls(
-        tmp_path, monkeypatch, "  selection_episodes: 4\n", seed=3, replicates=(0, 1)
+    seen, seeds = _fine_tune_stage_calls(
+        tmp_path, monkeypatch, lambda text: text, seed=3, replicates=(0, 1)
     )
-    assert [k["selection_episodes"] for k in seen] == [4, 4]
-    assert [k["freeze"] for k in seen] == [True, True]  # the default for a representation
-    assert [k["selection_seed"] for k in seen] == [
-        SELECTION_SEED_OFFSET + 3,
-        SELECTION_SEED_OFFSET + 3 + REPLICATE_SEED_STRIDE,
-    ]
+    assert [k["recipe"] for k in seen] == ["frozen_awac"] * 2
+    assert seeds == [FINETUNE_SEED_OFFSET + 3, FINETUNE_SEED_OFFSET + 3 + REPLICATE_SEED_STRIDE]
+
+
+def test_an_unknown_recipe_in_a_conf_dir_is_refused_before_anything_runs(tmp_path, capsys):
+    from sb3_repmt.zoo import hyperparams_path
+
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    text = hyperparams_path("sac", finetune=True).read_text()
+    (conf / "sac_finetune.yml").write_text(text.replace("trained_sac", "sac_trained"))
+    out = tmp_path / "out"
+    argv = ["reproduce", "--out", str(out), "--smoke", "--methods", "sac", "--conf-dir", str(conf)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert str(conf / "sac_finetune.yml") in err
+    assert "unknown fine-tuning recipe 'sac_trained'" in err and "trained_sac" in err
+    assert not (out / "runs").exists()
+
+
+def test_removed_reproduce_flags_are_refused(tmp_path, capsys):
+    for flag in ("--finetune-critic-warmup", "--finetune-critic-warmup-updates"):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["reproduce", "--out", str(tmp_path), "--smoke", flag, "5"])
+        assert exit_info.value.code == 2
+        assert f"unrecognized arguments: {flag}" in capsys.readouterr().err
 
 
 def test_stage_warmups_are_the_configs_else_the_yamls():
