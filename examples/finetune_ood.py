@@ -41,8 +41,8 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", default="demo_output")
-    parser.add_argument("--pretrain-steps", type=int, default=60_000)
-    parser.add_argument("--finetune-steps", type=int, default=10_000)
+    parser.add_argument("--pretrain-steps", type=int, default=30_000)
+    parser.add_argument("--finetune-steps", type=int, default=5_000)
     parser.add_argument("--model", help="a pretrained RepMTSAC zip (skips pretraining)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--progress", action="store_true", help="show progress bars")
