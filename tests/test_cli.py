@@ -332,7 +332,6 @@ def test_gif_frames_last_as_long_as_the_simulated_time(trained, tmp_path):
         assert image.info["duration"] == pytest.approx(1000 * 5 / 50, abs=1)  # 50 Hz control
 
 
-@pytest.mark.slow
 def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
     from sb3_repmt.cli import NormalizedPolicy
 
@@ -360,7 +359,6 @@ def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
     assert recorder.seen == {"state": 2.0}
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["tqc", "crossq"])
 def test_sb3_contrib_baselines_through_every_command(algo, tmp_path):
     argv = ["train", "--algo", algo, "--env", "MultiTaskQuad-v0", "-n", "200", "-f", str(tmp_path)]

@@ -282,6 +282,34 @@ def test_the_buffer_is_reset_and_the_number_of_envs_may_change():
     assert np.all(buffer.observations["task"][:60] == np.float32([1.0, 1.0]))
 
 
+def test_an_env_of_other_spaces_is_refused_before_the_model_changes():
+    class OtherState(PointMassTasks):
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            box = self.observation_space["state"]
+            self.observation_space["state"] = type(box)(-np.inf, np.inf, (5,), np.float32)
+
+    model = make_repmt()
+    model.learn(60)
+    env = make_vec_env(OtherState, n_envs=3)
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        fine_tune(model, env, 100)
+    # no recipe applied, the env, its number and the buffer kept
+    assert not model.representation_frozen and model.awac_temperature is None
+    assert model.n_envs == model.env.num_envs == 1 and model.replay_buffer.size() == 60
+
+
+def test_the_fresh_buffer_of_an_n_step_model_samples_n_step_returns():
+    from sb3_repmt.common.buffers import DictNStepReplayBuffer
+
+    model = make_repmt(n_steps=3)
+    fine_tune(model, None, 80, learning_starts=40)
+    buffer = model.replay_buffer
+    assert isinstance(buffer, DictNStepReplayBuffer) and buffer.n_steps == 3
+    assert buffer.size() == 80 and model._n_updates == 40
+    assert buffer.sample(8).discounts is not None
+
+
 def test_checkpoints_during_fine_tuning_load_as_the_algorithm(tmp_path):
     model = make_repmt(learning_starts=20)
     model.learn(40)
