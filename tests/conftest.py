@@ -26,3 +26,11 @@ def smoke(request, tmp_path_factory):
             assert main(["reproduce", "--out", str(shared), "--smoke", "--workers", "2"]) == 0
     shutil.copytree(shared, out, dirs_exist_ok=True)
     return out
+
+
+def pytest_collection_modifyitems(config, items):
+    """Every test that needs the smoke protocol (a minute to build) is ``slow``: the edit loop
+    (``-m "not slow"``) runs without it."""
+    for item in items:
+        if "smoke" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slow)
