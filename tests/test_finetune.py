@@ -338,7 +338,7 @@ def test_unfreeze_makes_phi_and_mu_learn_again():
 def test_default_adaptation_improves_the_return_on_new_toy_tasks():
     """RepMT-SAC's default fine-tuning (frozen phi, the AWAC actor at temperature 0.1) raises the
     return on goals outside those the model was pretrained on: the toy's corners (the goals
-    between the pretraining ones it reaches zero-shot; benchmarks/toy_adaptation.py)."""
+    between the pretraining ones it reaches zero-shot)."""
     new_goals = [(1.0, -1.0), (-1.0, -1.0)]
     model = RepMTSAC("RepMTPolicy", PointMassTasks(), seed=0, **TOY_REPMT_KWARGS)
     model.learn(3_000)

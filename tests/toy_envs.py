@@ -92,8 +92,8 @@ if TOY_ENV_ID not in gym.registry:
     gym.register(id=TOY_ENV_ID, entry_point=PointMassTasks)
 
 
-# RepMT-SAC settings that learn the toy in a few thousand steps (the adaptation test and
-# benchmarks/toy_adaptation.py pretrain with these).
+# RepMT-SAC settings that learn the toy in a few thousand steps (the adaptation test pretrains
+# with these).
 TOY_REPMT_KWARGS: dict[str, Any] = dict(
     policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
     learning_starts=300,
