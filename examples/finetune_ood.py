@@ -17,6 +17,7 @@ import argparse
 import time
 from pathlib import Path
 
+import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 from multitask_quad import ENV_ID, plot_episodes
@@ -53,6 +54,9 @@ def main() -> None:
         help="fine-tuning recipe (default: the fine-tuning yaml's, frozen_awac)",
     )
     args = parser.parse_args()
+    # One torch thread: the figures do not depend on the machine's core count, and networks
+    # this small train as fast on one thread.
+    th.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()

@@ -186,8 +186,9 @@ def _wait_for(condition, process, timeout=300.0):
 @pytest.mark.parametrize(
     "kill_point, signal_number",
     [
-        ("stage boundary", signal.SIGINT),
-        ("mid fine-tuning", signal.SIGTERM),
+        # (Ctrl-C in fine-tuning; the resume after a finished pretraining without a kill is
+        # test_rerun_skips_finished_runs_and_resumes_at_fine_tuning's)
+        ("mid fine-tuning", signal.SIGINT),
         ("mid pretraining", signal.SIGTERM),
     ],
 )
@@ -197,9 +198,7 @@ def test_a_killed_protocol_stops_cleanly_and_resumes_to_the_same_metrics(
     out = tmp_path / "killed"
     folder = run_dir(out, "repmt_sac", 0)
     extra = []
-    if kill_point == "stage boundary":  # the pretrained model is saved, nothing after it
-        condition = (folder / "pretrained.zip").is_file
-    elif kill_point == "mid fine-tuning":  # the first fine-tuning evaluation (of two) is written
+    if kill_point == "mid fine-tuning":  # the first fine-tuning evaluation (of two) is written
 
         def condition():
             return len(read_curve(folder / "curve_finetune.jsonl")) >= 1
