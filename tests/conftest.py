@@ -30,9 +30,7 @@ def smoke(request, tmp_path_factory):
 
 def pytest_collection_modifyitems(config, items):
     """Every test that needs the smoke protocol (a minute to build) is ``slow``, so the edit
-    loop (``-m "not slow"``) runs without it; slow tests run first, so that with ``-n 2`` the
-    short ones fill both workers at the end instead of one long test running alone."""
+    loop (``-m "not slow"``) runs without it."""
     for item in items:
         if "smoke" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.slow)
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
