@@ -29,8 +29,8 @@ def smoke(request, tmp_path_factory):
 
 
 def pytest_collection_modifyitems(config, items):
-    """Every test that needs the smoke protocol (a minute to build) is ``slow``, so the edit
-    loop (``-m "not slow"``) runs without it."""
+    """Every test that needs the smoke protocol (a minute to build) or the CLI's rl-zoo3 runs
+    (``trained``, 15 s) is ``slow``, so the edit loop (``-m "not slow"``) runs without them."""
     for item in items:
-        if "smoke" in getattr(item, "fixturenames", ()):
+        if {"smoke", "trained"} & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
