@@ -162,6 +162,7 @@ class ProtocolConfig:
                 settings = model_settings(
                     method, ENV_ID, finetune=stage == "finetune", conf_dir=self.conf_dir
                 )
+                self._check_recipe(method, settings.get("recipe"))
                 warmup = stage_warmup(settings)  # the warm-up the stage runs with
                 if steps <= warmup:
                     raise ValueError(
@@ -169,6 +170,20 @@ class ProtocolConfig:
                         f"(learning_starts {warmup}), so that stage would make no update; give "
                         "more steps"
                     )
+
+    @staticmethod
+    def _check_recipe(method: str, recipe: str | None) -> None:
+        """A fine-tuning recipe that needs a representation (frozen phi, AWAC) for a method
+        without one fails here, not after the pretraining."""
+        from sb3_repmt.common.recipes import get_recipe
+
+        needs = recipe is not None and get_recipe(recipe).needs_representation
+        if needs and not algorithms.get(method).has_representation:
+            raise ValueError(
+                f"{method}'s fine-tuning recipe {recipe!r} needs a representation to freeze "
+                "or an AWAC critic, which only repmt_sac and ctrl_sac have; use "
+                "'trained_sac'"
+            )
 
 
 def run_dir(config: ProtocolConfig | str | Path, method: str, seed: int) -> Path:

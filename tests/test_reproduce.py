@@ -465,6 +465,22 @@ def test_an_unknown_recipe_in_a_conf_dir_is_refused_before_anything_runs(tmp_pat
     assert not (out / "runs").exists()
 
 
+def test_a_recipe_the_method_cannot_use_is_refused_before_anything_runs(tmp_path, capsys):
+    """A frozen or AWAC recipe for SAC fails at validation, not after SAC's pretraining."""
+    from sb3_repmt.zoo import hyperparams_path
+
+    conf = tmp_path / "conf"
+    conf.mkdir()
+    text = hyperparams_path("sac", finetune=True).read_text()
+    (conf / "sac_finetune.yml").write_text(text.replace("trained_sac", "frozen_awac"))
+    out = tmp_path / "out"
+    argv = ["reproduce", "--out", str(out), "--smoke", "--methods", "sac", "--conf-dir", str(conf)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "sac's fine-tuning recipe 'frozen_awac' needs a representation" in err
+    assert len(err.strip().splitlines()) == 1 and not (out / "runs").exists()
+
+
 def test_removed_reproduce_flags_are_refused(tmp_path, capsys):
     for flag in ("--finetune-critic-warmup", "--finetune-critic-warmup-updates"):
         with pytest.raises(SystemExit) as exit_info:
