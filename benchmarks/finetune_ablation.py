@@ -54,8 +54,6 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from sb3_repmt.common.recipes import get_recipe
-
 SHIPPED = "shipped"  # Variant.recipe: the method's fine-tuning yaml's recipe
 DATA_RICH_ENVS = 32
 DATA_SCALE = 8  # DATA_RICH_ENVS over the shipped fine-tuning yamls' 4 envs
@@ -110,12 +108,17 @@ def get_variant(name: str) -> Variant:
 def applies_to(variant: str, method: str) -> bool:
     """Whether ``method`` can be fine-tuned with ``variant``: a frozen or AWAC recipe needs a
     representation (RepMT-SAC, CTRL-SAC); the yaml's recipe and no fine-tuning fit all."""
+    from sb3_repmt.common.finetune import model_recipe
     from sb3_repmt.evaluation import algorithm_classes
 
     recipe = get_variant(variant).recipe
-    if recipe is None or recipe == SHIPPED or not get_recipe(recipe).needs_representation:
+    if recipe is None or recipe == SHIPPED:
         return True
-    return hasattr(algorithm_classes()[method], "freeze_representation")
+    try:
+        model_recipe(algorithm_classes()[method], recipe)
+    except ValueError:
+        return False
+    return True
 
 
 def validation_tasks() -> Any:

@@ -56,6 +56,21 @@ class AlgorithmSpec:
         module, _, attribute = self.class_path.partition(":")
         return getattr(importlib.import_module(module), attribute)  # type: ignore[no-any-return]
 
+    def make_env(
+        self, env_id: str, n_envs: int, seed: int | None, env_kwargs: dict[str, Any]
+    ) -> Any:
+        """SB3's ``make_vec_env`` of ``env_id`` for this algorithm (with its
+        :meth:`env_wrapper`)."""
+        from stable_baselines3.common.env_util import make_vec_env
+
+        return make_vec_env(
+            env_id,
+            n_envs=n_envs,
+            seed=seed,
+            env_kwargs=env_kwargs,
+            wrapper_class=self.env_wrapper(),
+        )
+
     def env_wrapper(self) -> type[Any] | None:
         """The gymnasium wrapper its training envs need (``wrapper_class`` of SB3's
         ``make_vec_env``), or None."""

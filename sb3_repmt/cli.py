@@ -305,7 +305,6 @@ def _finetune_output(args: argparse.Namespace, model_path: Path, target: str) ->
 
 def cmd_finetune(args: argparse.Namespace) -> None:
     """Load, train on new tasks with a fine-tuning recipe, save."""
-    from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt.common.finetune import fine_tune, model_recipe
     from sb3_repmt.zoo import model_settings
@@ -328,13 +327,7 @@ def cmd_finetune(args: argparse.Namespace) -> None:
     except ValueError as error:
         raise CLIError(str(error)) from None
     output = _finetune_output(args, model_path, target)
-    env = make_vec_env(
-        ENV_ID,
-        n_envs=settings["n_envs"],
-        seed=args.seed,
-        env_kwargs=env_kwargs,
-        wrapper_class=algorithms.get(algo).env_wrapper(),
-    )
+    env = algorithms.get(algo).make_env(ENV_ID, settings["n_envs"], args.seed, env_kwargs)
     normalizer_file = vecnormalize_path(model_path)
     if normalizer_file is not None:
         print(f"normalizing observations with {normalizer_file} (statistics keep updating)")
@@ -454,7 +447,6 @@ def cmd_render(args: argparse.Namespace) -> None:
 
 def cmd_push_to_hub(args: argparse.Namespace) -> int:
     """Evaluate a model, write its model card and a replay video, upload it to the Hub."""
-    from stable_baselines3.common.env_util import make_vec_env
 
     try:
         from huggingface_sb3 import package_to_hub
@@ -465,12 +457,8 @@ def cmd_push_to_hub(args: argparse.Namespace) -> int:
     task_set = _task_sets([args.task_set])[0]
     model_path = Path(args.model)
     algo, model, env_kwargs = _model_and_env(args)
-    env = make_vec_env(
-        ENV_ID,
-        n_envs=1,
-        seed=args.seed,
-        env_kwargs={**env_kwargs, "task_set": task_set, "render_mode": "rgb_array"},
-        wrapper_class=algorithms.get(algo).env_wrapper(),
+    env = algorithms.get(algo).make_env(
+        ENV_ID, 1, args.seed, {**env_kwargs, "task_set": task_set, "render_mode": "rgb_array"}
     )
     normalizer_file = vecnormalize_path(model_path)
     if normalizer_file is not None:

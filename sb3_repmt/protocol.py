@@ -175,15 +175,13 @@ class ProtocolConfig:
     def _check_recipe(method: str, recipe: str | None) -> None:
         """A fine-tuning recipe that needs a representation (frozen phi, AWAC) for a method
         without one fails here, not after the pretraining."""
-        from sb3_repmt.common.recipes import get_recipe
+        from sb3_repmt.common.finetune import model_recipe
 
-        needs = recipe is not None and get_recipe(recipe).needs_representation
-        if needs and not algorithms.get(method).has_representation:
-            raise ValueError(
-                f"{method}'s fine-tuning recipe {recipe!r} needs a representation to freeze "
-                "or an AWAC critic, which only repmt_sac and ctrl_sac have; use "
-                "'trained_sac'"
-            )
+        if recipe is not None:
+            try:
+                model_recipe(algorithms.get(method).algorithm_class(), recipe)
+            except ValueError as error:
+                raise ValueError(f"{method}'s {error}") from None
 
 
 def run_dir(config: ProtocolConfig | str | Path, method: str, seed: int) -> Path:

@@ -208,7 +208,6 @@ def fine_tune_stage(
     :param recipe: the fine-tuning recipe (None: the fine-tuning yaml's, else the model class's
         default), which is how the fine-tuning ablation varies this stage and nothing else
     """
-    from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt.common.finetune import fine_tune
     from sb3_repmt.zoo import model_settings
@@ -217,12 +216,8 @@ def fine_tune_stage(
     learning_starts = config.finetune_warmup(ft)
     shift = REPLICATE_SEED_STRIDE * check_int("replicate", replicate, 0)
     model.set_random_seed(FINETUNE_SEED_OFFSET + seed + shift)
-    ood_env = make_vec_env(
-        ENV_ID,
-        n_envs=ft["n_envs"],
-        seed=1000 + seed + shift,
-        env_kwargs=ft["env_kwargs"],
-        wrapper_class=algorithms.get(method).env_wrapper(),
+    ood_env = algorithms.get(method).make_env(
+        ENV_ID, ft["n_envs"], 1000 + seed + shift, ft["env_kwargs"]
     )
     model.set_logger(_logger(folder / "log_finetune"))
     callback = curve_callback(
@@ -310,7 +305,6 @@ def _pretrain(
     :return: the model and the stage's wall time (that of the steps before the checkpoint it
         resumed from included).
     """
-    from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt.common.checkpoint import save_checkpoint
     from sb3_repmt.zoo import settings_record
@@ -320,13 +314,7 @@ def _pretrain(
     checkpoint = folder / CHECKPOINT_NAME
 
     def make_env() -> Any:
-        return make_vec_env(
-            ENV_ID,
-            n_envs=pre["n_envs"],
-            seed=seed,
-            env_kwargs=pre["env_kwargs"],
-            wrapper_class=algorithms.get(method).env_wrapper(),
-        )
+        return algorithms.get(method).make_env(ENV_ID, pre["n_envs"], seed, pre["env_kwargs"])
 
     log_dir = folder / "log_pretrain"
     model, resume = _resume_pretraining(config, algo_class, pre, folder, make_env, notes)

@@ -257,6 +257,28 @@ def zoo_schedule(value: Any, where: str) -> Any:
     return LinearSchedule(start, 0.0, 1.0)
 
 
+def _check_entry_keys(algo: str, model_kwargs: dict[str, Any], finetune: bool, where: str) -> None:
+    """Refuse the keys of a yaml entry that nothing reads: a pretraining file's that are not
+    constructor arguments, a fine-tuning file's that are not fine-tuning settings."""
+    if finetune:
+        unknown = sorted(set(model_kwargs) - {"learning_starts"})
+        reason = (
+            f"are not fine-tuning settings (a fine-tuning file sets "
+            f"{[*_ZOO_ONLY_KEYS[:3], 'learning_starts', *FINE_TUNE_KEYS]}; the other options of "
+            "sb3-repmt 0.1 are fine-tuning recipes in 1.0, or were removed: commit a271630 has "
+            "them)"
+        )
+    else:
+        accepted = inspect.signature(get(algo).algorithm_class().__init__).parameters
+        unknown = sorted(set(model_kwargs) - set(accepted))
+        reason = (
+            f"are not arguments of {algo}'s constructor (options that sb3-repmt 1.0 removed are "
+            "in commit a271630)"
+        )
+    if unknown:
+        raise ValueError(f"{where}: {unknown} {reason}")
+
+
 def model_settings(
     algo: str,
     env_id: str = "MultiTaskQuad-v0",
@@ -282,23 +304,7 @@ def model_settings(
             entry[key] = zoo_schedule(entry[key], f"{path}: {env_id}: {key}")
     not_model = (*_ZOO_ONLY_KEYS, *(FINE_TUNE_KEYS if finetune else ()))
     model_kwargs = {k: v for k, v in entry.items() if k not in not_model}
-    if finetune:
-        unknown = sorted(set(model_kwargs) - {"learning_starts"})
-    else:
-        accepted = inspect.signature(get(algo).algorithm_class().__init__).parameters
-        unknown = sorted(set(model_kwargs) - set(accepted))
-    if unknown and not finetune:
-        raise ValueError(
-            f"{path}: {env_id}: {unknown} are not arguments of {algo}'s constructor (options "
-            "that sb3-repmt 1.0 removed are in commit a271630)"
-        )
-    if unknown:
-        raise ValueError(
-            f"{path}: {env_id}: {unknown} are not fine-tuning settings (a fine-tuning file sets "
-            f"{[*_ZOO_ONLY_KEYS[:3], 'learning_starts', *FINE_TUNE_KEYS]}; the other options of "
-            "sb3-repmt 0.1 are fine-tuning recipes in 1.0, or were removed: commit a271630 has "
-            "them)"
-        )
+    _check_entry_keys(algo, model_kwargs, finetune, f"{path}: {env_id}")
     if isinstance(model_kwargs.get("policy_kwargs"), str):
         where = f"{path}: {env_id}: policy_kwargs"
         model_kwargs["policy_kwargs"] = safe_policy_kwargs(model_kwargs["policy_kwargs"], where)
@@ -336,17 +342,11 @@ def make_model(
     :param conf_dir: a folder whose ``<algo>.yml`` replaces the shipped file
     :param overrides: constructor arguments that replace the yaml's
     """
-    from stable_baselines3.common.env_util import make_vec_env
 
     spec = get(algo)
     settings = model_settings(algo, env_id, conf_dir=conf_dir)
-    env = make_vec_env(
-        env_id,
-        n_envs=settings["n_envs"] if n_envs is None else n_envs,
-        seed=seed,
-        env_kwargs=settings["env_kwargs"],
-        wrapper_class=spec.env_wrapper(),
-    )
+    n_envs = settings["n_envs"] if n_envs is None else n_envs
+    env = spec.make_env(env_id, n_envs, seed, settings["env_kwargs"])
     kwargs = {**settings["model_kwargs"], **overrides}
     return spec.algorithm_class()(settings["policy"], env, seed=seed, **kwargs)
 

@@ -59,9 +59,11 @@ def reset_replay_buffer(model: OffPolicyAlgorithm) -> None:
     )
 
 
-def model_recipe(model: OffPolicyAlgorithm, recipe: str | None = None) -> Recipe:
+def model_recipe(
+    model: OffPolicyAlgorithm | type[OffPolicyAlgorithm], recipe: str | None = None
+) -> Recipe:
     """The recipe ``recipe`` (None: the model class's ``default_recipe``, else ``trained_sac``),
-    checked against the model.
+    checked against the model (or its class).
 
     :raises ValueError: for an unknown name, or a recipe that needs a representation (a frozen
         phi, the AWAC actor step) for a model without one (SB3's SAC, TQC, CrossQ).
@@ -70,9 +72,11 @@ def model_recipe(model: OffPolicyAlgorithm, recipe: str | None = None) -> Recipe
         recipe = getattr(model, "default_recipe", DEFAULT_RECIPE)
     chosen = get_recipe(recipe)  # type: ignore[arg-type]
     if chosen.needs_representation and not hasattr(model, "freeze_representation"):
+        name = model.__name__ if isinstance(model, type) else type(model).__name__
         raise ValueError(
-            f"fine-tuning recipe {chosen.name!r} ({chosen.summary}) needs a RepMTSAC or CTRLSAC "
-            f"model; {type(model).__name__} has no representation: use 'trained_sac'"
+            f"fine-tuning recipe {chosen.name!r} needs a representation ({chosen.summary}), "
+            f"which RepMTSAC and CTRLSAC models have; {name} has no representation: use "
+            "'trained_sac'"
         )
     return chosen
 
