@@ -206,8 +206,11 @@ def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
 
 
 def write_json(path: Path, data: Any) -> None:
-    """Write ``data`` as valid JSON (NaN becomes null), atomically (see :func:`atomic_write`)."""
-    text = json.dumps(json_safe(data), indent=2, allow_nan=False)
+    """Write ``data`` as valid, compact JSON (NaN becomes null), atomically (see
+    :func:`atomic_write`). Compact (no indentation, no spaces after separators) because a
+    protocol's ``results.json`` holds every curve and log of its runs: indented, a 5-seed,
+    five-method report passes 1 MB. Read it with ``json.load``, or ``python -m json.tool``."""
+    text = json.dumps(json_safe(data), separators=(",", ":"), allow_nan=False)
     atomic_write(path, lambda tmp: tmp.write_text(text))
 
 

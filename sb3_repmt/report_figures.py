@@ -21,6 +21,21 @@ def _pyplot() -> Any:
     return plt
 
 
+def _shrink_png(path: Path) -> None:
+    """Re-save the PNG at ``path`` with a 256-colour palette (no dithering), in place.
+
+    A line plot has few distinct colours beyond its anti-aliasing, so the palette keeps it
+    legible at a third to a quarter of the size: the OOD path figure of five methods (100
+    paths) is about 600 KB as matplotlib writes it and under 200 KB after. Pillow comes
+    with matplotlib.
+    """
+    from PIL import Image
+
+    with Image.open(path) as image:
+        palette = image.convert("RGB").quantize(colors=256, dither=Image.Dither.NONE)
+    palette.save(path, optimize=True)
+
+
 def _curves(runs: Sequence[dict[str, Any]], method: str, key: str) -> list[list[dict[str, Any]]]:
     return [r[key] for r in runs if r["method"] == method and r[key]]
 
@@ -143,6 +158,7 @@ def ood_trajectories(folders: dict[str, Path], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    _shrink_png(path)  # many paths: keeps the committed figure of a report under 300 KB
 
 
 def task_family(path: Path) -> None:

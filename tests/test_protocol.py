@@ -242,6 +242,8 @@ def test_write_json_writes_strict_json_with_null_for_nan(tmp_path: Path) -> None
     expected = {"a": None, "b": [1.5, None, [2, None]], "c": {"d": "x"}}
     assert json.loads(path.read_text(), parse_constant=refuse) == expected
     assert read_json(path, required=("a", "b")) == expected
+    # Compact: no indentation and no spaces after the separators (results.json stays small).
+    assert path.read_text() == '{"a":null,"b":[1.5,null,[2,null]],"c":{"d":"x"}}'
 
 
 def test_write_json_of_unserialisable_data_leaves_the_old_file(tmp_path: Path) -> None:
