@@ -1,7 +1,7 @@
 """Pretraining stability of one method in several protocol folders, seed by seed.
 
-    python benchmarks/compare_pretraining.py docs/results/cpu_150k docs/results/indep_phi_150k \
-        --method repmt_sac
+    python benchmarks/compare_pretraining.py docs/results/archive/cpu_150k \
+        docs/results/indep_phi_150k --method repmt_sac
 
 For each folder (its ``results.json``) and seed: the source success at the last evaluation, the
 lowest source success over the last three evaluations, how many evaluations reached 90%, the first

@@ -1,7 +1,7 @@
 """Fine-tuning recipes on the pretrained models of a protocol run: which adaptation works?
 
-    python benchmarks/finetune_ablation.py --protocol docs/results/cpu_150k \
-        --out docs/results/cpu_150k/finetune_ablation [--methods repmt_sac ctrl_sac] \
+    python benchmarks/finetune_ablation.py --protocol docs/results/archive/cpu_150k \
+        --out docs/results/archive/cpu_150k/finetune_ablation [--methods repmt_sac ctrl_sac] \
         [--variants pretrained shipped trained_awac] [--replicates 0 1 2] [--workers 2]
 
 Every ``runs/<method>_seed<k>/pretrained.zip`` of the protocol folder is fine-tuned on the OOD

@@ -24,5 +24,5 @@ MultiTaskQuad-v0:
   feature_steps: 1
   contrastive_members: one
   # The previous default's keys (phi and mu see the state only, the heads task + reference),
-  # everything else as docs/results/task_only_heads_150k/conf: docs/results/advantage_probe/.
+  # everything else as docs/results/archive/task_only_heads_150k/conf: docs/results/advantage_probe/.
   policy_kwargs: "dict(net_arch=[128, 128], feature_dim=128, state_keys=('state',), task_keys=('task', 'reference'))"

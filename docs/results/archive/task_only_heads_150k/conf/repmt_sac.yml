@@ -1,5 +1,5 @@
 # RepMT-SAC on MultiTaskQuad-v0, pretraining on the source task set (rl-zoo3 format).
-# ABLATION (docs/results/task_only_heads_150k): phi and mu see state + reference, the heads
+# ABLATION (docs/results/archive/task_only_heads_150k): phi and mu see state + reference, the heads
 # w_i and b_i see the task descriptor only; everything else is the shipped file.
 # Sized for a 2-core CPU: 128-wide networks, 4 envs, one gradient step per 2 env steps;
 # gamma is rl-zoo3's tuned SAC value for the PyBullet envs. learning_rate 3e-4 and tau 0.005

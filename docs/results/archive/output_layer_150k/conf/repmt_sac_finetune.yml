@@ -1,4 +1,4 @@
-# PROTOCOL RUN (docs/results/output_layer_150k): the shipped fine-tuning file with the
+# PROTOCOL RUN (docs/results/archive/output_layer_150k): the shipped fine-tuning file with the
 # recommended trainable_phi_layers: 1 (phi's output layer and its LayerNorm learn by TD);
 # everything else is the shipped file.
 # Fine-tuning a pretrained repmt_sac model on the OOD task set, read by `sb3-repmt finetune`
