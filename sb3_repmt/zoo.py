@@ -137,7 +137,8 @@ def zoo_argv(argv: Sequence[str]) -> list[str]:
     has an entry in it (``MultiTaskQuad-v0``).
 
     The yaml file that rl-zoo3 will read is checked first: its ``policy_kwargs`` strings, which
-    rl-zoo3 ``eval``s, must pass :func:`~sb3_repmt.common.config_files.safe_policy_kwargs`.
+    rl-zoo3 runs through ``eval``, must pass
+    :func:`~sb3_repmt.common.config_files.safe_policy_kwargs`.
     A budget (``-n`` or the yaml's ``n_timesteps``) at or below ``learning_starts`` makes no
     update at all: a warning says so.
 

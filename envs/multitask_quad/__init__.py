@@ -45,6 +45,8 @@ class _EnvId(str):
         return (_EnvId, (str(self),))
 
 
+#: ``"MultiTaskQuad-v0"``, as a ``str`` whose unpickling imports this package: the id to give
+#: SB3's ``make_vec_env`` with ``SubprocVecEnv`` workers (see above).
 ENV_ID: str = _EnvId("MultiTaskQuad-v0")
 
 if ENV_ID not in registry:

@@ -109,7 +109,8 @@ def display_available() -> bool:
 
 
 class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
-    """A quadrotor that follows the Legendre reference of its task (see the module docstring).
+    """A quadrotor that follows the Legendre reference of its task (observation, action,
+    reward and episode end: :mod:`multitask_quad.env`).
 
     :param task_set: ``"source"`` (default), ``"id"`` or ``"ood"``: the family a task is drawn
         from at every reset. Not allowed together with ``tasks``.

@@ -56,7 +56,8 @@ class DecodedObservation:
 
 @dataclass(frozen=True)
 class ObservationLayout:
-    """Sizes, slices and scaling of the observation dict (see the module docstring).
+    """Sizes, slices and scaling of the observation dict (described in
+    :mod:`multitask_quad.observation`).
 
     :param window: number N of reference waypoints.
     :param scale: the fixed divisors of the parts.

@@ -1,7 +1,7 @@
 """Tasks of the benchmark: Legendre-polynomial reference trajectories and the task sets.
 
 A task tau is a vector of ``NUM_COEFFS`` Legendre coefficients c_0..c_6. Its reference, as in the
-paper authors' setup, runs along x at constant speed v for T seconds:
+paper authors' setup, runs along x at constant speed v for T seconds::
 
     x(t) = v t,   y(x) = g(x) - g(0),   g(x) = sum_i c_i P_i(2 x / L - 1),   z = z_0,   L = v T.
 
@@ -184,8 +184,9 @@ def fit_legendre(
 ) -> np.ndarray:
     """Least-squares task coefficients whose reference passes through waypoints (x, y).
 
-    The reference is y(x) = g(x) - g(0) on x in [0, L], L = speed * duration (see the module
-    docstring), so it starts at y = 0 and c_0 has no effect on it: the fit returns c_0 = 0.
+    The reference is y(x) = g(x) - g(0) on x in [0, L], L = speed * duration (see
+    :mod:`multitask_quad.trajectories`), so it starts at y = 0 and c_0 has no effect on it: the
+    fit returns c_0 = 0.
 
     :param x_m: waypoint x in m, within [0, L].
     :param y_m: waypoint y in m (give y(0) = 0 for the path to start where the vehicle does).

@@ -1,5 +1,5 @@
 """Training checkpoints that resume bit for bit: the model, its replay buffer, the envs and every
-random generator, so that a long run stopped half-way (a crash, a kill, the end of a session)
+random generator, so that a long run stopped half-way (a crash, a kill, a job's time limit)
 continues from its last checkpoint instead of from the beginning.
 
 ``model.save()`` alone is not enough to resume an off-policy run as if it had not stopped: SB3
@@ -23,7 +23,7 @@ Resuming is :func:`load_checkpoint` then ``model.learn(remaining, reset_num_time
 the continuation is the uninterrupted run's, bit for bit, when the training is deterministic on
 the device (CPU is; see ``tests/test_checkpoint.py``). Save from inside a callback is not
 supported: call :func:`save_checkpoint` between two ``learn()`` calls, when the last step's
-transition is stored and its gradient steps are done.
+transition is stored and its gradient steps are done::
 
     model.learn(25_000)
     save_checkpoint(model, "ckpt")

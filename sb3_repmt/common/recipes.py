@@ -24,8 +24,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-# Largest advantage weight of the AWAC actor loss (as in AWAC and IQL: keeps one lucky
-# transition from dominating the batch).
+#: Largest advantage weight of the AWAC actor loss (as in AWAC and IQL: keeps one lucky
+#: transition from dominating the batch).
 AWAC_MAX_WEIGHT = 100.0
 
 
@@ -56,6 +56,8 @@ class Recipe:
         return self.freeze or self.awac_temperature is not None
 
 
+#: Every recipe by name (also ``sb3_repmt.RECIPES``): ``frozen_awac``, ``trained_awac``,
+#: ``frozen_sac``, ``trained_sac``.
 RECIPES: dict[str, Recipe] = {
     recipe.name: recipe
     for recipe in (
@@ -85,6 +87,7 @@ RECIPES: dict[str, Recipe] = {
         ),
     )
 }
+#: The recipe of a model class without a ``default_recipe`` of its own (SB3's SAC, TQC, CrossQ).
 DEFAULT_RECIPE = "trained_sac"
 
 

@@ -301,8 +301,8 @@ class RepresentationSAC(SAC):
         The model at the shipped settings: the package's yaml entry of ``env_id``
         (``sb3_repmt/hyperparams/<algo>.yml``: policy, networks, update schedule, the number of
         envs and their ``env_kwargs``, e.g. the source task set), with a vectorised env made for
-        it. This is the model of the published results; ``{Algo}("MultiTaskQuad-v0")`` keeps
-        SAC's defaults instead.
+        it. This is the model of the published results; ``RepMTSAC("MultiTaskQuad-v0")`` (or
+        ``CTRLSAC("MultiTaskQuad-v0")``) keeps SAC's defaults instead.
 
         :param env_id: the environment; its entry must exist in the yaml file
         :param seed: seed of the model and of its envs
@@ -432,6 +432,15 @@ class RepresentationSAC(SAC):
         self.representation_optimizer = self.policy.representation_optimizer
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        """Do ``gradient_steps`` gradient steps (SB3 calls this from ``learn()``).
+
+        Each step samples one batch of ``batch_size`` transitions, which feeds every loss of
+        the step, in this order: the contrastive feature loss of phi and mu (``feature_steps``
+        updates; none while the representation is frozen), the TD loss of the critics (phi and
+        w, in one backward pass with the feature loss), the actor loss (SAC's, or AWAC's during
+        an AWAC fine-tuning), the entropy-coefficient loss, then the Polyak update of the
+        target critic. The mean of each loss over the steps is logged under ``train/``.
+        """
         # Once the contrastive loss is well fit, the off-diagonal softmax terms of its gradient
         # underflow to subnormal floats, which made CPU backward passes 2-3x slower in training
         # on MultiTaskQuad. Flushing them to zero (a process-wide CPU setting) costs nothing in
