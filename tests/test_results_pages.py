@@ -47,7 +47,8 @@ def results_pages() -> list[Path]:
 # .txt files. Not searched: .json and .jsonl files. They are the records a run wrote (its
 # config's `out` folder, the protocol folders an ablation read), kept as they were written:
 # rewriting them after a folder moves would change the record, and no command reads a path
-# from them.
+# from them. A guide that needs an example folder writes it as a placeholder,
+# `docs/results/<name>/`, which is skipped.
 TEXT_SUFFIXES = (".md", ".py", ".yml", ".yaml", ".cfg", ".toml", ".txt")
 RESULTS_PATH = re.compile(r"docs/results/[\w./*\-]*")
 
