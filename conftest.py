@@ -1,13 +1,29 @@
-"""Repository-wide pytest setup: the code blocks of README.md and docs/ run in a temporary folder."""
+"""Repository-wide pytest setup for the code blocks of README.md and docs/ (markdown-docs)."""
 
 from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
 
 @pytest.fixture(autouse=True)
-def _docs_code_blocks_run_in_tmp(request: pytest.FixtureRequest, tmp_path, monkeypatch) -> None:
-    """A code block of the README or a guide writes its files (models, logs) where a user's would
-    go, the working folder: give each block its own, so that a run leaves the checkout clean."""
-    if request.node.get_closest_marker("markdown-docs") is not None:
-        monkeypatch.chdir(tmp_path)
+def _docs_code_blocks_setup(
+    request: pytest.FixtureRequest, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> Iterator[None]:
+    """Run each README or guide code block in its own temporary folder (a block writes its files,
+    models and logs, where a user's would go: the working folder) and with one torch thread (two
+    test workers on two cores: more threads only contend)."""
+    if request.node.get_closest_marker("markdown-docs") is None:
+        yield
+        return
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    monkeypatch.chdir(tmp_path)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)

@@ -1,0 +1,143 @@
+"""The written front of the package: the README's shape, the words of every page and docstring,
+and the files an open-source package ships (CITATION.cff, CONTRIBUTING.md, CHANGELOG.md).
+
+(The code blocks of the README and the guides run as tests of their own, through
+pytest-markdown-docs; the results pages and their paths are checked in test_results_pages.py.)
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+import yaml
+
+import sb3_repmt
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+
+def tracked(*patterns: str) -> list[Path]:
+    """The files git tracks under ROOT that match the pathspecs (untracked new pages too)."""
+    out = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard", "--", *patterns],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    return [ROOT / line for line in out.splitlines() if (ROOT / line).is_file()]
+
+
+def paragraphs(markdown: str) -> list[list[str]]:
+    """The prose paragraphs of a Markdown text: runs of non-blank lines outside code fences,
+    tables, headings and lists."""
+    result: list[list[str]] = []
+    current: list[str] = []
+    in_fence = False
+    for line in [*markdown.splitlines(), ""]:
+        if line.startswith("```"):
+            in_fence = not in_fence
+            line = ""
+        prose = not in_fence and line.strip() and not line.lstrip().startswith(("|", "#", "-"))
+        if prose:
+            current.append(line)
+        elif current:
+            result.append(current)
+            current = []
+    return result
+
+
+def test_readme_is_a_front_door() -> None:
+    text = README.read_text()
+    lines = text.splitlines()
+    assert len(lines) <= 200, f"README.md has {len(lines)} lines; at most 200"
+    long = [p[0][:60] for p in paragraphs(text) if len(p) > 6]
+    assert not long, f"README paragraphs longer than six lines: {long}"
+    headings = [line for line in lines if line.startswith("## ")]
+    assert headings[:2] == ["## Quickstart", "## Command line"], headings
+    # The two set-up commands come first, before any section.
+    first_section = text.index("\n## ")
+    assert "examples/finetune_ood.py" in text[:first_section]
+    assert "python -m pytest" in text[:first_section]
+
+
+def test_readme_test_command_is_what_ci_runs() -> None:
+    commands = [line for line in README.read_text().splitlines() if "python -m pytest" in line]
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert commands and commands[0] in ci.splitlines()
+
+
+def test_readme_bold_marks_only_the_best_of_each_column() -> None:
+    # The result table's rows are the lines with "ours / paper" cells.
+    table = [
+        line for line in README.read_text().splitlines() if line.startswith("| ") and " / " in line
+    ]
+    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in table]
+    rows = [row for row in rows if not row[0].startswith("*")]  # reference rows
+    assert len(rows) == 5
+    for column in range(1, len(rows[0])):
+        means = [float(row[column].strip("*").split()[0]) for row in rows]
+        bold = [row[column].startswith("**") for row in rows]
+        assert bold == [mean == max(means) for mean in means], (column, means, bold)
+
+
+# What a user of the package cannot follow: how the work was organised, and files they do not
+# have. Dates and commands are fine.
+FORBIDDEN = {
+    "an issue number": re.compile(r"\bissues? #?\d+|(?<![\w/&])#\d+\b", re.IGNORECASE),
+    "a work session": re.compile(r"\bsessions?\b", re.IGNORECASE),
+    "the planning notes": re.compile(r"REFERENCE\.md|\bplanners?\b|shared/", re.IGNORECASE),
+    "an issue's target": re.compile(r"\bthe issue'?s?\b", re.IGNORECASE),
+}
+
+USER_FACING = [
+    "README.md",
+    "CHANGELOG.md",
+    "CONTRIBUTING.md",
+    "docs/*.md",
+    "docs/**/*.md",
+    "sb3_repmt/**/*.py",
+    "sb3_repmt/**/*.yml",
+    "envs/**/*.py",
+    "examples/*.py",
+    "benchmarks/*.py",
+]
+
+
+@pytest.mark.parametrize("what", sorted(FORBIDDEN))
+def test_no_bookkeeping_words_for_users(what: str) -> None:
+    pattern = FORBIDDEN[what]
+    hits = []
+    for path in tracked(*USER_FACING):
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            if pattern.search(line):
+                hits.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()[:100]}")
+    assert not hits, f"{len(hits)} lines name {what}:\n" + "\n".join(hits[:30])
+
+
+def test_changelog_has_the_released_versions() -> None:
+    text = (ROOT / "CHANGELOG.md").read_text()
+    versions = re.findall(r"^## \[(\d+\.\d+\.\d+)\] - \d{4}-\d{2}-\d{2}$", text, re.MULTILINE)
+    assert versions[-1] == "0.1.0"
+    assert sb3_repmt.__version__ in (versions[0], "0+unknown")
+
+
+def test_citation_file_names_the_paper_and_the_version() -> None:
+    citation = yaml.safe_load((ROOT / "CITATION.cff").read_text())
+    assert citation["cff-version"] == "1.2.0"
+    assert citation["version"] == sb3_repmt.__version__ or sb3_repmt.__version__ == "0+unknown"
+    paper = citation["preferred-citation"]
+    assert paper["title"].startswith("Learning to Adapt")
+    assert [a["family-names"] for a in paper["authors"]] == ["Naveen", "Ma", "Balim", "Li"]
+
+
+def test_contributing_names_the_checks_ci_runs() -> None:
+    text = (ROOT / "CONTRIBUTING.md").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    checks = ("ruff check", "ruff format --check", "sphinx -W", "python -m build", "twine check")
+    for check in checks:
+        assert check in text and check in ci, check
