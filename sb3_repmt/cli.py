@@ -566,7 +566,7 @@ Argument = tuple[tuple[str, ...], dict[str, Any]]
 
 # Arguments of the commands that read a MODEL file.
 _MODEL_ARGUMENTS: list[Argument] = [
-    (("--seed",), dict(type=int, default=0)),
+    (("--seed",), dict(type=int, default=0, help="seed of the envs (and of the episodes)")),
     (("--device",), dict(default="auto", help="torch device (auto, cpu, cuda)")),
     (
         ("--env-kwargs",),
@@ -614,7 +614,10 @@ def _model_commands() -> list[tuple[str, str, list[Argument], str]]:
             "Evaluate a model on the fixed task suites",
             [
                 (("--task-set",), dict(action="append", help=f"{sets}, repeatable")),
-                (("--episodes-per-task",), dict(type=_positive_int, default=1)),
+                (
+                    ("--episodes-per-task",),
+                    dict(type=_positive_int, default=1, help="episodes per suite task"),
+                ),
                 (("--json",), dict(help="where to write the metrics (default: MODEL_eval.json)")),
                 (("--plot",), dict(metavar="DIR", help="also save path-versus-reference plots")),
             ],
@@ -631,7 +634,7 @@ def _model_commands() -> list[tuple[str, str, list[Argument], str]]:
                     ("--frame-skip",),
                     dict(type=_positive_int, default=2, help="keep every k-th frame (k >= 1)"),
                 ),
-                (("--format",), dict(choices=["gif", "mp4"], default="gif")),
+                (("--format",), dict(choices=["gif", "mp4"], default="gif", help="video format")),
             ],
             "cmd_render",
         ),
@@ -642,9 +645,15 @@ def _model_commands() -> list[tuple[str, str, list[Argument], str]]:
             [
                 (("--repo-id",), dict(required=True, help="ORGANIZATION/NAME of the repository")),
                 (("--task-set",), dict(default="source", help=f"one of {sets}")),
-                (("--n-eval-episodes",), dict(type=_positive_int, default=10)),
+                (
+                    ("--n-eval-episodes",),
+                    dict(type=_positive_int, default=10, help="episodes of the evaluation"),
+                ),
                 (("--video-length",), dict(type=_positive_int, default=500, help="env steps")),
-                (("--commit-message",), dict(default="Upload a sb3-repmt model")),
+                (
+                    ("--commit-message",),
+                    dict(default="Upload a sb3-repmt model", help="the Hub commit message"),
+                ),
                 (("--logs",), dict(metavar="DIR", help="a TensorBoard log folder to upload too")),
             ],
             "cmd_push_to_hub",
