@@ -99,7 +99,7 @@ USER_FACING = [
     "CHANGELOG.md",
     "CONTRIBUTING.md",
     "docs/*.md",
-    "docs/**/*.md",
+    "docs/**/*.md",  # the results pages too
     "sb3_repmt/**/*.py",
     "sb3_repmt/**/*.yml",
     "envs/**/*.py",

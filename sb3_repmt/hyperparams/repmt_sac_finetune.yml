@@ -5,7 +5,8 @@
 # targets), not by the SAC step, which collapsed the OOD policy in every seed; chosen on
 # validation OOD tasks: docs/results/indep_phi_150k/ and docs/results/advantage_probe/.
 # The alternative `recipe: trained_awac` trains phi and mu too (19 of 20 validation runs
-# improved at 150k, one collapse in 10 at 250k): docs/results/new_seeds_150k/.
+# improved at 150k: docs/results/unfrozen_select_150k/; one collapse in 10 at 250k:
+# docs/results/task_only_heads_250k/).
 MultiTaskQuad-v0:
   n_timesteps: 15000
   learning_starts: 2000
