@@ -29,6 +29,7 @@ What the runner guarantees:
 
 from __future__ import annotations
 
+import ast
 import csv
 import io
 import json
@@ -36,6 +37,7 @@ import multiprocessing
 import os
 import shutil
 import signal
+import sys
 import tarfile
 import tempfile
 import threading
@@ -563,6 +565,8 @@ def run_protocol(
         raise ValueError("address is for backend='ray'")
     if backend == "ray":
         _import_ray()  # before anything is written
+    else:
+        check_main_guard()
     config.validate()
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -621,6 +625,56 @@ def run_protocol(
             + "; ".join(f"{m} seed {s}: {why}" for (m, s), why in failures.items())
         )
     return results
+
+
+def _guarded_lines(tree: ast.Module) -> set[int]:
+    """The line numbers inside the ``if __name__ == "__main__":`` blocks of a module."""
+    lines: set[int] = set()
+    for node in tree.body:
+        test = node.test if isinstance(node, ast.If) else None
+        if (
+            isinstance(test, ast.Compare)
+            and isinstance(test.left, ast.Name)
+            and test.left.id == "__name__"
+            and any(isinstance(c, ast.Constant) and c.value == "__main__" for c in test.comparators)
+        ):
+            end = node.end_lineno or node.lineno
+            lines.update(range(node.lineno, end + 1))
+    return lines
+
+
+def check_main_guard() -> None:
+    """Refuse a call to the local runner from a script's top level, outside
+    ``if __name__ == "__main__":``.
+
+    The local backend's worker processes are spawned, and each one imports the script it was
+    started from: an unguarded call would start the protocol again in every worker, and
+    ``multiprocessing.Pool`` would replace the failing workers for ever (the call hangs).
+    Interactive sessions and notebooks (no script file) are fine.
+
+    :raises RuntimeError: if the script that is running called the runner unguarded.
+    """
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    if path is None or not Path(path).is_file():
+        return
+    frame = sys._getframe(1)
+    while frame is not None and not (
+        frame.f_code.co_name == "<module>" and frame.f_globals.get("__name__") == "__main__"
+    ):
+        frame = frame.f_back
+    if frame is None:  # the script's top level is not on the stack (a thread, an import hook)
+        return
+    try:
+        tree = ast.parse(Path(path).read_text())
+    except (OSError, SyntaxError, ValueError):
+        return
+    if frame.f_lineno not in _guarded_lines(tree):
+        raise RuntimeError(
+            f"run_protocol was called at the top level of {path} (line {frame.f_lineno}): its "
+            "worker processes are spawned and import that script again, so put the call under "
+            '`if __name__ == "__main__":`'
+        )
 
 
 def _run_in_pool(

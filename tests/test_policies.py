@@ -68,6 +68,15 @@ def test_phi_sees_the_state_keys_and_the_heads_only_the_task():
     assert th.equal(critic.w(obs)[0][0], critic.w(other_state)[0][0])
 
 
+def test_one_key_may_be_given_as_a_string():
+    """``task_keys="task"`` names the key "task" (as ``state_keys="state"`` does), not letters."""
+    policy = RepMTPolicy(
+        DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, state_keys="state", task_keys="task"
+    )
+    assert policy.task_keys == ("task",)
+    assert policy.critic.task_input.keys == ("task",)
+
+
 def test_heads_once_per_task_give_the_same_values_as_per_row():
     """The heads run once per distinct task of a batch: the same values as on every row."""
     policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)

@@ -522,3 +522,43 @@ def test_budget_check_uses_the_warmup_the_stages_run_with(tmp_path):
     config.pretrain_steps = 100
     with pytest.raises(ValueError, match=r"pretrain_steps 100 .*\(learning_starts 100\)"):
         config.validate()
+
+
+MAIN_GUARD_SCRIPTS = {
+    "unguarded": "from sb3_repmt.reproduce import check_main_guard\ncheck_main_guard()\n",
+    "guarded": (
+        "from sb3_repmt.reproduce import check_main_guard\n\n"
+        "def main():\n    check_main_guard()\n\n"
+        'if __name__ == "__main__":\n    main()\n'
+    ),
+}
+
+
+@pytest.mark.parametrize("form", sorted(MAIN_GUARD_SCRIPTS))
+def test_a_script_must_guard_its_protocol_call(tmp_path, form):
+    """The local workers are spawned and import the script again: an unguarded call would
+    hang the Pool (it replaces the failing workers for ever), so it is refused in one line."""
+    script = tmp_path / "script.py"
+    script.write_text(MAIN_GUARD_SCRIPTS[form])
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
+    if form == "guarded":
+        assert done.returncode == 0, done.stderr
+    else:
+        assert done.returncode == 1
+        assert 'put the call under `if __name__ == "__main__":`' in done.stderr
+        assert "line 2" in done.stderr
+
+
+def test_an_unguarded_protocol_call_writes_nothing(tmp_path):
+    out = tmp_path / "out"
+    script = tmp_path / "script.py"
+    script.write_text(
+        "from sb3_repmt.protocol import ProtocolConfig\n"
+        "from sb3_repmt.reproduce import run_protocol\n"
+        f"run_protocol(ProtocolConfig(out={str(out)!r}, methods=['sac'], seeds=1, workers=1))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 1 and "spawned" in done.stderr, done.stderr
+    assert not out.exists()

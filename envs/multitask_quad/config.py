@@ -165,8 +165,8 @@ class RewardWeights:
             + rate * |omega|^2 + action_change * |a - a_prev|^2
 
     with p in m, v in m/s, omega in rad/s and a the normalised action in [-1, 1]^4. The last two
-    terms are the paper's h(s, a). A sharp position term (5 / m^2: reward 0.95 at 1 cm, 0.61 at
-    10 cm) makes precision pay; exp(-2|e|^2) barely changes below 0.3 m.
+    terms are the paper's h(s, a). A sharp position term (5 / m^2: reward 0.95 at 10 cm, 0.61 at
+    32 cm, position error alone) makes precision pay; exp(-2|e|^2) barely changes below 0.3 m.
     """
 
     position: float = _num(5.0, NON_NEGATIVE)

@@ -11,10 +11,10 @@ Observation, a ``spaces.Dict`` (all float32, each part divided by a fixed consta
   body frame, / 10 rad/s.
 - ``"task"`` (7): the Legendre coefficients c_0..c_6, unscaled.
 - ``"reference"`` (6 N, N = ``window``): the next N reference waypoints, at the control steps
-  k+1, k+1+s, ..., k+1+(N-1) s (s = ``window_spacing_steps``, 5 steps = 0.1 s by default, so a
-  1 s look-ahead), first as offsets p_ref - p in the world frame / 0.5 m (3 N values, x y z per
-  waypoint), then as reference velocities in the world frame / 2 m/s (3 N values). The first
-  waypoint is the one the next reward compares the position with.
+  k+1, k+1+s, ..., k+1+(N-1) s (s = ``window_spacing_steps``, 5 steps = 0.1 s by default:
+  waypoints 0.02 s to 0.92 s ahead), first as offsets p_ref - p in the world frame / 0.5 m
+  (3 N values, x y z per waypoint), then as reference velocities in the world frame / 2 m/s
+  (3 N values). The first waypoint is the one the next reward compares the position with.
 
 Action, ``Box(-1, 1, (4,))``; out-of-range values are clipped, a wrong shape or NaN raises:
 
@@ -129,7 +129,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
-    # Every step earns exp(-cost) in (0, 1]; what q_target_bounds="auto" of RepMT-SAC reads.
+    # Every step earns exp(-cost) in (0, 1]: the range of the reward, for code that bounds returns.
     reward_bounds: ClassVar[tuple[float, float]] = (0.0, 1.0)
 
     def __init__(

@@ -116,7 +116,7 @@ class RepMTPolicy(RepresentationSACPolicy):
         **kwargs: Any,
     ):
         # Set before the base class builds the networks (checked in _check_observation_space).
-        self.task_keys = tuple(task_keys)
+        self.task_keys = (task_keys,) if isinstance(task_keys, str) else tuple(task_keys)
         super().__init__(*args, state_keys=state_keys, independent_phi=independent_phi, **kwargs)
 
     def _check_observation_space(
