@@ -4,7 +4,7 @@
 # SAC's budget, update schedule, batch and gamma (sac.yml); CrossQ's own choices at
 # sb3-contrib's defaults (no target network, batch renormalisation, policy delay 3, Adam
 # betas (0.5, 0.999), learning rate 1e-3). Its critic is 256 wide instead of the library's 1024
-# (the paper's 2048) to fit the 2-core CPU: see the README, "Baselines", for what that costs.
+# (the paper's 2048) to fit the 2-core CPU: see docs/baselines.md, for what that costs.
 MultiTaskQuad-v0:
   n_timesteps: !!float 1.5e5
   policy: 'MlpPolicy'

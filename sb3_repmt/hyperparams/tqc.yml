@@ -2,7 +2,7 @@
 # SAC's budget, networks, update schedule, learning rate, batch, gamma and tau (sac.yml); TQC's
 # own parameters at sb3-contrib's defaults (2 critics of 25 quantiles, 2 dropped per critic).
 # Not in the equal-budget tuning grid that set SAC's, RepMT-SAC's and CTRL-SAC's lr and tau
-# (docs/results/tuning_grid_50k/); see the README, "Baselines".
+# (docs/results/tuning_grid_50k/); see docs/baselines.md.
 MultiTaskQuad-v0:
   n_timesteps: !!float 1.5e5
   policy: 'MultiInputPolicy'
