@@ -650,13 +650,17 @@ def check_main_guard() -> None:
     The local backend's worker processes are spawned, and each one imports the script it was
     started from: an unguarded call would start the protocol again in every worker, and
     ``multiprocessing.Pool`` would replace the failing workers for ever (the call hangs).
-    Interactive sessions and notebooks (no script file) are fine.
+    Interactive sessions and notebooks (no script file) and ``python -m package`` (its
+    ``__main__`` is not imported again) are fine.
 
     :raises RuntimeError: if the script that is running called the runner unguarded.
     """
     main = sys.modules.get("__main__")
     path = getattr(main, "__file__", None)
     if path is None or not Path(path).is_file():
+        return
+    spec_name = getattr(getattr(main, "__spec__", None), "name", "") or ""
+    if spec_name.endswith("__main__"):  # ``python -m package``: multiprocessing does not rerun it
         return
     frame = sys._getframe(1)
     while frame is not None and not (

@@ -549,6 +549,18 @@ def test_a_script_must_guard_its_protocol_call(tmp_path, form):
         assert "line 2" in done.stderr
 
 
+def test_a_package_main_needs_no_guard(tmp_path):
+    """``python -m package``: multiprocessing does not import a package's ``__main__`` again."""
+    package = tmp_path / "mypackage"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "__main__.py").write_text(MAIN_GUARD_SCRIPTS["unguarded"])
+    done = subprocess.run(
+        [sys.executable, "-m", "mypackage"], capture_output=True, text=True, cwd=tmp_path
+    )
+    assert done.returncode == 0, done.stderr
+
+
 def test_an_unguarded_protocol_call_writes_nothing(tmp_path):
     out = tmp_path / "out"
     script = tmp_path / "script.py"
