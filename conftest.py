@@ -27,3 +27,11 @@ def _docs_code_blocks_setup(
         yield
     finally:
         torch.set_num_threads(threads)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The code blocks of the docs train small models for seconds each: they are ``slow`` (the
+    edit loop, ``-m "not slow"``, leaves them out; the full suite and CI run them)."""
+    for item in items:
+        if item.get_closest_marker("markdown-docs") is not None:
+            item.add_marker(pytest.mark.slow)
