@@ -499,6 +499,18 @@ def method_settings(runs: Sequence[dict[str, Any]], method: str) -> dict[str, An
     return {"per_seed": {str(r["seed"]): r["settings"] for r in mine}}
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux: ``/proc/cpuinfo``; elsewhere ``platform.processor()``), or
+    ``"unknown"``. Runs repeat bit for bit only on one CPU type: float rounding differs."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def _versions() -> dict[str, str]:
     import gymnasium
     import pybullet  # noqa: F401
@@ -516,6 +528,7 @@ def _versions() -> dict[str, str]:
         "numpy": np.__version__,
         "platform": platform.platform(),
         "cpus": str(os.cpu_count()),
+        "cpu": cpu_model(),
     }
 
 

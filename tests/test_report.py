@@ -282,3 +282,14 @@ def test_stage_updates_follow_sb3s_schedule():
     # that reaches the budget: a warm-up or budget that is not a multiple of the envs
     assert stage_updates(15_000, 2_001, 4, 1, 2) == 6_500  # 2,004 > 2,001: trains
     assert stage_updates(15_002, 2_000, 4, 1, 1) == 3_251  # the 3,751st vector step
+
+
+def test_the_report_records_the_cpu_model(monkeypatch):
+    """Runs repeat bit for bit on one CPU type only, so the report says which one made them."""
+    from sb3_repmt import report
+
+    assert report._versions()["cpu"] == report.cpu_model() != ""
+    missing = report.Path("/nonexistent/cpuinfo")
+    monkeypatch.setattr(report, "Path", lambda _: missing)
+    monkeypatch.setattr(report.platform, "processor", lambda: "")
+    assert report.cpu_model() == "unknown"
