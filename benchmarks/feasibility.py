@@ -23,8 +23,8 @@ The bound comes from a relaxation that every controller of the env is worse than
   dropped (a smaller exact problem, still a lower bound: the catch-up at the start is what
   costs; on P6 the bound is the same, 0.040 m, with a horizon of 1 s and of 5 s).
 
-The reference controller's RMS error is the mean over the evaluation episodes the protocol runs
-(2 per task, ``evaluate_suite(..., episodes_per_task=2)``, seed 0), in the env's default
+The reference controller's RMS error is that of the episodes behind the reference rows of the
+protocol's report (one per task, ``evaluate_suite`` with seed 0), in the env's default
 ``thrust_rates`` action mode.
 """
 
@@ -88,8 +88,9 @@ def rms_bound(task: np.ndarray, config: QuadConfig, a_max: float, horizon_s: flo
     return math.sqrt(squared / n_control)
 
 
-def controller_errors(task_set: str, episodes_per_task: int = 2) -> list[float]:
-    """The reference controller's mean RMS error per suite task (the protocol's episodes)."""
+def controller_errors(task_set: str, episodes_per_task: int = 1) -> list[float]:
+    """The reference controller's mean RMS error per suite task (by default the one episode
+    per task, seed 0, of the reference rows of the protocol's report)."""
     from multitask_quad import evaluate_suite
 
     env = MultiTaskQuadEnv(task_set=task_set)
