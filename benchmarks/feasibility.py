@@ -39,7 +39,7 @@ from scipy.optimize import lsq_linear
 
 from multitask_quad import CascadedController, MultiTaskQuadEnv, QuadConfig, evaluation_suite
 from multitask_quad.config import GRAVITY_M_S2
-from multitask_quad.trajectories import reference_trajectory
+from multitask_quad.trajectories import config_reference
 from sb3_repmt.report import suite_task_labels
 
 
@@ -70,16 +70,9 @@ def rms_bound(task: np.ndarray, config: QuadConfig, a_max: float, horizon_s: flo
     """
     n_control = config.episode_steps
     steps = min(n_control, round(horizon_s * config.control_hz))
-    physics_hz = config.physics_hz or 200
+    physics_hz = config.physics_rate("thrust_rates")  # the env's default action mode
     matrix = integration_matrix(steps, physics_hz // config.control_hz, 1.0 / physics_hz)
-    reference = reference_trajectory(
-        task,
-        speed_m_s=config.speed_m_s,
-        duration_s=config.episode_s,
-        height_m=config.start_height_m,
-        dt_s=config.control_dt,
-        n_samples=n_control + 1,
-    )
+    reference = config_reference(task, config, n_control + 1)
     squared = 0.0
     for axis in (0, 1):
         target = reference.position_m[1 : steps + 1, axis] - reference.position_m[0, axis]

@@ -164,7 +164,7 @@ def ood_trajectories(folders: dict[str, Path], path: Path) -> None:
 def task_family(path: Path) -> None:
     """The task family: source basis, in-distribution combinations, OOD suite (y versus x)."""
     from multitask_quad.config import QuadConfig
-    from multitask_quad.trajectories import evaluation_suite, reference_trajectory
+    from multitask_quad.trajectories import config_reference, evaluation_suite
 
     cfg = QuadConfig()
     plt = _pyplot()
@@ -176,14 +176,7 @@ def task_family(path: Path) -> None:
         strict=True,
     ):
         for task in evaluation_suite(task_set):
-            ref = reference_trajectory(
-                task,
-                speed_m_s=cfg.speed_m_s,
-                duration_s=cfg.episode_s,
-                height_m=cfg.start_height_m,
-                dt_s=cfg.control_dt,
-                n_samples=cfg.episode_steps + 1,
-            )
+            ref = config_reference(task, cfg, cfg.episode_steps + 1)
             ax.plot(ref.position_m[:, 0], ref.position_m[:, 1])
         ax.set_title(title)
         ax.set_xlabel("x [m]")

@@ -650,7 +650,7 @@ def check_main_guard() -> None:
     The local backend's worker processes are spawned, and each one imports the script it was
     started from: an unguarded call would start the protocol again in every worker, and
     ``multiprocessing.Pool`` would replace the failing workers for ever (the call hangs).
-    Interactive sessions and notebooks (no script file) and ``python -m package`` (its
+    The interactive interpreter and notebooks (no script file) and ``python -m package`` (its
     ``__main__`` is not imported again) are fine.
 
     :raises RuntimeError: if the script that is running called the runner unguarded.

@@ -100,6 +100,7 @@ USER_FACING = [
     "CONTRIBUTING.md",
     "docs/*.md",
     "docs/**/*.md",  # the results pages too
+    "sb3_repmt/*.py",  # (a pathspec "dir/**/*.py" needs a subfolder)
     "sb3_repmt/**/*.py",
     "sb3_repmt/**/*.yml",
     "envs/**/*.py",

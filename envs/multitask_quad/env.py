@@ -60,7 +60,7 @@ from multitask_quad.trajectories import (
     MAX_ABS_COEFF,
     NUM_COEFFS,
     Reference,
-    reference_trajectory,
+    config_reference,
     sample_task,
     validate_task,
     validate_task_set,
@@ -219,14 +219,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         durations, tiny ``obs_scale`` divisors), so they fail here rather than as inf later.
         """
         cfg, scale = self.config, self.config.obs_scale
-        worst = reference_trajectory(
-            np.full(NUM_COEFFS, MAX_ABS_COEFF),
-            speed_m_s=cfg.speed_m_s,
-            duration_s=cfg.episode_s,
-            height_m=cfg.start_height_m,
-            dt_s=cfg.control_dt,
-            n_samples=self._n_ref,
-        )
+        worst = config_reference(np.full(NUM_COEFFS, MAX_ABS_COEFF), cfg, self._n_ref)
         with np.errstate(over="ignore", invalid="ignore"):
             extent = float(np.max(np.abs(worst.position_m - self._origin))) + cfg.crash_distance_m
             speed = float(np.max(np.abs(worst.velocity_m_s)))
@@ -287,14 +280,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         super().reset(seed=seed)
         cfg = self.config
         self.task = self._next_task(options)
-        self.reference = reference_trajectory(
-            self.task,
-            speed_m_s=cfg.speed_m_s,
-            duration_s=cfg.episode_s,
-            height_m=cfg.start_height_m,
-            dt_s=cfg.control_dt,
-            n_samples=self._n_ref,
-        )
+        self.reference = config_reference(self.task, cfg, self._n_ref)
         rng = self.np_random
         position = self.reference.position_m[0] + rng.uniform(
             -cfg.init_position_noise_m, cfg.init_position_noise_m, 3

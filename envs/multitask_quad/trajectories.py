@@ -18,9 +18,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.polynomial import legendre
+
+if TYPE_CHECKING:
+    from multitask_quad.config import QuadConfig
 
 NUM_COEFFS = 7
 TASK_SETS = ("source", "id", "ood")
@@ -172,6 +176,19 @@ def reference_trajectory(
     velocity = np.stack([np.full_like(x, speed_m_s), dy, np.zeros_like(x)], axis=1)
     acceleration = np.stack([np.zeros_like(x), ddy, np.zeros_like(x)], axis=1)
     return Reference(position, velocity, acceleration, dt_s)
+
+
+def config_reference(task: np.ndarray, config: QuadConfig, n_samples: int) -> Reference:
+    """:func:`reference_trajectory` of ``task`` with an env configuration's speed, duration,
+    height and control period (what the env follows)."""
+    return reference_trajectory(
+        task,
+        speed_m_s=config.speed_m_s,
+        duration_s=config.episode_s,
+        height_m=config.start_height_m,
+        dt_s=config.control_dt,
+        n_samples=n_samples,
+    )
 
 
 def fit_legendre(
