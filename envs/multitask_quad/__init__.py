@@ -57,6 +57,7 @@ _LAZY = {
     "QuadConfig": "multitask_quad.config",
     "ObservationLayout": "multitask_quad.observation",
     "CascadedController": "multitask_quad.controller",
+    "PlanningController": "multitask_quad.controller",
     "evaluation_suite": "multitask_quad.trajectories",
     "sample_task": "multitask_quad.trajectories",
     "fit_legendre": "multitask_quad.trajectories",
