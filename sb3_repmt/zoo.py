@@ -41,6 +41,10 @@ ZOO_ALGOS = tuple(name for name, spec in ALGORITHMS.items() if spec.zoo_custom)
 
 # Representation hyperparameters the Optuna sampler adds to SAC's.
 _FEATURE_DIMS = (64, 128, 256)
+# policy_kwargs entries that describe the env's observation, not hyperparameters: an Optuna
+# trial keeps the yaml entry's (rl-zoo3 replaces the entry's policy_kwargs by the sampled ones,
+# and RepMTPolicy has no default task keys).
+OBSERVATION_KEY_OPTIONS = ("state_keys", "task_keys")
 
 
 def hyperparams_path(algo: str, finetune: bool = False, conf_dir: str | Path | None = None) -> Path:
@@ -196,18 +200,60 @@ def _check_zoo_yaml(path: Path, env_id: str, args: Sequence[str]) -> None:
         )
 
 
+def _keeping_observation_keys(sampler: Any, policy_kwargs: dict[str, Any]) -> Any:
+    """The rl-zoo3 Optuna ``sampler`` with the observation keys of ``policy_kwargs`` (a yaml
+    entry's ``state_keys`` and ``task_keys``) added to the ``policy_kwargs`` it samples."""
+    keys = {key: policy_kwargs[key] for key in OBSERVATION_KEY_OPTIONS if key in policy_kwargs}
+    if not keys:
+        return sampler
+
+    def sample(trial: Any, n_actions: int, n_envs: int, additional_args: Any) -> dict[str, Any]:
+        params = sampler(trial, n_actions, n_envs, additional_args)
+        params["policy_kwargs"] = {**keys, **(params.get("policy_kwargs") or {})}
+        return params
+
+    return sample
+
+
+def _entry_policy_kwargs(args: Sequence[str]) -> dict[str, Any]:
+    """The ``policy_kwargs`` of the yaml entry that rl-zoo3 will read for ``args`` (empty when
+    there is none)."""
+    conf = _flag_value(args, "-conf", "--conf-file")
+    env_id = _flag_value(args, "--env") or "CartPole-v1"
+    if conf is None or Path(conf).suffix not in (".yml", ".yaml") or not Path(conf).is_file():
+        return {}
+    entries = safe_load_yaml(Path(conf).read_text(), conf)
+    entry = entries.get(env_id) if isinstance(entries, dict) else None
+    policy_kwargs = entry.get("policy_kwargs") if isinstance(entry, dict) else None
+    if isinstance(policy_kwargs, str):
+        policy_kwargs = safe_policy_kwargs(policy_kwargs, f"{conf}: {env_id}: policy_kwargs")
+    return policy_kwargs if isinstance(policy_kwargs, dict) else {}
+
+
 def train(argv: Sequence[str]) -> None:
-    """Run rl-zoo3's trainer (``python -m rl_zoo3.train`` flags) with our algorithms."""
+    """Run rl-zoo3's trainer (``python -m rl_zoo3.train`` flags) with our algorithms.
+
+    Hyperparameter search (``-optimize``) keeps the yaml entry's observation keys
+    (``state_keys``, ``task_keys``) in every trial's ``policy_kwargs``.
+    """
     register_with_zoo()
     args = zoo_argv(argv)
+    from rl_zoo3 import hyperparams_opt
     from rl_zoo3.train import train as zoo_train
 
+    samplers = dict(hyperparams_opt.HYPERPARAMS_SAMPLER)
+    entry_kwargs = _entry_policy_kwargs(args)
+    for algo in ZOO_ALGOS:
+        hyperparams_opt.HYPERPARAMS_SAMPLER[algo] = _keeping_observation_keys(
+            samplers[algo], entry_kwargs
+        )
     saved = sys.argv
     sys.argv = ["sb3-repmt train", *args]
     try:
         zoo_train()
     finally:
         sys.argv = saved
+        hyperparams_opt.HYPERPARAMS_SAMPLER.update(samplers)
 
 
 def _run_zoo_script(prog: str, argv: Sequence[str], run: Any) -> None:

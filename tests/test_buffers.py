@@ -8,7 +8,7 @@ from stable_baselines3.common.buffers import (
     NStepReplayBuffer,
 )
 from stable_baselines3.common.logger import configure
-from toy_envs import SMALL, PointMassTasks
+from toy_envs import SMALL_REPMT, PointMassTasks
 
 from sb3_repmt import RepMTSAC
 from sb3_repmt.common.buffers import DictNStepReplayBuffer
@@ -98,7 +98,7 @@ def test_repmt_sac_learns_from_dict_n_step_samples():
         ent_coef=0.0,
         learning_starts=50,
         batch_size=32,
-        policy_kwargs=SMALL,
+        policy_kwargs=SMALL_REPMT,
         seed=0,
     )
     heads = [p.detach().clone() for p in model.critic.w_heads.parameters()]

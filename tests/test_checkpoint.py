@@ -15,7 +15,9 @@ from sb3_repmt.zoo import model_settings
 TINY = dict(learning_starts=30, buffer_size=400, batch_size=16, device="cpu")
 # narrower networks than the shipped ones, which are what makes a test slow, not what it tests
 NARROW = {
-    "repmt_sac": dict(net_arch=[32, 32], feature_dim=16),
+    "repmt_sac": dict(
+        net_arch=[32, 32], feature_dim=16, state_keys=("state", "reference"), task_keys=("task",)
+    ),
     "ctrl_sac": dict(net_arch=[32, 32], feature_dim=16),
     "sac": dict(net_arch=[32, 32]),
     "tqc": dict(net_arch=[32, 32], n_critics=2, n_quantiles=5),

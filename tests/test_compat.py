@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
-from toy_envs import SMALL, PointMassTasks
+from toy_envs import PointMassTasks, small_policy_kwargs
 
 from sb3_repmt import CTRLSAC, RepMTSAC
 from sb3_repmt.common.compat import (
@@ -119,7 +119,7 @@ def saved(tmp_path_factory):
             learning_starts=30,
             batch_size=16,
             buffer_size=1_000,
-            policy_kwargs=SMALL,
+            policy_kwargs=small_policy_kwargs(algo),
             seed=0,
         )
         model.learn(50)

@@ -7,7 +7,14 @@ import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
-from toy_envs import SMALL, TOY_ENV_ID, TOY_REPMT_KWARGS, PointMassTasks, toy_mean_return
+from toy_envs import (
+    SMALL,
+    SMALL_REPMT,
+    TOY_ENV_ID,
+    TOY_REPMT_KWARGS,
+    PointMassTasks,
+    toy_mean_return,
+)
 
 from sb3_repmt import CTRLSAC, RECIPES, RepMTSAC
 from sb3_repmt.common.finetune import fine_tune, model_recipe
@@ -29,7 +36,7 @@ def make_repmt(learning_starts=50, **kwargs):
     return RepMTSAC(
         "RepMTPolicy",
         PointMassTasks(),
-        policy_kwargs=SMALL,
+        policy_kwargs=SMALL_REPMT,
         batch_size=32,
         learning_starts=learning_starts,
         seed=0,

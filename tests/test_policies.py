@@ -3,6 +3,8 @@ linear in phi, mu, and the policy base that builds them and their optimizers."""
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import numpy as np
 import pytest
 import torch as th
@@ -22,6 +24,8 @@ DICT = spaces.Dict(
     }
 )
 ACTIONS = spaces.Box(-1.0, 1.0, (2,), np.float32)
+# RepMTPolicy has no default task keys: the toy layout's (as MultiTaskQuad-v0's).
+KEYS = dict(task_keys=("task",))
 
 
 def constant(_: float) -> float:
@@ -43,7 +47,13 @@ def batch(size: int = 8, seed: int = 0) -> tuple[dict[str, th.Tensor], th.Tensor
 def test_q_values_are_inner_products_of_phi_and_the_heads(independent_phi):
     """Each Q_i is <phi_i, w_i> + b_i: recomputed from phi and w by hand."""
     policy = RepMTPolicy(
-        DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, independent_phi=independent_phi
+        DICT,
+        ACTIONS,
+        constant,
+        net_arch=[16],
+        feature_dim=8,
+        independent_phi=independent_phi,
+        **KEYS,
     )
     obs, actions = batch()
     phi = policy.critic.phi(obs, actions)
@@ -57,7 +67,7 @@ def test_q_values_are_inner_products_of_phi_and_the_heads(independent_phi):
 
 def test_phi_sees_the_state_keys_and_the_heads_only_the_task():
     """Changing the task changes w but not phi; changing the state changes phi but not w."""
-    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, **KEYS)
     obs, actions = batch()
     other_task = {**obs, "task": obs["task"] + 1.0}
     other_state = {**obs, "state": obs["state"] + 1.0}
@@ -79,7 +89,7 @@ def test_one_key_may_be_given_as_a_string():
 
 def test_heads_once_per_task_give_the_same_values_as_per_row():
     """The heads run once per distinct task of a batch: the same values as on every row."""
-    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, **KEYS)
     obs, _ = batch(size=16)
     for head, (w_i, b_i) in zip(policy.critic.w_heads, policy.critic.w(obs), strict=True):
         w_rows, b_rows = head(obs["task"])
@@ -97,7 +107,7 @@ def test_ctrl_heads_are_task_agnostic_and_phi_sees_everything():
 
 def test_mu_starts_near_zero_and_has_phi_s_widths():
     """mu's output layer starts scaled down (logits <phi, mu> near 0) and mirrors phi's widths."""
-    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[32, 16], feature_dim=8)
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[32, 16], feature_dim=8, **KEYS)
     linears = [m for m in policy.mu.mu_net if isinstance(m, th.nn.Linear)]
     assert [m.out_features for m in linears] == [32, 16, 8]
     assert linears[-1].weight.abs().max() < 3 * MU_OUTPUT_INIT_SCALE
@@ -109,7 +119,7 @@ def test_mu_starts_near_zero_and_has_phi_s_widths():
 def test_optimizers_split_the_heads_from_the_representation():
     """critic.optimizer holds the heads w only; representation_optimizer phi and mu; the target
     critic starts equal to the critic and stays in eval mode."""
-    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, **KEYS)
 
     def ids(optimizer: th.optim.Optimizer) -> set[int]:
         return {id(p) for group in optimizer.param_groups for p in group["params"]}
@@ -127,7 +137,7 @@ def test_optimizers_split_the_heads_from_the_representation():
 def test_constructor_parameters_rebuild_the_same_policy():
     """What SB3 saves of a policy (its constructor parameters) builds an equal one."""
     policy = RepMTPolicy(
-        DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, state_keys=("state",)
+        DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, state_keys=("state",), **KEYS
     )
     params = policy._get_constructor_parameters()
     assert params["state_keys"] == ("state",) and params["task_keys"] == ("task",)
@@ -150,10 +160,53 @@ def test_constructor_parameters_rebuild_the_same_policy():
 def test_bad_policy_arguments_name_what_was_wrong(kwargs, message):
     """Bad or removed policy arguments raise an error that names them."""
     with pytest.raises((ValueError, TypeError), match=message):
-        RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], **kwargs)
+        RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], **{**KEYS, **kwargs})
 
 
 def test_repmt_policy_needs_a_dict_observation():
-    """A Box observation cannot be split into state and task: the error says what to do."""
-    with pytest.raises(ValueError, match=r"spaces\.Dict"):
-        RepMTPolicy(BOX, ACTIONS, constant)
+    """A Box observation cannot be split into state and task: one line naming the wrappers
+    that make one, and CTRLSAC, which takes it as it is."""
+    for kwargs in ({}, KEYS):
+        with pytest.raises(ValueError, match=r"spaces\.Dict") as error:
+            RepMTPolicy(BOX, ACTIONS, constant, **kwargs)
+        message = str(error.value)
+        assert "\n" not in message
+        for name in ("FlatToMultiTask", "TaskDescriptorWrapper", "CTRLSAC"):
+            assert name in message
+
+
+def test_task_keys_are_required_and_the_error_names_the_env_s_keys():
+    """No key is the task by default: one line that lists the keys and says what to pass."""
+    with pytest.raises(ValueError, match=r"task_keys'\] is required") as error:
+        RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)
+    message = str(error.value)
+    assert "\n" not in message
+    assert "['reference', 'state', 'task']" in message
+    assert "policy_kwargs=dict(task_keys=(...))" in message
+
+
+def test_state_keys_none_are_every_key_that_is_not_a_task_key():
+    """state_keys=None: phi and mu see every other key, sorted, whatever the order of the
+    env's dict; keys given are kept in the order given."""
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8, **KEYS)
+    assert policy.state_keys == ("reference", "state")
+    assert policy.critic.phi_input.keys == policy.mu.mu_input.keys == ("reference", "state")
+    assert policy.critic.phi_input.output_dim == 6  # reference (2) + state (4), not the task
+    assert policy._get_constructor_parameters()["state_keys"] == ("reference", "state")
+    # the same keys for a space that keeps another order (an OrderedDict is not sorted)
+    boxes = {key: DICT[key] for key in ("task", "state", "reference")}
+    unsorted = spaces.Dict(OrderedDict(boxes))
+    assert list(unsorted.spaces) == ["task", "state", "reference"]
+    other = RepMTPolicy(unsorted, ACTIONS, constant, net_arch=[16], feature_dim=8, **KEYS)
+    assert other.state_keys == ("reference", "state")
+    # several task keys leave the rest; explicit keys keep their order
+    two = RepMTPolicy(DICT, ACTIONS, constant, task_keys=("task", "reference"), net_arch=[16])
+    assert two.state_keys == ("state",) and two.task_keys == ("task", "reference")
+    given = RepMTPolicy(DICT, ACTIONS, constant, state_keys=("state", "reference"), **KEYS)
+    assert given.state_keys == ("state", "reference")
+
+
+def test_every_key_a_task_key_leaves_phi_no_state():
+    with pytest.raises(ValueError, match=r"phi and mu would see no state") as error:
+        RepMTPolicy(DICT, ACTIONS, constant, task_keys=("reference", "state", "task"))
+    assert "\n" not in str(error.value)

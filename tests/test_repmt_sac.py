@@ -14,7 +14,7 @@ from gymnasium.wrappers import FlattenObservation
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.sac.policies import SACPolicy
-from toy_envs import SMALL, TOY_ENV_ID, PointMassTasks
+from toy_envs import SMALL_REPMT, TOY_ENV_ID, TOY_KEYS, PointMassTasks
 
 from sb3_repmt import RepMTPolicy, RepMTSAC
 from sb3_repmt.common.contrastive import contrastive_loss
@@ -24,7 +24,7 @@ from sb3_repmt.repmt_sac.policies import RepMTCritic
 
 def small_model(env=None, **kwargs) -> RepMTSAC:
     kwargs = {"learning_starts": 50, "batch_size": 32, "buffer_size": 5_000, "seed": 0, **kwargs}
-    kwargs.setdefault("policy_kwargs", SMALL)
+    kwargs.setdefault("policy_kwargs", SMALL_REPMT)
     return RepMTSAC("RepMTPolicy", env if env is not None else PointMassTasks(), **kwargs)
 
 
@@ -42,7 +42,7 @@ def batch_of_observations(n: int = 8, seed: int = 0) -> dict[str, th.Tensor]:
 
 @pytest.mark.parametrize("alias", ["RepMTPolicy", "MultiInputPolicy"])
 def test_policy_aliases(alias):
-    model = RepMTSAC(alias, PointMassTasks(), policy_kwargs=SMALL)
+    model = RepMTSAC(alias, PointMassTasks(), policy_kwargs=SMALL_REPMT)
     assert type(model.policy) is RepMTPolicy
     assert isinstance(model.critic, RepMTCritic)
 
@@ -53,52 +53,75 @@ def test_sac_aliases_are_not_inherited():
 
 
 def test_one_liner_with_a_registered_env_id():
-    model = RepMTSAC(TOY_ENV_ID, learning_starts=50, batch_size=32, policy_kwargs=SMALL, seed=0)
+    model = RepMTSAC(
+        TOY_ENV_ID, learning_starts=50, batch_size=32, policy_kwargs=SMALL_REPMT, seed=0
+    )
     assert type(model.policy) is RepMTPolicy
     model.learn(100)
     assert model.num_timesteps == 100 and model._n_updates > 0
 
 
 def test_one_liner_with_an_env_instance():
-    model = RepMTSAC(PointMassTasks(), policy_kwargs=SMALL)
+    model = RepMTSAC(PointMassTasks(), policy_kwargs=SMALL_REPMT)
     assert type(model.policy) is RepMTPolicy
 
 
 def test_one_liner_on_multitask_quad():
     pytest.importorskip("pybullet")
     pytest.importorskip("multitask_quad.env")
-    model = RepMTSAC("MultiTaskQuad-v0")
-    # The default keys match the env: phi sees state (13) + reference (60) + action (4), w only
-    # the task (7 Legendre coefficients).
-    assert model.critic.phi_input.keys == ("state", "reference")
-    assert model.critic.phi_net[0].in_features == 13 + 60 + 4
+    # No default names the quadrotor's keys: the task key is given, the state is the rest.
+    with pytest.raises(
+        ValueError, match=r"task_keys'\] is required.*\['reference', 'state', 'task'\]"
+    ):
+        RepMTSAC("MultiTaskQuad-v0")
+    model = RepMTSAC("MultiTaskQuad-v0", policy_kwargs=dict(task_keys="task"))
+    # phi sees reference (60) + state (13) + action (4), w only the task (7 Legendre
+    # coefficients).
+    assert model.critic.phi_input.keys == ("reference", "state")
+    assert model.critic.phi_net[0].in_features == 60 + 13 + 4
     assert model.critic.task_input.keys == ("task",)
     assert model.critic.task_input.output_dim == 7
-    assert model.mu.mu_input.output_dim == 13 + 60
-    small = RepMTSAC("MultiTaskQuad-v0", learning_starts=40, batch_size=16, policy_kwargs=SMALL)
+    assert model.mu.mu_input.output_dim == 60 + 13
+    small = RepMTSAC(
+        "MultiTaskQuad-v0", learning_starts=40, batch_size=16, policy_kwargs=SMALL_REPMT
+    )
     small.learn(60)
     assert small._n_updates > 0
 
 
-def test_box_observation_is_a_clear_error():
-    with pytest.raises(ValueError, match=r"needs a gymnasium\.spaces\.Dict .*state_keys"):
-        RepMTSAC("RepMTPolicy", FlattenObservation(PointMassTasks()))
+@pytest.mark.parametrize("given", ["env", "policy_and_env", "env_id"])
+def test_box_observation_is_a_one_line_error_naming_the_wrappers(given):
+    env = FlattenObservation(PointMassTasks())
+    with pytest.raises(ValueError, match=r"needs a gymnasium\.spaces\.Dict") as error:
+        if given == "env":
+            RepMTSAC(env, policy_kwargs=SMALL_REPMT)
+        elif given == "policy_and_env":
+            RepMTSAC("RepMTPolicy", env)
+        else:
+            RepMTSAC("Pendulum-v1")
+    message = str(error.value)
+    assert "\n" not in message
+    assert "sb3_repmt.wrappers.FlatToMultiTask" in message
+    assert "sb3_repmt.wrappers.TaskDescriptorWrapper" in message
+    assert "CTRLSAC takes Box observations" in message
 
 
 def test_missing_keys_are_a_clear_error():
-    kwargs = dict(SMALL, task_keys=("task", "goal"))
+    kwargs = dict(SMALL_REPMT, task_keys=("task", "goal"))
     with pytest.raises(ValueError, match=r"\['goal'\].*task_keys.*Available keys"):
         RepMTSAC("RepMTPolicy", PointMassTasks(), policy_kwargs=kwargs)
     with pytest.raises(ValueError, match=r"\['position'\].*state_keys"):
         RepMTSAC(
-            "RepMTPolicy", PointMassTasks(), policy_kwargs=dict(SMALL, state_keys=["position"])
+            "RepMTPolicy",
+            PointMassTasks(),
+            policy_kwargs=dict(SMALL_REPMT, state_keys=["position"]),
         )
 
 
 def test_keys_are_configurable():
     # The default before task-only heads: the heads see the reference window too.
     model = small_model(
-        policy_kwargs=dict(SMALL, state_keys=["state"], task_keys=["task", "reference"])
+        policy_kwargs=dict(SMALL_REPMT, state_keys=["state"], task_keys=["task", "reference"])
     )
     assert model.critic.phi_input.output_dim == 4
     assert model.critic.task_input.output_dim == 2 + 2
@@ -106,11 +129,21 @@ def test_keys_are_configurable():
     model.learn(80)
 
 
-def test_default_keys_give_heads_of_the_task_only():
-    model = small_model()
-    assert model.critic.phi_input.keys == ("state", "reference")
+def test_the_state_keys_default_to_every_key_that_is_not_a_task_key():
+    model = small_model(policy_kwargs=dict(SMALL_REPMT, state_keys=None))
+    assert model.critic.phi_input.keys == ("reference", "state")  # sorted
     assert model.critic.task_input.keys == ("task",)
-    assert model.mu.mu_input.keys == ("state", "reference")
+    assert model.mu.mu_input.keys == ("reference", "state")
+    # the resolved keys are in the model's policy_kwargs (a saved file names them)
+    assert model.policy_kwargs["state_keys"] == ("reference", "state")
+    assert model.policy_kwargs["task_keys"] == ("task",)
+
+
+def test_the_task_keys_are_required():
+    with pytest.raises(ValueError, match=r"task_keys'\] is required") as error:
+        small_model(policy_kwargs=dict(net_arch=[32], feature_dim=8))
+    assert "policy_kwargs=dict(task_keys=(...))" in str(error.value)
+    assert "['reference', 'state', 'task']" in str(error.value)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -119,7 +152,7 @@ def test_default_keys_give_heads_of_the_task_only():
 
 
 def test_phi_and_mu_see_only_the_state_and_w_only_the_task():
-    model = small_model()  # default keys: phi and mu see state + reference, w only the task
+    model = small_model()  # toy keys: phi and mu see state + reference, w only the task
     obs = batch_of_observations()
     actions = th.rand(8, 2) * 2 - 1
     other_task = {**obs, "task": obs["task"] + 1.0}
@@ -141,7 +174,7 @@ def test_q_is_the_inner_product_plus_task_bias():
     actions = th.zeros(8, 2)
     with th.no_grad():
         phi = model.critic.phi(obs, actions)
-        assert phi.shape == (2, 8, SMALL["feature_dim"])  # one phi_i per twin critic
+        assert phi.shape == (2, 8, SMALL_REPMT["feature_dim"])  # one phi_i per twin critic
         # LayerNorm'd output (before its affine part, initialised to identity)
         assert th.allclose(phi.mean(dim=2), th.zeros(2, 8), atol=1e-5)
         q = model.critic(obs, actions)
@@ -179,12 +212,12 @@ def test_twin_critics_have_independent_phi_parameters():
 
 
 def test_shared_phi_option(tmp_path):
-    model = small_model(policy_kwargs={**SMALL, "independent_phi": False})
+    model = small_model(policy_kwargs={**SMALL_REPMT, "independent_phi": False})
     obs = batch_of_observations()
     actions = th.zeros(8, 2)
     with th.no_grad():
         phi = model.critic.phi(obs, actions)
-        assert phi.shape == (1, 8, SMALL["feature_dim"])
+        assert phi.shape == (1, 8, SMALL_REPMT["feature_dim"])
         q = model.critic(obs, actions)
         for q_i, head in zip(q, model.critic.w_heads, strict=True):
             out = head.net(model.critic.task_input(obs))
@@ -195,12 +228,12 @@ def test_shared_phi_option(tmp_path):
 
 
 def test_each_head_has_one_hidden_layer_half_as_wide_as_phis_first():
-    model = small_model(policy_kwargs=dict(SMALL, net_arch=[32, 24]))
+    model = small_model(policy_kwargs=dict(SMALL_REPMT, net_arch=[32, 24]))
     for head in model.critic.w_heads:
         linears = [m for m in head.net if isinstance(m, th.nn.Linear)]
         assert [(m.in_features, m.out_features) for m in linears] == [
             (2, 16),  # the task (2) -> half of phi's first width
-            (16, SMALL["feature_dim"] + 1),  # -> w (d) and the bias b
+            (16, SMALL_REPMT["feature_dim"] + 1),  # -> w (d) and the bias b
         ]
 
 
@@ -256,15 +289,12 @@ def test_policy_arguments_are_sacs_and_four_of_its_own():
         "task_keys",
         "independent_phi",
     }
-    assert (own["state_keys"].default, own["task_keys"].default) == (
-        ("state", "reference"),
-        ("task",),
-    )
+    assert (own["state_keys"].default, own["task_keys"].default) == (None, None)
     assert own["independent_phi"].default is True  # the base class's (CTRL-SAC's) is False
     # every argument of the base class reaches it through **kwargs
     model = small_model(
         policy_kwargs=dict(
-            SMALL,
+            SMALL_REPMT,
             n_critics=3,
             log_std_init=-1.0,
             activation_fn=th.nn.Tanh,
@@ -278,14 +308,14 @@ def test_policy_arguments_are_sacs_and_four_of_its_own():
 
 def test_policy_arguments_are_saved_and_loaded(tmp_path):
     kwargs = dict(
-        SMALL, state_keys=["state"], task_keys=["task", "reference"], independent_phi=False
+        SMALL_REPMT, state_keys=["state"], task_keys=["task", "reference"], independent_phi=False
     )
     model = small_model(policy_kwargs=kwargs)
     saved = model.policy._get_constructor_parameters()
     assert {name: saved[name] for name in OWN_POLICY_ARGUMENTS} == {
         "state_keys": ("state",),
         "task_keys": ("task", "reference"),
-        "feature_dim": SMALL["feature_dim"],
+        "feature_dim": SMALL_REPMT["feature_dim"],
         "independent_phi": False,
     }
     assert "share_features_extractor" not in saved
@@ -337,7 +367,9 @@ def collect_transitions(n: int, seed: int = 0):
 
 def test_contrastive_loss_is_log_batch_size_at_init_and_falls_with_training():
     th.manual_seed(0)
-    model = small_model(policy_kwargs=dict(net_arch=[64, 64], feature_dim=32), learning_rate=1e-3)
+    model = small_model(
+        policy_kwargs=dict(TOY_KEYS, net_arch=[64, 64], feature_dim=32), learning_rate=1e-3
+    )
     obs, actions, next_obs = collect_transitions(2_000)
     batch_size = 128
     gen = th.Generator().manual_seed(0)
@@ -401,7 +433,7 @@ def test_learns_an_easy_task():
         learning_starts=100,
         batch_size=64,
         gamma=0.8,
-        policy_kwargs=SMALL,
+        policy_kwargs=SMALL_REPMT,
         seed=0,
     )
     untrained = evaluate(model)

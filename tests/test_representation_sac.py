@@ -20,7 +20,7 @@ from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.noise import NormalActionNoise
-from toy_envs import SMALL, PointMassTasks
+from toy_envs import SMALL, SMALL_REPMT, PointMassTasks, small_policy_kwargs
 
 from sb3_repmt import CTRLSAC, RepMTSAC
 
@@ -33,7 +33,7 @@ def make_model(algo, env=None, **kwargs):
         "batch_size": 32,
         "buffer_size": 5_000,
         "seed": 0,
-        "policy_kwargs": SMALL,
+        "policy_kwargs": small_policy_kwargs(algo),
         **kwargs,
     }
     return algo("MultiInputPolicy", env if env is not None else PointMassTasks(), **kwargs)
@@ -126,7 +126,9 @@ def test_sacs_parameters_reach_the_model_as_they_reach_sac(algo, tmp_path):
         seed=3,
         device="cpu",
     )
-    ours = algo("MultiInputPolicy", PointMassTasks(), policy_kwargs=SMALL, **kwargs)
+    ours = algo(
+        "MultiInputPolicy", PointMassTasks(), policy_kwargs=small_policy_kwargs(algo), **kwargs
+    )
     sac = SAC("MultiInputPolicy", PointMassTasks(), **kwargs)
     attributes = {"stats_window_size": "_stats_window_size"}  # (SB3's attribute names)
     for name in ["train_freq", "replay_buffer_class", "action_noise", "target_entropy"] + [
@@ -390,7 +392,7 @@ BAD_POLICY_KWARGS = [
 def test_bad_policy_kwargs_are_refused_at_construction(algo, name, value):
     policy = algo.default_policy
     with pytest.raises(ValueError, match=rf"{policy}: policy_kwargs\['{name}'\].* must .*got"):
-        make_model(algo, policy_kwargs={**SMALL, name: value})
+        make_model(algo, policy_kwargs={**small_policy_kwargs(algo), name: value})
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -398,10 +400,10 @@ def test_removed_policy_kwargs_are_refused_at_construction(algo):
     # an unknown key is the policy's TypeError; a key 0.1 had is refused at any value, even
     # its 0.1 default, naming the option (sb3_repmt.common.compat)
     with pytest.raises(TypeError, match="unexpected keyword argument 'no_such_option'"):
-        make_model(algo, policy_kwargs={**SMALL, "no_such_option": 1})
+        make_model(algo, policy_kwargs={**small_policy_kwargs(algo), "no_such_option": 1})
     for name, value in [("state_block_dim", 6), ("actor_keys", None), ("mu_arch", None)]:
         with pytest.raises(ValueError, match=rf"policy_kwargs\['{name}'\] is an option .* removed"):
-            make_model(algo, policy_kwargs={**SMALL, name: value})
+            make_model(algo, policy_kwargs={**small_policy_kwargs(algo), name: value})
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -419,7 +421,12 @@ def test_numpy_and_edge_values_are_accepted(algo):
         gradient_steps=-1,
         ent_coef="auto_0.5",
         target_entropy=np.float32(-1.0),
-        policy_kwargs={**SMALL, "feature_dim": np.int64(8), "net_arch": (16,), "n_critics": 3},
+        policy_kwargs={
+            **small_policy_kwargs(algo),
+            "feature_dim": np.int64(8),
+            "net_arch": (16,),
+            "n_critics": 3,
+        },
     )
     assert type(model.batch_size) is int and model.feature_steps == 2
     assert model.train_freq.frequency == 2 and type(model.train_freq.frequency) is int
@@ -877,7 +884,9 @@ def test_contrastive_members(members, monkeypatch):
 
 def test_contrastive_members_has_no_effect_with_a_shared_phi():
     model = make_model(
-        RepMTSAC, contrastive_members="one", policy_kwargs={**SMALL, "independent_phi": False}
+        RepMTSAC,
+        contrastive_members="one",
+        policy_kwargs={**SMALL_REPMT, "independent_phi": False},
     )
     assert model.critic.n_phi == 1
     assert [model._contrastive_member(update) for update in range(3)] == [None] * 3

@@ -337,7 +337,11 @@ def test_value_estimates_compare_the_critic_with_the_episodes_returns():
     from sb3_repmt.evaluation import evaluate, value_estimates
 
     for model in (
-        RepMTSAC("MultiTaskQuad-v0", policy_kwargs=dict(net_arch=[16], feature_dim=8), seed=0),
+        RepMTSAC(
+            "MultiTaskQuad-v0",
+            policy_kwargs=dict(net_arch=[16], feature_dim=8, task_keys=("task",)),
+            seed=0,
+        ),
         SAC("MultiInputPolicy", "MultiTaskQuad-v0", policy_kwargs=dict(net_arch=[16]), seed=0),
     ):
         _, episodes = evaluate(model, "source", env_kwargs={"episode_s": 0.5}, return_episodes=True)

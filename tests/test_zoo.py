@@ -60,10 +60,32 @@ def test_sampled_hyperparameters_build_a_model(seed):
     trial = study.ask()
     args = {"using_her_replay_buffer": False}
     params = sample_representation_sac_params(trial, n_actions=2, n_envs=1, additional_args=args)
+    params["policy_kwargs"]["task_keys"] = ("task",)  # the env's layout, not a hyperparameter
     model = RepMTSAC("RepMTPolicy", PointMassTasks(), buffer_size=1_000, **params)
     assert model.feature_coef == params["feature_coef"]
     assert model.feature_steps == params["feature_steps"]
     assert model.critic.feature_dim == params["policy_kwargs"]["feature_dim"]
+
+
+def test_a_trial_keeps_the_observation_keys_of_the_yaml_entry():
+    """rl-zoo3 replaces the entry's policy_kwargs by a trial's: train() keeps the entry's
+    state_keys and task_keys in them (RepMTPolicy has no default task keys)."""
+    from sb3_repmt.zoo import _entry_policy_kwargs, _keeping_observation_keys
+
+    args = zoo_argv(["--algo", "repmt_sac", "--env", "MultiTaskQuad-v0", "-optimize"])
+    entry = _entry_policy_kwargs(args)
+    assert entry["state_keys"] == ("state", "reference") and entry["task_keys"] == ("task",)
+    sampler = _keeping_observation_keys(sample_representation_sac_params, entry)
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    args = {"using_her_replay_buffer": False}
+    params = sampler(study.ask(), n_actions=4, n_envs=1, additional_args=args)
+    kwargs = params["policy_kwargs"]
+    assert kwargs["state_keys"] == ("state", "reference") and kwargs["task_keys"] == ("task",)
+    assert kwargs["feature_dim"] in (64, 128, 256) and "net_arch" in kwargs  # still sampled
+    assert _keeping_observation_keys(sample_representation_sac_params, {}) is (
+        sample_representation_sac_params
+    )
+    assert _entry_policy_kwargs(["--algo", "repmt_sac", "--env", "Other-v0"]) == {}
 
 
 @pytest.mark.parametrize("algo", ["repmt_sac", "ctrl_sac", "sac"])

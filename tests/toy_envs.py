@@ -19,6 +19,16 @@ TOY_ENV_ID = "ToyMultiTask-v0"
 
 # Small networks for fast tests.
 SMALL: dict[str, Any] = dict(net_arch=[32, 32], feature_dim=16)
+# RepMTPolicy has no default keys: the toy's state and task keys, laid out as MultiTaskQuad-v0's
+# (phi and mu see state + reference, the heads the task).
+TOY_KEYS: dict[str, Any] = dict(state_keys=("state", "reference"), task_keys=("task",))
+# SMALL with the toy's keys, for RepMT-SAC.
+SMALL_REPMT: dict[str, Any] = {**SMALL, **TOY_KEYS}
+
+
+def small_policy_kwargs(algo: Any) -> dict[str, Any]:
+    """SMALL for ``algo`` on the toy: with the toy's keys for RepMT-SAC, as it is for CTRL-SAC."""
+    return SMALL_REPMT if getattr(algo, "algo_name", None) == "repmt_sac" else SMALL
 
 
 class PointMassTasks(gym.Env):
@@ -95,7 +105,7 @@ if TOY_ENV_ID not in gym.registry:
 # RepMT-SAC settings that learn the toy in a few thousand steps (the adaptation test pretrains
 # with these).
 TOY_REPMT_KWARGS: dict[str, Any] = dict(
-    policy_kwargs={"net_arch": [32, 32], "feature_dim": 16},
+    policy_kwargs={"net_arch": [32, 32], "feature_dim": 16, **TOY_KEYS},
     learning_starts=300,
     batch_size=64,
     learning_rate=1e-3,

@@ -1,9 +1,14 @@
-"""Model files saved by sb3-repmt 0.1: the options 1.0 removed, and what loading does with them.
+"""Model files saved by sb3-repmt 0.1 and 1.0.0: the options 1.0 removed, the observation keys
+older files do not hold, and what loading does with them.
 
 A 0.1 model file holds every constructor attribute of its model and the ``policy_kwargs`` it
 was built with. An option that 1.0 removed is dropped when it holds the value 0.1 used by
 default (the model is then the same as a 1.0 model); any other value stops the load with one
 line that names the option, since 1.0 cannot compute what that model computed.
+
+RepMT-SAC's policy had default observation keys (those of MultiTaskQuad-v0) up to 1.0.0; a file
+saved without them in its ``policy_kwargs`` loads with those keys
+(:data:`LEGACY_REPMT_POLICY_KEYS`).
 """
 
 from __future__ import annotations
@@ -40,6 +45,13 @@ REMOVED_POLICY_OPTIONS: dict[str, Any] = {
 }
 # Meaningful only with a removed option at another value than its default.
 IGNORED_POLICY_OPTIONS = ("state_block_keys", "state_block_task_keys")
+# RepMTPolicy's observation keys by default in 0.1 and 1.0.0, the keys of MultiTaskQuad-v0:
+# files saved by those versions hold no keys in policy_kwargs when the user gave none. Later
+# versions have no default task keys and save the resolved keys in every file.
+LEGACY_REPMT_POLICY_KEYS: dict[str, Any] = {
+    "state_keys": ("state", "reference"),
+    "task_keys": ("task",),
+}
 
 
 def removed_option_error(where: str, name: str, value: Any, default: Any) -> ValueError:
@@ -100,3 +112,11 @@ def refuse_removed_policy_options(policy_kwargs: dict[str, Any] | None, where: s
                 f"use sb3-repmt 0.1 (commit {LAST_COMMIT_WITH_REMOVED_OPTIONS}) for a model "
                 "that needs it"
             )
+
+
+def fill_legacy_policy_kwargs(
+    policy_kwargs: dict[str, Any], legacy: dict[str, Any]
+) -> dict[str, Any]:
+    """The ``policy_kwargs`` of a loaded file, with the options ``legacy`` it lacks at the values
+    the version that saved it used by default (the file's own values are kept)."""
+    return {**legacy, **policy_kwargs}

@@ -246,10 +246,18 @@ class RepresentationSACPolicy(SACPolicy):
         )
 
     def _check_observation_space(
-        self, observation_space: spaces.Space, state_keys: Sequence[str] | None
+        self, observation_space: spaces.Space, state_keys: Sequence[str] | str | None
     ) -> tuple[str, ...] | None:
         """Validate the observation space and the key configuration; return the state keys."""
-        return None if state_keys is None else tuple(state_keys)
+        if state_keys is None:
+            return None
+        return (state_keys,) if isinstance(state_keys, str) else tuple(state_keys)
+
+    def observation_keys(self) -> dict[str, Any]:
+        """The resolved observation-key options of the policy (``state_keys``; RepMT-SAC's also
+        ``task_keys``), which the model writes into its ``policy_kwargs`` so that a saved file
+        names them, whatever the defaults of a later version."""
+        return {"state_keys": self.state_keys}
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.actor = self.make_actor()

@@ -33,6 +33,7 @@ from sb3_repmt.common.buffers import DictNStepReplayBuffer
 from sb3_repmt.common.compat import (
     drop_removed_attributes,
     drop_removed_policy_options,
+    fill_legacy_policy_kwargs,
     refuse_removed_policy_options,
 )
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
@@ -48,8 +49,8 @@ CONTRASTIVE_MEMBERS = ("all", "one")
 PARAMETERS_DOC = """
     :param policy: the policy (an alias such as ``"{policy}"``, or a class). When ``env`` is not
         given, an environment (a registered id or an instance) is accepted here instead and the
-        default policy is used: ``{algo}("MultiTaskQuad-v0")``. For the shipped settings of
-        MultiTaskQuad-v0 (the yaml's), use :meth:`from_hyperparams`.
+        default policy is used: ``{algo}("MultiTaskQuad-v0"{example_kwargs})``. For the shipped
+        settings of MultiTaskQuad-v0 (the yaml's), use :meth:`from_hyperparams`.
     :param env: the environment to learn from (if registered in Gym, can be str)
     :param learning_rate: learning rate for Adam, the same for every network (actor, w, phi, mu,
         the entropy coefficient); it can be a function of the current progress remaining (from 1
@@ -107,6 +108,8 @@ PARAMETERS_DOC = """
 # Attributes added after model files were first saved, with the behaviour those files were
 # trained with (load() applies it when the file does not hold the attribute).
 LEGACY_DEFAULTS: dict[str, Any] = {"contrastive_members": "all"}
+# Set by load() for _setup_model: the model's attributes come from a file (not a constructor).
+_FROM_FILE = "_setting_up_from_file"
 
 
 def _check_contrastive_members(value: Any) -> str:
@@ -210,6 +213,9 @@ class RepresentationSAC(SAC):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
     default_policy: ClassVar[str]
+    # policy_kwargs that files saved without them were built with: the policy's defaults of
+    # the versions that did not write the resolved keys into the file (load() fills them in).
+    legacy_policy_kwargs: ClassVar[dict[str, Any]] = {}
     # The fine-tuning recipe (sb3_repmt.common.recipes) that fine_tune() uses unless told.
     default_recipe: ClassVar[str] = "frozen_sac"
     # Its name in the algorithm registry and the hyperparameter files.
@@ -301,7 +307,8 @@ class RepresentationSAC(SAC):
         The model at the shipped settings: the package's yaml entry of ``env_id``
         (``sb3_repmt/hyperparams/<algo>.yml``: policy, networks, update schedule, the number of
         envs and their ``env_kwargs``, e.g. the source task set), with a vectorised env made for
-        it. This is the model of the published results; ``RepMTSAC("MultiTaskQuad-v0")`` (or
+        it. This is the model of the published results;
+        ``RepMTSAC("MultiTaskQuad-v0", policy_kwargs=dict(task_keys=("task",)))`` (or
         ``CTRLSAC("MultiTaskQuad-v0")``) keeps SAC's defaults instead.
 
         :param env_id: the environment; its entry must exist in the yaml file
@@ -333,12 +340,16 @@ class RepresentationSAC(SAC):
         attributes, as in SB3; the checked hyperparameters among them are validated as by the
         constructor. A file saved by sb3-repmt 0.1 loads when the options 1.0 removed hold their
         0.1 defaults, and raises a one-line ``ValueError`` naming the option otherwise
-        (:mod:`sb3_repmt.common.compat`).
+        (:mod:`sb3_repmt.common.compat`). A RepMT-SAC file saved by 0.1 or 1.0.0, whose
+        ``policy_kwargs`` hold no observation keys when its user gave none, loads with the keys
+        those versions defaulted to, ``state_keys=("state", "reference")`` and
+        ``task_keys=("task",)``; later versions write the resolved keys into every file.
         """
         saved = cls._check_saved_algorithm(path)
         kwargs.update(
             check_hyperparameters({k: v for k, v in kwargs.items() if k in CHECKED_HYPERPARAMETERS})
         )
+        kwargs[_FROM_FILE] = True  # read (and removed) by _setup_model
         model = super().load(
             path,
             env=env,
@@ -387,10 +398,16 @@ class RepresentationSAC(SAC):
         )
 
     def _setup_model(self) -> None:
-        # After load(), a file of sb3-repmt 0.1 may hold options that 1.0 removed.
+        # After load(), a file of sb3-repmt 0.1 may hold options that 1.0 removed, and a file of
+        # 0.1 or 1.0.0 may lack the observation keys, which the policy's defaults then gave.
         where = type(self).__name__
+        from_file = bool(self.__dict__.pop(_FROM_FILE, False))
         drop_removed_attributes(self.__dict__, where)
         self.policy_kwargs = drop_removed_policy_options(self.policy_kwargs, where)
+        if from_file:
+            self.policy_kwargs = fill_legacy_policy_kwargs(
+                self.policy_kwargs, self.legacy_policy_kwargs
+            )
         n_steps = self.n_steps
         dict_space = isinstance(self.observation_space, spaces.Dict)
         if n_steps > 1 and dict_space and self.replay_buffer_class in (None, DictNStepReplayBuffer):
@@ -403,6 +420,10 @@ class RepresentationSAC(SAC):
             super()._setup_model()
         finally:
             self.n_steps = n_steps
+        # The resolved keys go into policy_kwargs, so that a saved file names them whatever the
+        # defaults of a later version (keys given stay as given; None becomes what it meant).
+        given = {k: v for k, v in self.policy_kwargs.items() if v is not None}
+        self.policy_kwargs = {**self.policy_kwargs, **self.policy.observation_keys(), **given}
         # After load() the saved flag is back in __dict__ but requires_grad is not saved: re-apply.
         self._apply_representation_freeze()
 

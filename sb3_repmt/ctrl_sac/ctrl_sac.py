@@ -19,12 +19,17 @@ class CTRLSAC(RepresentationSAC):
     learned by the same contrastive loss as in RepMT-SAC; mu sees the whole next observation x',
     since without a task decomposition the augmented state x is CTRL's MDP state.
     Hyperparameters mean the same as in :class:`~sb3_repmt.RepMTSAC`.
-    Dict and Box observations are both accepted. The shipped settings of MultiTaskQuad-v0 are
-    one call: ``CTRLSAC.from_hyperparams(seed=0)``.
+    Dict and Box observations are both accepted: an env with a plain Box observation needs no
+    wrapper (``CTRLSAC("Pendulum-v1")``), and ``policy_kwargs=dict(state_keys=...)`` may
+    restrict phi and mu to some keys of a Dict observation (None, the default: all of them).
+    The shipped settings of MultiTaskQuad-v0 are one call: ``CTRLSAC.from_hyperparams(seed=0)``.
     """
 
     __doc__ = (__doc__ or "") + PARAMETERS_DOC.format(
-        policy="CTRLPolicy", algo="CTRLSAC", task_keys_doc=", ``independent_phi``"
+        policy="CTRLPolicy",
+        algo="CTRLSAC",
+        task_keys_doc=", ``independent_phi``",
+        example_kwargs="",
     )
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {

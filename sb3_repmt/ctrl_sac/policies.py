@@ -49,7 +49,7 @@ class CTRLPolicy(RepresentationSACPolicy):
     critic_target: CTRLCritic
 
     def _check_observation_space(
-        self, observation_space: spaces.Space, state_keys: Sequence[str] | None
+        self, observation_space: spaces.Space, state_keys: Sequence[str] | str | None
     ) -> tuple[str, ...] | None:
         if state_keys is None:
             return None

@@ -18,11 +18,15 @@ from sb3_repmt.common.networks import (
 )
 from sb3_repmt.common.policies import RepresentationCritic, RepresentationSACPolicy, TaskWeights
 
-# phi and mu see the vehicle state and the reference window (the tracking error), the heads only
-# the task descriptor, so that with phi frozen Q is linear in a task-level w(tau) (Algorithm 2).
-# Chosen by a pre-registered rule over 5 seeds at 250k: docs/results/task_only_heads_250k/.
-DEFAULT_STATE_KEYS = ("state", "reference")
-DEFAULT_TASK_KEYS = ("task",)
+# The wrappers that give a Box-observation env the Dict layout RepMTPolicy needs (named by the
+# error for a Box observation space).
+WRAPPERS_HINT = (
+    "sb3_repmt.wrappers.FlatToMultiTask(env, task_indices) when the task descriptor sits at "
+    "known indices of the vector (Meta-World's multi-task form), "
+    "sb3_repmt.wrappers.TaskDescriptorWrapper(env, descriptor) to add a task descriptor you "
+    "supply, or sb3_repmt.wrappers.GoalConditionedToMultiTask(env) for a goal-conditioned Dict "
+    "env; each wrapper's policy_kwargs() gives the keys to pass"
+)
 
 
 class TaskHead(nn.Module):
@@ -87,14 +91,20 @@ class RepMTPolicy(RepresentationSACPolicy):
     the task keys, plus mu on the next state for the contrastive loss. Each head w_i has one
     hidden layer half as wide as phi's first.
 
-    The observation must be a ``spaces.Dict``; the default keys match MultiTaskQuad-v0.
+    The observation must be a ``spaces.Dict``. ``task_keys`` is required: no key is the task
+    descriptor by default. ``state_keys=None`` (the default) gives phi and mu every key that is
+    not a task key, in sorted order (so the order of the env's dict does not matter); keys given
+    explicitly are concatenated in the order given. A key may be in both lists. The wrappers of :mod:`sb3_repmt.wrappers` give other envs this layout;
+    on MultiTaskQuad-v0 the shipped settings pass ``state_keys=("state", "reference")`` and
+    ``task_keys=("task",)``.
 
     :param args: the positional arguments of
         :class:`~sb3_repmt.common.policies.RepresentationSACPolicy` (observation space, a Dict;
         action space; learning rate schedule)
-    :param state_keys: the task-invariant state keys, seen by phi (with the action) and mu
-    :param task_keys: the task-descriptor keys, seen by the heads w_i
-    :param feature_dim: dimension d of phi, mu and w
+    :param state_keys: the state keys, seen by phi (with the action) and mu: a key or a
+        sequence of keys (None: every key that is not a task key)
+    :param task_keys: the task-descriptor keys, seen by the heads w_i: a key or a sequence of
+        keys (required)
     :param kwargs: the other arguments of
         :class:`~sb3_repmt.common.policies.RepresentationSACPolicy` (``net_arch``,
         ``feature_dim``, ``n_critics``, SAC's policy arguments ...)
@@ -110,33 +120,50 @@ class RepMTPolicy(RepresentationSACPolicy):
     def __init__(
         self,
         *args: Any,
-        state_keys: Sequence[str] = DEFAULT_STATE_KEYS,
-        task_keys: Sequence[str] = DEFAULT_TASK_KEYS,
+        state_keys: Sequence[str] | str | None = None,
+        task_keys: Sequence[str] | str | None = None,
         independent_phi: bool = True,
         **kwargs: Any,
     ):
         # Set before the base class builds the networks (checked in _check_observation_space).
-        self.task_keys = (task_keys,) if isinstance(task_keys, str) else tuple(task_keys)
+        self._given_task_keys = task_keys
+        self.task_keys: tuple[str, ...] = ()
         super().__init__(*args, state_keys=state_keys, independent_phi=independent_phi, **kwargs)
 
     def _check_observation_space(
-        self, observation_space: spaces.Space, state_keys: Sequence[str] | None
+        self, observation_space: spaces.Space, state_keys: Sequence[str] | str | None
     ) -> tuple[str, ...]:
-        state_keys = DEFAULT_STATE_KEYS if state_keys is None else state_keys
         if not isinstance(observation_space, spaces.Dict):
             raise ValueError(
-                "RepMTPolicy needs a gymnasium.spaces.Dict observation space that separates "
-                f"the task-invariant state (keys {tuple(state_keys)}, seen by phi and mu) from "
-                f"the task descriptor (keys {self.task_keys}, seen by w), but got "
-                f"{observation_space}. "
-                "Make the environment return a dict of those keys (e.g. with a gymnasium "
-                "ObservationWrapper), or name your keys with "
-                "policy_kwargs=dict(state_keys=(...), task_keys=(...))."
+                "RepMTPolicy needs a gymnasium.spaces.Dict observation space with the task "
+                f"descriptor under its own key(s), but got {observation_space}. Wrap the env: "
+                f"{WRAPPERS_HINT}; CTRLSAC takes Box observations as they are."
+            )
+        available = list(observation_space.spaces)
+        if self._given_task_keys is None:
+            raise ValueError(
+                "RepMTPolicy: policy_kwargs['task_keys'] is required: name the observation keys "
+                f"that hold the task descriptor (seen by the heads w(tau)), among the env's keys "
+                f"{available}, with policy_kwargs=dict(task_keys=(...)); state_keys=None (the "
+                "default) gives phi and mu every other key"
             )
         self.task_keys = check_observation_keys(
-            observation_space, self.task_keys, "task_keys", "RepMTPolicy"
+            observation_space, self._given_task_keys, "task_keys", "RepMTPolicy"
         )
+        if state_keys is None:  # (sorted: the same keys whatever the order of the env's dict)
+            state_keys = tuple(sorted(key for key in available if key not in self.task_keys))
+            if not state_keys:
+                raise ValueError(
+                    f"RepMTPolicy: every observation key {available} is a task key "
+                    "(policy_kwargs['task_keys']), so phi and mu would see no state; name the "
+                    "state keys with policy_kwargs=dict(state_keys=(...))"
+                )
         return check_observation_keys(observation_space, state_keys, "state_keys", "RepMTPolicy")
+
+    def observation_keys(self) -> dict[str, Any]:
+        """The resolved ``state_keys`` and ``task_keys`` (what the model saves in its
+        ``policy_kwargs``)."""
+        return {**super().observation_keys(), "task_keys": self.task_keys}
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> RepMTCritic:
         # Small heads on purpose: they run three times per update (TD, target, actor loss).

@@ -1,9 +1,10 @@
 """RepMT-SAC: representation-based multi-task SAC."""
 
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from stable_baselines3.common.policies import BasePolicy
 
+from sb3_repmt.common.compat import LEGACY_REPMT_POLICY_KEYS
 from sb3_repmt.common.representation_sac import PARAMETERS_DOC, RepresentationSAC
 from sb3_repmt.repmt_sac.policies import RepMTCritic, RepMTPolicy
 
@@ -26,15 +27,19 @@ class RepMTSAC(RepresentationSAC):
     The shipped settings of MultiTaskQuad-v0 (those of the published results) are one call:
     ``RepMTSAC.from_hyperparams(seed=0)``.
 
-    The observation must be a ``spaces.Dict``: ``policy_kwargs=dict(state_keys=..., task_keys=...)``
-    says which keys are the state (phi, mu) and the task (w); the defaults
-    (``("state", "reference")``, ``("task",)``) match MultiTaskQuad-v0.
+    The observation must be a ``spaces.Dict``: ``policy_kwargs=dict(task_keys=...)`` (required)
+    names the keys of the task descriptor (seen by w), and ``state_keys`` those of the state
+    (seen by phi and mu; None, the default: every key that is not a task key). A Box
+    observation space raises a ``ValueError`` that names the wrappers of
+    :mod:`sb3_repmt.wrappers`, which give an env this layout. The model writes the resolved
+    keys into its ``policy_kwargs``, so that its saved file names them.
     """
 
     __doc__ = (__doc__ or "") + PARAMETERS_DOC.format(
         policy="RepMTPolicy",
         algo="RepMTSAC",
         task_keys_doc=", ``task_keys``, ``independent_phi``",
+        example_kwargs=', policy_kwargs=dict(task_keys=("task",))',
     )
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -42,6 +47,7 @@ class RepMTSAC(RepresentationSAC):
         "MultiInputPolicy": RepMTPolicy,
     }
     default_policy: ClassVar[str] = "RepMTPolicy"
+    legacy_policy_kwargs: ClassVar[dict[str, Any]] = LEGACY_REPMT_POLICY_KEYS
     # phi and mu frozen, the AWAC actor step: chosen on validation OOD tasks
     # (docs/results/indep_phi_150k/, docs/results/advantage_probe/).
     default_recipe: ClassVar[str] = "frozen_awac"
