@@ -27,6 +27,7 @@ from sb3_repmt.common.compat import (
 )
 
 ALGOS = [RepMTSAC, CTRLSAC]
+TINY = dict(net_arch=[8], feature_dim=4)
 
 # What a file saved by 0.1 (commit a271630) at its defaults holds beyond a 1.0 file: the
 # attributes of the removed constructor options (and two private ones), exactly as 0.1 wrote them.
@@ -294,6 +295,76 @@ def test_drop_removed_attributes():
     assert_one_line_naming(error, "CTRLSAC", "actor_loss='awac'")
 
 
+# ----------------------------------------------------------------------------------------------
+# Files of 0.1 and 1.0.0 without the observation keys, which the policy's defaults then gave
+# ----------------------------------------------------------------------------------------------
+
+
+def without_policy_keys(source, target, keys) -> None:
+    """Copy the model file ``source`` to ``target`` with ``keys`` removed from its saved
+    ``policy_kwargs`` (a file of a version whose user relied on the default keys)."""
+    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
+        for item in old.infolist():
+            content = old.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(content)
+                for key in keys:
+                    del data["policy_kwargs"][key]
+                content = json.dumps(data, indent=4).encode()
+            new.writestr(item, content)
+
+
+def test_new_files_name_the_resolved_keys(saved, tmp_path):
+    """A model built with state_keys=None saves the keys that None meant."""
+    model = RepMTSAC("RepMTPolicy", PointMassTasks(), policy_kwargs=dict(task_keys="task", **TINY))
+    model.save(tmp_path / "m.zip")
+    policy_kwargs = read_data(tmp_path / "m.zip")["policy_kwargs"]
+    assert policy_kwargs["state_keys"] == ["reference", "state"]
+    assert policy_kwargs["task_keys"] == "task"  # as given
+    # CTRL-SAC's None (the whole observation) is saved as it is
+    assert read_data(saved[CTRLSAC][0])["policy_kwargs"]["state_keys"] is None
+
+
+@pytest.mark.parametrize(
+    "keys",
+    [("state_keys", "task_keys"), ("task_keys",), ("state_keys",)],
+    ids=["both", "task", "state"],
+)
+def test_a_file_without_the_keys_loads_with_the_old_defaults(keys, saved, tmp_path):
+    """RepMTPolicy defaulted to state_keys=("state", "reference"), task_keys=("task",) up to
+    1.0.0; a file saved then without them in policy_kwargs loads with those keys and acts as
+    it did. The toy model of the fixture was built with exactly those keys."""
+    path, (actions, q) = saved[RepMTSAC]
+    assert read_data(path)["policy_kwargs"]["state_keys"] == ["state", "reference"]
+    without_policy_keys(path, tmp_path / "old.zip", keys)
+    assert not set(keys) & set(read_data(tmp_path / "old.zip")["policy_kwargs"])
+
+    loaded = RepMTSAC.load(tmp_path / "old.zip")
+    assert loaded.policy.state_keys == ("state", "reference")
+    assert loaded.policy.task_keys == ("task",)
+    loaded_actions, loaded_q = behaviour(loaded)
+    np.testing.assert_array_equal(loaded_actions, actions)
+    assert th.equal(loaded_q, q)
+    # saved again, the file names the keys
+    loaded.save(tmp_path / "resaved.zip")
+    resaved = read_data(tmp_path / "resaved.zip")["policy_kwargs"]
+    assert resaved["state_keys"] == ["state", "reference"] and resaved["task_keys"] == ["task"]
+
+
+def test_a_ctrl_sac_file_without_state_keys_loads_with_the_whole_observation(saved, tmp_path):
+    path, (actions, _) = saved[CTRLSAC]
+    without_policy_keys(path, tmp_path / "old.zip", ["state_keys"])
+    loaded = CTRLSAC.load(tmp_path / "old.zip")
+    assert loaded.policy.state_keys is None
+    np.testing.assert_array_equal(behaviour(loaded)[0], actions)
+
+
+def test_a_new_model_without_task_keys_is_still_an_error():
+    """The old defaults are for files only: a new model must name its task keys."""
+    with pytest.raises(ValueError, match=r"task_keys'\] is required"):
+        RepMTSAC("RepMTPolicy", PointMassTasks(), policy_kwargs=TINY)
+
+
 DATA = Path(__file__).parent / "data"
 
 
@@ -303,6 +374,8 @@ def test_real_0_1_files_load_or_name_their_removed_option():
     at another value fails with one line naming it."""
     model = RepMTSAC.load(DATA / "repmt_sac_0.1_frozen.zip")
     assert model.representation_frozen and model.awac_temperature is None
+    # the file holds no keys: 0.1's defaults
+    assert model.policy.state_keys == ("state", "reference") and model.policy.task_keys == ("task",)
     obs, _ = PointMassTasks().reset(seed=1)
     action, _ = model.predict(obs, deterministic=True)
     np.testing.assert_array_equal(action, np.load(DATA / "repmt_sac_0.1_frozen_action.npy"))
