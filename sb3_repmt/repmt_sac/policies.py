@@ -94,9 +94,9 @@ class RepMTPolicy(RepresentationSACPolicy):
     The observation must be a ``spaces.Dict``. ``task_keys`` is required: no key is the task
     descriptor by default. ``state_keys=None`` (the default) gives phi and mu every key that is
     not a task key, in sorted order (so the order of the env's dict does not matter); keys given
-    explicitly are concatenated in the order given. A key may be in both lists. The wrappers of :mod:`sb3_repmt.wrappers` give other envs this layout;
-    on MultiTaskQuad-v0 the shipped settings pass ``state_keys=("state", "reference")`` and
-    ``task_keys=("task",)``.
+    explicitly are concatenated in the order given. A key may be in both lists. The wrappers of
+    :mod:`sb3_repmt.wrappers` give other envs this layout; on MultiTaskQuad-v0 the shipped
+    settings pass ``state_keys=("state", "reference")`` and ``task_keys=("task",)``.
 
     :param args: the positional arguments of
         :class:`~sb3_repmt.common.policies.RepresentationSACPolicy` (observation space, a Dict;
