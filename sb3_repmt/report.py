@@ -8,7 +8,9 @@ never trains anything, so it can run on any machine, on folders copied from othe
 
 from __future__ import annotations
 
+import copy
 import csv
+import functools
 import json
 import os
 import platform
@@ -193,24 +195,60 @@ def interval_markdown(estimates: dict[str, Any], methods: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def controller_reference() -> dict[str, dict[str, float]]:
-    """The classical cascaded controller on every suite (one episode per task): the reference
-    line of the figures and the last row of the table."""
-    from multitask_quad.controller import CascadedController
+#: The reference controllers of every report, as (key, row label, class name in
+#: ``multitask_quad``): the observation-limited one (it reads what a policy reads: the state and
+#: the look-ahead window) and the full-knowledge one (it rebuilds the whole reference from the
+#: task). Every table gets one row per controller, every curve figure one dashed line.
+REFERENCE_CONTROLLERS: tuple[tuple[str, str, str], ...] = (
+    ("cascaded", "cascaded controller (observation-limited)", "CascadedController"),
+    ("planning", "planning controller (full knowledge)", "PlanningController"),
+)
+
+
+@functools.lru_cache(maxsize=4)
+def _controller_metrics(class_name: str) -> dict[str, dict[str, Any]]:
+    import multitask_quad
     from multitask_quad.env import MultiTaskQuadEnv
     from multitask_quad.rollout import evaluate_suite
     from sb3_repmt.evaluation import per_task_scores
 
     env = MultiTaskQuadEnv()
     try:
-        controller = CascadedController.for_env(env)
-        reference = {}
+        controller = getattr(multitask_quad, class_name).for_env(env)
+        metrics = {}
         for name in ("source", "id", "ood"):
             summary, episodes = evaluate_suite(controller, name, env=env)
-            reference[name] = {**summary, **per_task_scores(episodes, 1)}
-        return reference
+            metrics[name] = {**summary, **per_task_scores(episodes, 1)}
+        return metrics
     finally:
         env.close()
+
+
+def controller_reference(
+    controllers: Sequence[tuple[str, str, str]] = REFERENCE_CONTROLLERS,
+) -> dict[str, dict[str, Any]]:
+    """Each reference controller on every suite (one episode per task, seed k for task k, the
+    env's defaults): by key, its ``label`` and its metrics per suite (``source``, ``id``,
+    ``ood``). Computed once per process (the episodes are deterministic)."""
+    return {
+        key: {"label": label, **copy.deepcopy(_controller_metrics(class_name))}
+        for key, label, class_name in controllers
+    }
+
+
+def _controller_rows(controllers: dict[str, dict[str, Any]], cells: Any) -> str:
+    """One table row per reference controller: its label in italics, ``-`` for the runs, then
+    ``cells(metrics)`` (the controller's metrics by suite) joined by `` | ``."""
+    return "".join(
+        f"| *{c['label']}* | - | " + " | ".join(cells(c)) + " |\n" for c in controllers.values()
+    )
+
+
+def _reference_metrics(
+    controllers: dict[str, dict[str, Any]], suite: str
+) -> dict[str, dict[str, float]]:
+    """The reference controllers' metrics on one suite, by label (what the curve figures draw)."""
+    return {c["label"]: c[suite] for c in controllers.values()}
 
 
 def suite_task_labels(task_set: str) -> list[str]:
@@ -232,10 +270,11 @@ def suite_task_labels(task_set: str) -> list[str]:
 def per_task_markdown(
     runs: Sequence[dict[str, Any]],
     methods: Sequence[str],
-    controller: dict[str, dict[str, Any]] | None = None,
+    controllers: dict[str, dict[str, Any]] | None = None,
 ) -> str:
     """OOD success per suite task (%), mean over seeds, before -> after fine-tuning: which of
-    the new tasks a method solves, and which fine-tuning adds (the controller's beside them)."""
+    the new tasks a method solves, and which fine-tuning adds; a row per reference controller
+    of ``controllers`` (as :func:`controller_reference` returns) below them."""
     labels = suite_task_labels("ood")
     lines = [
         "| Method | seeds | " + " | ".join(labels) + " |",
@@ -255,10 +294,11 @@ def per_task_markdown(
             continue
         cells = [f"{b:.0f} → {a:.0f}" for b, a in zip(before, after, strict=True)]
         lines.append(f"| {algorithms.label(method)} | {len(mine)} | " + " | ".join(cells) + " |")
-    known = (controller or {}).get("ood", {}).get("task_success")
-    if known is not None and len(known) == len(labels):
-        cells = [f"{100 * s:.0f}" for s in known]
-        lines.append("| *classical controller (reference)* | - | " + " | ".join(cells) + " |")
+    for reference in (controllers or {}).values():
+        known = reference.get("ood", {}).get("task_success")
+        if known is not None and len(known) == len(labels):
+            cells = [f"{100 * s:.0f}" for s in known]
+            lines.append(f"| *{reference['label']}* | - | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -560,7 +600,7 @@ def write_report(
             if seeds:
                 folders[method] = protocol.run_dir(config, method, seeds[0])
     estimates = intervals(runs, config.methods)
-    controller = controller_reference()
+    controllers = controller_reference()
     for run in runs:
         fill_settings(run, config.conf_dir)
     results = {
@@ -571,27 +611,30 @@ def write_report(
         "unfinished": list(unfinished),
         **({"merged_from": list(merged_from)} if merged_from else {}),
         "intervals": estimates,
-        "controller": controller,
+        "controllers": controllers,
         "runs": runs,
     }
     protocol.write_json(out / "results.json", results)
     table = table_markdown(runs, config.methods)
     speed = speed_markdown(runs, config.methods)
-    reference = " | ".join(
-        f"{controller[k]['mean_reward']:.1f} | {100 * controller[k]['success_rate']:.1f}"
-        for k in ("source", "id", "ood", "ood")
+    references = _controller_rows(
+        controllers,
+        lambda c: (
+            f"{c[k]['mean_reward']:.1f} | {100 * c[k]['success_rate']:.1f}"
+            for k in ("source", "id", "ood", "ood")
+        ),
     )
     text = (
         "## Table 1 layout (mean ± sample std over seeds; R = episode reward, S = success %)\n\n"
         + table
-        + f"| *classical controller (reference)* | - | {reference} |\n"
+        + references
         + "\n## Success (%), interquartile mean over seeds x suite tasks, [95% stratified "
         "bootstrap interval]\n\n"
         + interval_markdown(estimates, config.methods)
         + "\n## Beside the paper's Table 1 (success %; ours: mean ± sample std over seeds)\n\n"
         + paper_markdown(runs, config.methods)
         + "\n## OOD success per suite task (%), mean over seeds, before → after fine-tuning\n\n"
-        + per_task_markdown(runs, config.methods, controller)
+        + per_task_markdown(runs, config.methods, controllers)
         + "\n## Time to 90% success on the source suite (pretraining curves), and wall time "
         "per stage\n\n"
         + speed
@@ -610,10 +653,16 @@ def write_report(
 
     if runs:
         report_figures.learning_curves(
-            runs, config.methods, out / "learning_curves.png", reference=controller["source"]
+            runs,
+            config.methods,
+            out / "learning_curves.png",
+            _reference_metrics(controllers, "source"),
         )
         report_figures.finetune_curves(
-            runs, config.methods, out / "finetune_curves.png", reference=controller["ood"]
+            runs,
+            config.methods,
+            out / "finetune_curves.png",
+            _reference_metrics(controllers, "ood"),
         )
         report_figures.ood_trajectories(folders, out / "ood_trajectories.png")
         report_figures.training_diagnostics(runs, config.methods, out / "training_log.png")

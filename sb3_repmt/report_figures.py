@@ -75,7 +75,7 @@ def _two_panel_curves(
     key: str,
     title: str,
     path: Path,
-    reference: dict[str, float] | None = None,
+    references: dict[str, dict[str, float]] | None = None,
 ) -> None:
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
@@ -84,9 +84,10 @@ def _two_panel_curves(
         if curves:
             _plot_mean_spread(axes[0], curves, "success_rate", method)
             _plot_mean_spread(axes[1], curves, "mean_reward", method)
-    if reference is not None:
+    styles = ("--", ":", "-.")
+    for k, (label, metrics) in enumerate((references or {}).items()):
         for ax, metric in zip(axes, ("success_rate", "mean_reward"), strict=True):
-            ax.axhline(reference[metric], color="k", ls="--", lw=1, label="classical controller")
+            ax.axhline(metrics[metric], color="k", ls=styles[k % len(styles)], lw=1, label=label)
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(-0.05, 1.05)
     axes[1].set_ylabel("episode reward")
@@ -105,23 +106,24 @@ def learning_curves(
     runs: Sequence[dict[str, Any]],
     methods: Sequence[str],
     path: Path,
-    reference: dict[str, float] | None = None,
+    references: dict[str, dict[str, float]] | None = None,
 ) -> None:
-    """Source-suite success and reward during pretraining (``reference``: the classical
-    controller's source-suite metrics, drawn dashed)."""
+    """Source-suite success and reward during pretraining (``references``: by label, the
+    reference controllers' source-suite metrics, each drawn as a black horizontal line)."""
     title = "Pretraining on source tasks"
-    _two_panel_curves(runs, methods, "curve_pretrain", title, path, reference)
+    _two_panel_curves(runs, methods, "curve_pretrain", title, path, references)
 
 
 def finetune_curves(
     runs: Sequence[dict[str, Any]],
     methods: Sequence[str],
     path: Path,
-    reference: dict[str, float] | None = None,
+    references: dict[str, dict[str, float]] | None = None,
 ) -> None:
-    """OOD-suite success and reward during fine-tuning (``reference``: the classical
-    controller's OOD-suite metrics, drawn dashed)."""
-    _two_panel_curves(runs, methods, "curve_finetune", "Fine-tuning on OOD tasks", path, reference)
+    """OOD-suite success and reward during fine-tuning (``references``: by label, the reference
+    controllers' OOD-suite metrics, each drawn as a black horizontal line)."""
+    title = "Fine-tuning on OOD tasks"
+    _two_panel_curves(runs, methods, "curve_finetune", title, path, references)
 
 
 def ood_trajectories(folders: dict[str, Path], path: Path) -> None:

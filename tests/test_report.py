@@ -141,15 +141,24 @@ def test_iqm_interval_is_the_rliable_recipe():
     assert iqm_interval(np.ones((3, 4))) == {"iqm": 1.0, "low": 1.0, "high": 1.0}
 
 
-def test_report_has_intervals_and_the_controller_reference(smoke):
+def test_report_has_intervals_and_both_reference_controllers(smoke):
     results = json.loads((smoke / "results.json").read_text())
-    assert results["controller"]["source"]["success_rate"] == 1.0  # the PD controller flies
+    controllers = results["controllers"]
+    assert list(controllers) == ["cascaded", "planning"]
+    assert controllers["cascaded"]["source"]["success_rate"] == 1.0  # the PD controller flies
+    # The observation-limited controller misses P5 and P6; the full-knowledge one flies them.
+    assert controllers["cascaded"]["ood"]["task_success"][2:4] == [0.0, 0.0]
+    assert all(
+        controllers["planning"][suite]["success_rate"] == 1.0 for suite in ("source", "id", "ood")
+    )
     entry = results["intervals"]["repmt_sac"]["ood_after"]
     assert entry["runs"] == 1 and entry["success"]["low"] is None  # one seed: no interval
     assert len(results["runs"][0]["ood_after"]["task_success"]) == 10  # per suite task
-    assert len(results["controller"]["ood"]["task_success"]) == 10
+    assert len(controllers["planning"]["ood"]["task_success"]) == 10
     table = (smoke / "table.md").read_text()
-    assert "classical controller (reference)" in table and "stratified bootstrap" in table
+    for label in ("cascaded controller (observation-limited)", "planning controller (full"):
+        assert table.count(f"| *{label}") == 2  # Table 1 layout and the per-task table
+    assert "stratified bootstrap" in table
     assert "## OOD success per suite task" in table and "| P3 | P4 | P5 | P6 | mix 1 |" in table
 
 
@@ -248,12 +257,16 @@ def test_per_task_table_shows_which_ood_tasks_fine_tuning_adds():
         run["ood_after"]["task_success"] = [1.0, after_p4, *[0.5] * 8]
         runs.append(run)
     runs.append(fake_run("tqc", 0, 0.5))  # no per-task scores recorded: no row
-    controller = {"ood": {"task_success": [1.0] * 9 + [0.0]}}
-    lines = per_task_markdown(runs, ["sac", "tqc"], controller).splitlines()
+    controllers = {
+        "a": {"label": "controller a", "ood": {"task_success": [1.0] * 9 + [0.0]}},
+        "b": {"label": "controller b", "ood": {"task_success": [1.0] * 10}},
+    }
+    lines = per_task_markdown(runs, ["sac", "tqc"], controllers).splitlines()
     assert lines[0].startswith("| Method | seeds | P3 | P4 |")
     assert lines[2].startswith("| SAC | 2 | 100 → 100 | 0 → 50 | 50 → 50 |")
-    assert lines[3].startswith("| *classical controller (reference)* | - | 100 |")
-    assert lines[3].endswith("| 100 | 0 |") and len(lines) == 4
+    assert lines[3].startswith("| *controller a* | - | 100 |")
+    assert lines[3].endswith("| 100 | 0 |") and lines[4].endswith("| 100 | 100 |")
+    assert len(lines) == 5
 
 
 def test_budget_table_counts_the_updates_the_runs_made(smoke):

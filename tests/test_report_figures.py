@@ -78,10 +78,14 @@ def test_learning_curves_draw_the_mean_and_sample_std_of_each_method(
     tmp_path: Path, saved: list[tuple[Figure, Path]]
 ) -> None:
     """Per method of ``methods`` with curves: the mean over its seeds on the steps they share,
-    a ± sample-std band, its colour and seed count; the controller's reference dashed."""
+    a ± sample-std band, its colour and seed count; each reference controller a black line of its
+    own style."""
     path = tmp_path / "learning_curves.png"
     reference = {"success_rate": 0.9, "mean_reward": 25.0}
-    assert report_figures.learning_curves(RUNS, ["sac", "tqc", "ctrl_sac"], path, reference) is None
+    references = {"controller": reference, "planner": {"success_rate": 1.0, "mean_reward": 30.0}}
+    assert (
+        report_figures.learning_curves(RUNS, ["sac", "tqc", "ctrl_sac"], path, references) is None
+    )
     fig = only(saved, path)
     assert "Pretraining on source tasks" in fig.texts[0].get_text()
     success, reward = fig.axes
@@ -90,7 +94,7 @@ def test_learning_curves_draw_the_mean_and_sample_std_of_each_method(
         (reward, "mean_reward", [[10.0, 20.0], [30.0, 40.0]]),
     ):
         lines = labelled(ax)
-        assert set(lines) == {"SAC (2 seeds)", "TQC (1 seed)", "classical controller"}
+        assert set(lines) == {"SAC (2 seeds)", "TQC (1 seed)", "controller", "planner"}
         sac = lines["SAC (2 seeds)"]
         np.testing.assert_array_equal(sac.get_xdata(), [1000, 2000])
         np.testing.assert_allclose(sac.get_ydata(), np.mean(sac_values, axis=0))
@@ -102,9 +106,9 @@ def test_learning_curves_draw_the_mean_and_sample_std_of_each_method(
         assert band.max() == pytest.approx((mean + std).max())
         tqc_band = ax.collections[1].get_paths()[0].vertices[:, 1]
         assert tqc_band.min() == pytest.approx(min(lines["TQC (1 seed)"].get_ydata()))
-        np.testing.assert_array_equal(
-            lines["classical controller"].get_ydata(), [reference[metric]] * 2
-        )
+        for label, metrics in references.items():
+            np.testing.assert_array_equal(lines[label].get_ydata(), [metrics[metric]] * 2)
+        assert lines["controller"].get_linestyle() != lines["planner"].get_linestyle()
     assert success.get_ylim() == pytest.approx((-0.05, 1.05))
     assert reward.get_ylim()[0] == 0
     ticks = success.xaxis.get_major_formatter()

@@ -308,16 +308,16 @@ class PlanningController(TrackingController):
         p0 = np.asarray(position_m, dtype=np.float64)
         v0 = np.asarray(velocity_m_s, dtype=np.float64)
         a0 = np.zeros(3) if acceleration_m_s2 is None else np.asarray(acceleration_m_s2)
-        positions, velocities, accelerations, normal = self._system(n)
+        positions, velocities, accelerations, eigenvalues, eigenvectors = self._system(n)
         t = np.arange(1, n + 1)[:, None] * cfg.control_dt
         free_p = p0 + v0 * t + 0.5 * a0 * t**2
         free_v = v0 + a0 * t
         rhs = positions.T @ (target_p - free_p) + g.velocity_weight * (
             velocities.T @ (target_v - free_v)
         )
-        eye = np.eye(n)
-        for smoothing in g.smoothing:
-            jerk = np.linalg.solve(normal + smoothing * eye, rhs)
+        projected = eigenvectors.T @ rhs
+        for smoothing in g.smoothing:  # (normal + smoothing I) jerk = rhs, in the eigenbasis
+            jerk = eigenvectors @ (projected / (eigenvalues + smoothing)[:, None])
             accel = a0 + accelerations @ jerk
             if (
                 np.linalg.norm(accel[:, :2], axis=1).max() <= g.accel_limit
@@ -334,15 +334,18 @@ class PlanningController(TrackingController):
             smoothing=float(smoothing),
         )
 
-    def _system(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The integration maps of an n-step plan and the normal matrix of its cost (cached)."""
+    def _system(self, n: int) -> tuple[np.ndarray, ...]:
+        """The integration maps of an n-step plan and the eigendecomposition of its cost's
+        normal matrix (cached for the last n)."""
         if n not in self._systems:
             positions, velocities, accelerations = jerk_integration(n, self.config.control_dt)
             normal = positions.T @ positions + self.gains.velocity_weight * (
                 velocities.T @ velocities
             )
-            self._systems = {n: (positions, velocities, accelerations, normal)}
-        return self._systems[n]  # type: ignore[return-value]
+            eigenvalues, eigenvectors = np.linalg.eigh(normal)
+            eigenvalues = np.maximum(eigenvalues, 0.0)  # PSD; rounding may leave -1e-12
+            self._systems = {n: (positions, velocities, accelerations, eigenvalues, eigenvectors)}
+        return self._systems[n]
 
     def act(self, obs: dict[str, np.ndarray], index: int = 0) -> np.ndarray:
         """The action for one (unbatched) observation; ``index`` names the env of a batch whose
