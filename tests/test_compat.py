@@ -359,10 +359,12 @@ def test_a_ctrl_sac_file_without_state_keys_loads_with_the_whole_observation(sav
     np.testing.assert_array_equal(behaviour(loaded)[0], actions)
 
 
-def test_a_new_model_without_task_keys_is_still_an_error():
-    """The old defaults are for files only: a new model must name its task keys."""
-    with pytest.raises(ValueError, match=r"task_keys'\] is required"):
-        RepMTSAC("RepMTPolicy", PointMassTasks(), policy_kwargs=TINY)
+def test_a_new_model_gets_today_s_defaults_not_the_old_ones():
+    """The old defaults are for files only: a new model's state keys are every key but the
+    task key, sorted (not the old ("state", "reference"))."""
+    model = RepMTSAC("RepMTPolicy", PointMassTasks(), policy_kwargs=TINY)
+    assert model.policy_kwargs["task_keys"] == ("task",)
+    assert model.policy_kwargs["state_keys"] == ("reference", "state")
 
 
 DATA = Path(__file__).parent / "data"

@@ -24,7 +24,7 @@ DICT = spaces.Dict(
     }
 )
 ACTIONS = spaces.Box(-1.0, 1.0, (2,), np.float32)
-# RepMTPolicy has no default task keys: the toy layout's (as MultiTaskQuad-v0's).
+# The toy layout's task key (as MultiTaskQuad-v0's, and the default).
 KEYS = dict(task_keys=("task",))
 
 
@@ -175,13 +175,17 @@ def test_repmt_policy_needs_a_dict_observation():
             assert name in message
 
 
-def test_task_keys_are_required_and_the_error_names_the_env_s_keys():
-    """No key is the task by default: one line that lists the keys and says what to pass."""
-    with pytest.raises(ValueError, match=r"task_keys'\] is required") as error:
-        RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)
+def test_the_default_task_key_is_task_and_without_it_the_error_names_the_env_s_keys():
+    """task_keys=None is the key "task"; an observation without one gets one line that lists
+    its keys and says what to pass."""
+    policy = RepMTPolicy(DICT, ACTIONS, constant, net_arch=[16], feature_dim=8)
+    assert policy.task_keys == ("task",) and policy.state_keys == ("reference", "state")
+    no_task = spaces.Dict({"goal": DICT["task"], "state": DICT["state"]})
+    with pytest.raises(ValueError, match=r"no key 'task', the default task key") as error:
+        RepMTPolicy(no_task, ACTIONS, constant, net_arch=[16], feature_dim=8)
     message = str(error.value)
     assert "\n" not in message
-    assert "['reference', 'state', 'task']" in message
+    assert "['goal', 'state']" in message
     assert "policy_kwargs=dict(task_keys=(...))" in message
 
 

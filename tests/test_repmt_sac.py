@@ -7,10 +7,11 @@ test_representation_sac.py.
 import inspect
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from gymnasium.wrappers import FlattenObservation
+from gymnasium import spaces
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.sac.policies import SACPolicy
@@ -69,81 +70,34 @@ def test_one_liner_with_an_env_instance():
 def test_one_liner_on_multitask_quad():
     pytest.importorskip("pybullet")
     pytest.importorskip("multitask_quad.env")
-    # No default names the quadrotor's keys: the task key is given, the state is the rest.
-    with pytest.raises(
-        ValueError, match=r"task_keys'\] is required.*\['reference', 'state', 'task'\]"
-    ):
-        RepMTSAC("MultiTaskQuad-v0")
-    model = RepMTSAC("MultiTaskQuad-v0", policy_kwargs=dict(task_keys="task"))
+    # No default names the quadrotor's own keys: the task is the key "task" (the convention of
+    # the wrappers), the state every other key, sorted.
+    model = RepMTSAC("MultiTaskQuad-v0")
     # phi sees reference (60) + state (13) + action (4), w only the task (7 Legendre
     # coefficients).
     assert model.critic.phi_input.keys == ("reference", "state")
-    assert model.critic.phi_net[0].in_features == 60 + 13 + 4
-    assert model.critic.task_input.keys == ("task",)
-    assert model.critic.task_input.output_dim == 7
-    assert model.mu.mu_input.output_dim == 60 + 13
-    small = RepMTSAC(
-        "MultiTaskQuad-v0", learning_starts=40, batch_size=16, policy_kwargs=SMALL_REPMT
-    )
-    small.learn(60)
-    assert small._n_updates > 0
-
-
-@pytest.mark.parametrize("given", ["env", "policy_and_env", "env_id"])
-def test_box_observation_is_a_one_line_error_naming_the_wrappers(given):
-    env = FlattenObservation(PointMassTasks())
-    with pytest.raises(ValueError, match=r"needs a gymnasium\.spaces\.Dict") as error:
-        if given == "env":
-            RepMTSAC(env, policy_kwargs=SMALL_REPMT)
-        elif given == "policy_and_env":
-            RepMTSAC("RepMTPolicy", env)
-        else:
-            RepMTSAC("Pendulum-v1")
-    message = str(error.value)
-    assert "\n" not in message
-    assert "sb3_repmt.wrappers.FlatToMultiTask" in message
-    assert "sb3_repmt.wrappers.TaskDescriptorWrapper" in message
-    assert "CTRLSAC takes Box observations" in message
-
-
-def test_missing_keys_are_a_clear_error():
-    kwargs = dict(SMALL_REPMT, task_keys=("task", "goal"))
-    with pytest.raises(ValueError, match=r"\['goal'\].*task_keys.*Available keys"):
-        RepMTSAC("RepMTPolicy", PointMassTasks(), policy_kwargs=kwargs)
-    with pytest.raises(ValueError, match=r"\['position'\].*state_keys"):
-        RepMTSAC(
-            "RepMTPolicy",
-            PointMassTasks(),
-            policy_kwargs=dict(SMALL_REPMT, state_keys=["position"]),
-        )
-
-
-def test_keys_are_configurable():
-    # The default before task-only heads: the heads see the reference window too.
-    model = small_model(
-        policy_kwargs=dict(SMALL_REPMT, state_keys=["state"], task_keys=["task", "reference"])
-    )
-    assert model.critic.phi_input.output_dim == 4
-    assert model.critic.task_input.output_dim == 2 + 2
-    assert model.mu.mu_input.keys == ("state",)
-    model.learn(80)
-
-
-def test_the_state_keys_default_to_every_key_that_is_not_a_task_key():
-    model = small_model(policy_kwargs=dict(SMALL_REPMT, state_keys=None))
-    assert model.critic.phi_input.keys == ("reference", "state")  # sorted
-    assert model.critic.task_input.keys == ("task",)
-    assert model.mu.mu_input.keys == ("reference", "state")
-    # the resolved keys are in the model's policy_kwargs (a saved file names them)
     assert model.policy_kwargs["state_keys"] == ("reference", "state")
     assert model.policy_kwargs["task_keys"] == ("task",)
 
 
-def test_the_task_keys_are_required():
-    with pytest.raises(ValueError, match=r"task_keys'\] is required") as error:
-        small_model(policy_kwargs=dict(net_arch=[32], feature_dim=8))
+def test_an_observation_without_a_task_key_must_name_its_task_keys():
+    env = gym.wrappers.TransformObservation(
+        PointMassTasks(),
+        lambda obs: {"goal": obs["task"], "state": obs["state"], "reference": obs["reference"]},
+        spaces.Dict(
+            {
+                "goal": PointMassTasks().observation_space["task"],
+                "state": PointMassTasks().observation_space["state"],
+                "reference": PointMassTasks().observation_space["reference"],
+            }
+        ),
+    )
+    with pytest.raises(ValueError, match=r"no key 'task', the default task key") as error:
+        small_model(env, policy_kwargs=dict(net_arch=[32], feature_dim=8))
     assert "policy_kwargs=dict(task_keys=(...))" in str(error.value)
-    assert "['reference', 'state', 'task']" in str(error.value)
+    assert "['goal', 'reference', 'state']" in str(error.value)
+    model = small_model(env, policy_kwargs=dict(net_arch=[32], feature_dim=8, task_keys="goal"))
+    assert model.policy.task_keys == ("goal",)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -20,6 +20,10 @@ from sb3_repmt.common.policies import RepresentationCritic, RepresentationSACPol
 
 # The wrappers that give a Box-observation env the Dict layout RepMTPolicy needs (named by the
 # error for a Box observation space).
+#: The task key when ``task_keys`` is not given: the key the wrappers of :mod:`sb3_repmt.wrappers`
+#: (and MultiTaskQuad-v0) put the task descriptor under.
+DEFAULT_TASK_KEY = "task"
+
 WRAPPERS_HINT = (
     "sb3_repmt.wrappers.FlatToMultiTask(env, task_indices) when the task descriptor sits at "
     "known indices of the vector (Meta-World's multi-task form), "
@@ -91,11 +95,13 @@ class RepMTPolicy(RepresentationSACPolicy):
     the task keys, plus mu on the next state for the contrastive loss. Each head w_i has one
     hidden layer half as wide as phi's first.
 
-    The observation must be a ``spaces.Dict``. ``task_keys`` is required: no key is the task
-    descriptor by default. ``state_keys=None`` (the default) gives phi and mu every key that is
-    not a task key, in sorted order (so the order of the env's dict does not matter); keys given
-    explicitly are concatenated in the order given. A key may be in both lists. The wrappers of
-    :mod:`sb3_repmt.wrappers` give other envs this layout; on MultiTaskQuad-v0 the shipped
+    The observation must be a ``spaces.Dict``. ``task_keys=None`` (the default) is the key
+    ``"task"``, the key the wrappers of :mod:`sb3_repmt.wrappers` write the task descriptor
+    under; an observation without it needs ``task_keys`` named. ``state_keys=None`` (the
+    default) gives phi and mu every key that is not a task key, in sorted order (so the order of
+    the env's dict does not matter); keys given explicitly are concatenated in the order given.
+    A key may be in both lists. The wrappers of :mod:`sb3_repmt.wrappers` give other envs this
+    layout; on MultiTaskQuad-v0 the shipped
     settings pass ``state_keys=("state", "reference")`` and ``task_keys=("task",)``.
 
     :param args: the positional arguments of
@@ -104,7 +110,7 @@ class RepMTPolicy(RepresentationSACPolicy):
     :param state_keys: the state keys, seen by phi (with the action) and mu: a key or a
         sequence of keys (None: every key that is not a task key)
     :param task_keys: the task-descriptor keys, seen by the heads w_i: a key or a sequence of
-        keys (required)
+        keys (None: ``"task"``)
     :param kwargs: the other arguments of
         :class:`~sb3_repmt.common.policies.RepresentationSACPolicy` (``net_arch``,
         ``feature_dim``, ``n_critics``, SAC's policy arguments ...)
@@ -140,15 +146,19 @@ class RepMTPolicy(RepresentationSACPolicy):
                 f"{WRAPPERS_HINT}; CTRLSAC takes Box observations as they are."
             )
         available = list(observation_space.spaces)
-        if self._given_task_keys is None:
-            raise ValueError(
-                "RepMTPolicy: policy_kwargs['task_keys'] is required: name the observation keys "
-                f"that hold the task descriptor (seen by the heads w(tau)), among the env's keys "
-                f"{available}, with policy_kwargs=dict(task_keys=(...)); state_keys=None (the "
-                "default) gives phi and mu every other key"
-            )
+        given = self._given_task_keys
+        if given is None:
+            if DEFAULT_TASK_KEY not in available:
+                raise ValueError(
+                    f"RepMTPolicy: the observation has no key {DEFAULT_TASK_KEY!r}, the default "
+                    "task key: name the observation keys that hold the task descriptor (seen by "
+                    f"the heads w(tau)), among the env's keys {available}, with "
+                    "policy_kwargs=dict(task_keys=(...)); state_keys=None (the default) gives "
+                    "phi and mu every other key"
+                )
+            given = (DEFAULT_TASK_KEY,)
         self.task_keys = check_observation_keys(
-            observation_space, self._given_task_keys, "task_keys", "RepMTPolicy"
+            observation_space, given, "task_keys", "RepMTPolicy"
         )
         if state_keys is None:  # (sorted: the same keys whatever the order of the env's dict)
             state_keys = tuple(sorted(key for key in available if key not in self.task_keys))

@@ -27,10 +27,10 @@ class RepMTSAC(RepresentationSAC):
     The shipped settings of MultiTaskQuad-v0 (those of the published results) are one call:
     ``RepMTSAC.from_hyperparams(seed=0)``.
 
-    The observation must be a ``spaces.Dict``: ``policy_kwargs=dict(task_keys=...)`` (required)
-    names the keys of the task descriptor (seen by w), and ``state_keys`` those of the state
-    (seen by phi and mu; None, the default: every key that is not a task key). A Box
-    observation space raises a ``ValueError`` that names the wrappers of
+    The observation must be a ``spaces.Dict``: ``policy_kwargs=dict(task_keys=...)`` names the
+    keys of the task descriptor (seen by w; None, the default: the key ``"task"``), and
+    ``state_keys`` those of the state (seen by phi and mu; None, the default: every key that is
+    not a task key). A Box observation space raises a ``ValueError`` that names the wrappers of
     :mod:`sb3_repmt.wrappers`, which give an env this layout. The model writes the resolved
     keys into its ``policy_kwargs``, so that its saved file names them.
     """
