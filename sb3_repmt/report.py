@@ -572,6 +572,54 @@ def _versions() -> dict[str, str]:
     }
 
 
+def _table_text(
+    runs: Sequence[dict[str, Any]],
+    config: protocol.ProtocolConfig,
+    estimates: dict[str, Any],
+    controllers: dict[str, dict[str, Any]],
+    unfinished: Sequence[str],
+) -> str:
+    """The text of ``table.md``: every table of the report, a row per reference controller
+    under the methods' rows of each."""
+    suite_of = {"source": "source", "id": "id", "ood_before": "ood", "ood_after": "ood"}
+    references = _controller_rows(
+        controllers,
+        lambda c: (
+            f"{c[k]['mean_reward']:.1f} | {100 * c[k]['success_rate']:.1f}"
+            for k in ("source", "id", "ood", "ood")
+        ),
+    )
+    iqm_references = _controller_rows(
+        controllers,
+        lambda c: (f"{100 * c[suite_of[k]]['success_rate']:.1f}" for k, _ in TABLE_COLUMNS),
+    )
+    return (
+        "## Table 1 layout (mean ± sample std over seeds; R = episode reward, S = success %)\n\n"
+        + table_markdown(runs, config.methods)
+        + references
+        + "\n## Success (%), interquartile mean over seeds x suite tasks, [95% stratified "
+        "bootstrap interval]\n\n"
+        + interval_markdown(estimates, config.methods)
+        + iqm_references
+        + "\n## Beside the paper's Table 1 (success %; ours: mean ± sample std over seeds)\n\n"
+        + paper_markdown(runs, config.methods)
+        + "\n## OOD success per suite task (%), mean over seeds, before → after fine-tuning\n\n"
+        + per_task_markdown(runs, config.methods, controllers)
+        + "\n## Time to 90% success on the source suite (pretraining curves), and wall time "
+        "per stage\n\n"
+        + speed_markdown(runs, config.methods)
+        + "\n## Budget of each stage (env steps counted over all envs; the paper's fine-tuning: "
+        "25,000 iterations, 10% of its pretraining, with 32 envs in its authors' code)\n\n"
+        + budget_markdown(runs, config.methods, config)
+        + (
+            "\n## Unfinished runs (not in the table; rerun the same command to resume)\n\n"
+            + "".join(f"- {line}\n" for line in unfinished)
+            if unfinished
+            else ""
+        )
+    )
+
+
 def write_report(
     config: protocol.ProtocolConfig,
     wall_s: float | None = None,
@@ -615,39 +663,7 @@ def write_report(
         "runs": runs,
     }
     protocol.write_json(out / "results.json", results)
-    table = table_markdown(runs, config.methods)
-    speed = speed_markdown(runs, config.methods)
-    references = _controller_rows(
-        controllers,
-        lambda c: (
-            f"{c[k]['mean_reward']:.1f} | {100 * c[k]['success_rate']:.1f}"
-            for k in ("source", "id", "ood", "ood")
-        ),
-    )
-    text = (
-        "## Table 1 layout (mean ± sample std over seeds; R = episode reward, S = success %)\n\n"
-        + table
-        + references
-        + "\n## Success (%), interquartile mean over seeds x suite tasks, [95% stratified "
-        "bootstrap interval]\n\n"
-        + interval_markdown(estimates, config.methods)
-        + "\n## Beside the paper's Table 1 (success %; ours: mean ± sample std over seeds)\n\n"
-        + paper_markdown(runs, config.methods)
-        + "\n## OOD success per suite task (%), mean over seeds, before → after fine-tuning\n\n"
-        + per_task_markdown(runs, config.methods, controllers)
-        + "\n## Time to 90% success on the source suite (pretraining curves), and wall time "
-        "per stage\n\n"
-        + speed
-        + "\n## Budget of each stage (env steps counted over all envs; the paper's fine-tuning: "
-        "25,000 iterations, 10% of its pretraining, with 32 envs in its authors' code)\n\n"
-        + budget_markdown(runs, config.methods, config)
-        + (
-            "\n## Unfinished runs (not in the table; rerun the same command to resume)\n\n"
-            + "".join(f"- {line}\n" for line in unfinished)
-            if unfinished
-            else ""
-        )
-    )
+    text = _table_text(runs, config, estimates, controllers, unfinished)
     protocol.atomic_write(out / "table.md", lambda tmp: tmp.write_text(text))
     from sb3_repmt import report_figures
 
