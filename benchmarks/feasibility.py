@@ -1,5 +1,5 @@
 """Can the suite tasks be flown at all? A lower bound on any controller's RMS tracking error,
-per evaluation-suite task, beside the reference controller's error.
+per evaluation-suite task, beside the reference controllers' errors.
 
     python benchmarks/feasibility.py [--task-sets source id ood] [--out FILE.md]
 
@@ -23,9 +23,10 @@ The bound comes from a relaxation that every controller of the env is worse than
   dropped (a smaller exact problem, still a lower bound: the catch-up at the start is what
   costs; on P6 the bound is the same, 0.040 m, with a horizon of 1 s and of 5 s).
 
-The reference controller's RMS error is that of the episodes behind the reference rows of the
-protocol's report (one per task, ``evaluate_suite`` with seed 0), in the env's default
-``thrust_rates`` action mode.
+Beside the bounds: the RMS errors of the two reference controllers of the protocol's report,
+the observation-limited ``CascadedController`` and the full-knowledge ``PlanningController``,
+from the episodes behind the report's reference rows (one per task, ``evaluate_suite`` with
+seed 0), in both action modes (``thrust_rates`` / ``thrust_torque``).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from multitask_quad import CascadedController, MultiTaskQuadEnv, QuadConfig, evaluation_suite
+from multitask_quad import MultiTaskQuadEnv, QuadConfig, evaluation_suite
 from multitask_quad.config import GRAVITY_M_S2
 from multitask_quad.trajectories import config_reference
 from sb3_repmt.report import suite_task_labels
@@ -81,39 +82,58 @@ def rms_bound(task: np.ndarray, config: QuadConfig, a_max: float, horizon_s: flo
     return math.sqrt(squared / n_control)
 
 
-def controller_errors(task_set: str, episodes_per_task: int = 1) -> list[float]:
-    """The reference controller's mean RMS error per suite task (by default the one episode
-    per task, seed 0, of the reference rows of the protocol's report)."""
+def controller_errors(
+    task_set: str, controller: str, action_mode: str, episodes_per_task: int = 1
+) -> list[float]:
+    """A reference controller's mean RMS error per suite task, in one action mode (by default
+    the one episode per task, seed k for task k, of the reference rows of the protocol's
+    report).
+
+    :param controller: ``"CascadedController"`` or ``"PlanningController"``.
+    """
+    import multitask_quad
     from multitask_quad import evaluate_suite
 
-    env = MultiTaskQuadEnv(task_set=task_set)
+    env = MultiTaskQuadEnv(task_set=task_set, action_mode=action_mode)
     try:
-        controller = CascadedController.for_env(env)
-        _, episodes = evaluate_suite(
-            controller, task_set, episodes_per_task=episodes_per_task, env=env
-        )
+        policy = getattr(multitask_quad, controller).for_env(env)
+        _, episodes = evaluate_suite(policy, task_set, episodes_per_task=episodes_per_task, env=env)
     finally:
         env.close()
     errors = np.array([e.info["rms_error"] for e in episodes]).reshape(-1, episodes_per_task)
     return [float(e) for e in errors.mean(axis=1)]
 
 
+CONTROLLERS = {"cascaded": "CascadedController", "planning": "PlanningController"}
+ACTION_MODES = ("thrust_rates", "thrust_torque")
+
+
 def table(task_sets: list[str], horizon_s: float = 2.0) -> str:
-    """The Markdown table of every suite task: the bounds and the controller's error."""
+    """The Markdown table of every suite task: the bounds and the controllers' errors (each
+    cell: the ``thrust_rates`` / ``thrust_torque`` action mode)."""
     config = QuadConfig()
     limits = acceleration_limits(config)
     lines = [
         f"| suite | task | bound, level ({limits['level']:.1f} m/s²) | "
-        f"bound, any ({limits['any']:.1f} m/s²) | cascaded controller | threshold |",
-        "|---|---|---|---|---|---|",
+        f"bound, any ({limits['any']:.1f} m/s²) | cascaded controller (rates / torque) | "
+        "planning controller (rates / torque) | threshold |",
+        "|---|---|---|---|---|---|---|",
     ]
     for task_set in task_sets:
         tasks = evaluation_suite(task_set)
-        errors = controller_errors(task_set)
-        for label, task, error in zip(suite_task_labels(task_set), tasks, errors, strict=True):
-            level, any_ = (rms_bound(task, config, limits[k], horizon_s) for k in ("level", "any"))
+        errors = {
+            (name, mode): controller_errors(task_set, cls, mode)
+            for name, cls in CONTROLLERS.items()
+            for mode in ACTION_MODES
+        }
+        for k, (label, task) in enumerate(zip(suite_task_labels(task_set), tasks, strict=True)):
+            level, any_ = (rms_bound(task, config, limits[m], horizon_s) for m in ("level", "any"))
+            cells = [
+                " / ".join(f"{errors[name, mode][k]:.3f}" for mode in ACTION_MODES)
+                for name in CONTROLLERS
+            ]
             lines.append(
-                f"| {task_set} | {label} | {level:.3f} | {any_:.3f} | {error:.3f} | "
+                f"| {task_set} | {label} | {level:.3f} | {any_:.3f} | {cells[0]} | {cells[1]} | "
                 f"{config.success_rms_m:.2f} |"
             )
     return "\n".join(lines)

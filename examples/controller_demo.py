@@ -1,9 +1,11 @@
-"""Fly the shipped cascaded controller on every evaluation suite and plot the paths.
+"""Fly a shipped reference controller on every evaluation suite and plot the paths.
 
     python examples/controller_demo.py --out demo_output
+    python examples/controller_demo.py --controller planning --out demo_output
 
-Prints success rate, reward and tracking error per task set and action mode, and saves one
-path-versus-reference plot per task set.
+``cascaded`` (the default) reads only what a policy reads; ``planning`` plans from the whole
+reference of the task. Prints success rate, reward and tracking error per task set and action
+mode, and saves one path-versus-reference plot per task set.
 """
 
 from __future__ import annotations
@@ -15,9 +17,12 @@ from multitask_quad import (
     TASK_SETS,
     CascadedController,
     MultiTaskQuadEnv,
+    PlanningController,
     evaluate_suite,
     plot_episodes,
 )
+
+CONTROLLERS = {"cascaded": CascadedController, "planning": PlanningController}
 
 
 def main() -> None:
@@ -26,6 +31,7 @@ def main() -> None:
     )
     parser.add_argument("--out", default="demo_output", help="folder for the plots")
     parser.add_argument("--episodes-per-task", type=int, default=1)
+    parser.add_argument("--controller", choices=sorted(CONTROLLERS), default="cascaded")
     args = parser.parse_args()
     out = Path(args.out)
     header = (
@@ -36,7 +42,7 @@ def main() -> None:
     print("-" * len(header))
     for mode in ("thrust_rates", "thrust_torque"):
         env = MultiTaskQuadEnv(action_mode=mode)
-        controller = CascadedController.for_env(env)
+        controller = CONTROLLERS[args.controller].for_env(env)
         for task_set in TASK_SETS:
             metrics, episodes = evaluate_suite(
                 controller, task_set, episodes_per_task=args.episodes_per_task, env=env
@@ -51,7 +57,7 @@ def main() -> None:
                 plot_episodes(
                     episodes,
                     out / f"controller_{task_set}.png",
-                    title=f"Cascaded controller, {task_set} suite",
+                    title=f"{args.controller.capitalize()} controller, {task_set} suite",
                 )
         env.close()
     print(f"plots written to {out}/controller_<task set>.png")
