@@ -5,7 +5,12 @@ import numpy as np
 import pytest
 
 from multitask_quad.config import QuadConfig
-from multitask_quad.controller import CascadedController, PlanningController, jerk_integration
+from multitask_quad.controller import (
+    CascadedController,
+    PlanningController,
+    PlanningGains,
+    jerk_integration,
+)
 from multitask_quad.env import ACTION_MODES, MultiTaskQuadEnv
 from multitask_quad.rollout import evaluate_suite, run_episode
 from multitask_quad.trajectories import config_reference, evaluation_suite
@@ -112,3 +117,10 @@ def test_planning_controller_keeps_one_plan_per_env_of_a_batch():
     assert set(batched._plans) == {0, 1}
     for env in envs:
         env.close()
+
+
+def test_planning_gains_out_of_range_fail_at_construction():
+    with pytest.raises(ValueError, match="smoothing must be a non-empty"):
+        PlanningController(gains=PlanningGains(smoothing=()))
+    with pytest.raises(ValueError, match="accel_limit > 0"):
+        PlanningController(gains=PlanningGains(accel_limit=0.0))

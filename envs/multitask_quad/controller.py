@@ -251,15 +251,15 @@ class PlanningController(TrackingController):
     At the first step of an episode (and whenever the observations stop following on, e.g. a
     new task), it rebuilds the task's reference
     (:func:`~multitask_quad.trajectories.config_reference` of the observation's coefficients;
-    the step is read from the first waypoint of the window)
-    and plans jerk inputs of a triple integrator per axis that minimise the squared position
-    error (plus ``velocity_weight`` times the squared velocity error, plus a jerk penalty) over
-    the rest of the episode: one linear solve per penalty of ``smoothing``, taking the smallest
-    penalty whose horizontal acceleration and jerk stay within ``accel_limit`` and
-    ``jerk_limit``. Then at each step: the plan's acceleration plus PD feedback on the plan
-    gives the thrust vector, the plan's jerk gives the feed-forward body rates (the rotation of
-    the thrust direction), and the attitude loop and the action mapping are the cascaded
-    controller's. One plan is kept per env of a batch.
+    the step is read from the first waypoint of the window) and plans jerk inputs of a triple
+    integrator per axis that minimise the squared position error (plus ``velocity_weight``
+    times the squared velocity error, plus a jerk penalty) over the rest of the episode: one
+    linear solve per penalty of ``smoothing``, taking the smallest penalty whose horizontal
+    acceleration and jerk stay within ``accel_limit`` and ``jerk_limit``. Then at each step:
+    the plan's acceleration plus PD feedback on the plan gives the thrust vector, the plan's
+    jerk gives the feed-forward body rates (the rotation of the thrust direction), and the
+    attitude loop and the action mapping are the cascaded controller's. One plan is kept per
+    env of a batch.
 
     :param config: the environment's configuration.
     :param action_mode: the environment's action mode.
@@ -275,6 +275,17 @@ class PlanningController(TrackingController):
         gains: PlanningGains | None = None,
     ) -> None:
         super().__init__(config, action_mode, gains)
+        g = self.gains
+        if not g.smoothing or min(g.smoothing) < 0.0:
+            raise ValueError(
+                f"PlanningGains.smoothing must be a non-empty sequence of penalties >= 0, got "
+                f"{g.smoothing!r}"
+            )
+        if not (g.accel_limit > 0.0 and g.jerk_limit > 0.0 and g.lead_steps >= 0):
+            raise ValueError(
+                "PlanningGains needs accel_limit > 0, jerk_limit > 0 and lead_steps >= 0, got "
+                f"{g.accel_limit!r}, {g.jerk_limit!r}, {g.lead_steps!r}"
+            )
         cfg = self.config
         self._reference_samples = (
             cfg.episode_steps + 2 + (cfg.window - 1) * cfg.window_spacing_steps
