@@ -395,3 +395,30 @@ def test_learns_an_easy_task():
     trained = evaluate(model)
     assert trained > untrained + 2.0, (untrained, trained)
     assert trained > 3 * untrained, (untrained, trained)
+
+
+class ChangingTask(gym.Wrapper):
+    """The toy env with its task entry changed at step ``at`` of each episode."""
+
+    def __init__(self, env: gym.Env, at: int):
+        super().__init__(env)
+        self.at, self.steps = at, 0
+
+    def reset(self, **kwargs):
+        self.steps = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, *rest = self.env.step(action)
+        self.steps += 1
+        if self.steps >= self.at:
+            obs = {**obs, "task": obs["task"] + 1.0}
+        return (obs, *rest)
+
+
+def test_a_task_that_changes_within_an_episode_is_one_line_error():
+    model = small_model(ChangingTask(PointMassTasks(), at=3), learning_starts=10)
+    with pytest.raises(ValueError, match=r"task key 'task' of env 0 changed within an episode"):
+        model.learn(20)
+    # The same env with a fixed task learns.
+    small_model(ChangingTask(PointMassTasks(), at=10_000), learning_starts=10).learn(20)

@@ -49,7 +49,7 @@ CONTRASTIVE_MEMBERS = ("all", "one")
 PARAMETERS_DOC = """
     :param policy: the policy (an alias such as ``"{policy}"``, or a class). When ``env`` is not
         given, an environment (a registered id or an instance) is accepted here instead and the
-        default policy is used: ``{algo}("MultiTaskQuad-v0"{example_kwargs})``. For the shipped
+        default policy is used: ``{algo}("MultiTaskQuad-v0")``. For the shipped
         settings of MultiTaskQuad-v0 (the yaml's), use :meth:`from_hyperparams`.
     :param env: the environment to learn from (if registered in Gym, can be str)
     :param learning_rate: learning rate for Adam, the same for every network (actor, w, phi, mu,

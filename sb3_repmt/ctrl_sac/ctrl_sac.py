@@ -29,7 +29,6 @@ class CTRLSAC(RepresentationSAC):
         policy="CTRLPolicy",
         algo="CTRLSAC",
         task_keys_doc=", ``independent_phi``",
-        example_kwargs="",
     )
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {

@@ -2,6 +2,8 @@
 
 from typing import Any, ClassVar
 
+import numpy as np
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 
 from sb3_repmt.common.compat import LEGACY_REPMT_POLICY_KEYS
@@ -39,7 +41,6 @@ class RepMTSAC(RepresentationSAC):
         policy="RepMTPolicy",
         algo="RepMTSAC",
         task_keys_doc=", ``task_keys``, ``independent_phi``",
-        example_kwargs=', policy_kwargs=dict(task_keys=("task",))',
     )
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -55,3 +56,31 @@ class RepMTSAC(RepresentationSAC):
     policy: RepMTPolicy
     critic: RepMTCritic
     critic_target: RepMTCritic
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """SAC's, after checking that no env's task changed within its episode (the heads
+        w(tau) stand for one task per episode)."""
+        if self._vec_normalize_env is not None:  # compare what the env gave, not normalised
+            last, new = self._last_original_obs, self._vec_normalize_env.get_original_obs()
+        else:
+            last, new = self._last_obs, new_obs
+        if isinstance(last, dict) and isinstance(new, dict):
+            for key in self.policy.task_keys:
+                for i in np.flatnonzero(~np.asarray(dones, dtype=bool)):
+                    if not np.array_equal(last[key][i], new[key][i]):
+                        raise ValueError(
+                            f"RepMTSAC: the task key {key!r} of env {i} changed within an "
+                            f"episode (from {np.asarray(last[key][i]).tolist()} to "
+                            f"{np.asarray(new[key][i]).tolist()} at step {self.num_timesteps}); "
+                            "the task must stay fixed for an episode: put what changes within "
+                            "an episode in the state keys (policy_kwargs['state_keys'])"
+                        )
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
