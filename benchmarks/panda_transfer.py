@@ -681,8 +681,10 @@ def todo_runs(out: str | Path, methods: Sequence[str], seeds: Sequence[int], bud
     todo = []
     for method in methods:
         for seed in seeds:
-            for name, keys in (("result.json", RESULT_KEYS), ("pretrain.json", PRETRAIN_KEYS)):
-                path = run_dir(out, method, seed) / name
+            for path, keys in (
+                (run_dir(out, method, seed) / "result.json", RESULT_KEYS),
+                (run_dir(out, METHODS[method][3], seed) / "pretrain.json", PRETRAIN_KEYS),
+            ):
                 record = _read_json(path, keys)
                 if record is not None:
                     _check_budgets(record, budgets, path)
@@ -750,7 +752,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if not args.report_only:
-        todo = todo_runs(out, args.methods, args.seeds, args.budgets)
+        try:
+            todo = todo_runs(out, args.methods, args.seeds, args.budgets)
+        except ValueError as error:
+            raise SystemExit(f"panda_transfer.py: error: {error}") from None
         done = len(args.methods) * len(args.seeds) - len(todo)
         print(f"{done} run(s) done, {len(todo)} to run with {args.workers} worker(s)", flush=True)
         run_all(str(out), todo, args.budgets, args.workers)
