@@ -1,0 +1,234 @@
+"""benchmarks/panda_tasks.py and benchmarks/panda_transfer.py: the goal regions, the fixed
+suites, fixed-goal resets, the wrapper on PandaReachDense-v3, the decision rule, and a tiny
+benchmark end to end (shared pretraining, skip and resume, the report)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("panda_gym")
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCHMARKS))
+import panda_tasks  # noqa: E402
+import panda_transfer  # noqa: E402
+
+
+def inside(goals: np.ndarray, region: str) -> bool:
+    low, high = panda_tasks.region_box(region)
+    return bool(np.all(goals >= low - 1e-6) and np.all(goals <= high + 1e-6))
+
+
+@pytest.fixture(scope="module")
+def envs():
+    made = {region: panda_tasks.make_env(region) for region in ("source", "ood")}
+    yield made
+    for env in made.values():
+        env.close()
+
+
+def test_the_regions_are_the_pre_registered_boxes():
+    assert panda_tasks.REGIONS["source"] == ((-0.15, -0.15, 0.0), (0.15, -0.05, 0.3))
+    assert panda_tasks.REGIONS["ood"] == ((-0.15, 0.05, 0.0), (0.15, 0.15, 0.3))
+    with pytest.raises(ValueError, match=r"unknown goal region 'left'; accepted: \['default'"):
+        panda_tasks.make_env("left")
+
+
+@pytest.mark.parametrize("region", ["source", "ood"])
+def test_sampled_goals_lie_in_the_region_and_repeat_with_the_seed(envs, region):
+    env = envs[region]
+    task = env.unwrapped.task
+    low, high = panda_tasks.region_box(region)
+    np.testing.assert_array_equal(task.goal_range_low, low)
+    np.testing.assert_array_equal(task.goal_range_high, high)
+    goals = []
+    for i in range(30):
+        observation, _ = env.reset(seed=7 if i == 0 else None)
+        goals.append(observation["task"])
+        np.testing.assert_allclose(task.goal, observation["task"], atol=1e-6)
+    goals = np.array(goals)
+    assert inside(goals, region)
+    assert np.ptp(goals[:, 1]) > 0.03  # spread over the region, not one point
+    # panda-gym's own sampler keeps to the region too
+    assert inside(np.array([task._sample_goal() for _ in range(30)]), region)
+    # the same seed, the same sequence of goals (panda-gym alone reseeds from the OS)
+    again = [env.reset(seed=7)[0]["task"]] + [env.reset()[0]["task"] for _ in range(29)]
+    np.testing.assert_array_equal(np.array(again), goals)
+
+
+def test_the_suites_are_fixed_and_inside_their_regions():
+    source, ood = panda_tasks.suite_goals("source"), panda_tasks.suite_goals("ood")
+    assert source.shape == ood.shape == (10, 3)
+    assert inside(source, "source") and inside(ood, "ood")
+    np.testing.assert_array_equal(source, panda_tasks.suite_goals("source"))
+    np.testing.assert_array_equal(panda_tasks.suite_goals("ood", 3), ood[:3])
+    # the goals of seed 2024: a change of the seed or of the draw changes them
+    np.testing.assert_allclose(source[0], [-0.1224496, -0.1413165, 0.2681992], atol=1e-6)
+    np.testing.assert_allclose(ood[0], [-0.0218807, 0.1060079, 0.0415289], atol=1e-6)
+    assert len({tuple(g) for g in np.vstack([source, ood])}) == 20
+    with pytest.raises(ValueError, match="suite size must be an integer >= 1"):
+        panda_tasks.suite_goals("ood", 0)
+
+
+def test_a_reset_with_a_goal_places_the_goal_the_marker_and_the_observation(envs):
+    env = envs["source"]
+    base = env.unwrapped
+    goal = panda_tasks.suite_goals("ood")[3]  # an OOD goal, on a source env
+    observation, info = env.reset(options={"goal": goal})
+    np.testing.assert_array_equal(observation["task"], goal.astype(np.float32))
+    np.testing.assert_array_equal(base.task.goal, goal)
+    np.testing.assert_allclose(base.sim.get_base_position("target"), goal, atol=1e-6)
+    assert not info["is_success"]
+    # the reward of the next step is minus the distance to that goal
+    _, reward, _, _, _ = env.step(np.zeros(3, np.float32))
+    assert reward == pytest.approx(-np.linalg.norm(base.task.get_achieved_goal() - goal), 1e-5)
+    raw = panda_tasks.make_env("ood", multitask=False)
+    observation, _ = raw.reset(options={"goal": goal})
+    np.testing.assert_array_equal(observation["desired_goal"], goal.astype(np.float32))
+    with pytest.raises(ValueError, match="needs a goal position of 3 finite numbers"):
+        raw.reset(options={"goal": [0.0, 0.1]})
+    raw.close()
+
+
+def test_the_wrapper_gives_a_state_of_9_a_task_of_3_and_refuses_a_goal_moved_mid_episode(envs):
+    env = envs["ood"]
+    assert env.observation_space["state"].shape == (9,)
+    assert env.observation_space["task"].shape == (3,)
+    assert env.policy_kwargs() == {"state_keys": ("state",), "task_keys": ("task",)}
+    observation, _ = env.reset(seed=0)
+    # state: the end effector's position and velocity, then the achieved goal (its position)
+    np.testing.assert_array_equal(observation["state"][:3], observation["state"][6:])
+    env.unwrapped.task.goal = env.unwrapped.task.goal + 0.05  # tampered with
+    with pytest.raises(ValueError, match=r"the task changed at step 1 of the episode") as error:
+        env.step(np.zeros(3, np.float32))
+    assert "\n" not in str(error.value)
+
+
+def test_the_decision_rule():
+    verdict = panda_transfer.verdict_against
+
+    def e(iqm, low, high):
+        return {"iqm": iqm, "low": low, "high": high}
+
+    assert verdict(e(80, 70, 90), e(40, 30, 60)) == "helps"
+    assert verdict(e(40, 30, 60), e(80, 70, 90)) == "hurts"
+    assert verdict(e(80, 60, 90), e(50, 40, 60)) == "even"  # touching intervals overlap
+    assert verdict(e(80, None, None), e(50, None, None)) == "undecided"
+
+    def summary(**iqms):
+        return {m: {k: {"success": e(*iqms[m])} for k in ("ood_after", "ood_before")} for m in iqms}
+
+    decided = panda_transfer.decisions(
+        summary(repmt_sac=(80, 70, 90), sac=(40, 30, 60), tqc=(75, 65, 85))
+    )
+    assert decided["repmt_sac"]["ood_after"] == {
+        "against": {"sac": "helps", "tqc": "even"},
+        "overall": "even",
+    }
+    decided = panda_transfer.decisions(
+        summary(repmt_sac=(50, 45, 55), sac=(20, 10, 30), tqc=(90, 80, 95))
+    )
+    assert decided["repmt_sac"]["ood_before"]["overall"] == "mixed"
+    decided = panda_transfer.decisions(
+        summary(repmt_sac=(90, 85, 95), sac=(20, 10, 30), tqc=(50, 40, 60))
+    )
+    assert decided["repmt_sac"]["ood_after"]["overall"] == "helps"
+    assert "repmt_sac_trained" not in decided  # no runs of it
+
+
+SMOKE = [
+    *("--seeds", "0", "--pretrain-steps", "300", "--finetune-steps", "200"),
+    *("--learning-starts", "100", "--finetune-learning-starts", "100"),
+    *("--pretrain-eval-every", "150", "--finetune-eval-every", "100", "--suite-size", "2"),
+]
+
+
+@pytest.mark.slow
+def test_the_benchmark_end_to_end_shares_pretraining_skips_and_resumes(tmp_path, capsys):
+    out = tmp_path / "bench"
+    # repmt_sac_trained pretrains into repmt_sac's folder (nobody pretrained it yet)
+    panda_transfer.main(["--out", str(out), "--methods", "repmt_sac_trained", "sac", *SMOKE])
+    runs = out / "runs"
+    shared = runs / "repmt_sac_seed0"
+    assert (shared / "pretrained.zip").is_file() and not (shared / "result.json").exists()
+    assert not (runs / "repmt_sac_trained_seed0" / "pretrained.zip").exists()
+    trained = json.loads((runs / "repmt_sac_trained_seed0" / "result.json").read_text())
+    assert trained["pretrained_by"] == "repmt_sac"
+    assert trained["settings"]["recipe"] == "trained_awac"
+    assert [row["steps"] for row in trained["curve_pretrain"]] == [150, 300]
+    assert [row["steps"] for row in trained["curve_finetune"]] == [0, 100, 200]
+    assert trained["curve_finetune"][0]["ood"] == trained["ood_before"]
+    for key in ("source", "ood_before", "ood_after"):
+        assert len(trained[key]["goal_success"]) == 2
+    assert trained["settings"]["suites"]["ood"] == panda_tasks.suite_goals("ood", 2).tolist()
+    sac = json.loads((runs / "sac_seed0" / "result.json").read_text())
+    assert sac["settings"]["policy"] == "MultiInputPolicy"
+    assert sac["settings"]["recipe"] == "trained_sac"
+    assert sac["settings"]["gamma"] == 0.95 and sac["settings"]["batch_size"] == 256
+
+    # repmt_sac reuses that pretraining: only its fine-tuning runs
+    zip_time = (shared / "pretrained.zip").stat().st_mtime_ns
+    panda_transfer.main(["--out", str(out), "--methods", "repmt_sac", *SMOKE])
+    assert (shared / "pretrained.zip").stat().st_mtime_ns == zip_time
+    frozen = json.loads((shared / "result.json").read_text())
+    assert frozen["settings"]["recipe"] == "frozen_awac"
+    assert frozen["ood_before"] == trained["ood_before"]
+    assert frozen["wall_s"]["pretrain"] == trained["wall_s"]["pretrain"]
+
+    # a rerun skips every finished run
+    capsys.readouterr()
+    times = {p: p.stat().st_mtime_ns for p in runs.glob("*/result.json")}
+    everything = ["--methods", "repmt_sac", "repmt_sac_trained", "sac"]
+    panda_transfer.main(["--out", str(out), *everything, *SMOKE])
+    assert "3 run(s) done, 0 to run" in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in runs.glob("*/result.json")} == times
+
+    # a run lost in fine-tuning resumes from its pretrained.zip, with the same result
+    (runs / "sac_seed0" / "result.json").unlink()
+    zip_time = (runs / "sac_seed0" / "pretrained.zip").stat().st_mtime_ns
+    panda_transfer.main(["--out", str(out), "--methods", "sac", *SMOKE])
+    assert (runs / "sac_seed0" / "pretrained.zip").stat().st_mtime_ns == zip_time
+    again = json.loads((runs / "sac_seed0" / "result.json").read_text())
+    assert again["ood_after"] == pytest.approx(sac["ood_after"], rel=1e-6)
+
+    # the report, and a folder of other budgets is refused
+    table = (out / "table.md").read_text()
+    for method in ("repmt_sac", "repmt_sac_trained", "sac"):
+        assert f"| {method} | 1 |" in table
+    assert "Not decided: it needs repmt_sac (or repmt_sac_trained), sac and tqc runs." in table
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["summary"]) == {"repmt_sac", "repmt_sac_trained", "sac"}
+    assert results["summary"]["sac"]["runs"] == 1 and results["decisions"] == {}
+    assert (out / "curves.png").stat().st_size > 0
+    (out / "table.md").unlink()
+    panda_transfer.main(["--out", str(out), "--report-only"])
+    assert (out / "table.md").read_text() == table
+    with pytest.raises(SystemExit, match=r"made with the budgets .* give the same budgets"):
+        panda_transfer.main(["--out", str(out), "--methods", "sac", *SMOKE, "--suite-size", "3"])
+
+
+@pytest.mark.slow
+def test_the_example_runs(tmp_path):
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(BENCHMARKS.parent / "examples" / "panda_reach.py"),
+            *("--pretrain-steps", "300", "--finetune-steps", "200"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "OOD suite, zero-shot" in result.stdout
+    assert "OOD suite, fine-tuned" in result.stdout
+    assert "argv[0]" not in result.stdout  # pybullet's lines are silenced
