@@ -37,6 +37,12 @@ Settings of all: rl-zoo3's PandaReach TQC settings without HER: gamma 0.95, lear
 [256, 256], ent_coef auto, train_freq 1, gradient_steps 1, one env. Policy
 ``MultiInputPolicy`` for SAC and TQC, ``RepMTPolicy`` for RepMTSAC (its own defaults for
 feature_dim and the rest; keys from ``wrapper.policy_kwargs(net_arch=[256, 256])``). Seeds 0-4.
+(A note on the source of these values: gamma, learning rate, batch size, buffer size, learning
+starts and the entropy coefficient are those of rl-zoo3 2.9's ``PandaReach-v1`` entry of
+``tqc.yml``; that entry also has net_arch [64, 64] with one critic, observation normalization
+and TQC's default tau 0.005. The values here differ there as written: tau 0.05 (rl-zoo3's
+defaults of the harder Fetch and Panda tasks), net_arch [256, 256], each algorithm's default
+number of critics, no normalization.)
 
 Budgets: pretraining 30,000 env steps on the source region; zero-shot evaluation on the OOD
 suite; fine-tuning 5,000 env steps on the OOD region (``fine_tune(..., learning_starts=1000)``:
@@ -100,7 +106,8 @@ METHODS: dict[str, tuple[str, str, str, str]] = {
     "sac": ("SAC", "MultiInputPolicy", "trained_sac", "sac"),
     "tqc": ("TQC", "MultiInputPolicy", "trained_sac", "tqc"),
 }
-#: The settings every method shares (rl-zoo3's PandaReach TQC settings without HER).
+#: The settings every method shares (rl-zoo3's PandaReach TQC settings without HER, but tau and
+#: net_arch: see the module's docstring).
 SHARED_SETTINGS: dict[str, Any] = {
     "gamma": 0.95,
     "learning_rate": 1e-3,
