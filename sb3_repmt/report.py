@@ -593,6 +593,10 @@ def _table_text(
         controllers,
         lambda c: (f"{100 * c[suite_of[k]]['success_rate']:.1f}" for k, _ in TABLE_COLUMNS),
     )
+    paper_references = _controller_rows(
+        controllers,
+        lambda c: (f"{100 * c[suite_of[k]]['success_rate']:.1f} | -" for k, _ in TABLE_COLUMNS),
+    )
     return (
         "## Table 1 layout (mean ± sample std over seeds; R = episode reward, S = success %)\n\n"
         + table_markdown(runs, config.methods)
@@ -603,6 +607,7 @@ def _table_text(
         + iqm_references
         + "\n## Beside the paper's Table 1 (success %; ours: mean ± sample std over seeds)\n\n"
         + paper_markdown(runs, config.methods)
+        + paper_references
         + "\n## OOD success per suite task (%), mean over seeds, before → after fine-tuning\n\n"
         + per_task_markdown(runs, config.methods, controllers)
         + "\n## Time to 90% success on the source suite (pretraining curves), and wall time "

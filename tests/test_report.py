@@ -157,7 +157,7 @@ def test_report_has_intervals_and_both_reference_controllers(smoke):
     assert len(controllers["planning"]["ood"]["task_success"]) == 10
     table = (smoke / "table.md").read_text()
     for label in ("cascaded controller (observation-limited)", "planning controller (full"):
-        assert table.count(f"| *{label}") == 3  # Table 1 layout, the IQM and per-task tables
+        assert table.count(f"| *{label}") == 4  # every table: Table 1, IQM, paper, per task
     assert "stratified bootstrap" in table
     assert "## OOD success per suite task" in table and "| P3 | P4 | P5 | P6 | mix 1 |" in table
 
