@@ -186,8 +186,12 @@ MB = 1_000_000
 
 
 def test_no_tracked_file_is_over_1_mb() -> None:
-    large = {f: (ROOT / f).stat().st_size for f in tracked() if (ROOT / f).stat().st_size > MB}
-    assert not large, f"tracked files over 1 MB: {large}"
+    """Nothing over 1 MB, but the pretrained models a results page keeps for users to load
+    again (``runs/<method>_seed<k>/pretrained.zip``, no replay buffer), up to 3 MB each."""
+    sizes = {f: (ROOT / f).stat().st_size for f in tracked()}
+    models = {f for f in sizes if re.fullmatch(r"docs/results/[^/]+/runs/[^/]+/pretrained\.zip", f)}
+    large = {f: size for f, size in sizes.items() if size > (3 * MB if f in models else MB)}
+    assert not large, f"tracked files over 1 MB (pretrained models: 3 MB): {large}"
 
 
 def test_no_image_under_docs_is_over_300_kb() -> None:
