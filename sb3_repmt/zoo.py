@@ -43,7 +43,7 @@ ZOO_ALGOS = tuple(name for name, spec in ALGORITHMS.items() if spec.zoo_custom)
 _FEATURE_DIMS = (64, 128, 256)
 # policy_kwargs entries that describe the env's observation, not hyperparameters: an Optuna
 # trial keeps the yaml entry's (rl-zoo3 replaces the entry's policy_kwargs by the sampled ones,
-# and RepMTPolicy has no default task keys).
+# and the defaults of RepMTPolicy's keys are not the yaml's state keys).
 OBSERVATION_KEY_OPTIONS = ("state_keys", "task_keys")
 
 

@@ -47,7 +47,8 @@ REMOVED_POLICY_OPTIONS: dict[str, Any] = {
 IGNORED_POLICY_OPTIONS = ("state_block_keys", "state_block_task_keys")
 # RepMTPolicy's observation keys by default in 0.1 and 1.0.0, the keys of MultiTaskQuad-v0:
 # files saved by those versions hold no keys in policy_kwargs when the user gave none. Later
-# versions have no default task keys and save the resolved keys in every file.
+# versions default to the task key "task" and every other key as the state (sorted), and save
+# the resolved keys in every file.
 LEGACY_REPMT_POLICY_KEYS: dict[str, Any] = {
     "state_keys": ("state", "reference"),
     "task_keys": ("task",),

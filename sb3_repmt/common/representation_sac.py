@@ -49,8 +49,8 @@ CONTRASTIVE_MEMBERS = ("all", "one")
 PARAMETERS_DOC = """
     :param policy: the policy (an alias such as ``"{policy}"``, or a class). When ``env`` is not
         given, an environment (a registered id or an instance) is accepted here instead and the
-        default policy is used: ``{algo}("MultiTaskQuad-v0")``. For the shipped
-        settings of MultiTaskQuad-v0 (the yaml's), use :meth:`from_hyperparams`.
+        default policy is used: ``{algo}("MultiTaskQuad-v0")``. For the shipped settings of
+        MultiTaskQuad-v0 (the yaml's), use :meth:`from_hyperparams`.
     :param env: the environment to learn from (if registered in Gym, can be str)
     :param learning_rate: learning rate for Adam, the same for every network (actor, w, phi, mu,
         the entropy coefficient); it can be a function of the current progress remaining (from 1
@@ -307,8 +307,7 @@ class RepresentationSAC(SAC):
         The model at the shipped settings: the package's yaml entry of ``env_id``
         (``sb3_repmt/hyperparams/<algo>.yml``: policy, networks, update schedule, the number of
         envs and their ``env_kwargs``, e.g. the source task set), with a vectorised env made for
-        it. This is the model of the published results;
-        ``RepMTSAC("MultiTaskQuad-v0", policy_kwargs=dict(task_keys=("task",)))`` (or
+        it. This is the model of the published results; ``RepMTSAC("MultiTaskQuad-v0")`` (or
         ``CTRLSAC("MultiTaskQuad-v0")``) keeps SAC's defaults instead.
 
         :param env_id: the environment; its entry must exist in the yaml file
