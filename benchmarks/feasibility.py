@@ -40,8 +40,9 @@ from scipy.optimize import lsq_linear
 
 from multitask_quad import MultiTaskQuadEnv, QuadConfig, evaluation_suite
 from multitask_quad.config import GRAVITY_M_S2
+from multitask_quad.env import ACTION_MODES
 from multitask_quad.trajectories import config_reference
-from sb3_repmt.report import suite_task_labels
+from sb3_repmt.report import REFERENCE_CONTROLLERS, suite_task_labels
 
 
 def acceleration_limits(config: QuadConfig) -> dict[str, float]:
@@ -104,10 +105,6 @@ def controller_errors(
     return [float(e) for e in errors.mean(axis=1)]
 
 
-CONTROLLERS = {"cascaded": "CascadedController", "planning": "PlanningController"}
-ACTION_MODES = ("thrust_rates", "thrust_torque")
-
-
 def table(task_sets: list[str], horizon_s: float = 2.0) -> str:
     """The Markdown table of every suite task: the bounds and the controllers' errors (each
     cell: the ``thrust_rates`` / ``thrust_torque`` action mode)."""
@@ -115,25 +112,26 @@ def table(task_sets: list[str], horizon_s: float = 2.0) -> str:
     limits = acceleration_limits(config)
     lines = [
         f"| suite | task | bound, level ({limits['level']:.1f} m/s²) | "
-        f"bound, any ({limits['any']:.1f} m/s²) | cascaded controller (rates / torque) | "
-        "planning controller (rates / torque) | threshold |",
-        "|---|---|---|---|---|---|---|",
+        f"bound, any ({limits['any']:.1f} m/s²) | "
+        + "".join(f"{key} controller (rates / torque) | " for key, _, _ in REFERENCE_CONTROLLERS)
+        + "threshold |",
+        "|" + "---|" * (5 + len(REFERENCE_CONTROLLERS)),
     ]
     for task_set in task_sets:
         tasks = evaluation_suite(task_set)
         errors = {
             (name, mode): controller_errors(task_set, cls, mode)
-            for name, cls in CONTROLLERS.items()
+            for name, _, cls in REFERENCE_CONTROLLERS
             for mode in ACTION_MODES
         }
         for k, (label, task) in enumerate(zip(suite_task_labels(task_set), tasks, strict=True)):
             level, any_ = (rms_bound(task, config, limits[m], horizon_s) for m in ("level", "any"))
             cells = [
                 " / ".join(f"{errors[name, mode][k]:.3f}" for mode in ACTION_MODES)
-                for name in CONTROLLERS
+                for name, _, _ in REFERENCE_CONTROLLERS
             ]
             lines.append(
-                f"| {task_set} | {label} | {level:.3f} | {any_:.3f} | {cells[0]} | {cells[1]} | "
+                f"| {task_set} | {label} | {level:.3f} | {any_:.3f} | {' | '.join(cells)} | "
                 f"{config.success_rms_m:.2f} |"
             )
     return "\n".join(lines)

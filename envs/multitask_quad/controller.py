@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from multitask_quad.config import GRAVITY_M_S2, QuadConfig
-from multitask_quad.observation import ObservationLayout
+from multitask_quad.observation import DecodedObservation, ObservationLayout
 from multitask_quad.trajectories import config_reference
 
 _Controller = TypeVar("_Controller", bound="TrackingController")
@@ -296,7 +296,9 @@ class PlanningController(TrackingController):
 
     def step_of(self, obs: dict[str, np.ndarray]) -> int:
         """The control step k of an observation (its first waypoint is the reference at k + 1)."""
-        d = self.layout.decode(obs)
+        return self._step(self.layout.decode(obs))
+
+    def _step(self, d: DecodedObservation) -> int:
         x_next = d.position_m[0] + d.waypoint_offsets_m[0, 0]
         cfg = self.config
         return round(float(x_next) / (cfg.speed_m_s * cfg.control_dt)) - 1
@@ -363,13 +365,13 @@ class PlanningController(TrackingController):
         plan to follow (a new plan is made at its episode's first step)."""
         cfg, g = self.config, self.gains
         d = self.layout.decode(obs)
-        step = self.step_of(obs)
+        step = self._step(d)
         plan = self._plans.get(index)
         if (
             plan is None
             or step == 0
             or step != plan.last_step + 1
-            or not np.allclose(plan.task, d.task, rtol=0.0, atol=1e-6)
+            or not np.array_equal(plan.task, d.task)
         ):
             plan = self.plan(d.task, step, d.position_m, d.velocity_m_s)
             self._plans[index] = plan
