@@ -266,6 +266,23 @@ def _gain_cell(gains: list[tuple[bool, bool]] | None) -> str:
     return f"{sum(r for r, _ in gains)}/{n} / {sum(s for _, s in gains)}/{n}"
 
 
+def _iqm_cell(group: list[dict[str, Any]]) -> str:
+    """The interquartile mean of the suite's per-task success (%) over the group's runs x
+    tasks, with its 95% stratified-bootstrap interval (the protocol report's statistic); "-"
+    when a run lacks per-task results."""
+    import numpy as np
+
+    from sb3_repmt.report import iqm_interval
+
+    tasks = [g.get("task_success") for g in group]
+    if any(t is None for t in tasks) or len({len(t) for t in tasks}) != 1:
+        return "-"
+    e = iqm_interval(100 * np.array(tasks, dtype=float))
+    if e["low"] is None:
+        return f"{e['iqm']:.1f}"
+    return f"{e['iqm']:.1f} [{e['low']:.1f}, {e['high']:.1f}]"
+
+
 def _beats(after: dict[str, Any], before: dict[str, Any]) -> tuple[bool, bool]:
     return (
         after["mean_reward"] > before["mean_reward"],
@@ -320,17 +337,18 @@ def _group_rows(
 
 def table(rows: list[dict[str, Any]], protocol: str) -> str:
     """Markdown: OOD reward and success after fine-tuning, mean and sample std over every seed
-    and replicate, beside the protocol's own "OOD before" and "OOD after" of the same pretrained
-    models; "improved" counts the fine-tuning runs whose validation reward (and success) beat
-    the pretrained policy's on the same validation tasks, and on the OOD suite (against the
-    protocol's "OOD before" of the same seed)."""
+    and replicate (and the success's IQM over runs x suite tasks with its interval), beside the
+    protocol's own "OOD before" and "OOD after" of the same pretrained models; "improved"
+    counts the fine-tuning runs whose validation reward (and success) beat the pretrained
+    policy's on the same validation tasks, and on the OOD suite (against the protocol's "OOD
+    before" of the same seed)."""
     metrics = _protocol_metrics(rows, protocol)
     groups, validation, improved, improved_suite = _group_rows(rows, metrics)
     lines = [
         "| method | fine-tuning | runs | validation R | validation S (%) "
         "| improved R / S (validation) | OOD suite R | OOD suite S (%) "
-        "| OOD suite RMS error (m) | improved R / S (suite) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| OOD suite S IQM [95% CI] | OOD suite RMS error (m) | improved R / S (suite) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, group in sorted(groups.items()):
         val = validation.get(key)
@@ -345,6 +363,7 @@ def table(rows: list[dict[str, Any]], protocol: str) -> str:
             f"| {_gain_cell(improved.get(key))} "
             f"| {_stat([g['mean_reward'] for g in group])} "
             f"| {_stat([100 * g['success_rate'] for g in group])} "
+            f"| {_iqm_cell(group)} "
             f"| {_stat([g['mean_rms_error'] for g in group], 3)} "
             f"| {_gain_cell(improved_suite.get(key))} |"
         )

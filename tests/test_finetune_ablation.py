@@ -150,7 +150,7 @@ def test_table_compares_each_variant_with_the_pretrained_policy_and_the_protocol
     body = {line.split(" | ")[1]: line for line in lines[2:]}
     assert list(body) == ["(protocol) after", "(protocol) before", "pretrained", "trained_awac"]
     assert body["(protocol) before"] == (
-        "| repmt_sac | (protocol) before | 2 | - | - | - | 20.0 ± 14.1 | 10.0 ± 0.0 "
+        "| repmt_sac | (protocol) before | 2 | - | - | - | 20.0 ± 14.1 | 10.0 ± 0.0 | - "
         "| 0.500 ± 0.000 | - |"
     )
     # validation: 2 of 3 runs beat the pretrained policy of their seed (reward and success);
@@ -158,9 +158,25 @@ def test_table_compares_each_variant_with_the_pretrained_policy_and_the_protocol
     # success 0.2 and 0.4 against 0.1)
     assert body["trained_awac"] == (
         "| repmt_sac | trained_awac | 3 | 46.7 ± 12.6 | 46.7 ± 12.6 | 2/3 / 2/3 | 21.7 ± 17.6 "
-        "| 21.7 ± 17.6 | 0.500 ± 0.000 | 2/3 / 2/3 |"
+        "| 21.7 ± 17.6 | - | 0.500 ± 0.000 | 2/3 / 2/3 |"
     )
     assert body["pretrained"].endswith("| - |")
+
+
+def test_table_gives_the_iqm_of_per_task_success_with_its_interval(tmp_path):
+    protocol = _write_config(tmp_path / "p")
+    rows = [_row(seed, "trained_awac", 50.0, 50.0) for seed in range(4)]
+    # 4 runs x 4 tasks: task 0 always solved, task 3 never, tasks 1-2 by half the runs
+    for row, middle in zip(rows, [1.0, 1.0, 0.0, 0.0], strict=True):
+        row["ood_after"]["task_success"] = [1.0, middle, 1.0 - middle, 0.0]
+    lines = finetune_ablation.table(rows, str(protocol)).splitlines()
+    assert "| OOD suite S IQM [95% CI] |" in lines[0]
+    cell = lines[2].split(" | ")[8]
+    iqm, interval = cell.split(" ", 1)
+    # the middle 8 of the 16 scores are four 0s and four 100s
+    assert float(iqm) == 50.0
+    low, high = (float(x) for x in interval.strip("[]").split(", "))
+    assert 0.0 <= low < 50.0 < high <= 100.0
 
 
 def test_todo_runs_skips_what_is_done_and_what_a_method_cannot_use(capsys):
