@@ -175,6 +175,36 @@ def test_repmt_policy_needs_a_dict_observation():
             assert name in message
 
 
+def test_an_observation_part_the_networks_cannot_take_gets_one_line_and_discrete_is_encoded():
+    """A nested Dict or a Text part is refused by the policies and by the algorithms (before
+    SB3 wraps the env), naming the part and the accepted spaces; a Discrete part is one-hot
+    encoded, as SB3's own policies do."""
+    from toy_envs import PointMassTasks
+
+    from sb3_repmt import CTRLSAC, RepMTSAC
+
+    for bad, shown in ((spaces.Dict({"a": BOX}), "Dict"), (spaces.Text(5), "Text")):
+        space = spaces.Dict({**DICT.spaces, "mode": bad})
+        for policy_class, keys in ((RepMTPolicy, KEYS), (CTRLPolicy, {})):
+            with pytest.raises(ValueError, match=rf"part 'mode' is {shown}.*accepted: Box") as e:
+                policy_class(space, ACTIONS, constant, net_arch=[16], feature_dim=8, **keys)
+            assert "\n" not in str(e.value)
+        env = PointMassTasks()
+        env.observation_space = spaces.Dict({**env.observation_space.spaces, "mode": bad})
+        for algorithm in (RepMTSAC, CTRLSAC):
+            with pytest.raises(ValueError, match=rf"{algorithm.__name__}: .*part 'mode'"):
+                algorithm(env)
+    with_mode = spaces.Dict({**DICT.spaces, "mode": spaces.Discrete(3)})
+    policy = RepMTPolicy(with_mode, ACTIONS, constant, net_arch=[16], feature_dim=8, **KEYS)
+    obs, _ = batch()
+    modes = th.tensor([0, 1, 2, 0, 1, 2, 0, 1])
+    obs["mode"] = modes.float()
+    assert policy.state_keys == ("mode", "reference", "state")
+    phi_input = policy.critic.phi_input(obs)
+    assert phi_input.shape == (8, 3 + 2 + 4)
+    assert th.equal(phi_input[:, :3], th.eye(3)[modes])
+
+
 def test_the_default_task_key_is_task_and_without_it_the_error_names_the_env_s_keys():
     """task_keys=None is the key "task"; an observation without one gets one line that lists
     its keys and says what to pass."""

@@ -150,6 +150,33 @@ class MuNetwork(nn.Module):
         return self.mu_net(self.mu_input(next_obs))
 
 
+#: The observation parts the networks take: Box as it is, the others one-hot encoded as SB3's
+#: preprocessing does.
+ACCEPTED_PARTS = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
+
+
+def check_observation_parts(owner: str, observation_space: spaces.Space) -> None:
+    """Refuse, in one line, an observation (or a part of a Dict observation) that the networks
+    cannot take: a nested Dict or Tuple, Text, Graph, Sequence and the like.
+
+    :raises ValueError: naming the part, its space and the accepted ones
+    """
+    parts = (
+        dict(observation_space.spaces)
+        if isinstance(observation_space, spaces.Dict)
+        else {"(the whole observation)": observation_space}
+    )
+    for name, space in parts.items():
+        if not isinstance(space, ACCEPTED_PARTS):
+            label = name if name.startswith("(") else repr(name)
+            raise ValueError(
+                f"{owner}: the observation part {label} is {space}; accepted: "
+                f"{', '.join(c.__name__ for c in ACCEPTED_PARTS)} (a Box as it is, the others "
+                "one-hot encoded), or a Dict of them: flatten that part or drop it with a "
+                "gymnasium wrapper (e.g. gymnasium.wrappers.FilterObservation)"
+            )
+
+
 class RepresentationSACPolicy(SACPolicy):
     """
     SAC policy whose critic is linear in learned features phi, plus the contrastive network mu.
@@ -218,6 +245,7 @@ class RepresentationSACPolicy(SACPolicy):
         net_arch = check_net_arch(
             f"{owner}: policy_kwargs['net_arch']", [256, 256] if net_arch is None else net_arch
         )
+        check_observation_parts(owner, observation_space)
         self.state_keys = self._check_observation_space(observation_space, state_keys)
         self.independent_phi = bool(independent_phi)
         self.phi_arch = list(get_actor_critic_arch(net_arch)[1])

@@ -17,6 +17,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
@@ -38,7 +39,12 @@ from sb3_repmt.common.compat import (
 )
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
 from sb3_repmt.common.finetune import fine_tune
-from sb3_repmt.common.policies import MuNetwork, RepresentationCritic, RepresentationSACPolicy
+from sb3_repmt.common.policies import (
+    MuNetwork,
+    RepresentationCritic,
+    RepresentationSACPolicy,
+    check_observation_parts,
+)
 from sb3_repmt.common.recipes import AWAC_MAX_WEIGHT
 from sb3_repmt.common.utils import check_float, check_int, resolve_policy_and_env
 
@@ -268,6 +274,11 @@ class RepresentationSAC(SAC):
             raise ValueError(
                 f"{name} needs an environment: {name}('EnvId-v0') or {name}(policy, env)"
             )
+        if isinstance(env, str):
+            # Made here as SB3 would, so that its observation is checked before SB3 wraps it.
+            env = maybe_make_env(env, verbose)
+        if env is not None:
+            check_observation_parts(name, env.observation_space)
         given = locals()
         hp = check_hyperparameters({k: given[k] for k in CHECKED_HYPERPARAMETERS})
         refuse_removed_policy_options(policy_kwargs, name)
