@@ -20,7 +20,8 @@ effector x to the goal g. Over the steps farther than 5 cm from the goal, the me
 between g - x and the action taken says whether the actor heads for the new goals, and the
 mean cosine between g - x and the critic's best action (the highest Q among 512 fixed random
 actions of the box) whether the critic would send the actor there (1: straight at the goal,
-0: sideways).
+0: sideways); the mean y components of both say whether they pull towards the source region
+(y < 0) or the OOD one (y > 0).
 
 Q is the minimum over SAC's and RepMT-SAC's twin critics (what their actors maximise) and the
 mean over TQC's quantiles and critics. Output: ``<out>/critic_error.json`` and
@@ -107,12 +108,14 @@ def suite_errors(model: Any, env: Any, goals: Sequence[Any]) -> dict[str, Any]:
         ``mean_q`` and ``mean_return_to_go``, per goal ``goal_abs_error``, and over the steps
         farther than 5 cm from the goal the mean cosine between the direction to the goal and
         the action taken (``actor_cosine``) and the critic's best action
-        (``critic_action_cosine``, :func:`critic_best_action`)
+        (``critic_action_cosine``, :func:`critic_best_action`), and the mean y components of
+        both (``actor_action_y``, ``critic_action_y``: the regions differ in y, the source
+        goals at y < 0, the OOD goals at y > 0)
     """
     gamma = float(model.gamma)
     task = env.unwrapped.task
     abs_errors, errors, qs, gs, per_goal = [], [], [], [], []
-    actor_cos, critic_cos = [], []
+    actor_cos, critic_cos, actor_y, critic_y = [], [], [], []
     for goal in goals:
         observation, _ = env.reset(options={"goal": np.asarray(goal)})
         observations, actions, rewards, directions = [], [], [], []
@@ -141,8 +144,11 @@ def suite_errors(model: Any, env: Any, goals: Sequence[Any]) -> dict[str, Any]:
             towards = np.stack(directions)[far]
             batch = _stack([o for o, f in zip(observations, far, strict=True) if f])
             taken = np.stack(actions)[far]
+            best = critic_best_action(model, batch)
             actor_cos.extend(cosine(taken, towards))
-            critic_cos.extend(cosine(critic_best_action(model, batch), towards))
+            critic_cos.extend(cosine(best, towards))
+            actor_y.extend(taken[:, 1])
+            critic_y.extend(best[:, 1])
     return {
         "mean_abs_error": float(np.mean(abs_errors)),
         "mean_error": float(np.mean(errors)),
@@ -151,6 +157,8 @@ def suite_errors(model: Any, env: Any, goals: Sequence[Any]) -> dict[str, Any]:
         "goal_abs_error": per_goal,
         "actor_cosine": float(np.mean(actor_cos)) if actor_cos else None,
         "critic_action_cosine": float(np.mean(critic_cos)) if critic_cos else None,
+        "actor_action_y": float(np.mean(actor_y)) if actor_y else None,
+        "critic_action_y": float(np.mean(critic_y)) if critic_y else None,
     }
 
 
@@ -184,12 +192,13 @@ def table(rows: Sequence[dict[str, Any]]) -> str:
     each suite, the mean return-to-go it is compared with, and the cosines between the
     direction to the goal (g - x) and the action taken and the critic's best action."""
     keys = ("mean_abs_error", "mean_error", "mean_return_to_go")
-    directions = ("actor_cosine", "critic_action_cosine")
+    directions = ("actor_cosine", "critic_action_cosine", "actor_action_y", "critic_action_y")
     lines = [
         "| Method | seeds | source abs(Q - G) | source Q - G | source G "
         "| OOD abs(Q - G) | OOD Q - G | OOD G | source cos(a, g - x) | source cos(argmax Q, g - x) "
-        "| OOD cos(a, g - x) | OOD cos(argmax Q, g - x) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| source a_y | source (argmax Q)_y | OOD cos(a, g - x) | OOD cos(argmax Q, g - x) "
+        "| OOD a_y | OOD (argmax Q)_y |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for method in dict.fromkeys(r["method"] for r in rows):
         mine = [r for r in rows if r["method"] == method]

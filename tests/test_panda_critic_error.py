@@ -90,6 +90,7 @@ def test_the_diagnostic_end_to_end_on_a_saved_model(tmp_path):
         assert result["mean_abs_error"] >= abs(result["mean_error"]) - 1e-9
         assert -1.0 <= result["actor_cosine"] <= 1.0
         assert -1.0 <= result["critic_action_cosine"] <= 1.0
+        assert -1.0 <= result["critic_action_y"] <= 1.0
     lines = (tmp_path / "critic_error.md").read_text().splitlines()
     assert lines[2].startswith("| sac | 1 | ")  # tqc has no pretrained.zip: skipped
     assert len(lines) == 3
