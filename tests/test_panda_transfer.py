@@ -111,6 +111,39 @@ def test_the_wrapper_gives_a_state_of_9_a_task_of_3_and_refuses_a_goal_moved_mid
     assert "\n" not in str(error.value)
 
 
+def test_the_flat_and_the_descriptor_wrappers_on_the_panda_env():
+    """The other two layouts on the same env: panda's Dict flattened (the goal at known
+    indices, as Meta-World's task id) and split by FlatToMultiTask; and panda's Dict with a
+    descriptor supplied by a callable (the goal read from the task) by TaskDescriptorWrapper."""
+    from gymnasium.spaces.utils import flatten
+    from gymnasium.wrappers import FlattenObservation
+
+    from sb3_repmt.wrappers import FlatToMultiTask, TaskDescriptorWrapper
+
+    raw = panda_tasks.make_env("ood", multitask=False)
+    space = raw.observation_space
+    # where the desired goal lands in the flat vector
+    marked = {k: np.zeros(s.shape, np.float32) for k, s in space.spaces.items()}
+    marked["desired_goal"] = np.array([1.0, 2.0, 3.0], np.float32)
+    goal_at = [int(np.flatnonzero(flatten(space, marked) == v)[0]) for v in (1.0, 2.0, 3.0)]
+    flat = FlatToMultiTask(FlattenObservation(raw), task_indices=goal_at)
+    assert flat.observation_space["state"].shape == (9,)  # observation 6 + achieved goal 3
+    goal = panda_tasks.suite_goals("ood")[0]
+    observation, _ = flat.reset(options={"goal": goal})
+    np.testing.assert_allclose(observation["task"], goal, atol=1e-6)
+    observation, *_ = flat.step(np.zeros(3, np.float32))
+    np.testing.assert_allclose(observation["task"], goal, atol=1e-6)
+    flat.close()
+
+    raw = panda_tasks.make_env("ood", multitask=False)
+    described = TaskDescriptorWrapper(raw, lambda env, info: env.unwrapped.task.goal, task_space=3)
+    assert described.state_keys == ("achieved_goal", "desired_goal", "observation")
+    observation, _ = described.reset(options={"goal": goal})
+    np.testing.assert_allclose(observation["task"], goal, atol=1e-6)
+    np.testing.assert_allclose(observation["desired_goal"], goal, atol=1e-6)
+    described.close()
+
+
 def test_the_decision_rule():
     verdict = panda_transfer.verdict_against
 
