@@ -272,15 +272,12 @@ def _iqm_cell(group: list[dict[str, Any]]) -> str:
     when a run lacks per-task results."""
     import numpy as np
 
-    from sb3_repmt.report import iqm_interval
+    from sb3_repmt.report import format_interval, iqm_interval
 
     tasks = [g.get("task_success") for g in group]
     if any(t is None for t in tasks) or len({len(t) for t in tasks}) != 1:
         return "-"
-    e = iqm_interval(100 * np.array(tasks, dtype=float))
-    if e["low"] is None:
-        return f"{e['iqm']:.1f}"
-    return f"{e['iqm']:.1f} [{e['low']:.1f}, {e['high']:.1f}]"
+    return format_interval(iqm_interval(100 * np.array(tasks, dtype=float)))
 
 
 def _beats(after: dict[str, Any], before: dict[str, Any]) -> tuple[bool, bool]:

@@ -500,14 +500,10 @@ def decisions(summary: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _interval_cell(e: dict[str, Any], digits: int = 1) -> str:
-    if e["low"] is None:
-        return f"{e['iqm']:.{digits}f}"
-    return f"{e['iqm']:.{digits}f} [{e['low']:.{digits}f}, {e['high']:.{digits}f}]"
-
-
 def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[Any]) -> str:
     """``table.md``: success and return per method and column, the decisions, wall times."""
+    from sb3_repmt.report import format_interval
+
     titles = [t for _, t in COLUMNS]
     lines = [
         "# PandaReachDense-v3: transfer to new goal regions",
@@ -524,7 +520,7 @@ def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[
         cells = [method, str(s["runs"])]
         for key, _ in COLUMNS:
             e = s[key]["success"]
-            cells += [f"{e['mean']:.1f} ± {e['std']:.1f}", _interval_cell(e)]
+            cells += [f"{e['mean']:.1f} ± {e['std']:.1f}", format_interval(e)]
         lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
@@ -542,7 +538,7 @@ def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[
             r, d = s[key]["return"], s[key]["final_distance"]
             cells += [
                 f"{r['mean']:.2f} ± {r['std']:.2f}",
-                _interval_cell(r, 2),
+                format_interval(r, 2),
                 f"{d['mean']:.3f} ± {d['std']:.3f}",
             ]
         lines.append("| " + " | ".join(cells) + " |")

@@ -147,6 +147,15 @@ def iqm_interval(
     return {"iqm": iqm, "low": float(interval.low), "high": float(interval.high)}
 
 
+def format_interval(estimate: dict[str, Any], digits: int = 1) -> str:
+    """An :func:`iqm_interval` result as a table cell: ``"81.2 [62.5, 100.0]"``, or the IQM
+    alone when there is no interval (a single run)."""
+    iqm, low, high = estimate["iqm"], estimate["low"], estimate["high"]
+    if low is None:
+        return f"{iqm:.{digits}f}"
+    return f"{iqm:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
 TABLE_COLUMNS = (
     ("source", "Source"),
     ("id", "ID"),
@@ -176,12 +185,6 @@ def intervals(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> dict[st
 
 def interval_markdown(estimates: dict[str, Any], methods: Sequence[str]) -> str:
     """The IQM table: success (%) IQM [95% CI] per column."""
-
-    def cell(e: dict[str, float | None]) -> str:
-        if e["low"] is None:
-            return f"{e['iqm']:.1f}"
-        return f"{e['iqm']:.1f} [{e['low']:.1f}, {e['high']:.1f}]"
-
     header = "| Method | runs | " + " | ".join(f"{t} S (%)" for _, t in TABLE_COLUMNS) + " |"
     lines = [header, "|" + "---|" * (2 + len(TABLE_COLUMNS))]
     for method in methods:
@@ -190,7 +193,9 @@ def interval_markdown(estimates: dict[str, Any], methods: Sequence[str]) -> str:
         mine = estimates[method]
         runs = max(v["runs"] for v in mine.values())
         cells = [algorithms.label(method), str(runs)]
-        cells += [cell(mine[k]["success"]) if k in mine else "-" for k, _ in TABLE_COLUMNS]
+        cells += [
+            format_interval(mine[k]["success"]) if k in mine else "-" for k, _ in TABLE_COLUMNS
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

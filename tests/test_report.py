@@ -141,6 +141,14 @@ def test_iqm_interval_is_the_rliable_recipe():
     assert iqm_interval(np.ones((3, 4))) == {"iqm": 1.0, "low": 1.0, "high": 1.0}
 
 
+def test_format_interval_writes_the_iqm_and_its_interval():
+    from sb3_repmt.report import format_interval
+
+    assert format_interval({"iqm": 81.25, "low": 62.5, "high": 100.0}) == "81.2 [62.5, 100.0]"
+    assert format_interval({"iqm": 0.5, "low": 0.25, "high": 0.875}, 2) == "0.50 [0.25, 0.88]"
+    assert format_interval({"iqm": 70.0, "low": None, "high": None}) == "70.0"
+
+
 def test_report_has_intervals_and_both_reference_controllers(smoke):
     results = json.loads((smoke / "results.json").read_text())
     controllers = results["controllers"]
