@@ -19,6 +19,9 @@ arithmetic of the networks and what to the per-operation overhead).
   reference, the heads only the task).
 - "RepMT-one" / "RepMT-all": RepMTSAC whose contrastive loss fits one of the twin phis per
   update, in turn, or both at every update (``contrastive_members``).
+- "RepMT-addmm": RepMTSAC whose ensembles' first layer (phi's) adds the bias inside the matrix
+  product (``torch.addmm``) instead of as a separate operation after it: the same values up to
+  float rounding; its ratio to "RepMTSAC" is what that fusion would gain.
 - TQC and CrossQ (sb3-contrib) get the same widths; CrossQ learns on the flattened observation
   (as the package trains it) and is also timed with each critic width of ``--crossq-qf`` (its
   library default is 1024, its paper's 2048).
@@ -30,9 +33,10 @@ arithmetic of the networks and what to the per-operation overhead).
 """
 
 import argparse
+import contextlib
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -46,6 +50,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
 
 from sb3_repmt import CTRLSAC, RepMTSAC
+from sb3_repmt.common.networks import EnsembleLinear
 
 PREVIOUS_KEYS: dict[str, tuple[str, ...]] = dict(
     state_keys=("state",), task_keys=("task", "reference")
@@ -118,6 +123,34 @@ def update_flops(model: BaseAlgorithm, batch_size: int) -> float:
     return counter.get_total_flops() / FLOP_UPDATES
 
 
+def addmm_ensemble_forward(self: EnsembleLinear, x: th.Tensor) -> th.Tensor:
+    """``EnsembleLinear.forward`` with the bias of its 2-D path added by ``torch.addmm`` (for
+    the "RepMT-addmm" row)."""
+    if x.dim() == 2:
+        weight = self.weight.permute(1, 0, 2).reshape(self.in_features, -1)
+        bias = self.bias.permute(1, 0, 2).reshape(1, -1)
+        out = th.addmm(bias, x, weight)
+        return out.view(x.shape[0], self.n, self.out_features).transpose(0, 1)
+    return th.baddbmm(self.bias, x, self.weight)
+
+
+@contextlib.contextmanager
+def addmm_ensembles() -> Iterator[None]:
+    """Every ``EnsembleLinear`` runs :func:`addmm_ensemble_forward` inside the block."""
+    shipped = EnsembleLinear.forward
+    EnsembleLinear.forward = addmm_ensemble_forward  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        EnsembleLinear.forward = shipped  # type: ignore[method-assign]
+
+
+# Rows timed inside a context (the others run as they are).
+ROW_CONTEXTS: dict[str, Callable[[], contextlib.AbstractContextManager[None]]] = {
+    "RepMT-addmm": addmm_ensembles
+}
+
+
 def model_factories(args: argparse.Namespace) -> dict[str, Callable[[], BaseAlgorithm]]:
     """The rows of the table: a name and how to build its model (built for the rows timed)."""
     rep_kwargs: dict[str, Any] = dict(net_arch=args.net_arch)
@@ -142,6 +175,7 @@ def model_factories(args: argparse.Namespace) -> dict[str, Callable[[], BaseAlgo
         "RepMTSAC": lambda: repmt(),
         "RepMT-one": lambda: repmt(contrastive_members="one"),
         "RepMT-all": lambda: repmt(contrastive_members="all"),
+        "RepMT-addmm": lambda: repmt(),
         "RepMT-shared": lambda: repmt({"independent_phi": False}),
         "RepMT-taskref": lambda: repmt(PREVIOUS_KEYS),
         "CTRLSAC": lambda: CTRLSAC("CTRLPolicy", env, policy_kwargs=rep_kwargs, **common),
@@ -159,19 +193,28 @@ def time_updates(
 ) -> tuple[dict[str, float], dict[str, list[float]], dict[str, list[float]]]:
     """FLOP per update, and wall and CPU ms per update of every repeat, of every model."""
     rng = np.random.default_rng(0)
-    for model in models.values():
+
+    def context(name: str) -> contextlib.AbstractContextManager[None]:
+        return ROW_CONTEXTS.get(name, contextlib.nullcontext)()
+
+    for name, model in models.items():
         model.set_logger(Logger(folder=None, output_formats=[]))
         fill_buffer(model, 5_000, rng, args.tasks)
-        model.train(gradient_steps=5, batch_size=args.batch_size)  # warm-up
-    flops = {name: update_flops(model, args.batch_size) for name, model in models.items()}
+        with context(name):
+            model.train(gradient_steps=5, batch_size=args.batch_size)  # warm-up
+    flops = {}
+    for name, model in models.items():
+        with context(name):
+            flops[name] = update_flops(model, args.batch_size)
     wall: dict[str, list[float]] = {name: [] for name in models}
     cpu: dict[str, list[float]] = {name: [] for name in models}
     for _ in range(args.repeats):
         for name, model in models.items():
-            start, start_cpu = time.perf_counter(), time.process_time()
-            model.train(gradient_steps=args.steps, batch_size=args.batch_size)
-            wall[name].append((time.perf_counter() - start) / args.steps * 1e3)
-            cpu[name].append((time.process_time() - start_cpu) / args.steps * 1e3)
+            with context(name):
+                start, start_cpu = time.perf_counter(), time.process_time()
+                model.train(gradient_steps=args.steps, batch_size=args.batch_size)
+                wall[name].append((time.perf_counter() - start) / args.steps * 1e3)
+                cpu[name].append((time.process_time() - start_cpu) / args.steps * 1e3)
     return flops, wall, cpu
 
 
