@@ -3,7 +3,6 @@ the shipped layer computes, and leaves the shipped layer in place."""
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -12,35 +11,26 @@ import torch as th
 
 from sb3_repmt.common.networks import EnsembleLinear
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_updates.py"
-
-
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_updates", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_updates"] = module
-    spec.loader.exec_module(module)
-    yield module
-    del sys.modules["bench_updates"]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_updates
 
 
 @pytest.mark.parametrize("shape", [(5, 7), (3, 5, 7)])  # one input for all, one per member
-def test_the_addmm_row_computes_the_shipped_layer(bench, shape):
+def test_the_addmm_row_computes_the_shipped_layer(shape):
     th.manual_seed(0)
     layer = EnsembleLinear(3, 7, 4)
     x = th.randn(*shape)
     shipped = layer(x)
-    with bench.addmm_ensembles():
+    with bench_updates.addmm_ensembles():
         fused = layer(x)
     assert fused.shape == shipped.shape == (3, 5, 4)
     th.testing.assert_close(fused, shipped)
     assert layer(x).equal(shipped)  # the shipped forward is back after the block
 
 
-def test_the_shipped_forward_comes_back_after_an_error(bench):
+def test_the_shipped_forward_comes_back_after_an_error():
     shipped = EnsembleLinear.forward
-    with pytest.raises(RuntimeError), bench.addmm_ensembles():
+    with pytest.raises(RuntimeError), bench_updates.addmm_ensembles():
         assert EnsembleLinear.forward is not shipped
         raise RuntimeError("a failing row")
     assert EnsembleLinear.forward is shipped
