@@ -8,8 +8,9 @@ of goals inside panda-gym's default goal box ``x, y in [-0.15, 0.15]``, ``z in [
 - ``ood``: ``y in [0.05, 0.15]``, where they are evaluated zero-shot and fine-tuned;
 - ``default``: the whole box (panda-gym's own goals).
 
-:func:`make_env` builds the env (``GoalRegion`` then ``GoalConditionedToMultiTask``: the
-observation is ``{"state": observation + achieved goal (9), "task": desired goal (3)}``),
+:func:`make_env` builds the env (``GoalRegion``, ``EpisodeReplay`` for checkpoints, then
+``GoalConditionedToMultiTask``: the observation is ``{"state": observation + achieved goal (9),
+"task": desired goal (3)}``),
 :func:`suite_goals` the fixed evaluation goals, :func:`evaluate_suite` runs one deterministic
 episode per goal. ``benchmarks/panda_transfer.py`` (the benchmark) and
 ``examples/panda_reach.py`` import this module (``sys.path`` gets ``benchmarks/``).
@@ -24,6 +25,7 @@ prints ``argv[0]=...`` lines to the process's stdout (from C) whenever an env co
 from __future__ import annotations
 
 import contextlib
+import copy
 import ctypes
 import os
 import sys
@@ -128,6 +130,56 @@ class GoalRegion(gym.Wrapper):
         return observation, info
 
 
+class EpisodeReplay(gym.Wrapper):
+    """
+    Keeps what it takes to rebuild the episode in progress: the env's generator state before
+    the episode's reset, the reset's arguments and the actions since. ``get_state()`` returns
+    them and ``set_state()`` replays them on a fresh env of the same make, which puts every
+    layer inside this one (the arm, the goal, the time limit, the generator) where it was, bit
+    for bit. A training checkpoint (``sb3_repmt.common.checkpoint``) uses it to resume a run
+    mid-episode: pybullet's own ``restoreState`` does not restore panda-gym's observation bit
+    for bit (the link frames it reads are those of the last simulation step).
+
+    :param env: the env to record (:class:`GoalRegion` of a panda-gym env in :func:`make_env`)
+    """
+
+    def __init__(self, env: gym.Env[Any, Any]):
+        super().__init__(env)
+        self._reset: dict[str, Any] | None = None
+        self._actions: list[np.ndarray] = []
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        generator = self.env.unwrapped.np_random  # (made now if it was not yet)
+        self._reset = {
+            "seed": seed,
+            "options": copy.deepcopy(options),
+            "generator": copy.deepcopy(generator.bit_generator.state),
+        }
+        self._actions = []
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        self._actions.append(np.array(action, copy=True))
+        return self.env.step(action)
+
+    def get_state(self) -> dict[str, Any]:
+        """The episode in progress: its reset and its actions (picklable)."""
+        return {"reset": copy.deepcopy(self._reset), "actions": [a.copy() for a in self._actions]}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Replay the episode of :meth:`get_state` (an env made as the recorded one was)."""
+        recorded = state["reset"]
+        if recorded is None:  # nothing was reset yet
+            self._reset, self._actions = None, []
+            return
+        self.env.unwrapped.np_random.bit_generator.state = copy.deepcopy(recorded["generator"])
+        self.reset(seed=recorded["seed"], options=copy.deepcopy(recorded["options"]))
+        for action in state["actions"]:
+            self.step(action)
+
+
 def _flush_c_stdout() -> None:
     """Flush the C library's stdout buffer (pybullet prints through it)."""
     # (no C library to reach, as on Windows: nothing is buffered there)
@@ -170,7 +222,7 @@ def make_env(region: str = "default", multitask: bool = True) -> gym.Env[Any, An
     with quiet_stdout():
         import panda_gym  # noqa: F401  (registers the envs; pybullet prints its build time)
 
-        env: gym.Env[Any, Any] = GoalRegion(gym.make(ENV_ID), region)
+        env: gym.Env[Any, Any] = EpisodeReplay(GoalRegion(gym.make(ENV_ID), region))
     return GoalConditionedToMultiTask(env) if multitask else env
 
 

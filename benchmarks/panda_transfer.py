@@ -32,6 +32,11 @@ the OOD tasks:
 - ``sac``: SB3's SAC, fine-tuned with ``trained_sac``;
 - ``tqc``: sb3-contrib's TQC, fine-tuned with ``trained_sac``.
 
+(Added on 2026-12-24 for the factorial of ``docs/results/panda_factorial``, which has its own
+pre-registered rule: RepMT-SAC with phi and mu seeing the desired goal too, ``*_goal*``; the
+``tuned`` settings, learning_rate 3e-4 and tau 0.005, ``*_tuned``; ``sac_tuned``. See
+:data:`METHODS` and :data:`SETTINGS`; the four methods above are unchanged.)
+
 Settings of all: rl-zoo3's PandaReach TQC settings without HER: gamma 0.95, learning_rate
 1e-3, batch_size 256, tau 0.05, buffer_size 1_000_000, learning_starts 1000, net_arch
 [256, 256], ent_coef auto, train_freq 1, gradient_steps 1, one env. Policy
@@ -72,7 +77,9 @@ the curves; wall times; settings; versions), written atomically last; ``pretrain
 SB3 zip without replay buffer) with ``pretrain.json`` (its curve and evaluations; for
 ``repmt_sac_trained`` these are in ``repmt_sac``'s folder); SB3's CSV logs. A rerun skips the
 runs with a ``result.json`` and resumes the others from their ``pretrained.zip`` when there is
-one. Then ``DIR/results.json``, ``DIR/table.md`` and ``DIR/curves.png``; ``--report-only``
+one, else from their pretraining checkpoint (``checkpoint/``, every :data:`CHECKPOINT_EVERY`
+steps, removed when the pretraining ends: added on 2026-12-24, the same updates as before).
+Then ``DIR/results.json``, ``DIR/table.md`` and ``DIR/curves.png``; ``--report-only``
 rebuilds these from the run folders.
 
 ``--learning-starts``, ``--finetune-learning-starts``, ``--pretrain-eval-every``,
@@ -87,6 +94,7 @@ import copy
 import dataclasses
 import os
 import platform
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -99,12 +107,48 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import panda_tasks
 
-#: The methods: name -> (algorithm, policy, fine-tuning recipe, run whose pretraining it uses).
-METHODS: dict[str, tuple[str, str, str, str]] = {
-    "repmt_sac": ("RepMTSAC", "RepMTPolicy", "frozen_awac", "repmt_sac"),
-    "repmt_sac_trained": ("RepMTSAC", "RepMTPolicy", "trained_awac", "repmt_sac"),
-    "sac": ("SAC", "MultiInputPolicy", "trained_sac", "sac"),
-    "tqc": ("TQC", "MultiInputPolicy", "trained_sac", "tqc"),
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One arm of the benchmark."""
+
+    #: ``RepMTSAC``, ``SAC`` or ``TQC``
+    algorithm: str
+    #: the fine-tuning recipe (``sb3_repmt.recipes``)
+    recipe: str
+    #: the method whose pretraining this one fine-tunes (itself, or a RepMT-SAC arm's of the
+    #: same settings and keys, whose pretrained model it shares)
+    pretraining: str
+    #: a key of :data:`SETTINGS`
+    settings: str = "page"
+    #: RepMT-SAC only: phi and mu see the desired goal too (``state_keys=("state", "task")``);
+    #: False: only the heads w see it (``GoalConditionedToMultiTask``'s keys)
+    phi_sees_goal: bool = False
+
+    @property
+    def policy(self) -> str:
+        """The SB3 policy name."""
+        return "RepMTPolicy" if self.algorithm == "RepMTSAC" else "MultiInputPolicy"
+
+
+def _repmt_arms(name: str, settings: str, phi_sees_goal: bool) -> dict[str, Method]:
+    """A RepMT-SAC pretraining and its two fine-tuning recipes."""
+    return {
+        name: Method("RepMTSAC", "frozen_awac", name, settings, phi_sees_goal),
+        f"{name}_trained": Method("RepMTSAC", "trained_awac", name, settings, phi_sees_goal),
+    }
+
+
+#: The methods (arms), in the order of the report. The first four are the 2026-12-23 benchmark
+#: (``docs/results/panda_reach``); the others the factorial of ``docs/results/panda_factorial``.
+METHODS: dict[str, Method] = {
+    **_repmt_arms("repmt_sac", "page", False),
+    "sac": Method("SAC", "trained_sac", "sac"),
+    "tqc": Method("TQC", "trained_sac", "tqc"),
+    **_repmt_arms("repmt_sac_goal", "page", True),
+    **_repmt_arms("repmt_sac_tuned", "tuned", False),
+    **_repmt_arms("repmt_sac_goal_tuned", "tuned", True),
+    "sac_tuned": Method("SAC", "trained_sac", "sac_tuned", "tuned"),
 }
 #: The settings every method shares (rl-zoo3's PandaReach TQC settings without HER, but tau and
 #: net_arch: see the module's docstring).
@@ -119,12 +163,23 @@ SHARED_SETTINGS: dict[str, Any] = {
     "train_freq": 1,
     "gradient_steps": 1,
 }
+#: The two sets of settings of the factorial: ``page`` (the 2026-12-23 benchmark's, above) and
+#: ``tuned`` (RepMT-SAC's shipped learning rate and tau, found best for it by the equal-budget
+#: grid on the quadrotor, ``docs/results/tuning_grid_50k``; the rest as ``page``).
+SETTINGS: dict[str, dict[str, Any]] = {
+    "page": SHARED_SETTINGS,
+    "tuned": {**SHARED_SETTINGS, "learning_rate": 3e-4, "tau": 0.005},
+}
 NET_ARCH = [256, 256]
 FINETUNE_SEED_OFFSET = 2000  # fine-tuning's random generators: 2000 + seed
 OOD_ENV_SEED_OFFSET = 1000  # the fine-tuning env: 1000 + seed
-#: The baselines of the decision rule, and the methods judged by it.
-BASELINES = ("sac", "tqc")
-JUDGED = ("repmt_sac", "repmt_sac_trained")
+#: A pretraining checkpoint every this many steps (resumed after a kill; removed when done).
+CHECKPOINT_EVERY = 5_000
+#: The baselines of the decision rule (each judged method against each of them present; sac and
+#: tqc must be, sac_tuned is where the factorial ran it), and the methods judged by it.
+BASELINES = ("sac", "sac_tuned", "tqc")
+REQUIRED_BASELINES = ("sac", "tqc")
+JUDGED = tuple(name for name, m in METHODS.items() if m.algorithm == "RepMTSAC")
 #: The columns of the table: metrics key, title.
 COLUMNS = (("source", "Source"), ("ood_before", "OOD before"), ("ood_after", "OOD after"))
 RESULT_KEYS = ("method", "seed", "source", "ood_before", "ood_after", "budgets")
@@ -164,7 +219,7 @@ def run_dir(out: str | Path, method: str, seed: int) -> Path:
 
 def algorithm_class(method: str) -> Any:
     """The SB3 algorithm class of ``method``."""
-    name = METHODS[method][0]
+    name = METHODS[method].algorithm
     if name == "RepMTSAC":
         from sb3_repmt import RepMTSAC
 
@@ -184,14 +239,16 @@ def model_settings(method: str, budgets: Budgets, wrapper: Any) -> dict[str, Any
     :param wrapper: the ``GoalConditionedToMultiTask`` of the env, whose ``policy_kwargs``
         gives RepMTSAC's keys
     """
-    policy = METHODS[method][1]
-    if policy == "RepMTPolicy":
+    arm = METHODS[method]
+    if arm.policy == "RepMTPolicy":
         policy_kwargs = wrapper.policy_kwargs(net_arch=list(NET_ARCH))
+        if arm.phi_sees_goal:  # (a key may be both phi's and the heads')
+            policy_kwargs["state_keys"] = ("state", "task")
     else:
         policy_kwargs = {"net_arch": list(NET_ARCH)}
     return {
-        "policy": policy,
-        **SHARED_SETTINGS,
+        "policy": arm.policy,
+        **SETTINGS[arm.settings],
         "learning_starts": budgets.learning_starts,
         "policy_kwargs": policy_kwargs,
     }
@@ -226,16 +283,36 @@ class _Evaluator:
         return panda_tasks.evaluate_suite(model, self.env, self.suites[suite])
 
 
-def _curve_callback(evaluator: _Evaluator, suites: Sequence[str], every: int) -> Any:
+def _curve_callback(
+    evaluator: _Evaluator,
+    suites: Sequence[str],
+    every: int,
+    total: int | None = None,
+    resume: dict[str, Any] | None = None,
+) -> Any:
     """A callback that evaluates the model on ``suites`` every ``every`` steps into
-    ``callback.curve`` (rows ``{"steps", "wall_s", <suite>: metrics}``)."""
+    ``callback.curve`` (rows ``{"steps", "wall_s", <suite>: metrics}``).
+
+    One callback serves a stage trained in several ``learn()`` calls (between checkpoints):
+    ``total`` is the stage's horizon, given to the model at each call as one call would have
+    it; ``resume`` is what its ``state()`` returned at a checkpoint (the rows up to there, and
+    the wall time spent), for a stage resumed in another process.
+    """
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Curve(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
-            self.curve: list[dict[str, Any]] = []
-            self.start = time.time()
+            self.curve: list[dict[str, Any]] = [] if resume is None else list(resume["curve"])
+            self.start = time.time() - (0.0 if resume is None else resume["wall_s"])
+
+        def _on_training_start(self) -> None:
+            if total is not None:
+                self.model._total_timesteps = total  # the stage's horizon, not this call's
+
+        def state(self) -> dict[str, Any]:
+            """What a checkpoint keeps to resume this callback."""
+            return {"curve": list(self.curve), "wall_s": time.time() - self.start}
 
         def _on_step(self) -> bool:
             if self.num_timesteps % every == 0:
@@ -292,11 +369,33 @@ def ensure_pretrained(out: str | Path, method: str, seed: int, budgets: Budgets)
         start = time.time()
         env = _vec_env("source", seed)
         settings = model_settings(method, budgets, env.envs[0].env)  # (inside the Monitor)
-        # (a copy: the models write their resolved keys and options into policy_kwargs)
-        model = algo(env=env, seed=seed, device="cpu", **copy.deepcopy(settings))
-        model.set_logger(_csv_logger(folder / "log_pretrain"))
-        curve = _curve_callback(evaluator, ("source", "ood"), budgets.pretrain_eval_every)
-        model.learn(budgets.pretrain_steps, callback=curve)
+        model, resume = _resume_pretraining(folder, method, seed, budgets, settings)
+        if model is None:
+            # (a copy: the models write their resolved keys and options into policy_kwargs)
+            model = algo(env=env, seed=seed, device="cpu", **copy.deepcopy(settings))
+            model.set_logger(_csv_logger(folder / "log_pretrain"))
+        else:
+            env.close()
+            start = time.time() - resume["curve"]["wall_s"]
+        total = budgets.pretrain_steps
+        curve = _curve_callback(
+            evaluator,
+            ("source", "ood"),
+            budgets.pretrain_eval_every,
+            total,
+            None if resume is None else resume["curve"],
+        )
+        # In steps of CHECKPOINT_EVERY with a checkpoint between: the same updates as one
+        # learn(total) call (tested), and a kill loses at most the steps since the last one.
+        while model.num_timesteps < total:
+            stop = min(total, (model.num_timesteps // CHECKPOINT_EVERY + 1) * CHECKPOINT_EVERY)
+            model.learn(
+                stop - model.num_timesteps,
+                callback=curve,
+                reset_num_timesteps=model.num_timesteps == 0,
+            )
+            if model.num_timesteps < total:
+                _save_pretraining_checkpoint(folder, model, curve.state(), budgets, settings)
         pretrain_s = time.time() - start
         atomic_write(zip_file, lambda tmp: model.save(tmp, exclude=["replay_buffer"]))
         start = time.time()
@@ -312,7 +411,59 @@ def ensure_pretrained(out: str | Path, method: str, seed: int, budgets: Budgets)
             "settings": settings,
         }
         write_json(record_file, record)
+        shutil.rmtree(folder / CHECKPOINT_DIR, ignore_errors=True)  # the stage is over
         return record
+
+
+CHECKPOINT_DIR = "checkpoint"
+
+
+def _checkpoint_key(budgets: Budgets, settings: dict[str, Any]) -> str:
+    """What a pretraining checkpoint must have been made with to be resumed (as JSON)."""
+    import json
+
+    return json.dumps({"budgets": dataclasses.asdict(budgets), "settings": settings}, default=str)
+
+
+def _save_pretraining_checkpoint(
+    folder: Path, model: Any, curve_state: dict[str, Any], budgets: Budgets, settings: Any
+) -> None:
+    from sb3_repmt.common.checkpoint import save_checkpoint
+
+    extra = {"curve": curve_state, "key": _checkpoint_key(budgets, settings)}
+    save_checkpoint(model, folder / CHECKPOINT_DIR, extra=extra)
+
+
+def _resume_pretraining(
+    folder: Path, method: str, seed: int, budgets: Budgets, settings: dict[str, Any]
+) -> tuple[Any, dict[str, Any] | None]:
+    """The model of the run's pretraining checkpoint (on a new env, with its replay buffer,
+    episodes in progress and random generators) and the checkpoint's extras, or ``(None, None)``
+    when there is none to resume from (a checkpoint of other budgets or settings, or one that
+    cannot be read, is set aside with a line saying why)."""
+    from sb3_repmt.common.checkpoint import checkpoint_steps, has_checkpoint, load_checkpoint
+
+    checkpoint = folder / CHECKPOINT_DIR
+    if not has_checkpoint(checkpoint):
+        return None, None
+    steps = checkpoint_steps(checkpoint)
+    log = folder / f"log_pretrain_resumed_at_{steps}"
+    try:
+        model, extra = load_checkpoint(
+            algorithm_class(method), checkpoint, _vec_env("source", seed), logger=_csv_logger(log)
+        )
+    except Exception as error:
+        print(
+            f"{folder}: the pretraining checkpoint is unreadable ({type(error).__name__}: "
+            f"{error}); pretraining from the start",
+            flush=True,
+        )
+        return None, None
+    if extra.get("key") != _checkpoint_key(budgets, settings):
+        print(f"{folder}: the checkpoint's settings are not today's; pretraining from the start")
+        return None, None
+    print(f"{folder}: pretraining resumed at its checkpoint ({steps} steps)", flush=True)
+    return model, extra
 
 
 def run_one(out: str, method: str, seed: int, budgets: Budgets) -> dict[str, Any]:
@@ -331,7 +482,7 @@ def run_one(out: str, method: str, seed: int, budgets: Budgets) -> dict[str, Any
         _check_budgets(done, budgets, result_file)
         return done
     folder.mkdir(parents=True, exist_ok=True)
-    pretrain_method = METHODS[method][3]
+    pretrain_method = METHODS[method].pretraining
     pretrained = ensure_pretrained(out, pretrain_method, seed, budgets)
     algo = algorithm_class(method)
     model = algo.load(run_dir(out, pretrain_method, seed) / "pretrained.zip", device="cpu")
@@ -339,7 +490,7 @@ def run_one(out: str, method: str, seed: int, budgets: Budgets) -> dict[str, Any
     model.set_logger(_csv_logger(folder / "log_finetune"))
     evaluator = _Evaluator(budgets)
     curve = _curve_callback(evaluator, ("ood",), budgets.finetune_eval_every)
-    recipe = METHODS[method][2]
+    recipe = METHODS[method].recipe
     start = time.time()
     fine_tune(
         model,
@@ -475,15 +626,19 @@ def verdict_against(mine: dict[str, Any], other: dict[str, Any]) -> str:
 
 def decisions(summary: dict[str, Any]) -> dict[str, Any]:
     """The pre-registered decision for each judged method (:data:`JUDGED`) and each of
-    ``ood_after`` and ``ood_before``: per baseline and overall (see the module's docstring)."""
+    ``ood_after`` and ``ood_before``: per baseline present (:data:`BASELINES`; decided only when
+    those of :data:`REQUIRED_BASELINES` are) and overall (see the module's docstring)."""
     out: dict[str, Any] = {}
+    if not all(b in summary for b in REQUIRED_BASELINES):
+        return out
+    baselines = [b for b in BASELINES if b in summary]
     for method in JUDGED:
-        if method not in summary or not all(b in summary for b in BASELINES):
+        if method not in summary:
             continue
         for key in ("ood_after", "ood_before"):
             per = {
                 b: verdict_against(summary[method][key]["success"], summary[b][key]["success"])
-                for b in BASELINES
+                for b in baselines
             }
             found = set(per.values())
             if "undecided" in found:
@@ -492,11 +647,51 @@ def decisions(summary: dict[str, Any]) -> dict[str, Any]:
                 overall = "helps"
             elif found == {"hurts"}:
                 overall = "hurts"
-            elif found == {"helps", "hurts"}:
+            elif found >= {"helps", "hurts"}:
                 overall = "mixed"
             else:
                 overall = "even"
             out.setdefault(method, {})[key] = {"against": per, "overall": overall}
+    return out
+
+
+def is_factorial(summary: dict[str, Any]) -> bool:
+    """Whether a folder holds arms of the factorial (``docs/results/panda_factorial``), whose
+    rule adds seeds where an arm is close to the best baseline (:func:`extensions`); the
+    2026-12-23 benchmark's four methods alone have no such rule."""
+    return any(method in summary for method in list(METHODS)[4:])
+
+
+def best_baseline(summary: dict[str, Any]) -> str | None:
+    """The baseline present with the highest OOD-after success IQM, ties broken by the zero-shot
+    IQM (then by the order of :data:`BASELINES`); None when none ran."""
+    present = [b for b in BASELINES if b in summary]
+    if not present:
+        return None
+    return max(
+        present,
+        key=lambda b: (
+            summary[b]["ood_after"]["success"]["iqm"],
+            summary[b]["ood_before"]["success"]["iqm"],
+            -BASELINES.index(b),
+        ),
+    )
+
+
+def extensions(summary: dict[str, Any]) -> dict[str, str]:
+    """The judged methods whose OOD-after interval overlaps the best baseline's (verdict
+    ``even`` against it) and that have run 5 seeds or fewer: method -> the best baseline. By the
+    pre-registered rule each of them, and that baseline, gets 5 more seeds (5-9)."""
+    best = best_baseline(summary)
+    out: dict[str, str] = {}
+    if best is None:
+        return out
+    for method in JUDGED:
+        if method not in summary or summary[method]["runs"] > 5:
+            continue
+        mine = summary[method]["ood_after"]["success"]
+        if verdict_against(mine, summary[best]["ood_after"]["success"]) == "even":
+            out[method] = best
     return out
 
 
@@ -545,6 +740,10 @@ def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[
     lines += ["", "## Decision (pre-registered rule, OOD success IQM against SAC and TQC)", ""]
     if not decided:
         lines.append("Not decided: it needs repmt_sac (or repmt_sac_trained), sac and tqc runs.")
+    extend = extensions(summary) if decided and is_factorial(summary) else {}
+    if extend:
+        lines += ["", "Overlapping the best baseline after fine-tuning (5 more seeds by the rule):"]
+        lines += [f"- {method} with {best}" for method, best in extend.items()]
     for method, by_key in decided.items():
         for key, title in (("ood_after", "after fine-tuning"), ("ood_before", "zero-shot")):
             d = by_key[key]
@@ -556,7 +755,7 @@ def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[
         mine = [r for r in runs if r["method"] == method]
         pre = float(np.median([r["wall_s"]["pretrain"] for r in mine]))
         ft = float(np.median([r["wall_s"]["finetune"] for r in mine]))
-        shared = METHODS[method][3]
+        shared = METHODS[method].pretraining
         whose = "" if shared == method else f" ({shared}'s)"
         lines.append(f"| {method} | {pre:.0f}{whose} | {ft:.0f} |")
     return "\n".join(lines) + "\n"
@@ -588,8 +787,9 @@ def plot_curves(runs: Sequence[dict[str, Any]], path: Path) -> None:
             ax = axes[row, column]
             for index, method in enumerate(METHODS):
                 curves = [r[curve_key] for r in runs if r["method"] == method and r[curve_key]]
-                if method == "repmt_sac_trained" and curve_key == "curve_pretrain":
-                    continue  # repmt_sac's pretraining, drawn once
+                shared = METHODS[method].pretraining != method
+                if shared and curve_key == "curve_pretrain":
+                    continue  # another method's pretraining, drawn once
                 lengths = {len(c) for c in curves}
                 if not curves or len(lengths) != 1:
                     continue
@@ -622,6 +822,8 @@ def write_report(out: str | Path) -> dict[str, Any]:
     summary = summarize(runs)
     decided = decisions(summary)
     results = {"summary": summary, "decisions": decided, "runs": runs}
+    if decided and is_factorial(summary) and extensions(summary):
+        results["extensions"] = extensions(summary)
     write_json(out / "results.json", results)
     text = table_text(summary, decided, runs)
     atomic_write(out / "table.md", lambda tmp: tmp.write_text(text))
@@ -686,14 +888,14 @@ def todo_runs(out: str | Path, methods: Sequence[str], seeds: Sequence[int], bud
         for seed in seeds:
             for path, keys in (
                 (run_dir(out, method, seed) / "result.json", RESULT_KEYS),
-                (run_dir(out, METHODS[method][3], seed) / "pretrain.json", PRETRAIN_KEYS),
+                (run_dir(out, METHODS[method].pretraining, seed) / "pretrain.json", PRETRAIN_KEYS),
             ):
                 record = _read_json(path, keys)
                 if record is not None:
                     _check_budgets(record, budgets, path)
             if _read_json(run_dir(out, method, seed) / "result.json", RESULT_KEYS) is None:
                 todo.append((method, seed))
-    return sorted(todo, key=lambda run: METHODS[run[0]][3] != run[0])
+    return sorted(todo, key=lambda run: METHODS[run[0]].pretraining != run[0])
 
 
 def run_all(out: str, todo: Sequence[tuple[str, int]], budgets: Budgets, workers: int) -> None:

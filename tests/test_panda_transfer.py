@@ -229,7 +229,7 @@ def test_the_benchmark_end_to_end_shares_pretraining_skips_and_resumes(tmp_path,
     panda_transfer.main(["--out", str(out), "--methods", "sac", *SMOKE])
     assert (runs / "sac_seed0" / "pretrained.zip").stat().st_mtime_ns == zip_time
     again = json.loads((runs / "sac_seed0" / "result.json").read_text())
-    assert again["ood_after"] == pytest.approx(sac["ood_after"], rel=1e-6)
+    assert again["ood_after"] == sac["ood_after"]  # the same updates: the same numbers
 
     # the report, and a folder of other budgets is refused
     table = (out / "table.md").read_text()
@@ -265,3 +265,141 @@ def test_the_example_runs(tmp_path):
     assert "OOD suite, zero-shot" in result.stdout
     assert "OOD suite, fine-tuned" in result.stdout
     assert "argv[0]" not in result.stdout  # pybullet's lines are silenced
+
+
+def test_episode_replay_puts_a_fresh_env_where_the_recorded_one_was():
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(260, 3)).astype(np.float32)
+    recorded, fresh = panda_tasks.make_env("source"), panda_tasks.make_env("source")
+
+    def run(env, steps):
+        rows = []
+        for action in steps:
+            observation, reward, terminated, truncated, _ = env.step(action)
+            rows.append((observation["state"], observation["task"], reward))
+            if terminated or truncated:
+                observation, _ = env.reset()
+                rows.append((observation["state"], observation["task"], 0.0))
+        return rows
+
+    for cut in (23, 137):  # in the first episode, and several episodes later
+        recorded.reset(seed=3)
+        run(recorded, actions[:cut])
+        inner = recorded.env
+        assert isinstance(inner, panda_tasks.EpisodeReplay)
+        state = inner.get_state()
+        outer = {k: v for k, v in vars(recorded).items() if k != "env"}
+        expected = run(recorded, actions[cut:])
+        fresh.reset(seed=99)  # another episode under way: replaced whole
+        run(fresh, actions[:31])
+        fresh.env.set_state(state)
+        fresh.__dict__.update(outer)  # (a checkpoint restores the outer wrappers' attributes)
+        got = run(fresh, actions[cut:])
+        assert len(got) == len(expected)
+        for (s1, t1, r1), (s2, t2, r2) in zip(got, expected, strict=True):
+            assert np.array_equal(s1, s2) and np.array_equal(t1, t2) and r1 == r2
+    recorded.close()
+    fresh.close()
+
+
+def test_the_factorial_arms_settings_and_keys():
+    m = panda_transfer.METHODS
+    assert list(m)[:4] == ["repmt_sac", "repmt_sac_trained", "sac", "tqc"]  # the 12-23 page's
+    assert m["repmt_sac_goal_tuned_trained"].pretraining == "repmt_sac_goal_tuned"
+    assert m["repmt_sac_goal_tuned_trained"].recipe == "trained_awac"
+    assert tuple(k for k in m if k.startswith("repmt_sac")) == panda_transfer.JUDGED
+    wrapper = panda_tasks.make_env("source")
+    budgets = panda_transfer.Budgets()
+    page = panda_transfer.model_settings("repmt_sac", budgets, wrapper)
+    assert page["policy_kwargs"]["state_keys"] == ("state",)
+    assert page["learning_rate"] == 1e-3 and page["tau"] == 0.05
+    goal = panda_transfer.model_settings("repmt_sac_goal", budgets, wrapper)
+    assert goal["policy_kwargs"]["state_keys"] == ("state", "task")
+    assert goal["policy_kwargs"]["task_keys"] == ("task",)
+    assert {k: v for k, v in goal.items() if k != "policy_kwargs"} == {
+        k: v for k, v in page.items() if k != "policy_kwargs"
+    }
+    tuned = panda_transfer.model_settings("sac_tuned", budgets, wrapper)
+    assert tuned["learning_rate"] == 3e-4 and tuned["tau"] == 0.005
+    assert tuned["policy"] == "MultiInputPolicy" and tuned["gamma"] == 0.95
+    wrapper.close()
+
+
+def test_the_best_baseline_and_the_extension_rule():
+    def e(iqm, low, high):
+        return {"iqm": iqm, "low": low, "high": high}
+
+    def arm(after, before, runs=5):
+        return {
+            "runs": runs,
+            "ood_after": {"success": e(*after)},
+            "ood_before": {"success": e(*before)},
+        }
+
+    summary = {
+        "sac": arm((90, 80, 100), (50, 40, 60)),
+        "sac_tuned": arm((90, 80, 100), (70, 60, 80)),  # tie after: the zero-shot IQM decides
+        "tqc": arm((60, 50, 65), (90, 80, 100)),
+        "repmt_sac": arm((85, 70, 95), (10, 0, 20)),  # overlaps the best: 5 more seeds
+        "repmt_sac_goal": arm((40, 30, 50), (10, 0, 20)),  # below, no overlap
+        "repmt_sac_tuned": arm((85, 70, 95), (10, 0, 20), runs=10),  # extended already
+    }
+    assert panda_transfer.best_baseline(summary) == "sac_tuned"
+    assert panda_transfer.extensions(summary) == {"repmt_sac": "sac_tuned"}
+    decided = panda_transfer.decisions(summary)
+    assert decided["repmt_sac"]["ood_after"]["against"] == {
+        "sac": "even",
+        "sac_tuned": "even",
+        "tqc": "helps",
+    }
+    assert decided["repmt_sac_goal"]["ood_after"]["overall"] == "even"  # hurts 2, even 1
+    del summary["tqc"]
+    assert panda_transfer.decisions(summary) == {}  # sac and tqc are required
+
+
+def _pretrain_smoke(out, monkeypatch, every):
+    monkeypatch.setattr(panda_transfer, "CHECKPOINT_EVERY", every)
+    budgets = panda_transfer.Budgets(
+        pretrain_steps=300,
+        finetune_steps=200,
+        learning_starts=100,
+        finetune_learning_starts=100,
+        pretrain_eval_every=150,
+        finetune_eval_every=100,
+        suite_size=2,
+    )
+    return panda_transfer.ensure_pretrained(out, "repmt_sac_goal", 0, budgets), budgets
+
+
+def _without_wall_times(record):
+    curve = [{k: v for k, v in row.items() if k != "wall_s"} for row in record["curve_pretrain"]]
+    return {**{k: v for k, v in record.items() if k != "wall_s"}, "curve_pretrain": curve}
+
+
+@pytest.mark.slow
+def test_pretraining_in_checkpointed_steps_is_one_learn_call_and_resumes_after_a_kill(
+    tmp_path, monkeypatch
+):
+    one, _ = _pretrain_smoke(tmp_path / "one", monkeypatch, 10**9)
+    chunked, budgets = _pretrain_smoke(tmp_path / "chunked", monkeypatch, 120)
+    assert _without_wall_times(chunked) == _without_wall_times(one)
+    folder = panda_transfer.run_dir(tmp_path / "chunked", "repmt_sac_goal", 0)
+    assert not (folder / "checkpoint").exists()  # removed once pretrained
+
+    # killed (SIGKILL, the whole process) after its first checkpoint, then rerun
+    out = tmp_path / "killed"
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[1]); import panda_transfer as p; "
+        "import os, signal; save = p._save_pretraining_checkpoint\n"
+        "def once(*a, **k):\n    save(*a, **k); os.kill(os.getpid(), signal.SIGKILL)\n"
+        "p._save_pretraining_checkpoint = once; p.CHECKPOINT_EVERY = 120\n"
+        f"p.ensure_pretrained(sys.argv[2], 'repmt_sac_goal', 0, p.Budgets(**{budgets.__dict__!r}))"
+    )
+    killed = subprocess.run([sys.executable, "-c", code, str(BENCHMARKS), str(out)], check=False)
+    assert killed.returncode == -9
+    folder = panda_transfer.run_dir(out, "repmt_sac_goal", 0)
+    assert (folder / "checkpoint" / "meta.json").is_file()
+    assert not (folder / "pretrain.json").exists()
+    resumed, _ = _pretrain_smoke(out, monkeypatch, 120)
+    assert _without_wall_times(resumed) == _without_wall_times(one)
+    assert (folder / "log_pretrain_resumed_at_120" / "progress.csv").is_file()

@@ -12,7 +12,9 @@ here holds all of it:
   the last observation);
 - ``replay.npz``: the filled part of the replay buffer (``ReplayBuffer`` or ``DictReplayBuffer``);
 - ``state.pkl``: every training env's state (each wrapper's attributes, and the base env's
-  ``get_state()`` snapshot, which :class:`~multitask_quad.env.MultiTaskQuadEnv` provides), the
+  ``get_state()`` snapshot, which :class:`~multitask_quad.env.MultiTaskQuadEnv` provides, or
+  that of the outermost wrapper with ``get_state()`` / ``set_state()``, which then covers the
+  layers inside it), the
   ``DummyVecEnv``'s buffers and its VecEnv wrappers' attributes (``VecNormalize``'s running
   statistics), the values the logger recorded since its last dump, the python / numpy / torch
   random generators, and ``extra``, what the caller wants back (a callback's state). Wrapper
@@ -96,16 +98,24 @@ def _layers(env: Any) -> list[Any]:
     return layers
 
 
+def _state_layer(layers: list[Any]) -> int:
+    """The index of the outermost layer with ``get_state()`` / ``set_state()`` (usually the base
+    env; a wrapper that has them covers the layers inside it, e.g. by replaying the episode)."""
+    for index, layer in enumerate(layers):
+        if all(callable(getattr(layer, name, None)) for name in ("get_state", "set_state")):
+            return index
+    raise TypeError(
+        f"{type(layers[-1]).__name__} has no get_state() / set_state(), nor has any wrapper "
+        "around it; a checkpoint needs them to save the episodes in progress (MultiTaskQuadEnv "
+        "has them)"
+    )
+
+
 def _env_state(env: Any) -> list[dict[str, Any]]:
     layers = _layers(env)
-    base = layers[-1]
-    if not all(callable(getattr(base, name, None)) for name in ("get_state", "set_state")):
-        raise TypeError(
-            f"{type(base).__name__} has no get_state() / set_state(); a checkpoint needs them to "
-            "save the episodes in progress (MultiTaskQuadEnv has them)"
-        )
-    states = [_picklable(vars(layer)) for layer in layers[:-1]]
-    return [*states, {"base": base.get_state()}]
+    index = _state_layer(layers)
+    states = [_picklable(vars(layer)) for layer in layers[:index]]
+    return [*states, {"base": layers[index].get_state()}]
 
 
 def _picklable(attributes: dict[str, Any]) -> dict[str, Any]:
@@ -125,6 +135,7 @@ def _picklable(attributes: dict[str, Any]) -> dict[str, Any]:
 
 def _set_env_state(env: Any, states: list[dict[str, Any]]) -> None:
     layers = _layers(env)
+    layers = layers[: _state_layer(layers) + 1]
     kinds = [type(layer).__name__ for layer in layers]
     if len(states) != len(layers):
         raise ValueError(
