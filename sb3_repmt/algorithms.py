@@ -13,11 +13,13 @@ load model files you trust, as with any SB3 model.
 from __future__ import annotations
 
 import importlib
-import json
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from sb3_repmt.common.utils import model_path as _model_path
+from sb3_repmt.common.utils import read_saved_data
 
 if TYPE_CHECKING:
     from stable_baselines3.common.base_class import BaseAlgorithm
@@ -158,34 +160,6 @@ def label(name: str) -> str:
 def algorithm_classes() -> dict[str, type[BaseAlgorithm]]:
     """Every algorithm's class, by name (imports them all)."""
     return {name: spec.algorithm_class() for name, spec in ALGORITHMS.items()}
-
-
-def _model_path(path: str | Path) -> Path:
-    """The file SB3's ``load`` would open: ``path``, or ``path.zip`` when only that exists."""
-    path = Path(path)
-    if not path.is_file() and path.with_name(path.name + ".zip").is_file():
-        return path.with_name(path.name + ".zip")
-    return path
-
-
-def read_saved_data(path: str | Path) -> dict[str, Any]:
-    """The ``data`` entry of an SB3 model zip (its saved attributes, as JSON; nothing is
-    unpickled). ``path`` may omit ``.zip``, as for SB3's ``load``.
-
-    :raises FileNotFoundError: if there is no such file.
-    :raises ValueError: if the file is not an SB3 model file.
-    """
-    path = _model_path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"model file {str(path)!r} does not exist")
-    try:
-        with zipfile.ZipFile(path) as archive:
-            data = json.loads(archive.read("data"))
-    except (zipfile.BadZipFile, KeyError, ValueError, OSError) as error:
-        raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model file ({error})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model file (no attributes)")
-    return data
 
 
 def detect_algorithm(path: str | Path) -> str:

@@ -59,7 +59,7 @@ def test_finetune_then_evaluate_round_trip(trained, tmp_path, capsys):
     assert "recipe frozen_awac: phi and mu frozen, AWAC actor" in capsys.readouterr().out
     (_, before), (_, model) = load_model(source), load_model(out)
     assert model.representation_frozen and _same(_phi(before), _phi(model))
-    assert model.awac_temperature is None  # the model's own actor step is saved, not AWAC's
+    assert (model.recipe, model.awac_temperature) == ("frozen_awac", 0.1)  # saved as applied
     assert model.num_timesteps == 200
     metrics_file = tmp_path / "m.json"
     argv = ["evaluate", str(out), "--task-set", "source", "--task-set", "ood"]
@@ -96,7 +96,7 @@ def test_finetune_recipe_flag_replaces_the_yamls(trained, tmp_path, capsys, algo
     (_, before), (_, after) = load_model(trained[algo]), load_model(out)
     assert after.representation_frozen == frozen
     assert _same(_phi(before), _phi(after)) == frozen  # trained: phi moved
-    assert after.awac_temperature is None
+    assert (after.recipe, after.awac_temperature) == (recipe, RECIPES[recipe].awac_temperature)
 
 
 @pytest.mark.parametrize("recipe", ["frozen_awac", "trained_awac", "frozen_sac"])

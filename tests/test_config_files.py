@@ -4,7 +4,7 @@ import pytest
 import torch as th
 from torch import nn
 
-from sb3_repmt.common.config_files import (
+from sb3_repmt.hyperparams.reader import (
     UnsafeConfigError,
     read_zoo_config,
     safe_load_yaml,

@@ -45,7 +45,8 @@ def demo_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
     text = run(
         "finetune_ood.py",
-        *("--out", str(out), "--pretrain-steps", "400", "--finetune-steps", "200"),
+        *("--out", str(out), "--from-scratch", "--pretrain-steps", "400"),
+        *("--finetune-steps", "200"),
         cwd=out,
     )
     assert "OOD after fine-tuning" in text
@@ -85,13 +86,40 @@ def test_finetune_ood_recipe(demo_dir, tmp_path):
     assert f"({RECIPES['trained_awac'].summary})" in text
     before = RepMTSAC.load(pretrained, device="cpu")
     after = RepMTSAC.load(tmp_path / "finetuned_ood.zip", device="cpu")
-    assert not after.representation_frozen and after.awac_temperature is None
+    assert not after.representation_frozen and after.awac_temperature == 0.1  # trained_awac
     for name in ("critic", "mu", "actor"):
         old = getattr(before.policy, name).parameters()
         new = getattr(after.policy, name).parameters()
         assert not all(th.equal(a, b) for a, b in zip(old, new, strict=True)), name
     old, new = before.critic.phi_net.parameters(), after.critic.phi_net.parameters()
     assert not all(th.equal(a, b) for a, b in zip(old, new, strict=True))
+
+
+@pytest.mark.slow
+def test_finetune_ood_starts_from_a_committed_model_by_default(tmp_path):
+    """Without --from-scratch or --model the demo fine-tunes the committed model of its seed
+    (here at a tiny budget, so the results page's numbers are not printed beside), and prints
+    no progress bar when its output is not a terminal."""
+    text = run("finetune_ood.py", "--seed", "1", "--finetune-steps", "200", cwd=tmp_path)
+    committed = "docs/results/phi_trained_250k/runs/repmt_sac_seed1/pretrained.zip"
+    assert f"loading {EXAMPLES.parent / committed}" in text
+    assert "OOD after fine-tuning" in text and "results page" not in text
+    assert "it/s" not in text and "━" not in text  # (tqdm's and rich's bars)
+    assert (tmp_path / "demo_output" / "finetuned_ood.zip").is_file()
+    assert not (tmp_path / "demo_output" / "pretrained.zip").exists()  # nothing pretrained
+
+
+def test_finetune_ood_names_the_committed_seeds_for_another(tmp_path):
+    result = subprocess.run(
+        [sys.executable, str(EXAMPLES / "finetune_ood.py"), "--seed", "7"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert result.returncode == 1
+    assert "no committed model of seed 7 (seeds 0-4 are committed)" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_finetune_ood_refuses_an_unknown_recipe(tmp_path):

@@ -17,6 +17,7 @@ from toy_envs import (
 )
 
 from sb3_repmt import CTRLSAC, RECIPES, RepMTSAC
+from sb3_repmt.common import representation_sac
 from sb3_repmt.common.finetune import fine_tune, model_recipe
 
 
@@ -77,17 +78,25 @@ def _changed(before, module):
     return any(not th.equal(a, b) for a, b in zip(before, module.parameters(), strict=True))
 
 
+@pytest.fixture(autouse=True)
+def _restore_awac_weights():
+    """_count_awac_steps wraps the update's AWAC weights: put the original back after a test."""
+    original = representation_sac.awac_weights
+    yield
+    representation_sac.awac_weights = original
+
+
 def _count_awac_steps(model):
-    """Wrap the model's AWAC loss (an instance attribute, so it survives fine_tune's class swap);
-    the returned list grows by one per AWAC actor step."""
+    """Count the AWAC actor steps of the updates from now on (the update computes the AWAC
+    weights once per AWAC step); the returned list grows by one per step."""
     calls = []
-    awac_loss = model._awac_loss
+    weights = representation_sac.awac_weights
 
     def counting(*args, **kwargs):
         calls.append(1)
-        return awac_loss(*args, **kwargs)
+        return weights(*args, **kwargs)
 
-    model._awac_loss = counting
+    representation_sac.awac_weights = counting
     return calls
 
 
@@ -154,7 +163,9 @@ def test_each_recipe_trains_what_it_says(recipe, frozen, awac):
     assert model.representation_frozen == frozen  # a frozen representation stays frozen
     assert set(temperatures.seen) == ({0.1} if awac else {None})
     assert len(awac_steps) == (made if awac else 0)
-    assert model.awac_temperature is None and model.learning_starts == 50  # restored
+    # the recipe stays applied (visible on the model); learning_starts is the model's again
+    assert model.awac_temperature == (0.1 if awac else None) and model.recipe == recipe
+    assert model.learning_starts == 50
     if frozen:  # phi's target is phi, not a Polyak average of it
         target = model.critic_target.phi_net.parameters()
         phi = model.critic.phi_net.parameters()
@@ -222,13 +233,35 @@ class Explode(BaseCallback):
         raise RuntimeError("boom")
 
 
-def test_learning_starts_awac_temperature_and_class_are_restored_when_fine_tuning_fails():
+def test_learning_starts_and_gradient_steps_are_restored_when_fine_tuning_fails():
     model = make_repmt()
     model.learn(60)
     with pytest.raises(RuntimeError, match="boom"):
         fine_tune(model, None, 100, learning_starts=70, callback=Explode())
-    assert type(model) is RepMTSAC
-    assert model.learning_starts == 50 and model.awac_temperature is None
+    assert type(model) is RepMTSAC  # never swapped
+    assert model.learning_starts == 50 and model.gradient_steps == 1
+    assert model.recipe == "frozen_awac" and model.awac_temperature == 0.1  # applied first
+
+
+def test_the_recipe_is_applied_to_the_model_and_saved_with_it(tmp_path):
+    """apply_recipe sets what train() reads, in plain attributes a file keeps; learn() after it
+    is the recipe's update (a custom loop's fine-tuning)."""
+    model = make_repmt()
+    assert model.recipe is None and model.awac_temperature is None
+    assert model.apply_recipe("frozen_awac").name == "frozen_awac"
+    assert model.representation_frozen and model.awac_temperature == 0.1
+    awac_steps = _count_awac_steps(model)
+    phi = _params(model.critic.phi_net)
+    model.learn(80)
+    assert len(awac_steps) == 30 and not _changed(phi, model.critic.phi_net)
+    model.save(tmp_path / "m.zip")
+    loaded = RepMTSAC.load(tmp_path / "m.zip")
+    assert (loaded.recipe, loaded.awac_temperature) == ("frozen_awac", 0.1)
+    assert loaded.representation_frozen
+    loaded.apply_recipe("trained_sac")
+    assert not loaded.representation_frozen and loaded.awac_temperature is None
+    with pytest.raises(ValueError, match="unknown fine-tuning recipe 'nope'"):
+        loaded.apply_recipe("nope")
 
 
 # ------------------------------------------------------------------------ warm-up and buffer
@@ -357,6 +390,6 @@ def test_default_adaptation_improves_the_return_on_new_toy_tasks():
     new_env.reset(seed=0)
     model.fine_tune(new_env, total_timesteps=3_000, learning_starts=300)
     after = toy_mean_return(model, new_goals)
-    assert model.representation_frozen and model.awac_temperature is None
+    assert model.representation_frozen and model.awac_temperature == 0.1  # the recipe stays
     assert not _changed(phi, model.critic.phi_net)
     assert after > before + 5.0, (before, after)

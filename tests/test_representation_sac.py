@@ -331,7 +331,6 @@ BAD_HYPERPARAMETERS = [
     ("buffer_size", 0),
     ("learning_starts", -1),
     ("learning_starts", 10.5),
-    ("gradient_steps", 0),
     ("gradient_steps", -2),
     ("train_freq", 0),
     ("train_freq", 1.5),
@@ -362,7 +361,7 @@ def test_bad_hyperparameter_messages_name_the_value_and_the_range():
         ({"feature_steps": 1.5}, "feature_steps must be an integer >= 0, got 1.5"),
         ({"batch_size": 0}, "batch_size must be an integer >= 1, got 0"),
         ({"tau": 2.0}, "tau must be a finite number in [0, 1], got 2.0"),
-        ({"gradient_steps": 0}, "gradient_steps must be an integer >= 1 or -1, got 0"),
+        ({"gradient_steps": -2}, "gradient_steps must be an integer >= 0 or -1, got -2"),
         ({"contrastive_members": "two"}, "contrastive_members must be one of ['all', 'one']"),
     ]
     for kwargs, expected in cases:
@@ -397,12 +396,9 @@ def test_bad_policy_kwargs_are_refused_at_construction(algo, name, value):
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_removed_policy_kwargs_are_refused_at_construction(algo):
-    # an unknown key is the policy's TypeError; a key 0.1 had is refused at any value, even
-    # its 0.1 default, naming the option (sb3_repmt.common.compat)
-    with pytest.raises(TypeError, match="unexpected keyword argument 'no_such_option'"):
-        make_model(algo, policy_kwargs={**small_policy_kwargs(algo), "no_such_option": 1})
-    for name, value in [("state_block_dim", 6), ("actor_keys", None), ("mu_arch", None)]:
-        with pytest.raises(ValueError, match=rf"policy_kwargs\['{name}'\] is an option .* removed"):
+    # an unknown key, or one that 0.1 had, is the policy's TypeError naming it
+    for name, value in [("no_such_option", 1), ("state_block_dim", 6), ("mu_arch", None)]:
+        with pytest.raises(TypeError, match=f"unexpected keyword argument '{name}'"):
             make_model(algo, policy_kwargs={**small_policy_kwargs(algo), name: value})
 
 
@@ -510,7 +506,11 @@ def test_a_saved_and_loaded_model_predicts_the_same(algo, fine_tuned, tmp_path):
             2,
             "all",
         )
-        assert again.representation_frozen is fine_tuned and again.awac_temperature is None
+        assert again.representation_frozen is fine_tuned
+        recipe = (algo.default_recipe if fine_tuned else None, again.recipe)
+        assert recipe[0] == recipe[1]  # the recipe applied, saved
+        awac = 0.1 if fine_tuned and algo is RepMTSAC else None
+        assert again.awac_temperature == awac
     assert not np.array_equal(expected[0], expected[1])  # the stochastic actions are sampled
 
 
@@ -587,24 +587,6 @@ def test_load_validates_the_hyperparameters_it_replaces(algo, saved_models):
 def saved_data(path) -> dict:
     with zipfile.ZipFile(path) as archive:
         return json.loads(archive.read("data"))
-
-
-def test_model_saved_before_contrastive_members_keeps_fitting_every_phi(tmp_path):
-    """A file without the attribute was trained with the contrastive loss on every phi: it
-    loads with "all", whatever the constructor's default; a file with it keeps its value."""
-    model = make_model(RepMTSAC, contrastive_members="one")
-    model.learn(total_timesteps=60)
-    model.save(tmp_path / "new.zip")
-    assert RepMTSAC.load(tmp_path / "new.zip").contrastive_members == "one"
-    del model.__dict__["contrastive_members"]
-    model.save(tmp_path / "old.zip")
-    assert "contrastive_members" not in saved_data(tmp_path / "old.zip")
-    loaded = RepMTSAC.load(tmp_path / "old.zip", env=PointMassTasks())
-    assert loaded.contrastive_members == "all"
-    loaded.learn(total_timesteps=20, reset_num_timesteps=False)
-    assert RepMTSAC.load(tmp_path / "old.zip", contrastive_members="one").contrastive_members == (
-        "one"
-    )
 
 
 @pytest.mark.parametrize("algo", ALGOS)
@@ -799,7 +781,7 @@ def test_frozen_recipes_keep_the_representation_bit_identical(algo, recipe, tmp_
     heads = snapshot(loaded.critic.w_heads)
     actor = snapshot(loaded.actor)
     loaded.fine_tune(None, total_timesteps=90, recipe=recipe, learning_starts=60)
-    assert loaded.awac_temperature is None  # the model's own actor step is restored
+    assert loaded.awac_temperature == (0.1 if recipe == "frozen_awac" else None)  # kept
     assert not unchanged(loaded.critic.w_heads, heads) and not unchanged(loaded.actor, actor)
     loaded.save(tmp_path / "finetuned.zip")
     reloaded = algo.load(tmp_path / "finetuned.zip")
@@ -882,14 +864,27 @@ def test_contrastive_members(members, monkeypatch):
         assert seen == [[0], [1], [0], [1]]
 
 
-def test_contrastive_members_has_no_effect_with_a_shared_phi():
+def test_contrastive_members_has_no_effect_with_a_shared_phi(monkeypatch):
+    from sb3_repmt.common import representation_sac
+
     model = make_model(
         RepMTSAC,
         contrastive_members="one",
         policy_kwargs={**SMALL_REPMT, "independent_phi": False},
     )
     assert model.critic.n_phi == 1
-    assert [model._contrastive_member(update) for update in range(3)] == [None] * 3
+    model.learn(total_timesteps=50)  # fill the buffer, no update yet
+    shapes = []
+    original = representation_sac.contrastive_loss
+
+    def spy(phi, mu):
+        shapes.append(tuple(phi.shape))
+        return original(phi, mu)
+
+    monkeypatch.setattr(representation_sac, "contrastive_loss", spy)
+    model.train(gradient_steps=3, batch_size=32)
+    # every step fits the one shared phi, (1, batch, features): no member is picked out of it
+    assert shapes == [(1, 32, model.critic.feature_dim)] * 3
 
 
 def test_learning_rate_schedule_reaches_every_optimizer():
@@ -972,9 +967,9 @@ def test_awac_ranks_replay_actions_by_what_they_earned(monkeypatch):
     # the TD target (here the reward) minus min_i Q_i(s, a_pi), so the rewarded action gains
     # likelihood whatever the (fixed) critic thinks of it. (Unclipped weights: with both at the
     # clip, AWAC would be plain behaviour cloning of the two actions.)
-    from sb3_repmt.common import representation_sac
+    from sb3_repmt.common import recipes
 
-    monkeypatch.setattr(representation_sac, "AWAC_MAX_WEIGHT", 1e12)
+    monkeypatch.setattr(recipes, "AWAC_MAX_WEIGHT", 1e12)
     second_rewarded, logs = awac_gap_after_training((0.0, 3.0))
     first_rewarded, _ = awac_gap_after_training((3.0, 0.0))
     assert second_rewarded > first_rewarded + 1.0
@@ -999,8 +994,23 @@ def test_the_sac_actor_step_is_used_without_an_awac_temperature(monkeypatch):
     model = make_model(RepMTSAC)
     assert model.awac_temperature is None
     model.learn(total_timesteps=50)
+    from sb3_repmt.common import representation_sac
+
     calls = []
-    monkeypatch.setattr(model, "_awac_loss", lambda *args: calls.append(1))
+    monkeypatch.setattr(representation_sac, "awac_weights", lambda *args: calls.append(1))
     model.set_logger(configure(None, []))
     model.train(gradient_steps=2, batch_size=32)
     assert calls == [] and "train/awac_weight" not in model.logger.name_to_value
+
+
+@pytest.mark.parametrize("algo", [*ALGOS, SAC])
+def test_gradient_steps_zero_collects_without_training_as_in_sb3(algo):
+    """SB3's gradient_steps=0: the model collects transitions and makes no update."""
+    if algo is SAC:
+        model = SAC("MultiInputPolicy", PointMassTasks(), learning_starts=10, gradient_steps=0)
+    else:
+        model = make_model(algo, learning_starts=10, gradient_steps=0)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(60)
+    assert model.replay_buffer.size() == 60 and model._n_updates == 0
+    assert all(th.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))

@@ -75,15 +75,17 @@ def test_smoke_protocol_writes_every_report_file(smoke):
 @pytest.mark.parametrize("method", ["repmt_sac", "ctrl_sac"])
 def test_the_protocol_fine_tunes_with_the_yamls_recipe(smoke, method):
     """The frozen recipes of the shipped fine-tuning yamls: phi and mu of the fine-tuned model
-    are the pretrained ones, the heads and the actor learned, and the saved model has its own
-    actor step back (no AWAC temperature)."""
+    are the pretrained ones, the heads and the actor learned, and the saved model records the
+    recipe it was fine-tuned with."""
     from sb3_repmt.evaluation import load_model
 
     folder = run_dir(smoke, method, 0)
     (_, pretrained), (_, finetuned) = (
         load_model(folder / name) for name in ("pretrained.zip", "finetuned.zip")
     )
-    assert finetuned.representation_frozen and finetuned.awac_temperature is None
+    recipe = {"repmt_sac": ("frozen_awac", 0.1), "ctrl_sac": ("frozen_sac", None)}[method]
+    assert finetuned.representation_frozen
+    assert (finetuned.recipe, finetuned.awac_temperature) == recipe
     assert finetuned._n_updates > pretrained._n_updates
 
     def same(prefix):

@@ -5,12 +5,18 @@ After ``Model.load(path, env=new_env)`` the replay buffer is empty (it is not in
 would train on the first few transitions of the new tasks. :func:`fine_tune` restarts the step
 counter, gives the model a fresh buffer and a warm-up in which the pretrained policy acts, and
 applies a fine-tuning recipe (:mod:`sb3_repmt.common.recipes`): for the representation
-algorithms, whether phi and mu are frozen and how the actor learns.
+algorithms, whether phi and mu are frozen and how the actor learns
+(``RepresentationSAC.apply_recipe``).
+
+The warm-up is a ``learn()`` call of its own in SB3's collect-only mode (``gradient_steps=0``)
+with ``learning_starts=0``, so that SB3 takes the policy's actions instead of uniform ones; the
+training is a second ``learn()`` call that goes on from there. Both are plain SB3 calls on the
+model as it is: its class and its update rule are never swapped.
 """
 
 from __future__ import annotations
 
-from typing import Any, TypeVar
+from typing import TypeVar
 
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -22,24 +28,6 @@ from sb3_repmt.common.recipes import DEFAULT_RECIPE, Recipe, get_recipe
 from sb3_repmt.common.utils import check_int
 
 ModelT = TypeVar("ModelT", bound=OffPolicyAlgorithm)
-
-
-def _policy_warmup_class(algorithm: type[OffPolicyAlgorithm]) -> type[OffPolicyAlgorithm]:
-    """A subclass of ``algorithm`` whose policy acts during the warm-up.
-
-    SB3 draws uniform actions while ``num_timesteps < learning_starts``; this subclass passes
-    ``learning_starts=0`` to ``_sample_action`` instead, so the warm-up data come from the
-    pretrained (stochastic) policy and are relevant to it. :func:`fine_tune` swaps the model's
-    class for the duration of the run only, which keeps saves made meanwhile (by a checkpoint
-    callback) exactly as usual: SB3 saves the model's attributes, not its class.
-    """
-
-    class FineTuning(algorithm):  # type: ignore[valid-type, misc]
-        def _sample_action(self, learning_starts: int, *args: Any, **kwargs: Any) -> Any:
-            return super()._sample_action(0, *args, **kwargs)
-
-    FineTuning.__name__ = FineTuning.__qualname__ = algorithm.__name__
-    return FineTuning
 
 
 def reset_replay_buffer(model: OffPolicyAlgorithm) -> None:
@@ -81,20 +69,6 @@ def model_recipe(
     return chosen
 
 
-def _apply_recipe(model: Any, recipe: Recipe) -> float | None:
-    """Freeze (or unfreeze) the representation and set the actor's update as ``recipe`` says;
-    return the model's own ``awac_temperature`` (to restore), or None without one."""
-    if not hasattr(model, "freeze_representation"):
-        return None
-    if recipe.freeze:
-        model.freeze_representation()
-    elif model.representation_frozen:
-        model.unfreeze_representation()
-    saved = model.awac_temperature
-    model.awac_temperature = recipe.awac_temperature
-    return saved  # type: ignore[no-any-return]
-
-
 def fine_tune(
     model: ModelT,
     env: GymEnv | str | None,
@@ -106,13 +80,16 @@ def fine_tune(
     tb_log_name: str | None = None,
     progress_bar: bool = False,
 ) -> ModelT:
-    """Adapt ``model`` to new tasks for ``total_timesteps`` env steps, with fresh warm-up data.
+    """Adapt ``model`` in place to new tasks for ``total_timesteps`` env steps, with fresh
+    warm-up data.
 
     The step counter restarts at 0 and the replay buffer starts empty (so the updates see only
     transitions of the new tasks, and the number of envs may change); for the first
-    ``learning_starts`` steps the pretrained policy acts and nothing is updated; then training
-    goes on as in ``learn()``, as the recipe says. ``learning_starts`` and the actor's update
-    rule are restored afterwards; a frozen representation stays frozen.
+    ``learning_starts`` steps the pretrained policy acts and nothing is updated (rounded up to
+    whole rollouts when ``train_freq`` does not divide them); then training goes on as in
+    ``learn()``. ``learning_starts`` is restored afterwards. The recipe is applied to a
+    RepMT-SAC or CTRL-SAC model first and stays applied (``model.apply_recipe``: frozen or
+    trained phi and mu, the actor's step, ``model.recipe``).
 
     :param model: an SB3 off-policy model (RepMTSAC, CTRLSAC, SAC, TQC, CrossQ, ...)
     :param env: the environment of the new tasks (an instance or a registered id);
@@ -124,7 +101,8 @@ def fine_tune(
         ``"trained_sac"`` (everything trained by SAC's losses: the default of SB3's models).
         None: the model class's ``default_recipe``
     :param learning_starts: steps collected before the first update (None: the model's)
-    :param callback: callback(s) called at every step, as in ``learn()``
+    :param callback: callback(s) called at every step, as in ``learn()`` (of both calls: the
+        warm-up's and the training's)
     :param log_interval: episodes between two logs, as in ``learn()``
     :param tb_log_name: name of the TensorBoard run (None: ``"<Algorithm>_finetune"``)
     :param progress_bar: display a progress bar
@@ -140,28 +118,32 @@ def fine_tune(
     if env is not None:  # made and checked before the model changes at all
         vec_env = model._wrap_env(maybe_make_env(env, model.verbose), model.verbose)  # type: ignore[arg-type]
         check_for_correct_spaces(vec_env, model.observation_space, model.action_space)
-    saved_awac_temperature = _apply_recipe(model, chosen)
+    if hasattr(model, "apply_recipe"):
+        model.apply_recipe(chosen)
     if vec_env is not None:
         model.n_envs = vec_env.num_envs  # the new buffer may have another number of envs
         model.set_env(vec_env)
     reset_replay_buffer(model)
-    saved_learning_starts = model.learning_starts
-    if learning_starts is not None:
-        model.learning_starts = learning_starts
-    algorithm = type(model)
-    model.__class__ = _policy_warmup_class(algorithm)
+    saved_learning_starts, gradient_steps = model.learning_starts, model.gradient_steps
+    warmup = saved_learning_starts if learning_starts is None else learning_starts
+    name = tb_log_name or f"{type(model).__name__}_finetune"
+    learn = {"callback": callback, "log_interval": log_interval, "tb_log_name": name}
     try:
-        model.learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name or f"{algorithm.__name__}_finetune",
-            reset_num_timesteps=True,
-            progress_bar=progress_bar,
-        )
+        model.num_timesteps = 0
+        if warmup > 0:  # the pretrained policy collects, nothing learns
+            model.learning_starts, model.gradient_steps = 0, 0
+            model.learn(
+                min(warmup, total_timesteps), reset_num_timesteps=True, progress_bar=False, **learn
+            )
+            model.gradient_steps = gradient_steps
+        model.learning_starts = warmup
+        if model.num_timesteps < total_timesteps:
+            model.learn(
+                total_timesteps - model.num_timesteps,
+                reset_num_timesteps=warmup == 0,
+                progress_bar=progress_bar,
+                **learn,
+            )
         return model
     finally:
-        model.__class__ = algorithm
-        model.learning_starts = saved_learning_starts
-        if hasattr(model, "awac_temperature"):
-            model.awac_temperature = saved_awac_temperature  # type: ignore[attr-defined]
+        model.learning_starts, model.gradient_steps = saved_learning_starts, gradient_steps

@@ -22,7 +22,10 @@ during the warm-up, and the task heads w (or a plain SAC's critics) and the acto
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch as th
 
 #: Largest advantage weight of the AWAC actor loss (as in AWAC and IQL: keeps one lucky
 #: transition from dominating the batch).
@@ -54,6 +57,10 @@ class Recipe:
     def needs_representation(self) -> bool:
         """Whether only RepMT-SAC and CTRL-SAC models can use it."""
         return self.freeze or self.awac_temperature is not None
+
+    def to_json(self) -> dict[str, Any]:
+        """The recipe as plain JSON data (what a model file records)."""
+        return asdict(self)
 
 
 #: Every recipe by name (also ``sb3_repmt.RECIPES``): ``frozen_awac``, ``trained_awac``,
@@ -102,3 +109,10 @@ def get_recipe(name: str) -> Recipe:
         raise ValueError(
             f"unknown fine-tuning recipe {name!r}; accepted: {list(RECIPES)}"
         ) from None
+
+
+def awac_weights(advantage: th.Tensor, temperature: float) -> th.Tensor:
+    """AWAC's weights of the replay actions: ``exp(advantage / temperature)``, clipped at
+    :data:`AWAC_MAX_WEIGHT`, without gradient (the actor loss is ``-mean(weights * log pi)``)."""
+    with th.no_grad():
+        return th.exp(advantage / temperature).clamp(max=AWAC_MAX_WEIGHT)

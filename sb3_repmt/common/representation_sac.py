@@ -10,7 +10,6 @@ import io
 import os
 from collections import defaultdict
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -31,12 +30,6 @@ from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
 from sb3_repmt.common.buffers import DictNStepReplayBuffer
-from sb3_repmt.common.compat import (
-    drop_removed_attributes,
-    drop_removed_policy_options,
-    fill_legacy_policy_kwargs,
-    refuse_removed_policy_options,
-)
 from sb3_repmt.common.contrastive import contrastive_loss, feature_spread
 from sb3_repmt.common.finetune import fine_tune
 from sb3_repmt.common.policies import (
@@ -45,75 +38,35 @@ from sb3_repmt.common.policies import (
     RepresentationSACPolicy,
     check_observation_parts,
 )
-from sb3_repmt.common.recipes import AWAC_MAX_WEIGHT
-from sb3_repmt.common.utils import check_float, check_int, resolve_policy_and_env
+from sb3_repmt.common.recipes import Recipe, awac_weights, get_recipe
+from sb3_repmt.common.utils import (
+    check_float,
+    check_int,
+    model_path,
+    read_saved_data,
+    resolve_policy_and_env,
+)
 
 SelfRepresentationSAC = TypeVar("SelfRepresentationSAC", bound="RepresentationSAC")
 
 CONTRASTIVE_MEMBERS = ("all", "one")
 
-PARAMETERS_DOC = """
-    :param policy: the policy (an alias such as ``"{policy}"``, or a class). When ``env`` is not
-        given, an environment (a registered id or an instance) is accepted here instead and the
-        default policy is used: ``{algo}("MultiTaskQuad-v0")``. For the shipped settings of
-        MultiTaskQuad-v0 (the yaml's), use :meth:`from_hyperparams`.
-    :param env: the environment to learn from (if registered in Gym, can be str)
-    :param learning_rate: learning rate for Adam, the same for every network (actor, w, phi, mu,
-        the entropy coefficient); it can be a function of the current progress remaining (from 1
-        to 0)
-    :param buffer_size: size of the replay buffer
-    :param learning_starts: how many steps of the model to collect transitions for before learning
-        starts
-    :param batch_size: minibatch size of each gradient step; also the number B of candidates in the
-        contrastive loss (B - 1 negatives per positive)
-    :param tau: the soft update coefficient ("Polyak update", between 0 and 1) of the target critic
-        (phi and w)
-    :param gamma: the discount factor
-    :param train_freq: update the model every ``train_freq`` steps. Alternatively pass a tuple of
-        frequency and unit like ``(5, "step")`` or ``(2, "episode")``.
-    :param gradient_steps: how many gradient steps to do after each rollout (see ``train_freq``);
-        ``-1`` means as many gradient steps as steps done in the environment during the rollout
-    :param action_noise: the action noise type (None by default)
-    :param replay_buffer_class: replay buffer class to use (None: ``DictReplayBuffer`` for Dict
-        observations, ``ReplayBuffer`` otherwise)
-    :param replay_buffer_kwargs: keyword arguments to pass to the replay buffer on creation
-    :param optimize_memory_usage: enable a memory efficient variant of the replay buffer
-        (not available with Dict observations)
-    :param n_steps: n-step returns in the TD targets (SB3's n-step replay buffer; 1: one-step)
-    :param ent_coef: entropy regularization coefficient alpha; ``"auto"`` learns it
-        (``"auto_0.1"`` starts it at 0.1)
-    :param target_update_interval: update the target network every ``target_update_interval``
-        gradient steps
-    :param target_entropy: target entropy when learning ``ent_coef`` (``"auto"``: -dim(A))
-    :param use_sde: whether to use generalized State Dependent Exploration (gSDE)
-    :param sde_sample_freq: sample a new noise matrix every n steps when using gSDE
-        (-1: only at the beginning of the rollout)
-    :param use_sde_at_warmup: whether to use gSDE instead of uniform sampling during the warm up
-        phase (before learning starts)
-    :param stats_window_size: window size for the rollout logging (number of episodes averaged)
-    :param tensorboard_log: the log location for tensorboard (if None, no logging)
-    :param policy_kwargs: additional arguments of the policy on creation, e.g. ``net_arch``,
-        ``feature_dim``, ``state_keys``{task_keys_doc}; see :class:`{policy}`
-    :param verbose: verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
-    :param seed: seed for the pseudo random generators
-    :param device: device (cpu, cuda, ...) on which the code should be run; ``"auto"`` uses the GPU
-        if possible
-    :param feature_coef: weight of the contrastive feature loss in phi's loss
-        ``td_loss + feature_coef * feature_loss`` (mu's gradient is scaled by it too)
-    :param feature_steps: contrastive updates of (phi, mu) per gradient step, on the same batch;
-        the last one shares phi's forward pass with the TD loss, the others come before it.
-        0 turns the feature loss off (phi then learns from the TD loss alone)
-    :param contrastive_members: with one phi per critic (``independent_phi``), which phis the
-        contrastive loss fits at each gradient step: ``"one"`` (one phi per step, in turn; the
-        same expected gradient per phi as ``"all"``, at 1/n of the cost of the B x B logits) or
-        ``"all"`` (the mean of every phi's loss, every step); no effect with a shared phi
-    :param _init_setup_model: whether or not to build the network at the creation of the instance
-"""
-
-
-# Attributes added after model files were first saved, with the behaviour those files were
-# trained with (load() applies it when the file does not hold the attribute).
-LEGACY_DEFAULTS: dict[str, Any] = {"contrastive_members": "all"}
+# Attributes only sb3-repmt 0.1 saved: a file holding one is a 0.1 file, which this version does
+# not load (the last commit that does is LAST_0_1_COMMIT).
+_ATTRIBUTES_OF_0_1 = (
+    "td_updates_phi",
+    "contrastive_temperature",
+    "temperature",
+    "q_target_bounds",
+    "max_grad_norm",
+    "policy_delay",
+    "feature_interval",
+    "actor_learning_rate",
+    "actor_loss",
+    "_trainable_phi_layers",
+    "_reward_bounds",
+)
+LAST_0_1_COMMIT = "a271630"
 # Set by load() for _setup_model: the model's attributes come from a file (not a constructor).
 _FROM_FILE = "_setting_up_from_file"
 
@@ -162,8 +115,10 @@ def _check_ent_coef(ent_coef: Any) -> str | float:
     return check_float("ent_coef", ent_coef, 0.0)
 
 
-# The checks of the constructor's numeric hyperparameters (RepresentationSAC's own and SAC's
-# that SB3 does not check), by name; each returns the value to use.
+# The checks of the constructor's hyperparameters (RepresentationSAC's own and SAC's, which SB3
+# does not check), by name, in one table beside the constructor: each returns the value to use
+# or raises a ValueError naming the parameter, the value and what is accepted. The constructor
+# and load() (for the keyword arguments that replace saved attributes) run it.
 _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
     "learning_rate": lambda v: v if callable(v) else check_float("learning_rate", v, 0.0),
     "buffer_size": lambda v: check_int("buffer_size", v, 1),
@@ -172,7 +127,7 @@ _HYPERPARAMETER_CHECKS: dict[str, Callable[[Any], Any]] = {
     "tau": lambda v: check_float("tau", v, 0.0, 1.0),
     "gamma": lambda v: check_float("gamma", v, 0.0, 1.0),
     "train_freq": _check_train_freq,
-    "gradient_steps": lambda v: check_int("gradient_steps", v, 1, also=(-1,)),
+    "gradient_steps": lambda v: check_int("gradient_steps", v, 0, also=(-1,)),
     "n_steps": lambda v: check_int("n_steps", v, 1),
     "ent_coef": _check_ent_coef,
     "target_update_interval": lambda v: check_int("target_update_interval", v, 1),
@@ -215,12 +170,24 @@ class RepresentationSAC(SAC):
     ``Q_i = <phi_i(s, a), w_i> + b_i``, with phi learned by the contrastive loss against mu(s')
     and by the TD loss. Base class of :class:`~sb3_repmt.RepMTSAC` and
     :class:`~sb3_repmt.CTRLSAC`, whose docstrings list the constructor arguments; use those.
+
+    Two attributes say how :meth:`train` updates the model; a fine-tuning recipe sets them
+    (:meth:`apply_recipe`, :meth:`fine_tune`) and they stay as set, saved with the model:
+
+    - ``representation_frozen`` (read-only; :meth:`freeze_representation`): phi and mu learn
+      nothing, phi's target stays equal to phi;
+    - ``awac_temperature``: None, SAC's actor step; a number, the AWAC actor step at that
+      temperature (the actor never climbs dQ/da off the replay data).
+
+    ``recipe`` names the last fine-tuning recipe applied (a key of
+    :data:`~sb3_repmt.common.recipes.RECIPES`), None before any. All three are plain values in
+    the saved file's JSON.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
     default_policy: ClassVar[str]
     # policy_kwargs that files saved without them were built with: the policy's defaults of
-    # the versions that did not write the resolved keys into the file (load() fills them in).
+    # sb3-repmt 1.0.0, which did not write the resolved keys into the file (load() fills them in).
     legacy_policy_kwargs: ClassVar[dict[str, Any]] = {}
     # The fine-tuning recipe (sb3_repmt.common.recipes) that fine_tune() uses unless told.
     default_recipe: ClassVar[str] = "frozen_sac"
@@ -281,13 +248,14 @@ class RepresentationSAC(SAC):
             check_observation_parts(name, env.observation_space)
         given = locals()
         hp = check_hyperparameters({k: given[k] for k in CHECKED_HYPERPARAMETERS})
-        refuse_removed_policy_options(policy_kwargs, name)
         # Set before SAC.__init__, which calls _setup_model().
         self.feature_coef = hp.pop("feature_coef")
         self.feature_steps = hp.pop("feature_steps")
         self.contrastive_members = hp.pop("contrastive_members")
-        # None: SAC's actor step; a temperature: the AWAC step of a fine-tuning recipe.
+        # How train() updates the actor (None: SAC's step; a temperature: AWAC's), and the last
+        # fine-tuning recipe applied: see the class docstring and apply_recipe().
         self.awac_temperature: float | None = None
+        self.recipe: str | None = None
         self._representation_frozen = False
         super().__init__(
             policy,  # type: ignore[arg-type]
@@ -326,9 +294,15 @@ class RepresentationSAC(SAC):
         :param overrides: constructor arguments that replace the yaml's (``device``,
             ``verbose``, ``tensorboard_log``, ...), and ``n_envs``
         """
-        from sb3_repmt.zoo import make_model
+        from stable_baselines3.common.env_util import make_vec_env
 
-        return make_model(cls.algo_name, env_id, seed=seed, **overrides)  # type: ignore[return-value]
+        from sb3_repmt.hyperparams import entry_settings
+
+        settings = entry_settings(cls.algo_name, cls, env_id)
+        n_envs = overrides.pop("n_envs", None) or settings["n_envs"]
+        env = make_vec_env(env_id, n_envs=n_envs, seed=seed, env_kwargs=settings["env_kwargs"])
+        kwargs = {**settings["model_kwargs"], **overrides}
+        return cls(settings["policy"], env, seed=seed, **kwargs)
 
     @classmethod
     def load(  # type: ignore[override]
@@ -346,21 +320,22 @@ class RepresentationSAC(SAC):
 
         Before anything is unpickled, the algorithm recorded in the file's metadata is checked:
         a file of another algorithm (CTRL-SAC, RepMT-SAC, SB3's SAC) raises ``ValueError``
-        naming the class to load it with. Keyword arguments ``kwargs`` replace saved
-        attributes, as in SB3; the checked hyperparameters among them are validated as by the
-        constructor. A file saved by sb3-repmt 0.1 loads when the options 1.0 removed hold their
-        0.1 defaults, and raises a one-line ``ValueError`` naming the option otherwise
-        (:mod:`sb3_repmt.common.compat`). A RepMT-SAC file saved by 0.1 or 1.0.0, whose
-        ``policy_kwargs`` hold no observation keys when its user gave none, loads with the keys
-        those versions defaulted to, ``state_keys=("state", "reference")`` and
+        naming the class to load it with, and so does a file of sb3-repmt 0.1 (naming the commit
+        that loads it). Keyword arguments ``kwargs`` replace saved attributes, as in SB3; the
+        checked hyperparameters among them are validated as by the constructor. A RepMT-SAC file
+        saved by 1.0.0, whose ``policy_kwargs`` hold no observation keys when its user gave none,
+        loads with the keys 1.0.0 defaulted to, ``state_keys=("state", "reference")`` and
         ``task_keys=("task",)``; later versions write the resolved keys into every file.
+
+        Loading unpickles the file's non-JSON attributes (SB3's format, cloudpickle), as SB3's
+        ``load`` does: only load files you trust.
         """
-        saved = cls._check_saved_algorithm(path)
+        cls._check_saved_algorithm(path)
         kwargs.update(
             check_hyperparameters({k: v for k, v in kwargs.items() if k in CHECKED_HYPERPARAMETERS})
         )
         kwargs[_FROM_FILE] = True  # read (and removed) by _setup_model
-        model = super().load(
+        return super().load(
             path,
             env=env,
             device=device,
@@ -369,55 +344,48 @@ class RepresentationSAC(SAC):
             force_reset=force_reset,
             **kwargs,
         )
-        # Files saved before an attribute existed trained with its old behaviour, not today's
-        # default.
-        for name, value in LEGACY_DEFAULTS.items():
-            if saved is not None and name not in saved and name not in kwargs:
-                setattr(model, name, value)
-        return model
 
     @classmethod
-    def _check_saved_algorithm(cls, path: Any) -> set[str] | None:
-        """Raise ``ValueError`` if the model file at ``path`` holds another of the package's
-        algorithms (read from the zip's metadata, nothing unpickled); return the names of the
-        attributes it saved (None for a file-like object or a file SB3 will refuse).
+    def _check_saved_algorithm(cls, path: Any) -> None:
+        """Raise ``ValueError`` if the model file at ``path`` holds another algorithm of this
+        package or SB3's SAC, or was saved by sb3-repmt 0.1 (read from the zip's metadata,
+        nothing unpickled).
 
         Only paths that resolve to a file are checked (as SB3, with ``.zip`` added when
-        missing); files that hold none of the package's algorithms (a custom policy class, or
-        not a model at all) are left to SB3's ``load``.
+        missing); files that hold none of these algorithms (a custom policy class, or not a model
+        at all) are left to SB3's ``load``.
         """
         if not isinstance(path, str | os.PathLike):
-            return None
-        file = next((p for p in (Path(path), Path(f"{os.fspath(path)}.zip")) if p.is_file()), None)
-        if file is None:
-            return None
-        from sb3_repmt.algorithms import ALGORITHMS, detect_algorithm, read_saved_data
-
+            return
+        file = model_path(path)
         try:
-            saved = set(read_saved_data(file))
-            found = detect_algorithm(file)
-        except ValueError:
-            return None
-        if found == cls.algo_name or found not in ALGORITHMS:
-            return saved
-        target = ALGORITHMS[found].algorithm_class()
-        where = f"{target.__module__.split('.')[0]}.{target.__name__}"
-        raise ValueError(
-            f"{str(file)!r} holds a {found} model; load it with {where}.load "
-            f"(or sb3_repmt.load_model), not {cls.__name__}.load"
-        )
+            saved = read_saved_data(file)
+            module = saved["policy_class"]["__module__"]
+        except (FileNotFoundError, ValueError, KeyError, TypeError):
+            return
+        if any(name in saved for name in _ATTRIBUTES_OF_0_1):
+            raise ValueError(
+                f"{str(file)!r} was saved by sb3-repmt 0.1, which this version does not load; "
+                f"the version that does: git checkout {LAST_0_1_COMMIT}"
+            )
+        if module in _policy_modules(cls):
+            return
+        # The algorithms a file may hold by mistake: the subclasses of this base, and SAC.
+        known = [(sub.algo_name, sub) for sub in _algorithm_subclasses()] + [("sac", SAC)]
+        for name, target in known:
+            if module in _policy_modules(target):
+                where = f"{target.__module__.split('.')[0]}.{target.__name__}"
+                raise ValueError(
+                    f"{str(file)!r} holds a {name} model; load it with {where}.load "
+                    f"(or sb3_repmt.load_model), not {cls.__name__}.load"
+                )
 
     def _setup_model(self) -> None:
-        # After load(), a file of sb3-repmt 0.1 may hold options that 1.0 removed, and a file of
-        # 0.1 or 1.0.0 may lack the observation keys, which the policy's defaults then gave.
-        where = type(self).__name__
-        from_file = bool(self.__dict__.pop(_FROM_FILE, False))
-        drop_removed_attributes(self.__dict__, where)
-        self.policy_kwargs = drop_removed_policy_options(self.policy_kwargs, where)
-        if from_file:
-            self.policy_kwargs = fill_legacy_policy_kwargs(
-                self.policy_kwargs, self.legacy_policy_kwargs
-            )
+        # After load(), a file of 1.0.0 may lack the observation keys, which its policy's
+        # defaults then gave, and the recipe, which 1.0.0 did not record.
+        if self.__dict__.pop(_FROM_FILE, False):
+            self.policy_kwargs = {**self.legacy_policy_kwargs, **self.policy_kwargs}
+            self.__dict__.setdefault("recipe", None)
         n_steps = self.n_steps
         dict_space = isinstance(self.observation_space, spaces.Dict)
         if n_steps > 1 and dict_space and self.replay_buffer_class in (None, DictNStepReplayBuffer):
@@ -466,41 +434,56 @@ class RepresentationSAC(SAC):
         """Do ``gradient_steps`` gradient steps (SB3 calls this from ``learn()``).
 
         Each step samples one batch of ``batch_size`` transitions, which feeds every loss of
-        the step, in this order: the contrastive feature loss of phi and mu (``feature_steps``
-        updates; none while the representation is frozen), the TD loss of the critics (phi and
-        w, in one backward pass with the feature loss), the actor loss (SAC's, or AWAC's during
-        an AWAC fine-tuning), the entropy-coefficient loss, then the Polyak update of the
-        target critic. The mean of each loss over the steps is logged under ``train/``.
+        the step, in this order: 1. the contrastive feature loss of phi and mu
+        (``feature_steps`` updates; none while the representation is frozen), 2. the TD loss of
+        the critics (phi and w, in one backward pass with the feature loss), 3. the actor loss
+        (SAC's, or AWAC's when ``awac_temperature`` is set), 4. the entropy-coefficient loss,
+        5. the Polyak update of the target critic. The mean of each loss over the steps is
+        logged under ``train/``.
         """
-        # Once the contrastive loss is well fit, the off-diagonal softmax terms of its gradient
-        # underflow to subnormal floats, which made CPU backward passes 2-3x slower in training
-        # on MultiTaskQuad. Flushing them to zero (a process-wide CPU setting) costs nothing in
-        # accuracy here; it has no effect on CUDA.
+        # A well-fit contrastive loss underflows to subnormal floats, 2-3x slower on CPUs: flush
+        # them to zero (a process-wide CPU setting, no loss of accuracy here; none on CUDA).
         th.set_flush_denormal(True)
         self.policy.set_training_mode(True)
         optimizers = [self.actor.optimizer, self.critic.optimizer, self.representation_optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers.append(self.ent_coef_optimizer)
         self._update_learning_rate(optimizers)
-        learn_features = self.feature_steps > 0 and not self._representation_frozen
-        target_update = self._target_update_parameters()
+        frozen = self._representation_frozen
+        learn_features = self.feature_steps > 0 and not frozen
+        awac = self.awac_temperature is not None
+        n_phi = self.critic.n_phi
+        online, target = self.critic, self.critic_target  # the target follows phi and w,
+        if frozen:  # or w alone while phi is frozen
+            online, target = self.critic.w_heads, self.critic_target.w_heads
+        online_params, target_params = list(online.parameters()), list(target.parameters())
+        phi_params = list(self.critic.phi_net.parameters())
         logs: dict[str, list[float]] = defaultdict(list)
 
         for gradient_step in range(gradient_steps):
-            # One batch feeds every loss of this gradient step.
             batch = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             obs, actions, next_obs = batch.observations, batch.actions, batch.next_observations
             discounts = batch.discounts if batch.discounts is not None else self.gamma
             if self.use_sde:
                 self.actor.reset_noise()
-            ent_coef = self._ent_coef()
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef = th.exp(self.log_ent_coef.detach())  # this step's alpha
+            else:
+                ent_coef = self.ent_coef_tensor
 
-            # 1. Contrastive feature loss: P(s'|s,a) ~ <phi(s,a), mu(s')> over the batch (of
-            # every phi, or of one phi per step in turn: contrastive_members).
-            member = self._contrastive_member(self._n_updates + gradient_step)
+            # 1. Contrastive feature loss: P(s'|s,a) ~ <phi(s,a), mu(s')> over the batch, of
+            # every phi or of one phi per step in turn (contrastive_members).
+            one_member = self.contrastive_members == "one" and n_phi > 1
+            member = (self._n_updates + gradient_step) % n_phi if one_member else None
             if learn_features:
-                for _ in range(self.feature_steps - 1):
-                    self._feature_step(obs, actions, next_obs, member)
+                for _ in range(self.feature_steps - 1):  # contrastive-only updates first
+                    phi = self.critic.phi(obs, actions)
+                    extra_loss, _ = contrastive_loss(
+                        phi if member is None else phi[member], self.mu(next_obs)
+                    )
+                    self.representation_optimizer.zero_grad()
+                    (self.feature_coef * extra_loss).backward()
+                    self.representation_optimizer.step()
             phi = self.critic.phi(obs, actions)
             feature_loss = th.zeros((), device=self.device)
             if learn_features:
@@ -522,137 +505,71 @@ class RepresentationSAC(SAC):
                 q_target = batch.rewards + (1 - batch.dones) * discounts * next_q
                 logs["q_target_max"].append(q_target.max().item())
             q = self.critic.q_values(phi, self.critic.w(obs))
-            td_loss = 0.5 * sum(F.mse_loss(q_i, q_target) for q_i in q)
-            assert isinstance(td_loss, th.Tensor)
+            td_loss: th.Tensor = 0.5 * sum(F.mse_loss(q_i, q_target) for q_i in q)  # type: ignore[assignment]
             logs["critic_loss"].append(td_loss.item())
-
             # phi is learned jointly by both losses: one backward pass, then both optimizers step.
             # Frozen, phi and mu have no gradient and the representation optimizer does not step.
             self.critic.optimizer.zero_grad()
             self.representation_optimizer.zero_grad()
             (td_loss + self.feature_coef * feature_loss).backward()
             self.critic.optimizer.step()
-            if not self._representation_frozen:
+            if not frozen:
                 self.representation_optimizer.step()
 
-            # 3. Actor loss, then 4. entropy-coefficient loss.
-            log_prob = self._actor_step(obs, actions, q_target, ent_coef, logs)
-            self._entropy_step(log_prob, ent_coef, logs)
+            # 3. Actor loss. SAC: alpha * log pi(a|s, tau) - min_i Q_i(s, a; tau), a ~ pi
+            # reparametrised, the gradient flowing into the action's path through phi but not
+            # into phi's weights. AWAC: the log-likelihood of the replay actions weighted by
+            # exp((q_target - min_i Q_i(s, a_pi)) / temperature).
+            actions_pi, log_prob = self.actor.action_log_prob(obs)
+            log_prob = log_prob.reshape(-1, 1)
+            distribution = getattr(self.actor.action_dist, "distribution", None)
+            if distribution is not None:  # the std of the Gaussian before the tanh squashing
+                logs["policy_std"].append(distribution.stddev.mean().item())
+            with th.no_grad():
+                w_pi = self.critic.w(obs)  # w(tau) does not depend on the action
+            phi_trainable = [param.requires_grad for param in phi_params]
+            for param in phi_params:
+                param.requires_grad_(False)
+            with th.set_grad_enabled(not awac):
+                q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
+                min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
+            if awac:
+                advantage = q_target - min_q_pi
+                weights = awac_weights(advantage, self.awac_temperature)  # type: ignore[arg-type]
+                mean_actions, log_std, kwargs = self.actor.get_action_dist_params(obs)
+                data = self.actor.action_dist.proba_distribution(mean_actions, log_std, **kwargs)
+                actor_loss = -(weights * data.log_prob(actions).reshape(-1, 1)).mean()
+                logs["awac_weight"].append(weights.mean().item())
+                logs["advantage"].append(advantage.mean().item())
+            else:
+                actor_loss = (ent_coef * log_prob - min_q_pi).mean()
+            logs["q_pi"].append(min_q_pi.mean().item())
+            logs["actor_loss"].append(actor_loss.item())
+            self.actor.optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor.optimizer.step()
+            for param, trainable in zip(phi_params, phi_trainable, strict=True):
+                param.requires_grad_(trainable)
+
+            # 4. Entropy coefficient (alpha above was this step's value, as in SAC).
+            logs["ent_coef"].append(ent_coef.item())
+            if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                ent_coef_loss = -(
+                    self.log_ent_coef * (log_prob.detach() + self.target_entropy)
+                ).mean()
+                logs["ent_coef_loss"].append(ent_coef_loss.item())
+                self.ent_coef_optimizer.zero_grad()
+                ent_coef_loss.backward()
+                self.ent_coef_optimizer.step()
 
             # 5. Target critic: Polyak average of phi and w (of w alone while phi is frozen).
             if gradient_step % self.target_update_interval == 0:
-                polyak_update(*target_update, self.tau)
+                polyak_update(online_params, target_params, self.tau)
 
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         for key, values in logs.items():
             self.logger.record(f"train/{key}", np.mean(values))
-
-    def _ent_coef(self) -> th.Tensor:
-        """This gradient step's entropy coefficient alpha (without gradient)."""
-        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-            return th.exp(self.log_ent_coef.detach())
-        return self.ent_coef_tensor
-
-    def _actor_step(
-        self,
-        obs: Any,
-        actions: th.Tensor,
-        q_target: th.Tensor,
-        ent_coef: th.Tensor,
-        logs: dict[str, list[float]],
-    ) -> th.Tensor:
-        """The actor's step on this gradient step's batch; returns log pi of its samples.
-
-        SAC: ``alpha * log pi(a|s, tau) - min_i Q_i(s, a; tau)``, a ~ pi reparametrised, the
-        gradient flowing into the action's path through phi but not into phi's weights. AWAC
-        (``awac_temperature`` set by a fine-tuning recipe): the log-likelihood of the replay
-        actions weighted by ``exp((q_target - min_i Q_i(s, a_pi)) / temperature)``, so the actor
-        never climbs dQ/da off the data.
-        """
-        actions_pi, log_prob = self.actor.action_log_prob(obs)
-        log_prob = log_prob.reshape(-1, 1)
-        # The policy's spread (std of the Gaussian before the tanh squashing), free to read here.
-        distribution = getattr(self.actor.action_dist, "distribution", None)
-        if distribution is not None:
-            logs["policy_std"].append(distribution.stddev.mean().item())
-        with th.no_grad():
-            w_pi = self.critic.w(obs)  # w(tau) does not depend on the action
-        phi_parameters = list(self.critic.phi_net.parameters())
-        phi_trainable = [param.requires_grad for param in phi_parameters]
-        for param in phi_parameters:
-            param.requires_grad_(False)
-        awac = self.awac_temperature is not None
-        with th.set_grad_enabled(not awac):
-            q_pi = th.cat(self.critic.q_values(self.critic.phi(obs, actions_pi), w_pi), dim=1)
-            min_q_pi, _ = th.min(q_pi, dim=1, keepdim=True)
-        if awac:
-            actor_loss = self._awac_loss(obs, actions, q_target - min_q_pi, logs)
-        else:
-            actor_loss = (ent_coef * log_prob - min_q_pi).mean()
-        logs["q_pi"].append(min_q_pi.mean().item())
-        logs["actor_loss"].append(actor_loss.item())
-        self.actor.optimizer.zero_grad()
-        actor_loss.backward()
-        self.actor.optimizer.step()
-        for param, trainable in zip(phi_parameters, phi_trainable, strict=True):
-            param.requires_grad_(trainable)
-        return log_prob
-
-    def _awac_loss(
-        self, obs: Any, actions: th.Tensor, advantage: th.Tensor, logs: dict[str, list[float]]
-    ) -> th.Tensor:
-        """Advantage-weighted regression on the replay actions (weights clipped at
-        ``AWAC_MAX_WEIGHT``)."""
-        assert self.awac_temperature is not None
-        with th.no_grad():
-            weights = th.exp(advantage / self.awac_temperature).clamp(max=AWAC_MAX_WEIGHT)
-        mean_actions, log_std, kwargs = self.actor.get_action_dist_params(obs)
-        distribution = self.actor.action_dist.proba_distribution(mean_actions, log_std, **kwargs)
-        data_log_prob = distribution.log_prob(actions).reshape(-1, 1)
-        logs["awac_weight"].append(weights.mean().item())
-        logs["advantage"].append(advantage.mean().item())
-        return -(weights * data_log_prob).mean()
-
-    def _entropy_step(
-        self, log_prob: th.Tensor, ent_coef: th.Tensor, logs: dict[str, list[float]]
-    ) -> None:
-        """The entropy coefficient's step (alpha above is this step's value, as in SAC)."""
-        logs["ent_coef"].append(ent_coef.item())
-        if self.ent_coef_optimizer is None or self.log_ent_coef is None:
-            return
-        assert isinstance(self.target_entropy, float)
-        ent_coef_loss = -(self.log_ent_coef * (log_prob.detach() + self.target_entropy)).mean()
-        logs["ent_coef_loss"].append(ent_coef_loss.item())
-        self.ent_coef_optimizer.zero_grad()
-        ent_coef_loss.backward()
-        self.ent_coef_optimizer.step()
-
-    def _contrastive_member(self, update: int) -> int | None:
-        """The phi the contrastive loss fits at gradient update ``update`` (None: every phi)."""
-        n_phi = self.critic.n_phi
-        if self.contrastive_members == "all" or n_phi == 1:
-            return None
-        return update % n_phi
-
-    def _feature_step(
-        self, obs: Any, actions: th.Tensor, next_obs: Any, member: int | None = None
-    ) -> None:
-        """A contrastive-only update of phi and mu (the extra steps when ``feature_steps > 1``)."""
-        phi = self.critic.phi(obs, actions)
-        feature_loss, _ = contrastive_loss(
-            phi if member is None else phi[member], self.mu(next_obs)
-        )
-        self.representation_optimizer.zero_grad()
-        (self.feature_coef * feature_loss).backward()
-        self.representation_optimizer.step()
-
-    def _target_update_parameters(self) -> tuple[list[th.Tensor], list[th.Tensor]]:
-        if self._representation_frozen:
-            return list(self.critic.w_heads.parameters()), list(
-                self.critic_target.w_heads.parameters()
-            )
-        return list(self.critic.parameters()), list(self.critic_target.parameters())
 
     # ----------------------------------------------------------------------------------------
     # Algorithm 2: frozen representation, fine-tuning
@@ -670,6 +587,12 @@ class RepresentationSAC(SAC):
         No loss updates phi or mu any more, the feature loss is switched off, and phi's target copy
         is set equal to phi and left there; the heads w, their targets, the actor and the entropy
         coefficient keep training. The flag is saved with the model and re-applied by ``load()``.
+
+        Freezing alone keeps the actor's update as it is (SAC's step unless a recipe set AWAC's):
+        ``freeze_representation()`` then ``learn()`` is SAC's actor step on frozen features,
+        which the published results show collapsing on new tasks. To fine-tune as the shipped
+        recipe does, use :meth:`fine_tune` (fresh replay buffer, warm-up by the pretrained
+        policy), or ``apply_recipe("frozen_awac")`` before a loop of your own.
         """
         self._representation_frozen = True
         self._apply_representation_freeze()
@@ -686,6 +609,27 @@ class RepresentationSAC(SAC):
         if frozen:
             self.critic_target.phi_net.load_state_dict(self.critic.phi_net.state_dict())
 
+    def apply_recipe(self, recipe: str | Recipe) -> Recipe:
+        """
+        Set what a fine-tuning recipe changes in the updates, and leave it set: the
+        representation frozen or not (:meth:`freeze_representation`), the actor's step
+        (``awac_temperature``: None for SAC's, the recipe's temperature for AWAC's), and
+        ``recipe`` (its name). Everything :meth:`train` does next follows them, in
+        :meth:`fine_tune` or in a loop of your own (``learn()``); they are saved with the model.
+
+        :param recipe: a name of :data:`sb3_repmt.common.recipes.RECIPES` or a ``Recipe``
+        :return: the recipe applied
+        :raises ValueError: for an unknown name
+        """
+        chosen = recipe if isinstance(recipe, Recipe) else get_recipe(recipe)
+        if chosen.freeze:
+            self.freeze_representation()
+        elif self._representation_frozen:
+            self.unfreeze_representation()
+        self.awac_temperature = chosen.awac_temperature
+        self.recipe = chosen.name
+        return chosen
+
     def fine_tune(
         self: SelfRepresentationSAC,
         env: GymEnv | str | None,
@@ -694,14 +638,18 @@ class RepresentationSAC(SAC):
         **kwargs: Any,
     ) -> SelfRepresentationSAC:
         """
-        Adapt the model to new tasks for ``total_timesteps`` env steps, warm-up included, with
-        a fresh replay buffer: :func:`sb3_repmt.fine_tune`, which documents the keyword
-        arguments (``learning_starts``, ``callback``, ``progress_bar``, ...).
+        Adapt the model in place to new tasks for ``total_timesteps`` env steps, warm-up
+        included, with a fresh replay buffer: :func:`sb3_repmt.fine_tune`, which documents the
+        keyword arguments (``learning_starts``, ``callback``, ``progress_bar``, ...).
+
+        The recipe is applied first (:meth:`apply_recipe`) and stays applied afterwards: after a
+        ``frozen_*`` recipe phi and mu stay frozen, after a ``trained_*`` one they are trainable
+        (a frozen model is unfrozen), and ``awac_temperature`` keeps the recipe's actor step.
 
         :param recipe: the fine-tuning recipe (:data:`sb3_repmt.common.recipes.RECIPES`); None:
             the class's ``default_recipe`` (RepMT-SAC: ``"frozen_awac"``, phi and mu frozen and
             the AWAC actor step; CTRL-SAC: ``"frozen_sac"``)
-        :return: the fine-tuned model
+        :return: the fine-tuned model (this one)
         """
         return fine_tune(self, env, total_timesteps, recipe, **kwargs)
 
@@ -715,3 +663,19 @@ class RepresentationSAC(SAC):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, saved_pytorch_variables = super()._get_torch_save_params()
         return [*state_dicts, "policy.representation_optimizer"], saved_pytorch_variables
+
+
+def _policy_modules(algorithm: type[Any]) -> set[str]:
+    """The modules of an algorithm class's policies (what its model files record)."""
+    return {policy.__module__ for policy in algorithm.policy_aliases.values()}
+
+
+def _algorithm_subclasses() -> list[type[RepresentationSAC]]:
+    """The algorithms built on :class:`RepresentationSAC` (RepMTSAC, CTRLSAC, ...), once each."""
+    found, pending = [], list(RepresentationSAC.__subclasses__())
+    while pending:
+        sub = pending.pop(0)
+        if sub not in found and getattr(sub, "algo_name", None):
+            found.append(sub)
+        pending.extend(sub.__subclasses__())
+    return found

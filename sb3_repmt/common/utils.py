@@ -1,8 +1,11 @@
 """Helpers shared by the algorithms."""
 
+import json
 import math
 import numbers
+import zipfile
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -170,4 +173,37 @@ def json_safe(data: Any) -> Any:
         return {key: json_safe(value) for key, value in data.items()}
     if isinstance(data, list | tuple):
         return [json_safe(value) for value in data]
+    return data
+
+
+# ----------------------------------------------------------------------------------------------
+# Model files: what a saved zip holds, read without unpickling anything.
+# ----------------------------------------------------------------------------------------------
+
+
+def model_path(path: str | Path) -> Path:
+    """The file SB3's ``load`` would open: ``path``, or ``path.zip`` when only that exists."""
+    path = Path(path)
+    if not path.is_file() and path.with_name(path.name + ".zip").is_file():
+        return path.with_name(path.name + ".zip")
+    return path
+
+
+def read_saved_data(path: str | Path) -> dict[str, Any]:
+    """The ``data`` entry of an SB3 model zip (its saved attributes, as JSON; nothing is
+    unpickled). ``path`` may omit ``.zip``, as for SB3's ``load``.
+
+    :raises FileNotFoundError: if there is no such file.
+    :raises ValueError: if the file is not an SB3 model file.
+    """
+    path = model_path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"model file {str(path)!r} does not exist")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            data = json.loads(archive.read("data"))
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError) as error:
+        raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model file ({error})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{str(path)!r} is not a Stable-Baselines3 model file (no attributes)")
     return data
