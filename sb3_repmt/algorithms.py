@@ -183,23 +183,39 @@ def detect_algorithm(path: str | Path) -> str:
 
 
 def load_model(
-    path: str | Path, expected_algo: str | None = None, **load_kwargs: Any
+    path: str | Path, expected_algo: str | None = None, trusted: bool = False, **load_kwargs: Any
 ) -> tuple[str, BaseAlgorithm]:
-    """Load a model file with the class of the algorithm that saved it.
+    """Load a model file with the class of the algorithm that saved it, without unpickling
+    anything unless ``trusted``.
 
-    The file is unpickled (SB3 model zips hold cloudpickled objects): load only files you trust.
+    SB3's model files hold cloudpickled attributes, and unpickling runs code from the file. By
+    default every pickled attribute is rebuilt from the file's plain fields, the algorithm class
+    and the env instead (:mod:`sb3_repmt.safe_load`, which lists them and the run-time caches
+    that start empty); a file with an attribute that cannot be rebuilt so is refused in one line
+    naming it. The files this package writes load this way with the same parameters,
+    predictions and hyperparameters as SB3's own ``load``.
 
     :param path: the model zip.
     :param expected_algo: if given, raise ``ValueError`` unless the file holds this algorithm.
-    :param load_kwargs: passed to ``load`` (``env``, ``device``, ...).
+    :param trusted: load with SB3's unpickling (only for files you trust).
+    :param load_kwargs: passed to ``load`` (``env``, ``device``, ``custom_objects``, ...).
     :return: the algorithm name and the model.
-    :raises ValueError: if the file is not a model of a registered algorithm, or is corrupt.
+    :raises ValueError: if the file is not a model of a registered algorithm, is corrupt, or
+        (not ``trusted``) holds an attribute that cannot be loaded without unpickling.
     """
     algo = detect_algorithm(path)
     if expected_algo is not None and algo != expected_algo:
         raise ValueError(f"{str(path)!r} holds a {algo} model, not a {expected_algo} model")
+    algorithm = get(algo).algorithm_class()
+    file = _model_path(path)
+    if not trusted:
+        from sb3_repmt.safe_load import safe_custom_objects
+
+        env = load_kwargs.get("env")
+        rebuilt = safe_custom_objects(file, algorithm, env=env)
+        load_kwargs["custom_objects"] = {**rebuilt, **(load_kwargs.get("custom_objects") or {})}
     try:
-        model = get(algo).algorithm_class().load(_model_path(path), **load_kwargs)
+        model = algorithm.load(file, **load_kwargs)
     except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError, OSError) as error:
         raise ValueError(
             f"{str(path)!r} could not be loaded as a {algo} model ({type(error).__name__}: "
