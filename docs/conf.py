@@ -28,6 +28,10 @@ extensions = [
     "sphinx.ext.autodoc",
     "sphinx_autodoc_typehints",
     "sphinxarg.ext",
+    # Formulas: MathJax 3, copied into the site (_static/mathjax/) from the sphinx-mathjax-offline
+    # package instead of loaded from a CDN, so that pages read offline show formulas, not LaTeX.
+    "sphinx.ext.mathjax",
+    "sphinx-mathjax-offline",
     "sb3_repmt_docs",
 ]
 
