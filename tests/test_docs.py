@@ -32,9 +32,12 @@ def tracked(*patterns: str) -> list[Path]:
     return [ROOT / line for line in out.splitlines() if (ROOT / line).is_file()]
 
 
+LINK_DEFINITION = re.compile(r"^ {0,3}\[[^\]]+\]:\s")
+
+
 def paragraphs(markdown: str) -> list[list[str]]:
     """The prose paragraphs of a Markdown text: runs of non-blank lines outside code fences,
-    tables, headings and lists."""
+    tables, headings, lists and link reference definitions (``[name]: URL``)."""
     result: list[list[str]] = []
     current: list[str] = []
     in_fence = False
@@ -42,7 +45,12 @@ def paragraphs(markdown: str) -> list[list[str]]:
         if line.startswith("```"):
             in_fence = not in_fence
             line = ""
-        prose = not in_fence and line.strip() and not line.lstrip().startswith(("|", "#", "-"))
+        prose = (
+            not in_fence
+            and line.strip()
+            and not line.lstrip().startswith(("|", "#", "-"))
+            and not LINK_DEFINITION.match(line)
+        )
         if prose:
             current.append(line)
         elif current:
