@@ -150,3 +150,89 @@ def test_contributing_names_the_checks_ci_runs() -> None:
     checks = ("ruff check", "ruff format --check", "sphinx -W", "python -m build", "twine check")
     for check in checks:
         assert check in text and check in ci, check
+
+
+# -- The extras, the torch build and the reference controllers, as the pages name them ----------
+def extras() -> dict[str, list[str]]:
+    """setup.cfg's extras: per extra, the names of its requirements (lowercase)."""
+    from configparser import ConfigParser
+
+    from packaging.requirements import Requirement
+
+    config = ConfigParser()
+    config.read(ROOT / "setup.cfg")
+    section = config["options.extras_require"]
+    return {
+        extra: [Requirement(line).name.lower() for line in section[extra].split("\n") if line]
+        for extra in section
+    }
+
+
+def test_extras_are_read_from_setup_cfg() -> None:
+    found = extras()
+    assert {"zoo", "plots", "ray", "panda", "docs", "test", "release"} <= set(found)
+    assert "panda-gym" in found["panda"] and "twine" in found["release"]
+
+
+def test_readme_and_getting_started_name_every_extra() -> None:
+    pages = {"README.md": README, "docs/getting_started.md": ROOT / "docs" / "getting_started.md"}
+    for name, path in pages.items():
+        text = path.read_text()
+        missing = [extra for extra in extras() if f"`{extra}`" not in text]
+        assert not missing, f"{name} does not name the extras {missing}"
+
+
+def test_getting_started_lists_what_each_extra_brings() -> None:
+    """Each row of the extras table names every package of its extra, or names another extra
+    whose packages it has (the test extra: "the packages of `zoo`, ...")."""
+    found = extras()
+    text = (ROOT / "docs" / "getting_started.md").read_text()
+    rows = {}
+    for line in text.splitlines():
+        match = re.match(r"\| `([a-z]+)` \| ([^|]+) \|", line)
+        if match:
+            rows[match.group(1)] = match.group(2).lower()
+    assert sorted(rows) == sorted(found), "the table lists other extras than setup.cfg"
+    for extra, packages in found.items():
+        named = set(re.findall(r"`([a-z]+)`", rows[extra])) & set(found)
+        covered = {p for other in named for p in found[other]}
+        missing = [p for p in packages if p not in rows[extra] and p not in covered]
+        assert not missing, f"the {extra} row does not say it brings {missing}"
+
+
+def test_the_test_extra_has_what_the_tests_import() -> None:
+    """The README's test command installs only `.[test]`: it must bring the packages of every
+    extra that tests use (rl-zoo3's workflow, Ray, panda-gym, and Sphinx for the site's build)."""
+    found = extras()
+    for extra in ("zoo", "ray", "panda", "docs"):
+        missing = sorted(set(found[extra]) - set(found["test"]))
+        assert not missing, f"the test extra lacks {missing} of {extra}"
+
+
+def test_readme_and_getting_started_say_the_same_about_torch_builds() -> None:
+    cpu_index = "pip install torch --index-url https://download.pytorch.org/whl/cpu"
+    for path in (README, ROOT / "docs" / "getting_started.md"):
+        text = " ".join(path.read_text().split())
+        assert cpu_index in text, path.name
+        assert "the CUDA build" in text and "torch>=2.3" in text, path.name
+        # The pin picks a version: from PyPI on Linux it is the CUDA build as well.
+        assert not re.search(r"pin[^.]*CPU build", text), path.name
+
+
+def test_no_page_speaks_of_one_reference_controller() -> None:
+    """Every table has two reference controllers (the cascaded and the planning one); pages
+    that are not dated results pages say which, never "the classical controller"."""
+    singular = re.compile(r"\b(?:the|a) (?:classical|reference) controller\b(?!s)", re.I)
+    pages = [
+        p
+        for p in tracked("README.md", "CONTRIBUTING.md", "docs/*.md", "docs/**/*.md")
+        if not str(p.relative_to(ROOT)).startswith("docs/results/")
+    ]
+    assert ROOT / "docs" / "protocol.md" in pages
+    hits = []
+    for page in pages:
+        text = " ".join(page.read_text().split())  # the phrase may wrap over two lines
+        for match in singular.finditer(text):
+            context = text[max(match.start() - 40, 0) : match.end() + 40]
+            hits.append(f"{page.relative_to(ROOT)}: ...{context}...")
+    assert not hits, "\n".join(hits)
