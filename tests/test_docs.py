@@ -236,3 +236,24 @@ def test_no_page_speaks_of_one_reference_controller() -> None:
             context = text[max(match.start() - 40, 0) : match.end() + 40]
             hits.append(f"{page.relative_to(ROOT)}: ...{context}...")
     assert not hits, "\n".join(hits)
+
+
+# -- The site's landing page -------------------------------------------------------------------
+def section(markdown: str, heading: str) -> str:
+    """The text of a second-level section, up to the next one."""
+    return markdown.split(f"\n## {heading}\n", 1)[1].split("\n## ", 1)[0]
+
+
+def test_docs_index_has_the_readmes_quickstart_and_result() -> None:
+    """The site's landing page repeats the README's Quickstart block and its headline (the first
+    paragraph and the table of "Result"), so that the two stay the same."""
+    readme = README.read_text()
+    index = (ROOT / "docs" / "index.md").read_text()
+    block = re.compile(r"```python[^\n]*\n(.*?)```", re.S)
+    assert block.findall(section(index, "Quickstart")) == block.findall(
+        section(readme, "Quickstart")
+    )
+    readme_result = section(readme, "Result").strip().split("\n\n")
+    index_result = section(index, "Result").strip().split("\n\n")
+    assert readme_result[1].startswith("| Method |")
+    assert index_result[:2] == readme_result[:2], "docs/index.md's Result differs from README's"
