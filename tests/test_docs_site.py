@@ -161,3 +161,13 @@ def test_the_citation_page_has_the_readmes_bibtex() -> None:
     bibtex = re.compile(r"```bibtex\n(.*?)```", re.S)
     readme = bibtex.findall((ROOT / "README.md").read_text())
     assert readme and bibtex.findall((DOCS / "citation.md").read_text()) == readme
+
+
+@pytest.mark.slow
+def test_table_cells_keep_mean_and_std_on_one_line(site: Path) -> None:
+    """A wide table's cells keep ``100.0 ± 0.0`` whole (no-break spaces) instead of wrapping it
+    into one number per line."""
+    html = (site / "results.html").read_text(encoding="utf-8")
+    cells = re.findall(r"<td>(.*?)</td>", html, re.S)
+    assert any("100.0\u00a0±\u00a00.0" in cell for cell in cells)
+    assert not [cell for cell in cells if re.search(r"\d ± \d", cell)]

@@ -1,13 +1,15 @@
 """Local Sphinx extension of the sb3-repmt documentation (loaded by ``docs/conf.py``).
 
-It shows the type variables of our signatures as what they stand for, and makes the Markdown
-files of ``docs/results/`` other than the READMEs standalone pages. (An event handler, not a
+It shows the type variables of our signatures as what they stand for, makes the Markdown
+files of ``docs/results/`` other than the READMEs standalone pages, and keeps a table cell's
+``mean ± std`` on one line. (An event handler, not a
 ``typehints_formatter`` setting: Sphinx warns about a function in its configuration, which it
 cannot cache.)
 """
 
 from __future__ import annotations
 
+from docutils import nodes
 from sphinx.application import Sphinx
 
 RESULTS = "results/"
@@ -58,8 +60,22 @@ def results_fragment(app: Sphinx, docname: str, source: list[str]) -> None:
     source[0] = f"---\norphan: true\n---\n{title}{text}"
 
 
+def unbroken_spread(app: Sphinx, doctree: nodes.document, docname: str) -> None:
+    """Join ``mean ± std`` in table cells with no-break spaces.
+
+    A wide table (Table 1 has ten columns) squeezes its columns, and the browser breaks a cell
+    such as ``100.0 ± 0.0`` at its spaces, one number per line. Without those breaks the table
+    keeps its numbers whole and scrolls sideways in its frame when it is wider than the page.
+    """
+    for entry in doctree.findall(nodes.entry):
+        for text in list(entry.findall(nodes.Text)):
+            if " ± " in text:
+                text.parent.replace(text, nodes.Text(str(text).replace(" ± ", "\u00a0±\u00a0")))
+
+
 def setup(app: Sphinx) -> dict[str, object]:
     app.connect("source-read", results_fragment)
+    app.connect("doctree-resolved", unbroken_spread)
     # After sphinx-autodoc-typehints (priority 500) has written the :type: and :rtype: fields.
     app.connect("autodoc-process-docstring", type_variables, priority=900)
     return {"parallel_read_safe": True, "parallel_write_safe": True}
