@@ -59,7 +59,7 @@ def make_model(
     from stable_baselines3.common.env_util import make_vec_env
 
     from sb3_repmt import algorithms
-    from sb3_repmt.protocol import ENV_ID
+    from sb3_repmt.harness.protocol import ENV_ID
     from sb3_repmt.zoo import model_settings
 
     spec = algorithms.get(method)
@@ -90,8 +90,8 @@ def train_and_score(
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_repmt.evaluation import evaluate
-    from sb3_repmt.protocol import write_json
+    from sb3_repmt.harness.evaluation import evaluate
+    from sb3_repmt.harness.protocol import write_json
 
     th.set_num_threads(1)
     if learning_starts is not None:

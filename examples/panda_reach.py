@@ -6,25 +6,21 @@
 panda-gym's ``PandaReachDense-v3`` (``pip install "sb3-repmt[panda]"``): the task is the goal
 position of the end effector. The env, its goal regions (``source``: y in [-0.15, -0.05],
 ``ood``: y in [0.05, 0.15]) and the fixed evaluation suites come from
-``benchmarks/panda_tasks.py``, the module of the benchmark ``benchmarks/panda_transfer.py``
-(this example puts ``benchmarks/`` on ``sys.path`` to import it). The budgets here are a tenth
+:mod:`sb3_repmt.harness.panda_tasks`, the module of the benchmark
+``benchmarks/panda_transfer.py``. The budgets here are a tenth
 of the benchmark's or less, so the numbers printed are not the benchmark's results.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import torch as th
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_repmt import RepMTSAC, fine_tune
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import panda_tasks
+from sb3_repmt.harness import panda_tasks
 
 
 def print_suite(label: str, metrics: dict[str, float]) -> None:

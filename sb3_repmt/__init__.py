@@ -21,7 +21,7 @@ except PackageNotFoundError:  # imported from a source tree that was never insta
     __version__ = "0+unknown"
 
 _LAZY = {
-    "evaluate": "sb3_repmt.evaluation",
+    "evaluate": "sb3_repmt.harness.evaluation",
     "load_model": "sb3_repmt.algorithms",
     "fine_tune": "sb3_repmt.common.finetune",
     "RECIPES": "sb3_repmt.common.recipes",

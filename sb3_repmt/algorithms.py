@@ -39,7 +39,7 @@ class AlgorithmSpec:
     :param flatten_observation: whether it learns on flat observations (its policy takes no
         Dict): its envs are wrapped in gymnasium's ``FlattenObservation`` (its yaml names the
         same ``env_wrapper`` for rl-zoo3), and its models are evaluated through
-        :class:`sb3_repmt.evaluation.FlattenedObservationPolicy`.
+        :class:`sb3_repmt.harness.evaluation.FlattenedObservationPolicy`.
     """
 
     name: str

@@ -218,7 +218,7 @@ class NormalizedPolicy:
 
 
 def _policy_for_rollouts(model: Any, model_path: Path, env_kwargs: dict[str, Any]) -> Any:
-    from sb3_repmt.evaluation import as_dict_observation_policy
+    from sb3_repmt.harness.evaluation import as_dict_observation_policy
 
     path = vecnormalize_path(model_path)
     if path is not None:
@@ -361,8 +361,8 @@ def _print_metrics(title: str, metrics: dict[str, dict[str, float]]) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
     """Evaluate a model on the fixed suites, print the table and write JSON."""
-    from sb3_repmt.evaluation import evaluate
-    from sb3_repmt.protocol import json_safe
+    from sb3_repmt.harness.evaluation import evaluate
+    from sb3_repmt.harness.protocol import json_safe
 
     task_sets = _task_sets(args.task_set)
     model_path = Path(args.model)
@@ -501,7 +501,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     """The paper's protocol: pretrain, evaluate, fine-tune on OOD, evaluate; resumable."""
     import os
 
-    from sb3_repmt.reproduce import (
+    from sb3_repmt.harness.reproduce import (
         ProtocolBusy,
         ProtocolConfig,
         ProtocolInterrupted,
@@ -547,7 +547,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> None:
     """Build one table and one set of figures from protocol folders (merged)."""
-    from sb3_repmt.report import merge_reports
+    from sb3_repmt.harness.report import merge_reports
 
     if len(args.folders) > 1 and args.out is None:
         raise CLIError("give --out MERGED to merge several protocol folders")

@@ -7,7 +7,7 @@ import yaml
 from gymnasium import spaces
 
 from sb3_repmt import algorithms
-from sb3_repmt.evaluation import (
+from sb3_repmt.harness.evaluation import (
     FlattenedObservationPolicy,
     as_dict_observation_policy,
     evaluate,

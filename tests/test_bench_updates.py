@@ -1,18 +1,14 @@
-"""benchmarks/bench_updates.py: the row that times a variant of the ensemble layer computes what
-the shipped layer computes, and leaves the shipped layer in place."""
+"""sb3_repmt.harness.bench_updates (benchmarks/bench_updates.py): the row that times a variant of
+the ensemble layer computes what the shipped layer computes, and leaves the shipped layer in
+place."""
 
 from __future__ import annotations
-
-import sys
-from pathlib import Path
 
 import pytest
 import torch as th
 
 from sb3_repmt.common.networks import EnsembleLinear
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import bench_updates
+from sb3_repmt.harness import bench_updates
 
 
 @pytest.mark.parametrize("shape", [(5, 7), (3, 5, 7)])  # one input for all, one per member

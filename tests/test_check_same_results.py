@@ -1,24 +1,17 @@
-"""benchmarks/check_same_results.py's comparison (not its git worktrees or subprocesses)."""
+"""sb3_repmt.harness.same_results (benchmarks/check_same_results.py): the comparison (not its
+git worktrees or subprocesses)."""
 
 import copy
-import importlib.util
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "check_same_results.py"
-
 
 @pytest.fixture(scope="module")
 def check():
-    spec = importlib.util.spec_from_file_location("check_same_results", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    yield module
-    del sys.modules[spec.name]
+    from sb3_repmt.harness import same_results
+
+    return same_results
 
 
 def suite(reward: float) -> dict:

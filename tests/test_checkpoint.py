@@ -1,4 +1,4 @@
-"""Training checkpoints (sb3_repmt.common.checkpoint): a run stopped at a checkpoint and resumed
+"""Training checkpoints (sb3_repmt.harness.checkpoint): a run stopped at a checkpoint and resumed
 in fresh objects continues bit for bit as the uninterrupted run, for every algorithm."""
 
 import numpy as np
@@ -9,7 +9,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from sb3_repmt import algorithms
-from sb3_repmt.common.checkpoint import has_checkpoint, load_checkpoint, save_checkpoint
+from sb3_repmt.harness.checkpoint import has_checkpoint, load_checkpoint, save_checkpoint
 from sb3_repmt.zoo import model_settings
 
 TINY = dict(learning_starts=30, buffer_size=400, batch_size=16, device="cpu")

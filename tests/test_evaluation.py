@@ -1,5 +1,5 @@
-"""sb3_repmt.evaluation: suite evaluation, per-task scores, flat-observation models acting on the
-env's Dict observations, and the critic's value of the first states, bad input included."""
+"""sb3_repmt.harness.evaluation: suite evaluation, per-task scores, flat-observation models acting
+on the env's Dict observations, and the critic's value of the first states, bad input included."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ from stable_baselines3 import SAC
 from multitask_quad.env import MultiTaskQuadEnv
 from multitask_quad.rollout import Episode
 from multitask_quad.trajectories import evaluation_suite
-from sb3_repmt import evaluation
-from sb3_repmt.evaluation import (
+from sb3_repmt.harness import evaluation
+from sb3_repmt.harness.evaluation import (
     FlattenedObservationPolicy,
     as_dict_observation_policy,
     evaluate,

@@ -1,10 +1,7 @@
-"""benchmarks/feasibility.py: the lower bound on any controller's RMS tracking error."""
+"""sb3_repmt.harness.feasibility (benchmarks/feasibility.py): the lower bound on any controller's
+RMS tracking error."""
 
 from __future__ import annotations
-
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,16 +9,12 @@ import pytest
 from multitask_quad import QuadConfig, evaluation_suite
 from multitask_quad.trajectories import one_hot
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "feasibility.py"
-
 
 @pytest.fixture(scope="module")
 def feasibility():
-    spec = importlib.util.spec_from_file_location("feasibility", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["feasibility"] = module
-    spec.loader.exec_module(module)
-    return module
+    from sb3_repmt.harness import feasibility
+
+    return feasibility
 
 
 def test_the_matrix_integrates_as_pybullet(feasibility):

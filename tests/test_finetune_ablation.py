@@ -1,22 +1,19 @@
-"""benchmarks/finetune_ablation.py: its variant table, the data-rich config, old protocol configs,
-the results table, and a stopped ablation takes its worker processes with it."""
+"""sb3_repmt.harness.finetune_ablation (benchmarks/finetune_ablation.py): its variant table, the
+data-rich config, old protocol configs, the results table, and a stopped ablation takes its worker
+processes with it."""
 
 from __future__ import annotations
 
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 
 from sb3_repmt.common.recipes import RECIPES
-from sb3_repmt.reproduce import ProtocolConfig, run_dir
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "finetune_ablation.py"
-sys.path.insert(0, str(SCRIPT.parent))
-import finetune_ablation  # noqa: E402
-from finetune_ablation import DATA_SCALE, SHIPPED, VARIANTS, Variant  # noqa: E402
+from sb3_repmt.harness import finetune_ablation
+from sb3_repmt.harness.finetune_ablation import DATA_SCALE, SHIPPED, VARIANTS, Variant
+from sb3_repmt.harness.reproduce import ProtocolConfig, run_dir
 
 
 def test_the_variants_are_no_fine_tuning_the_shipped_recipe_and_every_recipe_with_8x_data():

@@ -1,11 +1,10 @@
-"""benchmarks/panda_critic_error.py: returns-to-go, the critic's value and preferred action, and
-the diagnostic end to end on a saved model of the panda benchmark's layout."""
+"""sb3_repmt.harness.panda_critic_error (benchmarks/panda_critic_error.py): returns-to-go, the
+critic's value and preferred action, and the diagnostic end to end on a saved model of the panda
+benchmark's layout."""
 
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,11 +13,11 @@ from gymnasium import spaces
 
 pytest.importorskip("panda_gym")
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-sys.path.insert(0, str(BENCHMARKS))
-import panda_critic_error  # noqa: E402
-import panda_tasks  # noqa: E402
-import panda_transfer  # noqa: E402
+from sb3_repmt.harness import (
+    panda_critic_error,
+    panda_tasks,
+    panda_transfer,
+)
 
 
 def test_returns_to_go_discount_and_bootstrap_after_the_last_step():

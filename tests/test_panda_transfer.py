@@ -1,6 +1,6 @@
-"""benchmarks/panda_tasks.py and benchmarks/panda_transfer.py: the goal regions, the fixed
-suites, fixed-goal resets, the wrapper on PandaReachDense-v3, the decision rule, and a tiny
-benchmark end to end (shared pretraining, skip and resume, the report)."""
+"""sb3_repmt.harness.panda_tasks and sb3_repmt.harness.panda_transfer (the benchmark): the goal
+regions, the fixed suites, fixed-goal resets, the wrapper on PandaReachDense-v3, the decision rule,
+and a tiny benchmark end to end (shared pretraining, skip and resume, the report)."""
 
 from __future__ import annotations
 
@@ -15,10 +15,9 @@ import pytest
 
 pytest.importorskip("panda_gym")
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-sys.path.insert(0, str(BENCHMARKS))
-import panda_tasks  # noqa: E402
-import panda_transfer  # noqa: E402
+from sb3_repmt.harness import panda_tasks, panda_transfer
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def inside(goals: np.ndarray, region: str) -> bool:
@@ -252,7 +251,7 @@ def test_the_example_runs(tmp_path):
     result = subprocess.run(
         [
             sys.executable,
-            str(BENCHMARKS.parent / "examples" / "panda_reach.py"),
+            str(ROOT / "examples" / "panda_reach.py"),
             *("--pretrain-steps", "300", "--finetune-steps", "200"),
         ],
         capture_output=True,
@@ -389,13 +388,13 @@ def test_pretraining_in_checkpointed_steps_is_one_learn_call_and_resumes_after_a
     # killed (SIGKILL, the whole process) after its first checkpoint, then rerun
     out = tmp_path / "killed"
     code = (
-        "import sys; sys.path.insert(0, sys.argv[1]); import panda_transfer as p; "
+        "import sys; from sb3_repmt.harness import panda_transfer as p; "
         "import os, signal; save = p._save_pretraining_checkpoint\n"
         "def once(*a, **k):\n    save(*a, **k); os.kill(os.getpid(), signal.SIGKILL)\n"
         "p._save_pretraining_checkpoint = once; p.CHECKPOINT_EVERY = 120\n"
-        f"p.ensure_pretrained(sys.argv[2], 'repmt_sac_goal', 0, p.Budgets(**{budgets.__dict__!r}))"
+        f"p.ensure_pretrained(sys.argv[1], 'repmt_sac_goal', 0, p.Budgets(**{budgets.__dict__!r}))"
     )
-    killed = subprocess.run([sys.executable, "-c", code, str(BENCHMARKS), str(out)], check=False)
+    killed = subprocess.run([sys.executable, "-c", code, str(out)], check=False)
     assert killed.returncode == -9
     folder = panda_transfer.run_dir(out, "repmt_sac_goal", 0)
     assert (folder / "checkpoint" / "meta.json").is_file()

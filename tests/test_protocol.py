@@ -1,5 +1,5 @@
-"""sb3_repmt.protocol: the protocol's config (budgets, seeds, runs, validation), the layout of its
-folder, and the atomic JSON files the resume logic trusts, bad input included."""
+"""sb3_repmt.harness.protocol: the protocol's config (budgets, seeds, runs, validation), the layout
+of its folder, and the atomic JSON files the resume logic trusts, bad input included."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from sb3_repmt import algorithms
-from sb3_repmt.protocol import (
+from sb3_repmt.harness.protocol import (
     ENV_ID,
     METRICS_KEYS,
     PATHS_FILE,

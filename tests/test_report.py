@@ -8,8 +8,8 @@ import pytest
 
 from sb3_repmt import algorithms
 from sb3_repmt.cli import main
-from sb3_repmt.protocol import ProtocolConfig, run_dir
-from sb3_repmt.report import (
+from sb3_repmt.harness.protocol import ProtocolConfig, run_dir
+from sb3_repmt.harness.report import (
     PAPER_TABLE1,
     load_runs,
     merge_reports,
@@ -122,7 +122,7 @@ def test_report_reads_finished_runs_only_and_tolerates_a_torn_curve(smoke, tmp_p
 def test_iqm_interval_is_the_rliable_recipe():
     from scipy import stats
 
-    from sb3_repmt.report import iqm_interval
+    from sb3_repmt.harness.report import iqm_interval
 
     rng = np.random.default_rng(0)
     scores = rng.random((5, 10))
@@ -142,7 +142,7 @@ def test_iqm_interval_is_the_rliable_recipe():
 
 
 def test_format_interval_writes_the_iqm_and_its_interval():
-    from sb3_repmt.report import format_interval
+    from sb3_repmt.harness.report import format_interval
 
     assert format_interval({"iqm": 81.25, "low": 62.5, "high": 100.0}) == "81.2 [62.5, 100.0]"
     assert format_interval({"iqm": 0.5, "low": 0.25, "high": 0.875}, 2) == "0.50 [0.25, 0.88]"
@@ -278,7 +278,7 @@ def test_per_task_table_shows_which_ood_tasks_fine_tuning_adds():
 
 
 def test_budget_table_counts_the_updates_the_runs_made(smoke):
-    from sb3_repmt.evaluation import load_model
+    from sb3_repmt.harness.evaluation import load_model
 
     table = (smoke / "table.md").read_text()
     assert "## Budget of each stage" in table
@@ -307,7 +307,7 @@ def test_stage_updates_follow_sb3s_schedule():
 
 def test_the_report_records_the_cpu_model(monkeypatch):
     """Runs repeat bit for bit on one CPU type only, so the report says which one made them."""
-    from sb3_repmt import report
+    from sb3_repmt.harness import report
 
     assert report._versions()["cpu"] == report.cpu_model() != ""
     missing = report.Path("/nonexistent/cpuinfo")

@@ -1,6 +1,6 @@
-"""sb3_repmt.report_figures: each figure of the report drawn from results data built by hand, in
-the shape the report reads (``load_run``'s run dicts, a run folder's OOD paths file): the files
-are written, and the figures hold the right lines, values, labels and panels."""
+"""sb3_repmt.harness.report_figures: each figure of the report drawn from results data built by
+hand, in the shape the report reads (``load_run``'s run dicts, a run folder's OOD paths file): the
+files are written, and the figures hold the right lines, values, labels and panels."""
 
 from __future__ import annotations
 
@@ -17,8 +17,9 @@ from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 
 from multitask_quad.config import QuadConfig
-from sb3_repmt import algorithms, report_figures
-from sb3_repmt.protocol import PATHS_FILE, run_dir
+from sb3_repmt import algorithms
+from sb3_repmt.harness import report_figures
+from sb3_repmt.harness.protocol import PATHS_FILE, run_dir
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -206,8 +206,8 @@ def test_no_image_under_docs_is_over_300_kb() -> None:
 def test_an_ood_path_figure_of_five_methods_stays_under_300_kb(tmp_path: Path) -> None:
     """The report's OOD path figure with five panels of 10 wiggly paths each (the widest a
     report draws) is written with a palette, under the 300 KB that committed figures keep."""
-    from sb3_repmt import report_figures
-    from sb3_repmt.protocol import PATHS_FILE
+    from sb3_repmt.harness import report_figures
+    from sb3_repmt.harness.protocol import PATHS_FILE
 
     rng = np.random.default_rng(0)
     t = np.linspace(0.0, 10.0, 500)

@@ -378,7 +378,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         and the running episode statistics, and the random generator, so that an env of the same
         arguments given this snapshot continues exactly as this one would: the same
         observations, rewards and next tasks for the same actions. Picklable; what training
-        checkpoints (:mod:`sb3_repmt.common.checkpoint`) save. The physics state holds the render
+        checkpoints (:mod:`sb3_repmt.harness.checkpoint`) save. The physics state holds the render
         markers once a render placed them, so such a snapshot restores into an env that has not
         rendered (``set_state`` places them) or that has, and one taken before any render only
         into an env that has not rendered either.

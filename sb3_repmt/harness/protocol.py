@@ -1,7 +1,7 @@
 """What a protocol run is: its configuration, the layout of its folder, safe file writes.
 
-Shared by the runner (:mod:`sb3_repmt.reproduce`) and the report (:mod:`sb3_repmt.report`),
-which do not import each other's internals.
+Shared by the runner (:mod:`sb3_repmt.harness.reproduce`) and the report
+(:mod:`sb3_repmt.harness.report`), which do not import each other's internals.
 
 An ``--out`` folder holds ``config.json``, the report files (``results.json``, ``table.md``,
 figures) and one folder per run, ``runs/<method>_seed<seed>/``, with:
@@ -49,7 +49,7 @@ class ProtocolConfig:
     :param conf_dir: a folder of rl-zoo yaml files (``<method>.yml``, ``<method>_finetune.yml``)
         that replace the shipped ones; None uses the shipped hyperparameters.
     :param checkpoint_every: env steps between two checkpoints of a pretraining
-        (:mod:`sb3_repmt.common.checkpoint`), from which an interrupted run resumes bit for bit;
+        (:mod:`sb3_repmt.harness.checkpoint`), from which an interrupted run resumes bit for bit;
         0: none (an interrupted pretraining starts again). Fine-tuning, 10% of the budget, has
         none.
     """

@@ -3,21 +3,21 @@
 For each method and seed: pretrain on the source task set, evaluate on the fixed source,
 in-distribution and OOD suites ("OOD before"), fine-tune on the OOD task set (representation
 frozen for the algorithms that have one, everything trained for the others), evaluate on the
-OOD suite ("OOD after"). The report (table, figures) is :mod:`sb3_repmt.report`.
+OOD suite ("OOD after"). The report (table, figures) is :mod:`sb3_repmt.harness.report`.
 
 What the runner guarantees:
 
 - **Resume.** A run is two stages; each ends by writing its files atomically (the layout is in
-  :mod:`sb3_repmt.protocol`). A rerun of the same command skips the finished runs, starts a run
-  whose pretraining finished at fine-tuning, and redoes a stage whose files are missing or
+  :mod:`sb3_repmt.harness.protocol`). A rerun of the same command skips the finished runs, starts a
+  run whose pretraining finished at fine-tuning, and redoes a stage whose files are missing or
   unreadable (with one line saying so). A pretraining that was in flight resumes from its last
   checkpoint (every ``checkpoint_every`` steps, 25,000 by default, in ``checkpoint/``; the model,
-  replay buffer, envs' episodes and random generators, :mod:`sb3_repmt.common.checkpoint`), bit
-  for bit; a fine-tuning in flight restarts from its beginning. Fine-tuning always starts from
-  the saved ``pretrained.zip`` with its random generators seeded anew, so a resumed protocol
-  gives the same metrics as an uninterrupted one. The pretraining's ``progress.csv`` keeps the
-  rows up to the checkpoint; TensorBoard gets a new event file, which repeats the steps between
-  the checkpoint and the interruption.
+  replay buffer, envs' episodes and random generators, :mod:`sb3_repmt.harness.checkpoint`), bit for
+  bit; a fine-tuning in flight restarts from its beginning. Fine-tuning always starts from the saved
+  ``pretrained.zip`` with its random generators seeded anew, so a resumed protocol gives the same
+  metrics as an uninterrupted one. The pretraining's ``progress.csv`` keeps the rows up to the
+  checkpoint; TensorBoard gets a new event file, which repeats the steps between the checkpoint and
+  the interruption.
 - **One runner per folder.** A second call on an ``--out`` in use refuses at once (a file lock,
   released when the first call ends, however it ends).
 - **Termination.** SIGTERM or Ctrl-C stops every worker, keeps what finished, lists the
@@ -52,7 +52,7 @@ import numpy as np
 
 from sb3_repmt import algorithms
 from sb3_repmt.common.utils import check_int
-from sb3_repmt.protocol import (
+from sb3_repmt.harness.protocol import (
     ENV_ID,
     METRICS_KEYS,
     PATHS_FILE,
@@ -83,7 +83,7 @@ FINETUNE_SEED_OFFSET = 2000
 # Seed shift of each further fine-tuning replicate of one pretrained model (fine_tune_stage).
 REPLICATE_SEED_STRIDE = 10_000
 LOCK_NAME = ".protocol.lock"
-# A run's pretraining checkpoint (sb3_repmt.common.checkpoint), removed when the stage ends.
+# A run's pretraining checkpoint (sb3_repmt.harness.checkpoint), removed when the stage ends.
 CHECKPOINT_NAME = "checkpoint"
 
 
@@ -119,7 +119,7 @@ def curve_callback(
     """
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_repmt.evaluation import evaluate, value_estimates
+    from sb3_repmt.harness.evaluation import evaluate, value_estimates
 
     class Curve(BaseCallback):
         started = False
@@ -262,7 +262,7 @@ def _resume_pretraining(
 ) -> tuple[Any, dict[str, Any] | None]:
     """The model of the run's pretraining checkpoint and its saved extras, or ``(None, None)``
     (with a note why) when there is none to resume from."""
-    from sb3_repmt.common.checkpoint import checkpoint_steps, has_checkpoint, load_checkpoint
+    from sb3_repmt.harness.checkpoint import checkpoint_steps, has_checkpoint, load_checkpoint
     from sb3_repmt.zoo import settings_record
 
     checkpoint = folder / CHECKPOINT_NAME
@@ -308,7 +308,7 @@ def _pretrain(
         resumed from included).
     """
 
-    from sb3_repmt.common.checkpoint import save_checkpoint
+    from sb3_repmt.harness.checkpoint import save_checkpoint
     from sb3_repmt.zoo import settings_record
 
     algo_class = algorithms.get(method).algorithm_class()
@@ -403,7 +403,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     """
     import torch as th
 
-    from sb3_repmt.evaluation import evaluate
+    from sb3_repmt.harness.evaluation import evaluate
     from sb3_repmt.zoo import model_settings, settings_record
 
     th.set_num_threads(1)
@@ -557,7 +557,7 @@ def run_protocol(
         of the finished runs was written.
     :raises RuntimeError: if some runs failed (the others are kept and reported).
     """
-    from sb3_repmt.report import write_report
+    from sb3_repmt.harness.report import write_report
 
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; accepted: {list(BACKENDS)}")

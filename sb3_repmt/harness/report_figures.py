@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from sb3_repmt import algorithms
-from sb3_repmt.protocol import PATHS_FILE
+from sb3_repmt.harness.protocol import PATHS_FILE
 
 
 def _pyplot() -> Any:

@@ -12,8 +12,8 @@ of goals inside panda-gym's default goal box ``x, y in [-0.15, 0.15]``, ``z in [
 ``GoalConditionedToMultiTask``: the observation is ``{"state": observation + achieved goal (9),
 "task": desired goal (3)}``),
 :func:`suite_goals` the fixed evaluation goals, :func:`evaluate_suite` runs one deterministic
-episode per goal. ``benchmarks/panda_transfer.py`` (the benchmark) and
-``examples/panda_reach.py`` import this module (``sys.path`` gets ``benchmarks/``).
+episode per goal. The benchmark (:mod:`sb3_repmt.harness.panda_transfer`, run as
+``benchmarks/panda_transfer.py``) and ``examples/panda_reach.py`` import this module.
 
 panda-gym quirks handled here: its ``reset`` reseeds the task's goal sampler from the OS at
 every reset without a seed (goals would not repeat between two runs of one seed), so
@@ -136,7 +136,7 @@ class EpisodeReplay(gym.Wrapper):
     the episode's reset, the reset's arguments and the actions since. ``get_state()`` returns
     them and ``set_state()`` replays them on a fresh env of the same make, which puts every
     layer inside this one (the arm, the goal, the time limit, the generator) where it was, bit
-    for bit. A training checkpoint (``sb3_repmt.common.checkpoint``) uses it to resume a run
+    for bit. A training checkpoint (``sb3_repmt.harness.checkpoint``) uses it to resume a run
     mid-episode: pybullet's own ``restoreState`` does not restore panda-gym's observation bit
     for bit (the link frames it reads are those of the last simulation step).
 

@@ -1,7 +1,8 @@
 """The protocol's report: ``results.json``, ``table.md`` and the figures, from run folders.
 
-Reads what :mod:`sb3_repmt.reproduce` wrote (the layout is in :mod:`sb3_repmt.protocol`) and
-never trains anything, so it can run on any machine, on folders copied from others:
+Reads what :mod:`sb3_repmt.harness.reproduce` wrote (the layout is in
+:mod:`sb3_repmt.harness.protocol`) and never trains anything, so it can run on any machine, on
+folders copied from others:
 
     sb3-repmt report results_machine_a results_machine_b --out merged
 """
@@ -22,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_repmt import algorithms, protocol
+from sb3_repmt import algorithms
+from sb3_repmt.harness import protocol
 
 
 def read_curve(path: Path) -> list[dict[str, Any]]:
@@ -215,7 +217,7 @@ def _controller_metrics(class_name: str) -> dict[str, dict[str, Any]]:
     import multitask_quad
     from multitask_quad.env import MultiTaskQuadEnv
     from multitask_quad.rollout import evaluate_suite
-    from sb3_repmt.evaluation import per_task_scores
+    from sb3_repmt.harness.evaluation import per_task_scores
 
     env = MultiTaskQuadEnv()
     try:
@@ -675,7 +677,7 @@ def write_report(
     protocol.write_json(out / "results.json", results)
     text = _table_text(runs, config, estimates, controllers, unfinished)
     protocol.atomic_write(out / "table.md", lambda tmp: tmp.write_text(text))
-    from sb3_repmt import report_figures
+    from sb3_repmt.harness import report_figures
 
     if runs:
         report_figures.learning_curves(
