@@ -90,7 +90,7 @@ def train_and_score(
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_repmt.harness.evaluation import evaluate
+    from sb3_repmt.harness.evaluation import evaluate_quad_suites
     from sb3_repmt.harness.protocol import write_json
 
     th.set_num_threads(1)
@@ -108,7 +108,7 @@ def train_and_score(
             steps_now = self.num_timesteps
             if steps_now >= self.next_eval or steps_now >= steps:
                 self.next_eval += eval_every
-                source = evaluate(
+                source = evaluate_quad_suites(
                     self.model, "source", episodes_per_task=EPISODES_PER_TASK, seed=EVAL_SEED
                 )["source"]
                 curve.append(

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import argparse
 
-from sb3_repmt import RepMTSAC, evaluate
+from sb3_repmt import RepMTSAC
+from sb3_repmt.harness.evaluation import evaluate_quad_suites
 
 
 def main() -> None:
@@ -22,7 +23,7 @@ def main() -> None:
 
     model = RepMTSAC.from_hyperparams(seed=0).learn(args.steps)
 
-    metrics = evaluate(model, ["source", "id"])
+    metrics = evaluate_quad_suites(model, ["source", "id"])
     for task_set, m in metrics.items():
         print(
             f"{task_set:<7} reward {m['mean_reward']:7.1f} +- {m['std_reward']:5.1f}  "

@@ -361,7 +361,7 @@ def _print_metrics(title: str, metrics: dict[str, dict[str, float]]) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
     """Evaluate a model on the fixed suites, print the table and write JSON."""
-    from sb3_repmt.harness.evaluation import evaluate
+    from sb3_repmt.harness.evaluation import evaluate_quad_suites
     from sb3_repmt.harness.protocol import json_safe
 
     task_sets = _task_sets(args.task_set)
@@ -370,7 +370,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         args.json or str(model_path.with_name(f"{model_path.stem}_eval.json")), "--json"
     )
     algo, model, env_kwargs = _model_and_env(args)
-    metrics, episodes = evaluate(
+    metrics, episodes = evaluate_quad_suites(
         _policy_for_rollouts(model, model_path, env_kwargs),
         task_sets,
         episodes_per_task=args.episodes_per_task,

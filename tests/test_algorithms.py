@@ -10,7 +10,7 @@ from sb3_repmt import algorithms
 from sb3_repmt.harness.evaluation import (
     FlattenedObservationPolicy,
     as_dict_observation_policy,
-    evaluate,
+    evaluate_quad_suites,
     flatten_observation,
     value_estimates,
 )
@@ -109,7 +109,7 @@ def test_flat_observation_models_act_and_are_valued_on_the_envs_dict_observation
     np.testing.assert_array_equal(action, crossq.predict(flat, deterministic=True)[0])
     for name in ("tqc", "crossq"):
         _, model = saved[name]
-        metrics, episodes = evaluate(
+        metrics, episodes = evaluate_quad_suites(
             model, "source", env_kwargs={"episode_s": 0.4}, return_episodes=True
         )
         values = value_estimates(model, episodes["source"])

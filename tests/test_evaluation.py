@@ -18,7 +18,7 @@ from sb3_repmt.harness import evaluation
 from sb3_repmt.harness.evaluation import (
     FlattenedObservationPolicy,
     as_dict_observation_policy,
-    evaluate,
+    evaluate_quad_suites,
     flatten_observation,
     per_task_scores,
     value_estimates,
@@ -79,7 +79,7 @@ def _episode(reward: float, success: bool, steps: int = 2) -> Episode:
 def test_evaluate_summarises_each_task_set_from_its_episodes(dict_model: SAC) -> None:
     """Each task set's metrics are computed from its own episodes, which come task by task in
     the suite's order, ``episodes_per_task`` each."""
-    metrics, episodes = evaluate(
+    metrics, episodes = evaluate_quad_suites(
         dict_model, ["source", "id"], episodes_per_task=2, env_kwargs=SHORT, return_episodes=True
     )
     assert list(metrics) == list(episodes) == ["source", "id"]
@@ -104,11 +104,15 @@ def test_evaluate_summarises_each_task_set_from_its_episodes(dict_model: SAC) ->
 def test_evaluate_is_seeded_and_a_name_is_a_one_item_list(dict_model: SAC) -> None:
     """The same seed gives the same metrics (deterministic actions, seeded start noise);
     another seed other starts; a task set name is evaluated as the list of that name."""
-    one = evaluate(dict_model, "source", seed=4, env_kwargs=SHORT)
+    one = evaluate_quad_suites(dict_model, "source", seed=4, env_kwargs=SHORT)
     assert list(one) == ["source"]
-    assert evaluate(dict_model, ["source"], seed=4, env_kwargs=SHORT) == one
-    _, a = evaluate(dict_model, "source", seed=4, env_kwargs=SHORT, return_episodes=True)
-    _, b = evaluate(dict_model, "source", seed=5, env_kwargs=SHORT, return_episodes=True)
+    assert evaluate_quad_suites(dict_model, ["source"], seed=4, env_kwargs=SHORT) == one
+    _, a = evaluate_quad_suites(
+        dict_model, "source", seed=4, env_kwargs=SHORT, return_episodes=True
+    )
+    _, b = evaluate_quad_suites(
+        dict_model, "source", seed=5, env_kwargs=SHORT, return_episodes=True
+    )
     # Episode k is seeded seed + k: seed 5's first episode starts where seed 4's second did,
     # but on the first task, not the second.
     assert not np.array_equal(a["source"][0].positions[0], b["source"][0].positions[0])
@@ -119,10 +123,14 @@ def test_env_kwargs_configure_the_env_but_not_the_suite(dict_model: SAC) -> None
     """``task_set`` and ``tasks`` in ``env_kwargs`` cannot replace the evaluated suite, the
     caller's dict is left as it was, and the other keys reach the env (episode length)."""
     kwargs = {**SHORT, "task_set": "ood", "tasks": [np.ones(7)]}
-    _, episodes = evaluate(dict_model, "source", env_kwargs=kwargs, return_episodes=True)
+    _, episodes = evaluate_quad_suites(
+        dict_model, "source", env_kwargs=kwargs, return_episodes=True
+    )
     np.testing.assert_array_equal([e.task for e in episodes["source"]], evaluation_suite("source"))
     assert set(kwargs) == {"episode_s", "task_set", "tasks"}
-    longer = evaluate(dict_model, "source", env_kwargs={"episode_s": 0.3}, return_episodes=True)
+    longer = evaluate_quad_suites(
+        dict_model, "source", env_kwargs={"episode_s": 0.3}, return_episodes=True
+    )
     assert max(len(e.rewards) for e in longer[1]["source"]) > 10
 
 
@@ -130,7 +138,9 @@ def test_any_object_with_predict_is_evaluated_unwrapped() -> None:
     """A non-SB3 policy is used as it is, one ``predict`` per env step."""
     policy = ConstantPolicy(np.zeros(4, np.float32))
     assert as_dict_observation_policy(policy) is policy
-    metrics, episodes = evaluate(policy, "source", env_kwargs=SHORT, return_episodes=True)
+    metrics, episodes = evaluate_quad_suites(
+        policy, "source", env_kwargs=SHORT, return_episodes=True
+    )
     assert policy.calls == sum(len(e.rewards) for e in episodes["source"])
     assert metrics["source"]["episodes"] == 3
 
@@ -149,12 +159,12 @@ def test_bad_task_sets_and_episode_counts_are_refused_before_any_rollout() -> No
     not a positive integer raises ValueError naming the problem, with no episode run."""
     policy = ConstantPolicy(np.zeros(4, np.float32))
     with pytest.raises(ValueError, match=r"at least one task set; accepted: \['source'"):
-        evaluate(policy, [])
+        evaluate_quad_suites(policy, [])
     with pytest.raises(ValueError, match=r"unknown task_set 'train'; accepted"):
-        evaluate(policy, ["source", "train"])
+        evaluate_quad_suites(policy, ["source", "train"])
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match=r"episodes_per_task must be an integer >= 1"):
-            evaluate(policy, "source", episodes_per_task=bad)
+            evaluate_quad_suites(policy, "source", episodes_per_task=bad)
     assert policy.calls == 0
 
 
@@ -200,7 +210,7 @@ def test_value_estimates_of_a_flat_model_on_dict_and_flat_episodes(flat_model: S
     """For a model on flat observations, ``q_s0`` is the twin-critic minimum at the
     deterministic action of the flattened first observations, the same whether the episodes
     kept Dict or flat observations; ``mc_return_s0`` is the mean discounted return."""
-    _, episodes = evaluate(flat_model, "source", env_kwargs=SHORT, return_episodes=True)
+    _, episodes = evaluate_quad_suites(flat_model, "source", env_kwargs=SHORT, return_episodes=True)
     eps = episodes["source"]
     flat = np.stack([flatten_observation(e.first_observation) for e in eps])
     obs = th.as_tensor(flat)
@@ -222,7 +232,7 @@ def test_value_estimates_of_tqc_is_the_mean_of_every_quantile() -> None:
     from sb3_contrib import TQC
 
     model = TQC("MultiInputPolicy", MultiTaskQuadEnv(**SHORT), device="cpu", **TINY)
-    _, episodes = evaluate(model, "source", env_kwargs=SHORT, return_episodes=True)
+    _, episodes = evaluate_quad_suites(model, "source", env_kwargs=SHORT, return_episodes=True)
     first = episodes["source"][0]
     obs, _ = model.policy.obs_to_tensor(first.first_observation)
     with th.no_grad():
@@ -240,11 +250,11 @@ def test_value_estimates_need_first_observations(dict_model: SAC) -> None:
         value_estimates(dict_model, [_episode(1.0, True)])
 
 
-def test_the_loading_helpers_are_the_registrys() -> None:
-    """``load_model``, ``detect_algorithm`` and ``algorithm_classes`` are re-exported from the
-    registry, and every name of ``__all__`` exists."""
-    from sb3_repmt import algorithms
-
-    for name in ("load_model", "detect_algorithm", "algorithm_classes"):
-        assert getattr(evaluation, name) is getattr(algorithms, name)
+def test_every_name_of_all_exists_and_model_loading_is_the_registrys() -> None:
+    """Every name of ``__all__`` exists; model loading (``load_model``, ``detect_algorithm``,
+    ``algorithm_classes``) is the registry's, :mod:`sb3_repmt.algorithms`, and no longer passes
+    through here (1.0's ``sb3_repmt.evaluation`` still gives it, with a warning: test_moved.py)."""
     assert all(hasattr(evaluation, name) for name in evaluation.__all__)
+    assert "evaluate_quad_suites" in evaluation.__all__
+    for name in ("load_model", "detect_algorithm", "algorithm_classes", "evaluate"):
+        assert not hasattr(evaluation, name)

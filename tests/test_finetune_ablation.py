@@ -13,7 +13,7 @@ import pytest
 from sb3_repmt.common.recipes import RECIPES
 from sb3_repmt.harness import finetune_ablation
 from sb3_repmt.harness.finetune_ablation import DATA_SCALE, SHIPPED, VARIANTS, Variant
-from sb3_repmt.harness.reproduce import ProtocolConfig, run_dir
+from sb3_repmt.harness.protocol import ProtocolConfig, run_dir
 
 
 def test_the_variants_are_no_fine_tuning_the_shipped_recipe_and_every_recipe_with_8x_data():

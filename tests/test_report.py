@@ -278,7 +278,7 @@ def test_per_task_table_shows_which_ood_tasks_fine_tuning_adds():
 
 
 def test_budget_table_counts_the_updates_the_runs_made(smoke):
-    from sb3_repmt.harness.evaluation import load_model
+    from sb3_repmt.algorithms import load_model
 
     table = (smoke / "table.md").read_text()
     assert "## Budget of each stage" in table

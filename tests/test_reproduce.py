@@ -77,7 +77,7 @@ def test_the_protocol_fine_tunes_with_the_yamls_recipe(smoke, method):
     """The frozen recipes of the shipped fine-tuning yamls: phi and mu of the fine-tuned model
     are the pretrained ones, the heads and the actor learned, and the saved model has its own
     actor step back (no AWAC temperature)."""
-    from sb3_repmt.harness.evaluation import load_model
+    from sb3_repmt.algorithms import load_model
 
     folder = run_dir(smoke, method, 0)
     (_, pretrained), (_, finetuned) = (
@@ -307,8 +307,8 @@ def test_bad_protocol_arguments(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
-    from sb3_repmt.harness.evaluation import load_model
-    from sb3_repmt.harness.reproduce import run_one
+    from sb3_repmt.algorithms import load_model
+    from sb3_repmt.harness.stages import run_one
     from sb3_repmt.zoo import hyperparams_path
 
     conf = tmp_path / "conf"
@@ -334,7 +334,7 @@ def test_value_estimates_compare_the_critic_with_the_episodes_returns():
     from stable_baselines3 import SAC
 
     from sb3_repmt import RepMTSAC
-    from sb3_repmt.harness.evaluation import evaluate, value_estimates
+    from sb3_repmt.harness.evaluation import evaluate_quad_suites, value_estimates
 
     for model in (
         RepMTSAC(
@@ -344,7 +344,9 @@ def test_value_estimates_compare_the_critic_with_the_episodes_returns():
         ),
         SAC("MultiInputPolicy", "MultiTaskQuad-v0", policy_kwargs=dict(net_arch=[16]), seed=0),
     ):
-        _, episodes = evaluate(model, "source", env_kwargs={"episode_s": 0.5}, return_episodes=True)
+        _, episodes = evaluate_quad_suites(
+            model, "source", env_kwargs={"episode_s": 0.5}, return_episodes=True
+        )
         values = value_estimates(model, episodes["source"])
         returns = [e.discounted_return(model.gamma) for e in episodes["source"]]
         assert values["mc_return_s0"] == pytest.approx(np.mean(returns))
@@ -388,7 +390,8 @@ def _fine_tune_stage_calls(tmp_path, monkeypatch, edit_yaml, seed, replicates=(0
     model, for repmt_sac's shipped fine-tuning yaml changed by ``edit_yaml``, one call per
     replicate."""
     from sb3_repmt.common import finetune
-    from sb3_repmt.harness.reproduce import ProtocolConfig, fine_tune_stage
+    from sb3_repmt.harness.protocol import ProtocolConfig
+    from sb3_repmt.harness.stages import fine_tune_stage
     from sb3_repmt.zoo import hyperparams_path
 
     (tmp_path / "repmt_sac_finetune.yml").write_text(
@@ -444,7 +447,7 @@ def test_a_fine_tuning_yaml_can_train_the_representation_too(tmp_path, monkeypat
 
 
 def test_fine_tune_stage_seeds_each_replicate_apart(tmp_path, monkeypatch):
-    from sb3_repmt.harness.reproduce import FINETUNE_SEED_OFFSET, REPLICATE_SEED_STRIDE
+    from sb3_repmt.harness.stages import FINETUNE_SEED_OFFSET, REPLICATE_SEED_STRIDE
 
     seen, seeds = _fine_tune_stage_calls(
         tmp_path, monkeypatch, lambda text: text, seed=3, replicates=(0, 1)
@@ -529,9 +532,9 @@ def test_budget_check_uses_the_warmup_the_stages_run_with(tmp_path):
 
 
 MAIN_GUARD_SCRIPTS = {
-    "unguarded": "from sb3_repmt.harness.reproduce import check_main_guard\ncheck_main_guard()\n",
+    "unguarded": "from sb3_repmt.harness.workers import check_main_guard\ncheck_main_guard()\n",
     "guarded": (
-        "from sb3_repmt.harness.reproduce import check_main_guard\n\n"
+        "from sb3_repmt.harness.workers import check_main_guard\n\n"
         "def main():\n    check_main_guard()\n\n"
         'if __name__ == "__main__":\n    main()\n'
     ),

@@ -92,7 +92,7 @@ def test_a_trial_keeps_the_observation_keys_of_the_yaml_entry():
 def test_shipped_settings_build_a_model(algo):
     from stable_baselines3.common.env_util import make_vec_env
 
-    from sb3_repmt.harness.evaluation import algorithm_classes
+    from sb3_repmt.algorithms import algorithm_classes
 
     settings = model_settings(algo)
     assert settings["env_kwargs"] == {"task_set": "source"} and settings["n_envs"] == 4

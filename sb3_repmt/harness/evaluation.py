@@ -1,8 +1,11 @@
-"""Evaluate models on the fixed task suites; load models of any of the package's algorithms.
+"""The evaluation on the MultiTaskQuad suites: :func:`evaluate_quad_suites` flies a model
+(deterministic actions) on the fixed suites of the quadrotor benchmark's task sets (``source``,
+``id``, ``ood``) and scores it per task; :func:`value_estimates` sets the critic's values against
+what the episodes earned; models trained on flat observations act through
+:class:`FlattenedObservationPolicy`.
 
-``load_model``, ``detect_algorithm`` and ``algorithm_classes`` live in
-:mod:`sb3_repmt.algorithms` (the registry) and are re-exported here. Loading a model unpickles
-it with cloudpickle: only load model files you trust, as with any SB3 model.
+Models are loaded by :func:`sb3_repmt.algorithms.load_model` (the registry), which unpickles them
+with cloudpickle: only load model files you trust, as with any SB3 model.
 """
 
 from __future__ import annotations
@@ -14,16 +17,14 @@ import numpy as np
 
 from multitask_quad.rollout import Episode, evaluate_suite
 from multitask_quad.trajectories import TASK_SETS, validate_task_set
-from sb3_repmt.algorithms import algorithm_classes, detect_algorithm, load_model
 from sb3_repmt.common.utils import check_int
 
 __all__ = [
     "FlattenedObservationPolicy",
-    "algorithm_classes",
     "as_dict_observation_policy",
-    "detect_algorithm",
-    "evaluate",
-    "load_model",
+    "evaluate_quad_suites",
+    "flatten_observation",
+    "per_task_scores",
     "value_estimates",
 ]
 
@@ -89,7 +90,7 @@ def as_dict_observation_policy(model: Any) -> Any:
     return model
 
 
-def evaluate(
+def evaluate_quad_suites(
     model: Any,
     task_set: str | Sequence[str] = "source",
     *,
@@ -98,7 +99,9 @@ def evaluate(
     env_kwargs: dict[str, Any] | None = None,
     return_episodes: bool = False,
 ) -> dict[str, dict[str, float]] | tuple[dict[str, dict[str, float]], dict[str, list[Episode]]]:
-    """Evaluate a model (deterministic actions) on the fixed suites of one or more task sets.
+    """Evaluate a model (deterministic actions) on the fixed MultiTaskQuad suites of one or more
+    task sets: every suite task of :func:`multitask_quad.trajectories.evaluation_suite`, flown in
+    ``MultiTaskQuadEnv`` (the quadrotor benchmark's own suites; another env needs its own loop).
 
     :param model: an SB3 model, or anything with SB3's ``predict``.
     :param task_set: ``"source"``, ``"id"``, ``"ood"`` or a list of them.
@@ -155,7 +158,7 @@ def value_estimates(model: Any, episodes: Sequence[Episode]) -> dict[str, float]
     end, which only matters for the first state when the horizon is short against 1 / (1 - gamma).
 
     :param model: an SB3 actor-critic model with ``critic``, ``gamma`` and ``predict``.
-    :param episodes: episodes of :func:`evaluate` (``return_episodes=True``).
+    :param episodes: episodes of :func:`evaluate_quad_suites` (``return_episodes=True``).
     :return: ``q_s0`` and ``mc_return_s0``.
     """
     import torch as th

@@ -108,8 +108,8 @@ def get_variant(name: str) -> Variant:
 def applies_to(variant: str, method: str) -> bool:
     """Whether ``method`` can be fine-tuned with ``variant``: a frozen or AWAC recipe needs a
     representation (RepMT-SAC, CTRL-SAC); the yaml's recipe and no fine-tuning fit all."""
+    from sb3_repmt.algorithms import algorithm_classes
     from sb3_repmt.common.finetune import model_recipe
-    from sb3_repmt.harness.evaluation import algorithm_classes
 
     recipe = get_variant(variant).recipe
     if recipe is None or recipe == SHIPPED:
@@ -155,7 +155,7 @@ def load_config(protocol: str) -> Any:
 
     :raises ValueError: when it is not 0: that fine-tuning needs commit a271630.
     """
-    from sb3_repmt.harness.reproduce import ProtocolConfig
+    from sb3_repmt.harness.protocol import ProtocolConfig
 
     saved = json.loads((Path(protocol) / "config.json").read_text())
     warmup = saved.pop("finetune_critic_warmup", 0)
@@ -211,10 +211,12 @@ def run_variant(
     result."""
     import torch as th
 
+    from sb3_repmt.algorithms import algorithm_classes
     from sb3_repmt.common.finetune import model_recipe
-    from sb3_repmt.harness.evaluation import algorithm_classes, evaluate
+    from sb3_repmt.harness.evaluation import evaluate_quad_suites
+    from sb3_repmt.harness.protocol import run_dir
     from sb3_repmt.harness.report import read_train_log
-    from sb3_repmt.harness.reproduce import fine_tune_stage, run_dir
+    from sb3_repmt.harness.stages import fine_tune_stage
     from sb3_repmt.zoo import model_settings
 
     th.set_num_threads(1)
@@ -246,7 +248,9 @@ def run_variant(
         "data_scale": variant.data_scale,
         "finetune_steps": config.finetune_steps if recipe else 0,
         "gradient_steps": model.gradient_steps,
-        "ood_after": evaluate(model, "ood", episodes_per_task=config.episodes_per_task)["ood"],
+        "ood_after": evaluate_quad_suites(model, "ood", episodes_per_task=config.episodes_per_task)[
+            "ood"
+        ],
         "ood_validation_after": evaluate_validation(model),
         "train_log": read_train_log(folder / "log_finetune" / "progress.csv"),
         "curve": [json.loads(line) for line in curve_file.open()] if curve_file.is_file() else [],
@@ -289,7 +293,7 @@ def _beats(after: dict[str, Any], before: dict[str, Any]) -> tuple[bool, bool]:
 
 def _protocol_metrics(rows: list[dict[str, Any]], protocol: str) -> dict[tuple[str, int], Any]:
     """The protocol's ``metrics.json`` of every (method, seed) of ``rows`` that has one."""
-    from sb3_repmt.harness.reproduce import run_dir
+    from sb3_repmt.harness.protocol import run_dir
 
     config = load_config(protocol)
     metrics: dict[tuple[str, int], dict[str, Any]] = {}
@@ -402,7 +406,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         config = load_config(str(protocol))
     except ValueError as error:
         parser.error(str(error))
-    from sb3_repmt.harness.reproduce import run_dir
+    from sb3_repmt.harness.protocol import run_dir
 
     args.seeds = config.seed_list() if args.seeds is None else args.seeds
     missing = [
@@ -440,20 +444,20 @@ def run_all(
 
     :raises SystemExit: 128 + the signal number, on SIGTERM or SIGINT (the finished rows kept).
     """
-    from sb3_repmt.harness.reproduce import (
+    from sb3_repmt.harness.workers import (
         ProtocolInterrupted,
-        _signals_raise_interrupt,
-        _worker_init,
+        signals_raise_interrupt,
+        worker_init,
     )
 
     if not arguments:
         return
     # As the protocol runner: a fresh spawned process per run, and on SIGTERM / SIGINT every
     # worker is terminated with the main process (none is left writing into a run folder).
-    pool = get_context("spawn").Pool(workers, initializer=_worker_init, maxtasksperchild=1)
+    pool = get_context("spawn").Pool(workers, initializer=worker_init, maxtasksperchild=1)
     finished = 0
     try:
-        with _signals_raise_interrupt():
+        with signals_raise_interrupt():
             # Every run is queued at once, so that the workers run them side by side.
             pending = [pool.apply_async(run_variant, a) for a in arguments]
             while pending:

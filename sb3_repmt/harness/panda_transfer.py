@@ -904,18 +904,18 @@ def run_all(out: str, todo: Sequence[tuple[str, int]], budgets: Budgets, workers
     :raises SystemExit: 128 + the signal number on SIGTERM / SIGINT (finished runs kept), 1 when
         a run failed
     """
-    from sb3_repmt.harness.reproduce import (
+    from sb3_repmt.harness.workers import (
         ProtocolInterrupted,
-        _signals_raise_interrupt,
-        _worker_init,
+        signals_raise_interrupt,
+        worker_init,
     )
 
     if not todo:
         return
-    pool = get_context("spawn").Pool(workers, initializer=_worker_init, maxtasksperchild=1)
+    pool = get_context("spawn").Pool(workers, initializer=worker_init, maxtasksperchild=1)
     failed = []
     try:
-        with _signals_raise_interrupt():
+        with signals_raise_interrupt():
             pending = {run: pool.apply_async(run_one, (out, *run, budgets)) for run in todo}
             while pending:
                 ready = [run for run, result in pending.items() if result.ready()]
