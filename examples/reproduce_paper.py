@@ -9,7 +9,7 @@ All arguments are those of ``sb3-repmt reproduce``; rerun the same command to re
 
 import sys
 
-from sb3_repmt.cli import main
+from sb3_repmt.harness.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(["reproduce", *sys.argv[1:]]))

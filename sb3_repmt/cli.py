@@ -1,16 +1,20 @@
-"""The sb3-repmt command (also python -m sb3_repmt).
+"""The plugin's commands, ``train``, ``finetune`` and ``enjoy``, and what every command of the
+``sb3-repmt`` program shares: one-line user errors (:class:`CLIError`), argument types, loading a
+model and checking it against the env, the parser built from tables of :class:`Command`, and
+the runner (:func:`run_commands`).
 
     sb3-repmt train --algo repmt_sac --env MultiTaskQuad-v0 -n 5000 -f logs --seed 1
     sb3-repmt finetune MODEL.zip --task-set ood -n 25000
-    sb3-repmt evaluate MODEL.zip --task-set source --task-set id
-    sb3-repmt render MODEL.zip --task-set ood --out renders
-    sb3-repmt reproduce --out results --seeds 3 --pretrain-steps 150000
+    sb3-repmt enjoy --algo repmt_sac --env MultiTaskQuad-v0 -f logs --exp-id 1 -n 1000
 
 train and enjoy are rl-zoo3's scripts with this package's algorithms added (train with its yaml
 files as the default -conf); every rl-zoo3 flag passes through (sb3-repmt train -h).
 
-    sb3-repmt enjoy --algo repmt_sac --env MultiTaskQuad-v0 -f logs --exp-id 1 -n 1000
-    sb3-repmt push-to-hub MODEL.zip --repo-id ME/repmt_sac-MultiTaskQuad-v0
+The program itself, these commands and the experiment harness's (``evaluate``, ``render``,
+``push-to-hub``, ``reproduce``, ``report``), is :mod:`sb3_repmt.harness.cli`. 1.0's
+``sb3_repmt.cli.main``, ``build_parser`` and ``cmd_evaluate``, ``cmd_render``,
+``cmd_push_to_hub``, ``cmd_reproduce``, ``cmd_report`` are its names now; the old paths still
+work for the 1.x series, with a ``DeprecationWarning``.
 
 Model files are SB3 zips, which hold pickled Python objects: loading one runs code from it.
 Only load model files you trust.
@@ -22,13 +26,15 @@ import argparse
 import inspect
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from multitask_quad import ENV_ID
 from multitask_quad.trajectories import TASK_SETS, validate_task, validate_task_set
 from sb3_repmt import __version__, algorithms
+from sb3_repmt._moved import moved_names
 from sb3_repmt.common.recipes import RECIPES
 
 PICKLE_WARNING = (
@@ -43,6 +49,67 @@ ZOO_COMMANDS = {"train": "train", "enjoy": "enjoy"}
 
 class CLIError(Exception):
     """A user error: printed as one line, exit status 2."""
+
+
+# 1.0 names of this module that are the program's (the harness's CLI) now.
+__getattr__ = moved_names(
+    __name__,
+    {
+        name: f"sb3_repmt.harness.cli:{name}"
+        for name in (
+            "main",
+            "build_parser",
+            "cmd_evaluate",
+            "cmd_render",
+            "cmd_push_to_hub",
+            "cmd_reproduce",
+            "cmd_report",
+        )
+    },
+)
+
+
+# An argument: its flags and add_argument's keyword arguments.
+Argument = tuple[tuple[str, ...], dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class Command:
+    """One subcommand of the program: its parser (``help`` in the list of commands,
+    ``description`` atop its own help, its ``arguments``) and the ``handler`` that runs it
+    (returns the exit status, None for 0).
+
+    :param reads_model: it takes a ``MODEL`` zip first, and :data:`MODEL_ARGUMENTS`.
+    :param zoo: it is rl-zoo3's own script (:data:`ZOO_COMMANDS`): its arguments go to rl-zoo3
+        unparsed, and it has no handler here.
+    """
+
+    name: str
+    help: str
+    description: str = ""
+    arguments: Sequence[Argument] = field(default_factory=tuple)
+    handler: Callable[[argparse.Namespace], int | None] | None = None
+    reads_model: bool = False
+    zoo: bool = False
+
+
+def model_command(
+    name: str,
+    text: str,
+    arguments: Sequence[Argument],
+    handler: Callable[[argparse.Namespace], int | None],
+) -> Command:
+    """A command that reads a ``MODEL`` file: ``text`` is its description (and, up to a
+    parenthesis, its help); the pickle warning is added to the description."""
+    short = text.split(" (")[0]
+    return Command(
+        name,
+        help=short[0].lower() + short[1:],
+        description=f"{text}. {PICKLE_WARNING}",
+        arguments=arguments,
+        handler=handler,
+        reads_model=True,
+    )
 
 
 def _parse_tasks(text: str) -> list[list[float]]:
@@ -112,7 +179,7 @@ def _env_kwargs_for(model_path: Path, cli_items: Sequence[str] | None) -> dict[s
     return kwargs
 
 
-def _make_env(env_kwargs: dict[str, Any], **extra: Any) -> Any:
+def make_env(env_kwargs: dict[str, Any], **extra: Any) -> Any:
     """A MultiTaskQuad env, with a one-line error for unknown or invalid ``--env-kwargs``."""
     from multitask_quad.config import QuadConfig
     from multitask_quad.env import MultiTaskQuadEnv
@@ -158,11 +225,11 @@ def _load(path: str, **kwargs: Any) -> tuple[str, Any]:
         ) from None
 
 
-def _model_and_env(args: argparse.Namespace) -> tuple[str, Any, dict[str, Any]]:
+def model_and_env(args: argparse.Namespace) -> tuple[str, Any, dict[str, Any]]:
     """Load ``args.model``; check it against the env its saved and given env kwargs make."""
     model_path = Path(args.model)
     env_kwargs = _env_kwargs_for(model_path, args.env_kwargs)
-    probe = _make_env(env_kwargs)
+    probe = make_env(env_kwargs)
     try:
         algo, model = _load(args.model, device=args.device)
         _check_spaces(algo, model, probe, model_path, env_kwargs)
@@ -183,13 +250,16 @@ def vecnormalize_path(model_path: Path) -> Path | None:
     return None
 
 
-def _load_vecnormalize(
+def load_vecnormalize(
     path: Path, env_kwargs: dict[str, Any], training: bool, venv: Any = None
 ) -> Any:
+    """SB3's ``VecNormalize`` statistics from ``path`` around ``venv`` (default: one MultiTaskQuad
+    env of ``env_kwargs``); ``training`` says whether they keep updating (and, when not, rewards
+    are left unnormalized)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     if venv is None:
-        venv = DummyVecEnv([lambda: _make_env(env_kwargs)])
+        venv = DummyVecEnv([lambda: make_env(env_kwargs)])
     try:
         normalizer = VecNormalize.load(str(path), venv)
     except Exception as error:
@@ -217,17 +287,8 @@ class NormalizedPolicy:
         )
 
 
-def _policy_for_rollouts(model: Any, model_path: Path, env_kwargs: dict[str, Any]) -> Any:
-    from sb3_repmt.harness.evaluation import as_dict_observation_policy
-
-    path = vecnormalize_path(model_path)
-    if path is not None:
-        print(f"normalizing observations with {path}")
-        model = NormalizedPolicy(model, _load_vecnormalize(path, env_kwargs, training=False))
-    return as_dict_observation_policy(model)  # flattens for models trained on flat observations
-
-
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """An argparse ``type``: an integer of at least 1."""
     try:
         value = int(text)
     except ValueError:
@@ -237,7 +298,8 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _non_negative_int(text: str) -> int:
+def non_negative_int(text: str) -> int:
+    """An argparse ``type``: an integer of at least 0."""
     try:
         value = int(text)
     except ValueError:
@@ -247,7 +309,9 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
-def _task_sets(values: Sequence[str] | None) -> list[str]:
+def checked_task_sets(values: Sequence[str] | None) -> list[str]:
+    """The ``--task-set`` values (default ``["source"]``), each a known task set, else a
+    :class:`CLIError`."""
     names = list(values or ["source"])
     for name in names:
         try:
@@ -257,7 +321,7 @@ def _task_sets(values: Sequence[str] | None) -> list[str]:
     return names
 
 
-def _output_file(path: str, option: str) -> Path:
+def output_file(path: str, option: str) -> Path:
     """A file to write: its folder is created; an existing folder is refused."""
     output = Path(path)
     if output.is_dir():
@@ -266,7 +330,7 @@ def _output_file(path: str, option: str) -> Path:
     return output
 
 
-def _output_folder(path: str, option: str) -> Path:
+def output_folder(path: str, option: str) -> Path:
     """A folder to write into (created); an existing file is refused."""
     out = Path(path)
     if out.exists() and not out.is_dir():
@@ -284,7 +348,7 @@ def _finetune_target(
         env_kwargs["tasks"] = _parse_tasks(args.tasks)
         return "tasks"
     task_set = args.task_set or settings["env_kwargs"].get("task_set", "ood")
-    env_kwargs["task_set"] = _task_sets([task_set])[0]
+    env_kwargs["task_set"] = checked_task_sets([task_set])[0]
     return str(task_set)
 
 
@@ -310,7 +374,7 @@ def cmd_finetune(args: argparse.Namespace) -> None:
     from sb3_repmt.zoo import model_settings
 
     model_path = Path(args.model)
-    algo, model, env_kwargs = _model_and_env(args)
+    algo, model, env_kwargs = model_and_env(args)
     settings = model_settings(algo, ENV_ID, finetune=True)
     target = _finetune_target(args, settings, env_kwargs)
     steps = args.n_timesteps if args.n_timesteps is not None else settings["n_timesteps"]
@@ -331,7 +395,7 @@ def cmd_finetune(args: argparse.Namespace) -> None:
     normalizer_file = vecnormalize_path(model_path)
     if normalizer_file is not None:
         print(f"normalizing observations with {normalizer_file} (statistics keep updating)")
-        env = _load_vecnormalize(normalizer_file, env_kwargs, training=True, venv=env)
+        env = load_vecnormalize(normalizer_file, env_kwargs, training=True, venv=env)
     if args.tensorboard_log:
         model.tensorboard_log = args.tensorboard_log
     print(
@@ -347,225 +411,8 @@ def cmd_finetune(args: argparse.Namespace) -> None:
     print(f"saved fine-tuned model to {output}")
 
 
-def _print_metrics(title: str, metrics: dict[str, dict[str, float]]) -> None:
-    print(title)
-    header = f"{'task set':<8} {'episodes':>8} {'reward':>18} {'success':>8} {'RMS err [m]':>11}"
-    print(header)
-    print("-" * len(header))
-    for name, m in metrics.items():
-        print(
-            f"{name:<8} {int(m['episodes']):>8} {m['mean_reward']:>9.1f} +- {m['std_reward']:<6.1f}"
-            f" {m['success_rate']:>8.0%} {m['mean_rms_error']:>11.3f}"
-        )
-
-
-def cmd_evaluate(args: argparse.Namespace) -> None:
-    """Evaluate a model on the fixed suites, print the table and write JSON."""
-    from sb3_repmt.harness.evaluation import evaluate_quad_suites
-    from sb3_repmt.harness.protocol import json_safe
-
-    task_sets = _task_sets(args.task_set)
-    model_path = Path(args.model)
-    output = _output_file(
-        args.json or str(model_path.with_name(f"{model_path.stem}_eval.json")), "--json"
-    )
-    algo, model, env_kwargs = _model_and_env(args)
-    metrics, episodes = evaluate_quad_suites(
-        _policy_for_rollouts(model, model_path, env_kwargs),
-        task_sets,
-        episodes_per_task=args.episodes_per_task,
-        seed=args.seed,
-        env_kwargs=env_kwargs,
-        return_episodes=True,
-    )
-    _print_metrics(f"{algo} model {model_path}", metrics)
-    result = {"model": str(model_path), "algo": algo, "env_kwargs": env_kwargs, "metrics": metrics}
-    output.write_text(json.dumps(json_safe(result), indent=2, allow_nan=False))
-    print(f"metrics written to {output}")
-    if args.plot:
-        from multitask_quad.plotting import plot_episodes
-
-        folder = _output_folder(args.plot, "--plot")
-        for name, eps in episodes.items():
-            path = folder / f"{model_path.stem}_{name}.png"
-            plot_episodes(eps, path, title=f"{algo}: {name} suite")
-            print(f"plot written to {path}")
-
-
-def cmd_render(args: argparse.Namespace) -> None:
-    """Save a GIF (or MP4) of one episode per suite task and the path-versus-reference plot."""
-    import numpy as np
-
-    from multitask_quad.plotting import plot_episodes
-    from multitask_quad.rollout import run_episode
-    from multitask_quad.trajectories import evaluation_suite
-
-    try:
-        import imageio.v2 as imageio
-    except ImportError:
-        raise CLIError("render needs imageio: pip install 'sb3-repmt[plots]'") from None
-    task_set = _task_sets([args.task_set])[0]
-    model_path = Path(args.model)
-    out = _output_folder(args.out, "--out")
-    algo, model, env_kwargs = _model_and_env(args)
-    policy = _policy_for_rollouts(model, model_path, env_kwargs)
-    env = _make_env(env_kwargs, render_mode="rgb_array")
-    tasks = evaluation_suite(task_set)[: args.max_tasks]
-
-    class Recorder:
-        """Wraps the model's predict to grab a frame before every action."""
-
-        def __init__(self) -> None:
-            self.frames: list[np.ndarray] = []
-            self.steps = 0
-
-        def predict(self, observation: Any, deterministic: bool = True) -> Any:
-            if self.steps % args.frame_skip == 0:
-                self.frames.append(env.render())
-            self.steps += 1
-            return policy.predict(observation, deterministic=deterministic)
-
-    episodes = []
-    try:
-        for i, task in enumerate(tasks):
-            recorder = Recorder()
-            episodes.append(run_episode(env, recorder, task=task, seed=args.seed + i))
-            path = out / f"{model_path.stem}_{task_set}_{i}.{args.format}"
-            fps = env.metadata["render_fps"] / args.frame_skip
-            if args.format == "gif":
-                # imageio's GIF writer takes the frame duration in milliseconds.
-                imageio.mimsave(path, recorder.frames, duration=1000.0 / fps, loop=0)
-            else:
-                imageio.mimsave(path, recorder.frames, fps=fps)
-            print(f"video written to {path}")
-    finally:
-        env.close()
-    plot = out / f"{model_path.stem}_{task_set}_paths.png"
-    plot_episodes(episodes, plot, title=f"{algo}: {task_set} suite")
-    print(f"plot written to {plot}")
-
-
-def cmd_push_to_hub(args: argparse.Namespace) -> int:
-    """Evaluate a model, write its model card and a replay video, upload it to the Hub."""
-
-    try:
-        from huggingface_sb3 import package_to_hub
-    except ImportError:
-        raise CLIError("push-to-hub needs huggingface_sb3: pip install 'sb3-repmt[zoo]'") from None
-    if args.repo_id.count("/") != 1 or not all(args.repo_id.split("/")):
-        raise CLIError(f"--repo-id {args.repo_id!r}: expected ORGANIZATION/NAME")
-    task_set = _task_sets([args.task_set])[0]
-    model_path = Path(args.model)
-    algo, model, env_kwargs = _model_and_env(args)
-    env = algorithms.get(algo).make_env(
-        ENV_ID, 1, args.seed, {**env_kwargs, "task_set": task_set, "render_mode": "rgb_array"}
-    )
-    normalizer_file = vecnormalize_path(model_path)
-    if normalizer_file is not None:
-        env = _load_vecnormalize(normalizer_file, env_kwargs, training=False, venv=env)
-    try:
-        package_to_hub(
-            model=model,
-            model_name=f"{algo}-{ENV_ID}",
-            model_architecture=type(model).__name__,
-            env_id=str(ENV_ID),
-            eval_env=env,
-            repo_id=args.repo_id,
-            commit_message=args.commit_message,
-            n_eval_episodes=args.n_eval_episodes,
-            video_length=args.video_length,
-            logs=args.logs,
-        )
-    except OSError as error:  # no network, no login, a refused upload
-        print(f"sb3-repmt: push-to-hub failed: {error}", file=sys.stderr)
-        return 1
-    print(f"pushed {model_path} to https://huggingface.co/{args.repo_id}")
-    return 0
-
-
-def _parse_seeds(values: Sequence[str] | None) -> int | list[int] | None:
-    """``--seeds 5`` (a number of seeds) or ``--seeds 0 3 7`` / ``--seeds 3,4`` (a list)."""
-    if not values:
-        return None
-    items = [item for value in values for item in value.split(",") if item != ""]
-    try:
-        seeds = [int(item) for item in items]
-    except ValueError:
-        raise CLIError(f"--seeds {' '.join(values)!r}: expected integers") from None
-    if len(values) == 1 and "," not in values[0]:
-        return seeds[0]
-    return seeds
-
-
-def cmd_reproduce(args: argparse.Namespace) -> int:
-    """The paper's protocol: pretrain, evaluate, fine-tune on OOD, evaluate; resumable."""
-    import os
-
-    from sb3_repmt.harness.reproduce import (
-        ProtocolBusy,
-        ProtocolConfig,
-        ProtocolInterrupted,
-        run_protocol,
-    )
-
-    overrides = {
-        k: v
-        for k, v in {
-            "methods": args.methods,
-            "seeds": _parse_seeds(args.seeds),
-            "pretrain_steps": args.pretrain_steps,
-            "finetune_steps": args.finetune_steps,
-            "eval_every": args.eval_every,
-            "finetune_eval_every": args.finetune_eval_every,
-            "episodes_per_task": args.episodes_per_task,
-            "workers": args.workers,
-            "conf_dir": args.conf_dir,
-            "checkpoint_every": args.checkpoint_every,
-        }.items()
-        if v is not None
-    }
-    if args.smoke:
-        config = ProtocolConfig.smoke(args.out, **overrides)
-    else:
-        if "workers" not in overrides:
-            overrides["workers"] = os.cpu_count() or 1
-        config = ProtocolConfig(out=args.out, **overrides)
-    try:
-        config.validate()
-        run_protocol(config, backend=args.backend, address=args.address)
-    except (ValueError, ProtocolBusy, ImportError) as error:
-        raise CLIError(str(error)) from None
-    except ProtocolInterrupted as interrupt:
-        print(f"sb3-repmt: {interrupt}", file=sys.stderr)
-        return 128 + interrupt.signal_number
-    except RuntimeError as error:
-        print(f"sb3-repmt: {error}", file=sys.stderr)
-        return 1
-    print(f"results in {args.out}/ (table.md, results.json, *.png)")
-    return 0
-
-
-def cmd_report(args: argparse.Namespace) -> None:
-    """Build one table and one set of figures from protocol folders (merged)."""
-    from sb3_repmt.harness.report import merge_reports
-
-    if len(args.folders) > 1 and args.out is None:
-        raise CLIError("give --out MERGED to merge several protocol folders")
-    out = args.out or args.folders[0]
-    _output_folder(out, "--out")
-    try:
-        results = merge_reports(args.folders, out)
-    except ValueError as error:
-        raise CLIError(str(error)) from None
-    methods = sorted({r["method"] for r in results["runs"]})
-    print(f"{len(results['runs'])} runs of {methods} in {out}/ (table.md, results.json, *.png)")
-
-
-# An argument: its flags and add_argument's keyword arguments.
-Argument = tuple[tuple[str, ...], dict[str, Any]]
-
 # Arguments of the commands that read a MODEL file.
-_MODEL_ARGUMENTS: list[Argument] = [
+MODEL_ARGUMENTS: list[Argument] = [
     (("--seed",), dict(type=int, default=0, help="seed of the envs (and of the episodes)")),
     (("--device",), dict(default="auto", help="torch device (auto, cpu, cuda)")),
     (
@@ -584,11 +431,18 @@ def _recipe_help() -> str:
     return f"fine-tuning recipe (default: the fine-tuning yaml's). {listed}"
 
 
-def _model_commands() -> list[tuple[str, str, list[Argument], str]]:
-    """(name, description, arguments, handler) of each command that reads a MODEL file."""
+def plugin_commands() -> list[Command]:
+    """The plugin's commands, in the program's order: ``train``, ``enjoy`` (rl-zoo3's) and
+    ``finetune``."""
     sets = list(TASK_SETS)
     return [
-        (
+        Command(
+            "train",
+            help="rl-zoo3's trainer with this package's algorithms (all its flags)",
+            zoo=True,
+        ),
+        Command("enjoy", help="rl-zoo3's enjoy script with this package's algorithms", zoo=True),
+        model_command(
             "finetune",
             "Fine-tune a model on a task set or on user tasks",
             [
@@ -596,181 +450,61 @@ def _model_commands() -> list[tuple[str, str, list[Argument], str]]:
                 (("--tasks",), dict(help="user tasks instead: 'c0,...,c6;c0,...,c6'")),
                 (
                     ("-n", "--n-timesteps"),
-                    dict(type=_positive_int, help="env steps, warm-up included (default: yaml)"),
+                    dict(type=positive_int, help="env steps, warm-up included (default: yaml)"),
                 ),
                 (
                     ("--learning-starts",),
-                    dict(type=_non_negative_int, help="warm-up steps (default: yaml)"),
+                    dict(type=non_negative_int, help="warm-up steps (default: yaml)"),
                 ),
                 (("--recipe",), dict(choices=list(RECIPES), help=_recipe_help())),
                 (("--output",), dict(help="file or folder (default: MODEL_finetuned_<set>.zip)")),
                 (("--progress",), dict(action="store_true", help="show a progress bar")),
                 (("-tb", "--tensorboard-log"), dict(default="", help="TensorBoard log folder")),
             ],
-            "cmd_finetune",
-        ),
-        (
-            "evaluate",
-            "Evaluate a model on the fixed task suites",
-            [
-                (("--task-set",), dict(action="append", help=f"{sets}, repeatable")),
-                (
-                    ("--episodes-per-task",),
-                    dict(type=_positive_int, default=1, help="episodes per suite task"),
-                ),
-                (("--json",), dict(help="where to write the metrics (default: MODEL_eval.json)")),
-                (("--plot",), dict(metavar="DIR", help="also save path-versus-reference plots")),
-            ],
-            "cmd_evaluate",
-        ),
-        (
-            "render",
-            "Save a GIF/MP4 of episodes and the path-versus-reference plot",
-            [
-                (("--task-set",), dict(default="source", help=f"one of {sets}")),
-                (("--out",), dict(default="renders", help="output folder")),
-                (("--max-tasks",), dict(type=_positive_int, default=3, help="suite tasks")),
-                (
-                    ("--frame-skip",),
-                    dict(type=_positive_int, default=2, help="keep every k-th frame (k >= 1)"),
-                ),
-                (("--format",), dict(choices=["gif", "mp4"], default="gif", help="video format")),
-            ],
-            "cmd_render",
-        ),
-        (
-            "push-to-hub",
-            "Upload a model to the Hugging Face Hub with its evaluation, model card and replay "
-            "video (log in first: huggingface-cli login)",
-            [
-                (("--repo-id",), dict(required=True, help="ORGANIZATION/NAME of the repository")),
-                (("--task-set",), dict(default="source", help=f"one of {sets}")),
-                (
-                    ("--n-eval-episodes",),
-                    dict(type=_positive_int, default=10, help="episodes of the evaluation"),
-                ),
-                (("--video-length",), dict(type=_positive_int, default=500, help="env steps")),
-                (
-                    ("--commit-message",),
-                    dict(default="Upload a sb3-repmt model", help="the Hub commit message"),
-                ),
-                (("--logs",), dict(metavar="DIR", help="a TensorBoard log folder to upload too")),
-            ],
-            "cmd_push_to_hub",
+            cmd_finetune,
         ),
     ]
 
 
-_REPRODUCE_DESCRIPTION = (
-    "The paper's protocol: pretrain, evaluate, fine-tune on OOD, evaluate, for every method and "
-    "seed, in parallel workers. Rerun the same command to resume: finished runs are kept, a "
-    "pretraining goes on from its last checkpoint, a fine-tuning restarts, and the metrics are "
-    "those of an uninterrupted run. One call per --out at a time (a file lock). SIGTERM or "
-    "Ctrl-C stops every worker, keeps what finished and exits with status 143 or 130."
-)
-_REPORT_DESCRIPTION = (
-    "Rebuild the report of a protocol folder, or merge several folders run on different "
-    "machines (same budgets) into one table and one set of figures. A DIR may also be a report "
-    "folder that holds only its results.json (one committed or copied from another machine). "
-    "Trains nothing."
-)
-
-
-def _reproduce_arguments() -> list[Argument]:
-    return [
-        (("--out",), dict(required=True, help="results folder (rerun to resume)")),
-        (("--methods",), dict(nargs="+", help=f"default: {' '.join(algorithms.names())}")),
-        (
-            ("--seeds",),
-            dict(
-                nargs="+",
-                metavar="SEED",
-                help="a number of seeds (0..N-1, default 5), or a list: --seeds 0 3 7 or "
-                "--seeds 3,",
-            ),
-        ),
-        (("--pretrain-steps",), dict(type=int, help="default 250000, as the paper")),
-        (("--finetune-steps",), dict(type=int, help="default 25000 (10%% of pretraining)")),
-        (("--eval-every",), dict(type=int, help="steps between learning-curve evaluations")),
-        (("--finetune-eval-every",), dict(type=int, help="the same while fine-tuning")),
-        (("--episodes-per-task",), dict(type=int, help="final evaluations (default 2)")),
-        (("--workers",), dict(type=int, help="parallel runs (default: one per core)")),
-        (("--smoke",), dict(action="store_true", help="a budget of a couple of minutes")),
-        (
-            ("--backend",),
-            dict(
-                choices=["local", "ray"],
-                default="local",
-                help="local: worker processes here (default); ray: one Ray task per run "
-                "(the ray extra)",
-            ),
-        ),
-        (("--address",), dict(help="the Ray cluster (default: a local Ray of --workers CPUs)")),
-        (
-            ("--conf-dir",),
-            dict(help="folder of <method>[_finetune].yml files replacing the shipped ones"),
-        ),
-        (
-            ("--checkpoint-every",),
-            dict(
-                type=_non_negative_int,
-                metavar="STEPS",
-                help="pretraining steps between two checkpoints, from which an interrupted run "
-                "resumes bit for bit (default 25000; 0: none)",
-            ),
-        ),
-    ]
-
-
-def _add_arguments(parser: argparse.ArgumentParser, arguments: Sequence[Argument]) -> None:
+def add_arguments(parser: argparse.ArgumentParser, arguments: Sequence[Argument]) -> None:
+    """Add each (flags, keyword arguments) of ``arguments`` to ``parser``."""
     for flags, options in arguments:
         parser.add_argument(*flags, **options)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every command but ``train`` and ``enjoy`` (which are rl-zoo3's),
-    built from the command tables above."""
+def command_parser(
+    commands: Sequence[Command], description: str | None = None
+) -> argparse.ArgumentParser:
+    """The argument parser of ``commands`` (``sb3-repmt --version`` included), one subparser each
+    in their order; a zoo command's subparser takes no arguments (rl-zoo3 parses them)."""
     parser = argparse.ArgumentParser(
-        prog="sb3-repmt", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+        prog="sb3-repmt", description=description, formatter_class=argparse.RawTextHelpFormatter
     )
     parser.add_argument("--version", action="version", version=f"sb3-repmt {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("train", help="rl-zoo3's trainer with this package's algorithms (all its flags)")
-    sub.add_parser("enjoy", help="rl-zoo3's enjoy script with this package's algorithms")
-    handlers = globals()
-    for name, text, arguments, handler in _model_commands():
-        short = text.split(" (")[0]
-        p = sub.add_parser(
-            name, help=short[0].lower() + short[1:], description=f"{text}. {PICKLE_WARNING}"
-        )
-        p.add_argument("model", help=f"an SB3 model zip of {', '.join(algorithms.names())}")
-        _add_arguments(p, [*_MODEL_ARGUMENTS, *arguments])
-        p.set_defaults(func=handlers[handler])
-    p = sub.add_parser(
-        "reproduce",
-        help="the paper's protocol (Table 1, curves), resumable",
-        description=_REPRODUCE_DESCRIPTION,
-    )
-    _add_arguments(p, _reproduce_arguments())
-    p.set_defaults(func=cmd_reproduce)
-    p = sub.add_parser(
-        "report",
-        help="one table and set of figures from protocol folders (merges machines' runs)",
-        description=_REPORT_DESCRIPTION,
-    )
-    p.add_argument(
-        "folders", nargs="+", metavar="DIR", help="protocol (--out) folders or report folders"
-    )
-    p.add_argument("--out", help="where the merged report goes (default: the one DIR)")
-    p.set_defaults(func=cmd_report)
+    for command in commands:
+        p = sub.add_parser(command.name, help=command.help, description=command.description or None)
+        if command.reads_model:
+            p.add_argument("model", help=f"an SB3 model zip of {', '.join(algorithms.names())}")
+            add_arguments(p, MODEL_ARGUMENTS)
+        add_arguments(p, command.arguments)
+        if command.handler is not None:
+            p.set_defaults(func=command.handler)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``sb3-repmt``; returns the exit status."""
+def run_commands(
+    argv: Sequence[str] | None,
+    parser: Callable[[], argparse.ArgumentParser],
+    commands: Sequence[Command],
+) -> int:
+    """Run the command ``argv`` names (default: ``sys.argv[1:]``); returns the exit status. A
+    zoo command's arguments go to rl-zoo3 as they are; any other is parsed by ``parser()`` and
+    runs its handler. A :class:`CLIError` is printed as one line, exit status 2."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    zoo_names = {c.name for c in commands if c.zoo}
     try:
-        if argv and argv[0] in ZOO_COMMANDS:
+        if argv and argv[0] in zoo_names:
             from sb3_repmt import zoo
 
             try:
@@ -778,13 +512,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             except (ValueError, FileNotFoundError, ImportError) as error:
                 raise CLIError(str(error)) from None
             return 0
-        args = build_parser().parse_args(argv)
+        args = parser().parse_args(argv)
         status = args.func(args)
     except CLIError as error:
         print(f"sb3-repmt: error: {' '.join(str(error).split())}", file=sys.stderr)
         return 2
     return int(status or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

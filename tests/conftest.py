@@ -5,7 +5,7 @@ import shutil
 import pytest
 from filelock import FileLock
 
-from sb3_repmt.cli import main
+from sb3_repmt.harness.cli import main
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from sb3_repmt.algorithms import detect_algorithm, load_model
-from sb3_repmt.cli import main
+from sb3_repmt.harness.cli import main
 
 TINY = ["-params", "learning_starts:50", "buffer_size:2000", "batch_size:32", "n_envs:1"]
 

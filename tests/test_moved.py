@@ -54,6 +54,9 @@ MOVED = [
         "sb3_repmt.harness.checkpoint",
         "save_checkpoint",
     ),
+    ("sb3_repmt.cli", "main", "sb3_repmt.harness.cli", "main"),
+    ("sb3_repmt.cli", "build_parser", "sb3_repmt.harness.cli", "build_parser"),
+    ("sb3_repmt.cli", "cmd_reproduce", "sb3_repmt.harness.cli", "cmd_reproduce"),
     ("sb3_repmt", "evaluate", "sb3_repmt.harness.evaluation", "evaluate_quad_suites"),
 ]
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sb3_repmt import algorithms
-from sb3_repmt.cli import main
+from sb3_repmt.harness.cli import main
 from sb3_repmt.harness.protocol import ProtocolConfig, run_dir
 from sb3_repmt.harness.report import (
     PAPER_TABLE1,

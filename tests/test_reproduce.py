@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from sb3_repmt import algorithms
-from sb3_repmt.cli import main
+from sb3_repmt.harness.cli import main
 from sb3_repmt.harness.protocol import ProtocolConfig, run_dir
 from sb3_repmt.harness.report import first_reaching, load_run, read_curve, table_markdown
 from sb3_repmt.harness.reproduce import run_protocol
@@ -250,7 +250,7 @@ def test_a_folder_in_use_is_refused(tmp_path, capsys):
 
 
 def test_explicit_seed_lists(tmp_path):
-    from sb3_repmt.cli import _parse_seeds
+    from sb3_repmt.harness.cli import _parse_seeds
 
     config = ProtocolConfig.smoke(str(tmp_path), methods=["sac", "repmt_sac"], seeds=[3, 7])
     config.validate()

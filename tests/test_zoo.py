@@ -108,7 +108,7 @@ def test_optimize_shares_one_study_through_an_rdb_storage(tmp_path, monkeypatch)
     trials to the same study, with the representation hyperparameters sampled."""
     import optuna
 
-    from sb3_repmt.cli import main
+    from sb3_repmt.harness.cli import main
 
     monkeypatch.chdir(tmp_path)
     storage = f"sqlite:///{tmp_path / 'study.db'}"
