@@ -100,3 +100,28 @@ def test_tensors_compared_exactly(check):
     assert (group.compared, group.differ) == (3, 0)
     check.compare_leaves(group, a, {"policy.pth.w": torch.tensor([1.0, 2.5, float("nan")])})
     assert (group.compared, group.differ, group.max_abs_diff) == (6, 1, 0.5)
+
+
+# The lines of `sb3-repmt reproduce --help` that tell the forms apart, as 1.0 and the first
+# protocol commits printed them.
+HELP_1_0 = "usage: sb3-repmt reproduce [-h] --out OUT [--seeds SEED [SEED ...]]\n"
+HELP_COUNT_ONLY = (
+    "usage: sb3-repmt reproduce [-h] --out OUT [--seeds SEEDS]\n"
+    "  --seeds SEEDS         number of seeds (default 5)\n"
+)
+
+
+def test_each_commit_gets_the_seed_in_the_form_its_reproduce_takes(check, capsys):
+    from sb3_repmt.harness.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--help"])
+    today = capsys.readouterr().out
+    assert "--num-seeds" in today
+    assert check.seed_arguments(today, 3) == ["--seeds", "3,"]
+    assert check.seed_arguments(HELP_1_0, 3) == ["--seeds", "3,"]
+    assert check.seed_arguments(HELP_COUNT_ONLY, 0) == ["--seeds", "1"]  # 0..0
+    with pytest.raises(RuntimeError, match="cannot run seed 2 alone"):
+        check.seed_arguments(HELP_COUNT_ONLY, 2)
+    with pytest.raises(RuntimeError, match="no --seeds option"):
+        check.seed_arguments("usage: sb3-repmt reproduce [-h] --out OUT\n", 0)

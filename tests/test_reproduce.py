@@ -148,6 +148,7 @@ def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke, tmp_path):
     assert "1 of 1 runs already done; running 0" in logs[0]
     # seeds=1 done: a user who meant seed 1 is told how to say it
     assert "seeds=1 is a number of seeds, 0..0; for seed 1 alone" in logs[1]
+    assert "--seeds 1, on the command line (--num-seeds 1 is the number)" in logs[1]
     assert (run_dir(config, "repmt_sac", 0) / "metrics.json").stat().st_mtime_ns == repmt_metrics
 
 
@@ -255,11 +256,63 @@ def test_explicit_seed_lists(tmp_path):
     config = ProtocolConfig.smoke(str(tmp_path), methods=["sac", "repmt_sac"], seeds=[3, 7])
     config.validate()
     assert config.runs() == [("sac", 3), ("sac", 7), ("repmt_sac", 3), ("repmt_sac", 7)]
-    assert _parse_seeds(["4"]) == 4 and _parse_seeds(["0", "3"]) == [0, 3]
-    assert _parse_seeds(["5,"]) == [5] and _parse_seeds(["1,2"]) == [1, 2]
+    assert _parse_seeds(["0", "3"]) == [0, 3] and _parse_seeds(["5,"]) == [5]
+    assert _parse_seeds(["1,2"]) == [1, 2] and _parse_seeds(None) is None
     for seeds in ([], [1, 1], [-1]):
         with pytest.raises(ValueError, match="seed"):
             ProtocolConfig.smoke(str(tmp_path), seeds=seeds).validate()
+
+
+def _reproduce_seeds(tmp_path, monkeypatch, *argv):
+    """The seeds ``sb3-repmt reproduce --smoke ARGV`` gives the runner (which is not run)."""
+    from sb3_repmt.harness import reproduce
+
+    seen = []
+    monkeypatch.setattr(reproduce, "run_protocol", lambda config, **_: seen.append(config.seeds))
+    assert main(["reproduce", "--out", str(tmp_path), "--smoke", *argv]) == 0
+    return seen[0]
+
+
+def test_seeds_is_a_list_and_num_seeds_a_number(tmp_path, monkeypatch):
+    assert _reproduce_seeds(tmp_path, monkeypatch, "--seeds", "2", "3") == [2, 3]
+    assert _reproduce_seeds(tmp_path, monkeypatch, "--seeds", "4,") == [4]
+    assert _reproduce_seeds(tmp_path, monkeypatch, "--seeds", "4,5") == [4, 5]
+    assert _reproduce_seeds(tmp_path, monkeypatch, "--num-seeds", "4") == 4  # seeds 0-3
+    assert _reproduce_seeds(tmp_path, monkeypatch) == 1  # --smoke's
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--seeds", "4"], "give --num-seeds 4 for the seeds 0-3 or --seeds 4, for seed 4 alone"),
+        (["--seeds", "0"], "give --seeds 0, for seed 0 alone"),
+        (["--seeds", "4", "--num-seeds", "2"], "give --seeds (a list of seeds) or --num-seeds"),
+        (["--seeds", "a,b"], "expected integers"),
+        (["--num-seeds", "0"], "seeds must be an integer >= 1, got 0"),
+    ],
+)
+def test_a_single_bare_seed_number_and_other_seed_mistakes_fail_in_one_line(
+    tmp_path, capsys, argv, says
+):
+    assert main(["reproduce", "--out", str(tmp_path / "out"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and err.startswith("sb3-repmt: error: ")
+    assert says in err
+    assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+def test_the_old_count_form_fails_without_a_traceback_from_the_shell(tmp_path):
+    done = subprocess.run(
+        [sys.executable, "-m", "sb3_repmt", "reproduce", "--out", str(tmp_path), "--seeds", "5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.splitlines() == [
+        "sb3-repmt: error: --seeds 5: a single number is no longer a number of seeds; give "
+        "--num-seeds 5 for the seeds 0-4 or --seeds 5, for seed 5 alone"
+    ]
 
 
 def test_table_and_time_to_success_helpers():
@@ -285,7 +338,7 @@ def test_table_and_time_to_success_helpers():
 def test_bad_protocol_arguments(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path), "--methods", "ppo"]) == 2
     assert "unknown method" in capsys.readouterr().err
-    assert main(["reproduce", "--out", str(tmp_path), "--seeds", "0"]) == 2
+    assert main(["reproduce", "--out", str(tmp_path), "--num-seeds", "0"]) == 2
     assert "seeds must be an integer >= 1, got 0" in capsys.readouterr().err
     (tmp_path / "file").write_text("")
     assert main(["reproduce", "--out", str(tmp_path / "file"), "--smoke"]) == 2

@@ -4,7 +4,7 @@
     sb3-repmt finetune MODEL.zip --task-set ood -n 25000
     sb3-repmt evaluate MODEL.zip --task-set source --task-set id
     sb3-repmt render MODEL.zip --task-set ood --out renders
-    sb3-repmt reproduce --out results --seeds 3 --pretrain-steps 150000
+    sb3-repmt reproduce --out results --num-seeds 3 --pretrain-steps 150000
 
 train and enjoy are rl-zoo3's scripts with this package's algorithms added (train with its yaml
 files as the default -conf); every rl-zoo3 flag passes through (sb3-repmt train -h).
@@ -198,8 +198,21 @@ def cmd_push_to_hub(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_seeds(values: Sequence[str] | None) -> int | list[int] | None:
-    """``--seeds 5`` (a number of seeds) or ``--seeds 0 3 7`` / ``--seeds 3,4`` (a list)."""
+def _single_number_error(text: str) -> str:
+    """The error for ``--seeds N``: 1.0 read a single number as a count of seeds; now a count is
+    ``--num-seeds``, and one seed alone is ``--seeds N,``."""
+    n = int(text)
+    forms = [f"--num-seeds {n} for the seeds 0-{n - 1}"] if n > 0 else []
+    forms.append(f"--seeds {n}, for seed {n} alone")
+    return f"--seeds {text}: a single number is no longer a number of seeds; give " + " or ".join(
+        forms
+    )
+
+
+def _parse_seeds(values: Sequence[str] | None) -> list[int] | None:
+    """The seeds of ``--seeds``: ``0 3 7``, ``3,4`` or one seed with a comma, ``4,``. A single
+    bare number (``--seeds 4``, which 1.0 read as the seeds 0-3) is refused, naming both options,
+    so that no 1.0 command silently runs other seeds."""
     if not values:
         return None
     items = [item for value in values for item in value.split(",") if item != ""]
@@ -208,8 +221,15 @@ def _parse_seeds(values: Sequence[str] | None) -> int | list[int] | None:
     except ValueError:
         raise CLIError(f"--seeds {' '.join(values)!r}: expected integers") from None
     if len(values) == 1 and "," not in values[0]:
-        return seeds[0]
+        raise CLIError(_single_number_error(values[0]))
     return seeds
+
+
+def _seeds(args: argparse.Namespace) -> int | list[int] | None:
+    """``ProtocolConfig.seeds`` from ``--seeds`` (a list) or ``--num-seeds`` (a number)."""
+    if args.seeds is not None and args.num_seeds is not None:
+        raise CLIError("give --seeds (a list of seeds) or --num-seeds (a number of them), not both")
+    return _parse_seeds(args.seeds) if args.seeds is not None else args.num_seeds
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -227,7 +247,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         k: v
         for k, v in {
             "methods": args.methods,
-            "seeds": _parse_seeds(args.seeds),
+            "seeds": _seeds(args),
             "pretrain_steps": args.pretrain_steps,
             "finetune_steps": args.finetune_steps,
             "eval_every": args.eval_every,
@@ -300,9 +320,13 @@ def _reproduce_arguments() -> list[Argument]:
             dict(
                 nargs="+",
                 metavar="SEED",
-                help="a number of seeds (0..N-1, default 5), or a list: --seeds 0 3 7 or "
-                "--seeds 3,",
+                help="the seeds to run: --seeds 0 3 7, --seeds 3,4, or one seed with a comma, "
+                "--seeds 4, (a single bare number is refused: 1.0 read it as a number of seeds)",
             ),
+        ),
+        (
+            ("--num-seeds",),
+            dict(type=int, metavar="N", help="run the seeds 0..N-1 (default 5)"),
         ),
         (("--pretrain-steps",), dict(type=int, help="default 250000, as the paper")),
         (("--finetune-steps",), dict(type=int, help="default 25000 (10%% of pretraining)")),

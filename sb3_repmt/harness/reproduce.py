@@ -25,7 +25,7 @@ What the runner guarantees:
   unfinished runs in ``results.json`` and ``table.md``, and raises :class:`ProtocolInterrupted`
   (the command exits with status 130 or 143).
 
-    sb3-repmt reproduce --out results --seeds 3 --pretrain-steps 150000 --finetune-steps 15000
+    sb3-repmt reproduce --out results --num-seeds 3 --pretrain-steps 150000 --finetune-steps 15000
 """
 
 from __future__ import annotations
@@ -181,7 +181,8 @@ def run_protocol(
             n = config.seeds
             log(
                 f"(seeds={n} is a number of seeds, 0..{n - 1}; for seed {n} alone give a list: "
-                f"--seeds {n}, on the command line, seeds=[{n}] in Python)"
+                f"--seeds {n}, on the command line (--num-seeds {n} is the number), seeds=[{n}] "
+                "in Python)"
             )
         started = time.time()
         failures: dict[tuple[str, int], str] = {}

@@ -11,8 +11,12 @@ from their ``__file__`` first),
     python -m sb3_repmt reproduce --smoke --out <out>/<old|new>_<commit> --seeds <seed>, \
         --workers N
 
-(``--seeds 0,`` is the list [0]; ``--seeds 0`` would mean zero seeds). A folder of that name
-left by an earlier call is removed first, so that the protocol does not resume from it.
+with the seed in the form that commit's ``reproduce`` takes, read from its ``--help``
+(:func:`seed_arguments`): ``--seeds 0,`` is the list [0] wherever ``--seeds`` takes a list (a
+bare ``--seeds 0`` meant zero seeds in 1.0 and is refused since ``--num-seeds`` came); the first
+protocol commits took only a number of seeds, and there ``--seeds 1`` runs seed 0 (no other seed
+runs alone). A folder of that name left by an earlier call is removed first, so that the
+protocol does not resume from it.
 
 Then every value of the two ``results.json`` is compared exactly: per run (method, seed) its
 suites (``source``, ``id``, ``ood_before``, ``ood_after``), learning curves, training logs and
@@ -36,6 +40,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -368,14 +373,54 @@ def run_command(command: list[str], cwd: Path, env: dict[str, str]) -> None:
         raise RuntimeError(f"{' '.join(command)} exited with status {returncode}")
 
 
+def seed_arguments(reproduce_help: str, seed: int) -> list[str]:
+    """The arguments that make a commit's ``sb3-repmt reproduce`` run ``seed`` alone, from the
+    text of its ``reproduce --help``. Three forms in the history:
+
+    - ``--seeds SEED [SEED ...]`` and ``--num-seeds N`` (the list and the number apart):
+      ``--seeds S,`` (a bare ``--seeds S`` is refused there);
+    - ``--seeds SEED [SEED ...]`` alone (1.0: a bare number is a number of seeds, ``S,`` the
+      list): ``--seeds S,``;
+    - ``--seeds SEEDS`` (the first protocol commits: a number of seeds only): ``--seeds 1`` for
+      seed 0; another seed cannot run alone.
+
+    :raises RuntimeError: for a seed the commit cannot run alone, or a help without ``--seeds``.
+    """
+    if "--num-seeds" in reproduce_help or "--seeds SEED [SEED" in reproduce_help:
+        return ["--seeds", f"{seed},"]
+    if re.search(r"--seeds [A-Z]+\b", reproduce_help):
+        if seed == 0:
+            return ["--seeds", "1"]
+        raise RuntimeError(
+            f"this commit's reproduce takes only a number of seeds (--seeds N runs 0..N-1): it "
+            f"cannot run seed {seed} alone; give --seed 0"
+        )
+    raise RuntimeError("this commit's 'reproduce --help' shows no --seeds option")
+
+
+def reproduce_help(tree: Path, env: dict[str, str]) -> str:
+    """The ``reproduce --help`` text of the worktree ``tree``'s ``sb3_repmt``."""
+    done = subprocess.run(
+        [sys.executable, "-m", "sb3_repmt", "reproduce", "--help"],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    if done.returncode:
+        raise RuntimeError(f"'reproduce --help' failed in {tree}:\n{done.stderr}")
+    return done.stdout
+
+
 def run_commit(root: Path, commit: str, tree: Path, out: Path, args: argparse.Namespace) -> float:
     """The smoke protocol of ``commit`` into ``out``; returns its wall time in s."""
     shutil.rmtree(out, ignore_errors=True)  # a finished folder would be resumed, not rerun
     with worktree(root, commit, tree):
         env = worktree_env(tree)
         check_imports(tree, env)
+        seeds = seed_arguments(reproduce_help(tree, env), args.seed)
         command = [sys.executable, "-m", "sb3_repmt", "reproduce", "--smoke", "--out", str(out)]
-        command += ["--seeds", f"{args.seed},", "--workers", str(args.workers)]
+        command += [*seeds, "--workers", str(args.workers)]
         print(f"  {' '.join(command)}", flush=True)
         start = time.time()
         run_command(command, tree, env)
