@@ -51,6 +51,67 @@ class CLIError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+# An argument: its flags and add_argument's keyword arguments.
+Argument = tuple[tuple[str, ...], dict[str, Any]]
+
+# --progress / --no-progress, for the commands that run for long: neither gives progress_default().
+PROGRESS_ARGUMENT: Argument = (
+    ("--progress",),
+    dict(
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="show progress bars or not (default: when stdout and stderr are a terminal)",
+    ),
+)
+
+
+def _is_terminal(stream: Any) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # no isatty, or a closed stream
+        return False
+
+
+def _bars_installed() -> bool:
+    """Whether tqdm and rich, which SB3's progress bar needs, can be imported."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(name) is not None for name in ("tqdm", "rich"))
+
+
+def progress_default(streams: Sequence[Any] | None = None) -> bool:
+    """Whether long work shows progress bars when neither ``--progress`` nor ``--no-progress``
+    is given: when ``streams`` (default: stdout and stderr) are all a terminal, and tqdm and
+    rich are installed; not when the output goes to a log file or a CI job."""
+    streams = (sys.stdout, sys.stderr) if streams is None else streams
+    return all(_is_terminal(s) for s in streams) and _bars_installed()
+
+
+def show_progress(choice: bool | None) -> bool:
+    """``--progress`` (True), ``--no-progress`` (False) or neither (None:
+    :func:`progress_default`).
+
+    :raises CLIError: for ``--progress`` without tqdm and rich.
+    """
+    if choice is None:
+        return progress_default()
+    if choice and not _bars_installed():
+        raise CLIError("--progress needs tqdm and rich: pip install tqdm rich")
+    return choice
+
+
+def train_progress_argv(argv: Sequence[str]) -> list[str]:
+    """rl-zoo3 ``train`` arguments with the progress default applied: ``--no-progress`` (which
+    rl-zoo3 lacks) is taken out, and ``--progress`` added when neither was given and
+    :func:`progress_default` says so."""
+    args = list(argv)
+    if "--no-progress" in args:
+        return [a for a in args if a != "--no-progress"]
+    if not {"-P", "--progress"} & set(args) and progress_default():
+        args.append("--progress")
+    return args
+
+
 # 1.0 names of this module that are the program's (the harness's CLI) now.
 __getattr__ = moved_names(
     __name__,
@@ -67,10 +128,6 @@ __getattr__ = moved_names(
         )
     },
 )
-
-
-# An argument: its flags and add_argument's keyword arguments.
-Argument = tuple[tuple[str, ...], dict[str, Any]]
 
 
 @dataclass(frozen=True)
@@ -402,7 +459,8 @@ def cmd_finetune(args: argparse.Namespace) -> None:
         f"fine-tuning {algo} from {model_path} on {target} for {steps} steps "
         f"({learning_starts} warm-up, recipe {recipe.name}: {recipe.summary})"
     )
-    fine_tune(model, env, steps, recipe.name, learning_starts, progress_bar=args.progress)
+    progress = show_progress(args.progress)
+    fine_tune(model, env, steps, recipe.name, learning_starts, progress_bar=progress)
     model.save(output)
     saved_kwargs = {k: v for k, v in env_kwargs.items() if k not in ("task_set", "tasks")}
     output.with_suffix(".env.json").write_text(json.dumps(saved_kwargs))
@@ -438,7 +496,8 @@ def plugin_commands() -> list[Command]:
     return [
         Command(
             "train",
-            help="rl-zoo3's trainer with this package's algorithms (all its flags)",
+            help="rl-zoo3's trainer with this package's algorithms (all its flags; a progress "
+            "bar in a terminal, --no-progress for none)",
             zoo=True,
         ),
         Command("enjoy", help="rl-zoo3's enjoy script with this package's algorithms", zoo=True),
@@ -458,7 +517,7 @@ def plugin_commands() -> list[Command]:
                 ),
                 (("--recipe",), dict(choices=list(RECIPES), help=_recipe_help())),
                 (("--output",), dict(help="file or folder (default: MODEL_finetuned_<set>.zip)")),
-                (("--progress",), dict(action="store_true", help="show a progress bar")),
+                PROGRESS_ARGUMENT,
                 (("-tb", "--tensorboard-log"), dict(default="", help="TensorBoard log folder")),
             ],
             cmd_finetune,
@@ -499,16 +558,18 @@ def run_commands(
     commands: Sequence[Command],
 ) -> int:
     """Run the command ``argv`` names (default: ``sys.argv[1:]``); returns the exit status. A
-    zoo command's arguments go to rl-zoo3 as they are; any other is parsed by ``parser()`` and
-    runs its handler. A :class:`CLIError` is printed as one line, exit status 2."""
+    zoo command's arguments go to rl-zoo3 as they are (``train``'s with the progress default,
+    :func:`train_progress_argv`); any other is parsed by ``parser()`` and runs its handler. A
+    :class:`CLIError` is printed as one line, exit status 2."""
     argv = list(sys.argv[1:] if argv is None else argv)
     zoo_names = {c.name for c in commands if c.zoo}
     try:
         if argv and argv[0] in zoo_names:
             from sb3_repmt import zoo
 
+            rest = train_progress_argv(argv[1:]) if argv[0] == "train" else argv[1:]
             try:
-                getattr(zoo, ZOO_COMMANDS[argv[0]])(argv[1:])
+                getattr(zoo, ZOO_COMMANDS[argv[0]])(rest)
             except (ValueError, FileNotFoundError, ImportError) as error:
                 raise CLIError(str(error)) from None
             return 0

@@ -32,6 +32,7 @@ from multitask_quad import ENV_ID
 from multitask_quad.trajectories import TASK_SETS
 from sb3_repmt import algorithms
 from sb3_repmt.cli import (
+    PROGRESS_ARGUMENT,
     Argument,
     CLIError,
     Command,
@@ -48,6 +49,7 @@ from sb3_repmt.cli import (
     plugin_commands,
     positive_int,
     run_commands,
+    show_progress,
     vecnormalize_path,
 )
 
@@ -267,7 +269,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         config = ProtocolConfig(out=args.out, **overrides)
     try:
         config.validate()
-        run_protocol(config, backend=args.backend, address=args.address)
+        progress = show_progress(args.progress)
+        run_protocol(config, backend=args.backend, address=args.address, progress=progress)
     except (ValueError, ProtocolBusy, ImportError) as error:
         raise CLIError(str(error)) from None
     except ProtocolInterrupted as interrupt:
@@ -345,6 +348,7 @@ def _reproduce_arguments() -> list[Argument]:
             ),
         ),
         (("--address",), dict(help="the Ray cluster (default: a local Ray of --workers CPUs)")),
+        PROGRESS_ARGUMENT,
         (
             ("--conf-dir",),
             dict(help="folder of <method>[_finetune].yml files replacing the shipped ones"),

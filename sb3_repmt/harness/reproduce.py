@@ -68,12 +68,14 @@ __all__ = [
     "ProtocolBusy",
     "ProtocolConfig",
     "ProtocolInterrupted",
+    "RunsProgress",
     "check_main_guard",
     "fine_tune_stage",
     "run_dir",
     "run_finished",
     "run_one",
     "run_protocol",
+    "run_steps",
 ]
 
 LOCK_NAME = ".protocol.lock"
@@ -106,6 +108,69 @@ def _progress_line(
     return f"[{done}/{total} runs done] " + ", ".join(parts)
 
 
+def run_steps(config: ProtocolConfig, method: str, seed: int) -> int:
+    """The env steps a run has made, pretraining then fine-tuning: all of them once it finished,
+    else from its ``progress.json`` (0 before it starts)."""
+    if run_finished(config, method, seed):
+        return config.pretrain_steps + config.finetune_steps
+    progress = read_json(run_dir(config, method, seed) / "progress.json", ("stage", "steps"))
+    if progress is None:
+        return 0
+    if progress["stage"] == "pretrain":
+        return min(int(progress["steps"]), config.pretrain_steps)
+    return config.pretrain_steps + min(int(progress["steps"]), config.finetune_steps)
+
+
+class RunsProgress:
+    """A progress bar over the env steps of the runs a call runs (:func:`run_steps` of each),
+    with how many of them are done; the runner's lines print above it. Disabled (or with
+    nothing to run) it does nothing, and ``wrap`` gives the log back as it was.
+
+    :param file: where the bar goes (tqdm's default, stderr, when None).
+    """
+
+    def __init__(
+        self,
+        config: ProtocolConfig,
+        todo: Sequence[tuple[str, int]],
+        enabled: bool,
+        file: Any = None,
+    ) -> None:
+        self.config, self.todo = config, list(todo)
+        self.per_run = config.pretrain_steps + config.finetune_steps
+        self.bar: Any = None
+        self.shown = 0.0
+        if enabled and self.todo:
+            from tqdm import tqdm
+
+            total = self.per_run * len(self.todo)
+            self.bar = tqdm(total=total, unit="step", unit_scale=True, file=file, desc="protocol")
+            self.update(force=True)
+
+    def wrap(self, log: Callable[[str], Any]) -> Callable[[str], Any]:
+        """``log`` writing above the bar when it is ``print`` and the bar shows."""
+        if self.bar is None or log is not print:
+            return log
+        return lambda line: self.bar.write(str(line))
+
+    def update(self, force: bool = False) -> None:
+        """Read the runs' steps again (at most once a second unless ``force``)."""
+        if self.bar is None or (not force and time.time() - self.shown < 1.0):
+            return
+        self.shown = time.time()
+        steps = [run_steps(self.config, m, s) for m, s in self.todo]
+        done = sum(run_finished(self.config, m, s) for m, s in self.todo)
+        self.bar.n = sum(steps)
+        self.bar.set_postfix_str(f"{done}/{len(self.todo)} runs done", refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        """Show the last state and close the bar."""
+        if self.bar is not None:
+            self.update(force=True)
+            self.bar.close()
+
+
 @contextmanager
 def _folder_lock(out: Path) -> Iterator[None]:
     from filelock import FileLock, Timeout
@@ -129,6 +194,7 @@ def run_protocol(
     log: Callable[[str], Any] = print,
     backend: str = "local",
     address: str | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Run every unfinished run in parallel worker processes, then write the report files.
 
@@ -138,6 +204,8 @@ def run_protocol(
         folder as it stands on this machine and sends it back when the run ends, so results,
         resume and the report are the same as with the local backend.
     :param address: the Ray cluster (``ray.init(address=...)``), for ``backend="ray"``.
+    :param progress: show a progress bar over the runs' env steps (:class:`RunsProgress`), with
+        the lines of ``log`` (when it is ``print``) above it.
     :return: the results (also written to ``<out>/results.json``).
     :raises ProtocolBusy: if another runner works in ``config.out``.
     :raises ProtocolInterrupted: on SIGTERM or SIGINT, after the workers ended and the report
@@ -186,12 +254,15 @@ def run_protocol(
             )
         started = time.time()
         failures: dict[tuple[str, int], str] = {}
+        bar = RunsProgress(config, todo, progress)
         try:
             if todo and backend == "ray":
-                _run_on_ray(config, todo, failures, log, address)
+                _run_on_ray(config, todo, failures, bar.wrap(log), address, bar.update)
             elif todo:
-                _run_in_pool(config, todo, len(runs) - len(todo), len(runs), failures, log)
+                done = len(runs) - len(todo)
+                _run_in_pool(config, todo, done, len(runs), failures, bar.wrap(log), bar.update)
         except ProtocolInterrupted as interrupt:
+            bar.close()
             unfinished = [
                 f"{m} seed {s}: {failures.get((m, s), _run_state(config, m, s))}"
                 for m, s in runs
@@ -205,6 +276,7 @@ def run_protocol(
                 f"({', '.join(u.split(':')[0] for u in unfinished)}); rerun the same command to "
                 "resume",
             ) from None
+        bar.close()
         unfinished = [f"{m} seed {s}: failed: {why}" for (m, s), why in failures.items()]
         results = write_report(config, wall_s=time.time() - started, unfinished=unfinished)
     if failures:
@@ -222,8 +294,10 @@ def _run_in_pool(
     total: int,
     failures: dict[tuple[str, int], str],
     log: Callable[[str], Any],
+    tick: Callable[[], Any] = lambda: None,
 ) -> None:
-    """Run ``todo`` in ``config.workers`` spawned processes (a fresh one per run)."""
+    """Run ``todo`` in ``config.workers`` spawned processes (a fresh one per run); ``tick`` is
+    called between polls (the progress bar's update)."""
     context = multiprocessing.get_context("spawn")  # clean torch state in every worker
     pool = context.Pool(config.workers, initializer=worker_init, maxtasksperchild=1)
     try:
@@ -231,6 +305,7 @@ def _run_in_pool(
         last_line = time.time()
         while pending:
             time.sleep(0.2)
+            tick()
             for run in [r for r, result in pending.items() if result.ready()]:
                 result = pending.pop(run)
                 done_count += 1
@@ -319,8 +394,10 @@ def _run_on_ray(
     failures: dict[tuple[str, int], str],
     log: Callable[[str], Any],
     address: str | None,
+    tick: Callable[[], Any] = lambda: None,
 ) -> None:
-    """Run ``todo`` as Ray tasks (one CPU each, a fresh worker process per run)."""
+    """Run ``todo`` as Ray tasks (one CPU each, a fresh worker process per run); ``tick`` is
+    called between polls (a run's steps show when its folder comes back)."""
     ray = _import_ray()
     started_here = not ray.is_initialized()
     if started_here:
@@ -336,6 +413,7 @@ def _run_on_ray(
     try:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            tick()
             for ref in ready:
                 run = pending.pop(ref)
                 try:
