@@ -314,3 +314,109 @@ def test_the_report_records_the_cpu_model(monkeypatch):
     monkeypatch.setattr(report, "Path", lambda _: missing)
     monkeypatch.setattr(report.platform, "processor", lambda: "")
     assert report.cpu_model() == "unknown"
+
+
+FAKE_CONTROLLERS = {
+    key: {
+        "label": f"{key} controller",
+        **{
+            suite: {"success_rate": 1.0, "mean_reward": 490.0, "task_success": [1.0] * size}
+            for suite, size in (("source", 3), ("id", 10), ("ood", 10))
+        },
+    }
+    for key in ("cascaded", "planning")
+}
+
+
+def markdown_tables(text):
+    """The tables of a Markdown text: lists of rows, each row its cells."""
+    tables, current = [], []
+    for line in [*text.splitlines(), ""]:
+        if line.startswith("|"):
+            current.append([cell.strip() for cell in line.strip().strip("|").split("|")])
+        elif current:
+            tables.append(current)
+            current = []
+    return tables
+
+
+def test_the_controllers_rows_sit_only_in_tables_whose_columns_they_fill(tmp_path):
+    from sb3_repmt.harness.report import _table_text
+
+    runs = [fake_run(m, s, 0.5 + 0.1 * s) for m in ("repmt_sac", "sac") for s in range(2)]
+    config = ProtocolConfig.smoke(str(tmp_path), methods=["repmt_sac", "sac"], seeds=[0, 1])
+    text = _table_text(runs, config, {}, FAKE_CONTROLLERS, [])
+    tables = markdown_tables(text)
+    for table in tables:
+        assert all(len(row) == len(table[0]) for row in table), table[0]
+    placed = [t[0][0] for t in tables if any(row[0] == "*planning controller*" for row in t)]
+    # Table 1, the IQM table, beside the paper's, per OOD task: not the ordering table
+    assert placed == ["Method"] * 4
+    ordering_table = next(t for t in tables if t[0] == ["Column", "ours", "paper"])
+    assert [row[0] for row in ordering_table[2:]] == ["Source", "ID", "OOD (before)", "OOD (after)"]
+    paper = next(t for t in tables if "Source S paper" in t[0])
+    assert paper[-1] == ["*planning controller*", "-", *["100.0", "-"] * 4]
+
+
+@pytest.fixture
+def report_folder(tmp_path, monkeypatch):
+    """A report folder (results.json only) as another host committed it; the reference
+    controllers and figures are stubbed (this host's are not what is tested)."""
+    from sb3_repmt.harness import report, report_figures
+
+    monkeypatch.setattr(report, "controller_reference", lambda: FAKE_CONTROLLERS)
+    for figure in ("learning_curves", "finetune_curves", "ood_trajectories", "task_family"):
+        monkeypatch.setattr(report_figures, figure, lambda *args, **kwargs: None)
+    monkeypatch.setattr(report_figures, "training_diagnostics", lambda *args: None)
+    config = ProtocolConfig.smoke("/elsewhere/merged", methods=["sac"], seeds=[0, 1])
+    folder = tmp_path / "committed"
+    folder.mkdir()
+    results = {
+        "config": config.__dict__,
+        "versions": {"sb3_repmt": "0.9.0", "cpu": "the other host's CPU"},
+        "merged_from": ["/elsewhere/a", "/elsewhere/b"],
+        "unfinished": ["sac seed 2: pretrain 40%"],
+        "runs": [fake_run("sac", s, 0.5) for s in range(2)],
+    }
+    (folder / "results.json").write_text(json.dumps(results))
+    return folder, results
+
+
+def test_rebuilding_a_report_folder_keeps_its_versions_and_says_it_was_rebuilt(
+    report_folder, tmp_path
+):
+    import sb3_repmt
+
+    folder, source = report_folder
+    out = tmp_path / "rebuilt"
+    assert main(["report", str(folder), "--out", str(out)]) == 0
+    rebuilt = json.loads((out / "results.json").read_text())
+    assert rebuilt["versions"] == source["versions"]  # the host that ran the runs
+    assert rebuilt["merged_from"] == source["merged_from"]
+    assert rebuilt["unfinished"] == source["unfinished"]
+    assert "sac seed 2: pretrain 40%" in (out / "table.md").read_text()
+    (record,) = rebuilt["rebuilt"]
+    assert record["sb3_repmt"] == sb3_repmt.__version__ == record["versions"]["sb3_repmt"]
+    assert record["from"] == [str(folder)] and record["at"].endswith("+00:00")
+    assert [r["ood_after"] for r in rebuilt["runs"]] == [r["ood_after"] for r in source["runs"]]
+    # rebuilt again, in place: the versions stay, the records add up
+    again = merge_reports([out], out)
+    assert again["versions"] == source["versions"] and len(again["rebuilt"]) == 2
+
+
+def test_merging_report_folders_keeps_where_each_came_from(report_folder, tmp_path):
+    folder, source = report_folder
+    other = tmp_path / "other"
+    other.mkdir()
+    runs = [fake_run("sac", 5, 0.5)]
+    (other / "results.json").write_text(
+        json.dumps({**source, "versions": {"cpu": "a third CPU"}, "runs": runs, "merged_from": []})
+    )
+    merged = merge_reports([folder, other], tmp_path / "merged")
+    assert merged["merged_from"] == ["/elsewhere/a", "/elsewhere/b", str(other)]
+    assert merged["source_versions"] == {
+        str(folder): source["versions"],
+        str(other): {"cpu": "a third CPU"},
+    }
+    assert merged["versions"]["cpu"] != "a third CPU"  # this host's, which merged them
+    assert [r["seed"] for r in merged["runs"]] == [0, 1, 5]

@@ -164,6 +164,9 @@ TABLE_COLUMNS = (
     ("ood_before", "OOD (before)"),
     ("ood_after", "OOD (after)"),
 )
+# The suite each column's numbers come from (a reference controller is not fine-tuned: its OOD
+# numbers are the same before and after).
+_SUITE_OF = {"source": "source", "id": "id", "ood_before": "ood", "ood_after": "ood"}
 
 
 def intervals(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
@@ -357,10 +360,16 @@ def ordering(
     return text
 
 
-def paper_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
+def paper_markdown(
+    runs: Sequence[dict[str, Any]],
+    methods: Sequence[str],
+    controllers: dict[str, dict[str, Any]] | None = None,
+) -> str:
     """Success (%) beside the paper's Table 1, column by column, and the ordering of the
     methods in each column, ours (methods the paper has; by mean success, equal success ordered
-    by mean reward) and the paper's. Methods the paper did not run show ``-`` for the paper."""
+    by mean reward) and the paper's. Methods the paper did not run show ``-`` for the paper; a
+    row per reference controller of ``controllers`` (as :func:`controller_reference` returns)
+    comes under the methods' rows, in the table's columns, before the ordering table."""
     titles = " | ".join(f"{t} S ours | {t} S paper" for _, t in TABLE_COLUMNS)
     lines = [f"| Method | seeds | {titles} |", "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))]
     ours: dict[str, dict[str, tuple[float, float]]] = {}
@@ -376,6 +385,10 @@ def paper_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> st
             ours.setdefault(method, {})[key] = (s_mean, r_mean)
             cells += [f"{s_mean:.1f} ± {s_std:.1f}", f"{paper[key][2]:.1f}" if paper else "-"]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += _controller_rows(
+        controllers or {},
+        lambda c: (f"{100 * c[_SUITE_OF[k]]['success_rate']:.1f} | -" for k, _ in TABLE_COLUMNS),
+    ).splitlines()
     common = [m for m in ours if m in PAPER_TABLE1]
     if len(common) >= 2:
         lines += [
@@ -588,7 +601,6 @@ def _table_text(
 ) -> str:
     """The text of ``table.md``: every table of the report, a row per reference controller
     under the methods' rows of each."""
-    suite_of = {"source": "source", "id": "id", "ood_before": "ood", "ood_after": "ood"}
     references = _controller_rows(
         controllers,
         lambda c: (
@@ -598,11 +610,7 @@ def _table_text(
     )
     iqm_references = _controller_rows(
         controllers,
-        lambda c: (f"{100 * c[suite_of[k]]['success_rate']:.1f}" for k, _ in TABLE_COLUMNS),
-    )
-    paper_references = _controller_rows(
-        controllers,
-        lambda c: (f"{100 * c[suite_of[k]]['success_rate']:.1f} | -" for k, _ in TABLE_COLUMNS),
+        lambda c: (f"{100 * c[_SUITE_OF[k]]['success_rate']:.1f}" for k, _ in TABLE_COLUMNS),
     )
     return (
         "## Table 1 layout (mean ± sample std over seeds; R = episode reward, S = success %)\n\n"
@@ -613,8 +621,7 @@ def _table_text(
         + interval_markdown(estimates, config.methods)
         + iqm_references
         + "\n## Beside the paper's Table 1 (success %; ours: mean ± sample std over seeds)\n\n"
-        + paper_markdown(runs, config.methods)
-        + paper_references
+        + paper_markdown(runs, config.methods, controllers)
         + "\n## OOD success per suite task (%), mean over seeds, before → after fine-tuning\n\n"
         + per_task_markdown(runs, config.methods, controllers)
         + "\n## Time to 90% success on the source suite (pretraining curves), and wall time "
@@ -639,6 +646,7 @@ def write_report(
     runs: Sequence[dict[str, Any]] | None = None,
     folders: dict[str, Path] | None = None,
     merged_from: Sequence[str] = (),
+    provenance: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write ``results.json``, ``table.md`` and the figures from the finished runs.
 
@@ -650,6 +658,9 @@ def write_report(
     :param folders: per method, the run folder whose OOD paths are drawn (default: seed 0's, or
         the method's first seed, under ``config.out``).
     :param merged_from: the protocol folders a merged report was built from (recorded).
+    :param provenance: entries of ``results.json`` that say where the runs come from, over the
+        defaults (this host's ``versions``, ``merged_from``): what :func:`merge_reports` keeps of
+        a report folder it rebuilds (:func:`report_provenance`).
     """
     out = Path(config.out)
     runs = load_runs(config) if runs is None else list(runs)
@@ -670,6 +681,7 @@ def write_report(
         "wall_s_last_call": wall_s,
         "unfinished": list(unfinished),
         **({"merged_from": list(merged_from)} if merged_from else {}),
+        **(provenance or {}),
         "intervals": estimates,
         "controllers": controllers,
         "runs": runs,
@@ -815,6 +827,8 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
         conf_dir=first.get("conf_dir") if len({c.get("conf_dir") for c in configs}) == 1 else None,
         **{k: first[k] for k in _BUDGET_FIELDS if k in first},
     )
+    reports = {f: r for f in folders if (r := _report_folder_results(f)) is not None}
+    provenance = report_provenance(folders, reports)
     ordered = sorted(merged, key=lambda k: (methods.index(k[0]), k[1]))
     # Per method, the OOD paths of its first seed whose run folder is here (a report folder
     # holds none).
@@ -829,7 +843,56 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
     Path(out).mkdir(parents=True, exist_ok=True)
     return write_report(
         config,
+        unfinished=provenance.pop("unfinished", ()),
         runs=[merged[k][1] for k in ordered],
         folders=figures,
-        merged_from=[str(f) for f in folders],
+        provenance=provenance,
     )
+
+
+def _report_folder_results(folder: Path) -> dict[str, Any] | None:
+    """The ``results.json`` of a report folder (one without ``config.json``), else None."""
+    if protocol.read_json(folder / "config.json") is not None:
+        return None
+    return protocol.read_json(folder / "results.json")
+
+
+def _utc_now() -> str:
+    from datetime import datetime, timezone
+
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def report_provenance(
+    folders: Sequence[Path], reports: dict[Path, dict[str, Any]]
+) -> dict[str, Any]:
+    """What a report built from ``folders`` records of where its runs come from; ``reports``
+    holds the ``results.json`` of the folders that are report folders (no run folders).
+
+    Built from protocol folders only: ``merged_from``, the folders. A report folder rebuilt on
+    its own keeps its ``versions`` (the host that ran its runs), its ``merged_from``, its
+    ``unfinished`` runs and its earlier ``rebuilt`` records; one merged with others gives its
+    own ``merged_from`` in place of its folder, and its ``versions`` under ``source_versions``.
+    Either way a ``rebuilt`` record is added: when (UTC), by which sb3-repmt, from which
+    folders, and this host's versions (the reference controllers' rows are flown again here).
+    """
+    if not reports:
+        return {"merged_from": [str(f) for f in folders]}
+    record = {
+        "at": _utc_now(),
+        "sb3_repmt": _versions()["sb3_repmt"],
+        "from": [str(f) for f in folders],
+        "versions": _versions(),
+    }
+    if len(folders) == 1:
+        (source,) = reports.values()
+        kept = {k: source[k] for k in ("versions", "merged_from", "unfinished") if k in source}
+        return {**kept, "rebuilt": [*source.get("rebuilt", []), record]}
+    merged_from: list[str] = []
+    for folder in folders:
+        merged_from += reports.get(folder, {}).get("merged_from") or [str(folder)]
+    return {
+        "merged_from": merged_from,
+        "source_versions": {str(f): r.get("versions") for f, r in reports.items()},
+        "rebuilt": [record],
+    }

@@ -57,9 +57,20 @@ from typing import Any
 import numpy as np
 import torch
 
-# Keys left out at any depth of results.json: wall-clock times, the host's versions, paths.
+# Keys left out at any depth of results.json: wall-clock times, the host's versions, paths, and
+# the record of a report rebuilt from a report folder.
 IGNORED_KEYS = frozenset(
-    {"timings", "wall_s", "wall_s_last_call", "versions", "out", "conf_dir", "merged_from"}
+    {
+        "timings",
+        "wall_s",
+        "wall_s_last_call",
+        "versions",
+        "out",
+        "conf_dir",
+        "merged_from",
+        "rebuilt",
+        "source_versions",
+    }
 )
 # Report keys keyed by method: each method's part is compared in that method's rows.
 PER_METHOD_KEYS = ("hyperparameters", "intervals")
