@@ -67,11 +67,17 @@ class QuadSizedEnv(gym.Env):
         )
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """A random observation of the space."""
         super().reset(seed=seed)
         return self.observation_space.sample(), {}
 
-    def step(self, action: np.ndarray):
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """A random observation, a constant reward, no episode end."""
         return self.observation_space.sample(), 0.5, False, False, {}
 
 
@@ -246,6 +252,7 @@ def print_table(
 
 
 def main() -> None:
+    """The command line (``benchmarks/bench_updates.py``): time the updates, print the table."""
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

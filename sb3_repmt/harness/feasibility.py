@@ -138,6 +138,8 @@ def table(task_sets: list[str], horizon_s: float = 2.0) -> str:
 
 
 def main() -> None:
+    """The command line (``benchmarks/feasibility.py``): print the bounds' table, or write it
+    to ``--out``."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task-sets", nargs="+", default=["source", "id", "ood"])
     parser.add_argument(

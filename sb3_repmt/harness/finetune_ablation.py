@@ -496,6 +496,8 @@ def run_all(
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The command line (``benchmarks/finetune_ablation.py``): run the variants not done yet,
+    then write the results table."""
     args = parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

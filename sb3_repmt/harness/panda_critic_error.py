@@ -226,6 +226,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
+    """The command line (``benchmarks/panda_critic_error.py``): measure every pretrained model
+    found, write ``critic_error.json`` and ``critic_error.md``."""
     args = parse_args(argv)
     out = Path(args.out or args.runs)
     out.mkdir(parents=True, exist_ok=True)

@@ -835,6 +835,8 @@ def write_report(out: str | Path) -> dict[str, Any]:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The options of ``benchmarks/panda_transfer.py`` (the defaults: the pre-registered
+    budgets)."""
     defaults = Budgets()
     parser = argparse.ArgumentParser(
         description="PandaReachDense-v3 transfer benchmark (see the module's docstring)"
@@ -876,7 +878,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def todo_runs(out: str | Path, methods: Sequence[str], seeds: Sequence[int], budgets: Budgets):
+def todo_runs(
+    out: str | Path, methods: Sequence[str], seeds: Sequence[int], budgets: Budgets
+) -> list[tuple[str, int]]:
     """The (method, seed) without a ``result.json``, the methods that reuse another's
     pretraining last (their pretraining is then most likely done when a worker takes them).
 

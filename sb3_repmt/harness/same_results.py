@@ -197,6 +197,7 @@ class Groups(dict[tuple[str, int | None, str], Group]):
     """The groups of a comparison, created on first use."""
 
     def get_group(self, method: str, seed: int | None, stage: str) -> Group:
+        """The group of ``(method, seed, stage)``, a new one the first time."""
         key = (method, seed, stage)
         if key not in self:
             self[key] = Group(method, seed, stage)
@@ -259,6 +260,7 @@ def read_zip_tensors(path: Path) -> dict[str, Any]:
 
 
 def read_npz(path: Path) -> dict[str, Any]:
+    """Every array of an ``.npz`` file, by ``<PATHS_FILE>/<name>``."""
     with np.load(path) as data:
         return {f"{PATHS_FILE}/{key}": data[key] for key in data.files}
 
@@ -332,6 +334,7 @@ def summary(groups: Groups) -> dict[str, Any]:
 
 
 def git(root: Path, *args: str) -> str:
+    """The output of ``git ARGS`` run in ``root`` (a ``RuntimeError`` when it fails)."""
     done = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=False)
     if done.returncode:
         raise RuntimeError(f"git {' '.join(args)} failed: {done.stderr.strip()}")
@@ -439,6 +442,7 @@ def run_commit(root: Path, commit: str, tree: Path, out: Path, args: argparse.Na
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The options of ``benchmarks/check_same_results.py``."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument("--old", required=True, help="the commit to compare against")
     parser.add_argument("--new", default="HEAD", help="the commit checked (default HEAD)")
