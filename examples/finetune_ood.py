@@ -33,7 +33,8 @@ import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 from multitask_quad import ENV_ID, plot_episodes
-from sb3_repmt import RECIPES, RepMTSAC, evaluate
+from sb3_repmt import RECIPES, RepMTSAC
+from sb3_repmt.harness.evaluation import evaluate_quad_suites
 from sb3_repmt.zoo import model_settings
 
 #: The committed pretrained models (seeds 0-4) and their protocol results.
@@ -123,7 +124,7 @@ def main() -> None:
     start = time.time()
     model, page = pretrained_model(args, out)
 
-    before, before_episodes = evaluate(
+    before, before_episodes = evaluate_quad_suites(
         model, ["source", "id", "ood"], episodes_per_task=EPISODES_PER_TASK, return_episodes=True
     )
     ft = model_settings("repmt_sac", finetune=True)
@@ -146,7 +147,7 @@ def main() -> None:
         progress_bar=args.progress,
     )
     model.save(out / "finetuned_ood.zip")
-    after, after_episodes = evaluate(
+    after, after_episodes = evaluate_quad_suites(
         model, "ood", episodes_per_task=EPISODES_PER_TASK, return_episodes=True
     )
     metrics = {

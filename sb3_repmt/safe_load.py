@@ -14,7 +14,8 @@ Rebuilt: ``policy_class`` (one of the algorithm's own policy classes, matched by
 name), ``replay_buffer_class`` (SB3's plain buffers and this package's n-step one),
 ``observation_space`` and ``action_space`` (``Box`` and ``Discrete`` and a ``Dict`` of them,
 from their readable fields; checked against the env's when one is given), ``lr_schedule``
-(SB3 rebuilds it from ``learning_rate``), ``train_freq`` and numpy scalars (TQC's
+(SB3 rebuilds it from ``learning_rate``), a ``learning_rate`` in SB3's ``ConstantSchedule`` or
+``LinearSchedule`` (rl-zoo3's, from their numbers), ``train_freq`` and numpy scalars (TQC's
 ``target_entropy``; from the pickle's opcodes, not run), ``policy_kwargs`` with an activation
 or optimizer class (torch's own, by name). Reset, since they are run-time caches and not part
 of the model: ``_last_obs``, ``_last_original_obs``, ``_last_episode_starts`` (the next
@@ -199,6 +200,25 @@ def _numpy_scalar(path: Path, name: str, serialized: str) -> Any:
     return np.frombuffer(blobs[0], dtype=np.dtype(codes[0]).newbyteorder("<"))[0]
 
 
+_SCHEDULES = {
+    "ConstantSchedule": ("val",),
+    "LinearSchedule": ("start", "end", "end_fraction"),
+}
+
+
+def _schedule(path: Path, name: str, fields: dict[str, Any], kind: str) -> Any:
+    """SB3's schedule classes (rl-zoo3 wraps a learning rate in ``ConstantSchedule``), from their
+    numbers."""
+    from stable_baselines3.common import utils
+
+    match = re.fullmatch(r"<class 'stable_baselines3\.common\.utils\.(\w+)'>", kind)
+    keys = _SCHEDULES.get(match.group(1), ()) if match else ()
+    values = [fields.get(key) for key in keys]
+    if not keys or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        raise _refuse(path, name, kind or "a schedule")
+    return getattr(utils, match.group(1))(*values)  # type: ignore[union-attr]
+
+
 def _policy_kwargs(path: Path, fields: dict[str, Any]) -> dict[str, Any]:
     """policy_kwargs with classes of torch (an activation, an optimizer) among plain values."""
     import importlib
@@ -248,8 +268,12 @@ def safe_custom_objects(path: str | Path, algorithm: type[Any], env: Any = None)
             objects[name] = _replay_buffer_class(path, item)
         elif name in ("observation_space", "action_space"):
             objects[name] = _space(path, name, item, kind)
-        elif name == "lr_schedule" and isinstance(data.get("learning_rate"), int | float):
-            objects[name] = None  # (SB3's _setup_model makes it from learning_rate)
+        elif name == "learning_rate":
+            objects[name] = _schedule(path, name, item, kind)
+        elif name == "lr_schedule" and "learning_rate" in data:
+            # SB3's _setup_model makes it from learning_rate (a number, or a schedule rebuilt
+            # here or refused)
+            objects[name] = None
         elif name == "train_freq":
             objects[name] = _train_freq(path, item[":serialized:"])
         elif name == "policy_kwargs":

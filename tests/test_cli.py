@@ -1,14 +1,16 @@
 """The sb3-repmt command: zoo training, fine-tuning, evaluation, rendering, bad input."""
 
 import json
+import os
+import pickle
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from sb3_repmt.cli import main
-from sb3_repmt.evaluation import detect_algorithm, load_model
+from sb3_repmt.algorithms import detect_algorithm, load_model
+from sb3_repmt.harness.cli import main
 
 TINY = ["-params", "learning_starts:50", "buffer_size:2000", "batch_size:32", "n_envs:1"]
 
@@ -332,6 +334,16 @@ def test_gif_frames_last_as_long_as_the_simulated_time(trained, tmp_path):
         assert image.info["duration"] == pytest.approx(1000 * 5 / 50, abs=1)  # 50 Hz control
 
 
+class _Payload:
+    """Unpickled, runs a shell command (what a hostile file would hold)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
 def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
     from sb3_repmt.cli import NormalizedPolicy
 
@@ -342,8 +354,18 @@ def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
     assert (model.parent / "MultiTaskQuad-v0" / "vecnormalize.pkl").is_file()
     capsys.readouterr()
     argv = ["evaluate", str(model), "--env-kwargs", "episode_s:0.3"]
-    assert main(argv) == 0
+    # a pickle beside the model: refused in one line unless trusted
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert "vecnormalize.pkl (VecNormalize statistics found beside the model) is a pickle" in error
+    assert "--trust-model" in error and "Traceback" not in error
+    assert main([*argv, "--trust-model"]) == 0
     assert "normalizing observations with" in capsys.readouterr().out
+    # a crafted statistics file runs nothing without --trust-model
+    marker = tmp_path / "ran"
+    payload = model.parent / "MultiTaskQuad-v0" / "vecnormalize.pkl"
+    payload.write_bytes(pickle.dumps(_Payload(marker)))
+    assert main(argv) == 2 and not marker.exists()
 
     class Recorder:
         def predict(self, observation, deterministic=True):

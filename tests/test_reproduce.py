@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from sb3_repmt import algorithms
-from sb3_repmt.cli import main
-from sb3_repmt.protocol import ProtocolConfig, run_dir
-from sb3_repmt.report import first_reaching, load_run, read_curve, table_markdown
-from sb3_repmt.reproduce import run_protocol
+from sb3_repmt.harness.cli import main
+from sb3_repmt.harness.protocol import ProtocolConfig, run_dir
+from sb3_repmt.harness.report import first_reaching, load_run, read_curve, table_markdown
+from sb3_repmt.harness.reproduce import run_protocol
 
 
 def test_smoke_protocol_writes_every_report_file(smoke):
@@ -77,7 +77,7 @@ def test_the_protocol_fine_tunes_with_the_yamls_recipe(smoke, method):
     """The frozen recipes of the shipped fine-tuning yamls: phi and mu of the fine-tuned model
     are the pretrained ones, the heads and the actor learned, and the saved model records the
     recipe it was fine-tuned with."""
-    from sb3_repmt.evaluation import load_model
+    from sb3_repmt.algorithms import load_model
 
     folder = run_dir(smoke, method, 0)
     (_, pretrained), (_, finetuned) = (
@@ -150,6 +150,7 @@ def test_rerun_skips_finished_runs_and_resumes_at_fine_tuning(smoke, tmp_path):
     assert "1 of 1 runs already done; running 0" in logs[0]
     # seeds=1 done: a user who meant seed 1 is told how to say it
     assert "seeds=1 is a number of seeds, 0..0; for seed 1 alone" in logs[1]
+    assert "--seeds 1, on the command line (--num-seeds 1 is the number)" in logs[1]
     assert (run_dir(config, "repmt_sac", 0) / "metrics.json").stat().st_mtime_ns == repmt_metrics
 
 
@@ -252,16 +253,68 @@ def test_a_folder_in_use_is_refused(tmp_path, capsys):
 
 
 def test_explicit_seed_lists(tmp_path):
-    from sb3_repmt.cli import _parse_seeds
+    from sb3_repmt.harness.cli import _parse_seeds
 
     config = ProtocolConfig.smoke(str(tmp_path), methods=["sac", "repmt_sac"], seeds=[3, 7])
     config.validate()
     assert config.runs() == [("sac", 3), ("sac", 7), ("repmt_sac", 3), ("repmt_sac", 7)]
-    assert _parse_seeds(["4"]) == 4 and _parse_seeds(["0", "3"]) == [0, 3]
-    assert _parse_seeds(["5,"]) == [5] and _parse_seeds(["1,2"]) == [1, 2]
+    assert _parse_seeds(["0", "3"]) == [0, 3] and _parse_seeds(["5,"]) == [5]
+    assert _parse_seeds(["1,2"]) == [1, 2] and _parse_seeds(None) is None
     for seeds in ([], [1, 1], [-1]):
         with pytest.raises(ValueError, match="seed"):
             ProtocolConfig.smoke(str(tmp_path), seeds=seeds).validate()
+
+
+def _reproduce_seeds(tmp_path, monkeypatch, *argv):
+    """The seeds ``sb3-repmt reproduce --smoke ARGV`` gives the runner (which is not run)."""
+    from sb3_repmt.harness import reproduce
+
+    seen = []
+    monkeypatch.setattr(reproduce, "run_protocol", lambda config, **_: seen.append(config.seeds))
+    assert main(["reproduce", "--out", str(tmp_path), "--smoke", *argv]) == 0
+    return seen[0]
+
+
+def test_seeds_is_a_list_and_num_seeds_a_number(tmp_path, monkeypatch):
+    assert _reproduce_seeds(tmp_path, monkeypatch, "--seeds", "2", "3") == [2, 3]
+    assert _reproduce_seeds(tmp_path, monkeypatch, "--seeds", "4,") == [4]
+    assert _reproduce_seeds(tmp_path, monkeypatch, "--seeds", "4,5") == [4, 5]
+    assert _reproduce_seeds(tmp_path, monkeypatch, "--num-seeds", "4") == 4  # seeds 0-3
+    assert _reproduce_seeds(tmp_path, monkeypatch) == 1  # --smoke's
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--seeds", "4"], "give --num-seeds 4 for the seeds 0-3 or --seeds 4, for seed 4 alone"),
+        (["--seeds", "0"], "give --seeds 0, for seed 0 alone"),
+        (["--seeds", "4", "--num-seeds", "2"], "give --seeds (a list of seeds) or --num-seeds"),
+        (["--seeds", "a,b"], "expected integers"),
+        (["--num-seeds", "0"], "seeds must be an integer >= 1, got 0"),
+    ],
+)
+def test_a_single_bare_seed_number_and_other_seed_mistakes_fail_in_one_line(
+    tmp_path, capsys, argv, says
+):
+    assert main(["reproduce", "--out", str(tmp_path / "out"), *argv]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and err.startswith("sb3-repmt: error: ")
+    assert says in err
+    assert not (tmp_path / "out").exists()  # refused before anything is written
+
+
+def test_the_old_count_form_fails_without_a_traceback_from_the_shell(tmp_path):
+    done = subprocess.run(
+        [sys.executable, "-m", "sb3_repmt", "reproduce", "--out", str(tmp_path), "--seeds", "5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.splitlines() == [
+        "sb3-repmt: error: --seeds 5: a single number is no longer a number of seeds; give "
+        "--num-seeds 5 for the seeds 0-4 or --seeds 5, for seed 5 alone"
+    ]
 
 
 def test_table_and_time_to_success_helpers():
@@ -287,7 +340,7 @@ def test_table_and_time_to_success_helpers():
 def test_bad_protocol_arguments(tmp_path, capsys):
     assert main(["reproduce", "--out", str(tmp_path), "--methods", "ppo"]) == 2
     assert "unknown method" in capsys.readouterr().err
-    assert main(["reproduce", "--out", str(tmp_path), "--seeds", "0"]) == 2
+    assert main(["reproduce", "--out", str(tmp_path), "--num-seeds", "0"]) == 2
     assert "seeds must be an integer >= 1, got 0" in capsys.readouterr().err
     (tmp_path / "file").write_text("")
     assert main(["reproduce", "--out", str(tmp_path / "file"), "--smoke"]) == 2
@@ -309,8 +362,8 @@ def test_bad_protocol_arguments(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_conf_dir_replaces_the_shipped_hyperparameters(tmp_path):
-    from sb3_repmt.evaluation import load_model
-    from sb3_repmt.reproduce import run_one
+    from sb3_repmt.algorithms import load_model
+    from sb3_repmt.harness.stages import run_one
     from sb3_repmt.zoo import hyperparams_path
 
     conf = tmp_path / "conf"
@@ -336,7 +389,7 @@ def test_value_estimates_compare_the_critic_with_the_episodes_returns():
     from stable_baselines3 import SAC
 
     from sb3_repmt import RepMTSAC
-    from sb3_repmt.evaluation import evaluate, value_estimates
+    from sb3_repmt.harness.evaluation import evaluate_quad_suites, value_estimates
 
     for model in (
         RepMTSAC(
@@ -346,7 +399,9 @@ def test_value_estimates_compare_the_critic_with_the_episodes_returns():
         ),
         SAC("MultiInputPolicy", "MultiTaskQuad-v0", policy_kwargs=dict(net_arch=[16]), seed=0),
     ):
-        _, episodes = evaluate(model, "source", env_kwargs={"episode_s": 0.5}, return_episodes=True)
+        _, episodes = evaluate_quad_suites(
+            model, "source", env_kwargs={"episode_s": 0.5}, return_episodes=True
+        )
         values = value_estimates(model, episodes["source"])
         returns = [e.discounted_return(model.gamma) for e in episodes["source"]]
         assert values["mc_return_s0"] == pytest.approx(np.mean(returns))
@@ -390,7 +445,8 @@ def _fine_tune_stage_calls(tmp_path, monkeypatch, edit_yaml, seed, replicates=(0
     model, for repmt_sac's shipped fine-tuning yaml changed by ``edit_yaml``, one call per
     replicate."""
     from sb3_repmt.common import finetune
-    from sb3_repmt.reproduce import ProtocolConfig, fine_tune_stage
+    from sb3_repmt.harness.protocol import ProtocolConfig
+    from sb3_repmt.harness.stages import fine_tune_stage
     from sb3_repmt.zoo import hyperparams_path
 
     (tmp_path / "repmt_sac_finetune.yml").write_text(
@@ -446,7 +502,7 @@ def test_a_fine_tuning_yaml_can_train_the_representation_too(tmp_path, monkeypat
 
 
 def test_fine_tune_stage_seeds_each_replicate_apart(tmp_path, monkeypatch):
-    from sb3_repmt.reproduce import FINETUNE_SEED_OFFSET, REPLICATE_SEED_STRIDE
+    from sb3_repmt.harness.stages import FINETUNE_SEED_OFFSET, REPLICATE_SEED_STRIDE
 
     seen, seeds = _fine_tune_stage_calls(
         tmp_path, monkeypatch, lambda text: text, seed=3, replicates=(0, 1)
@@ -531,9 +587,9 @@ def test_budget_check_uses_the_warmup_the_stages_run_with(tmp_path):
 
 
 MAIN_GUARD_SCRIPTS = {
-    "unguarded": "from sb3_repmt.reproduce import check_main_guard\ncheck_main_guard()\n",
+    "unguarded": "from sb3_repmt.harness.workers import check_main_guard\ncheck_main_guard()\n",
     "guarded": (
-        "from sb3_repmt.reproduce import check_main_guard\n\n"
+        "from sb3_repmt.harness.workers import check_main_guard\n\n"
         "def main():\n    check_main_guard()\n\n"
         'if __name__ == "__main__":\n    main()\n'
     ),
@@ -571,8 +627,8 @@ def test_an_unguarded_protocol_call_writes_nothing(tmp_path):
     out = tmp_path / "out"
     script = tmp_path / "script.py"
     script.write_text(
-        "from sb3_repmt.protocol import ProtocolConfig\n"
-        "from sb3_repmt.reproduce import run_protocol\n"
+        "from sb3_repmt.harness.protocol import ProtocolConfig\n"
+        "from sb3_repmt.harness.reproduce import run_protocol\n"
         f"run_protocol(ProtocolConfig(out={str(out)!r}, methods=['sac'], seeds=1, workers=1))\n"
     )
     done = subprocess.run(

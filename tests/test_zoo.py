@@ -92,7 +92,7 @@ def test_a_trial_keeps_the_observation_keys_of_the_yaml_entry():
 def test_shipped_settings_build_a_model(algo):
     from stable_baselines3.common.env_util import make_vec_env
 
-    from sb3_repmt.evaluation import algorithm_classes
+    from sb3_repmt.algorithms import algorithm_classes
 
     settings = model_settings(algo)
     assert settings["env_kwargs"] == {"task_set": "source"} and settings["n_envs"] == 4
@@ -108,7 +108,7 @@ def test_optimize_shares_one_study_through_an_rdb_storage(tmp_path, monkeypatch)
     trials to the same study, with the representation hyperparameters sampled."""
     import optuna
 
-    from sb3_repmt.cli import main
+    from sb3_repmt.harness.cli import main
 
     monkeypatch.chdir(tmp_path)
     storage = f"sqlite:///{tmp_path / 'study.db'}"
