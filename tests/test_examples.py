@@ -149,3 +149,27 @@ def test_custom_trajectory(demo_dir):
     )
     assert "fitted coefficients" in out and "fine-tuned" in out
     assert (demo_dir / "custom_trajectory.png").is_file()
+
+
+def test_what_the_readme_says_the_demo_prints_is_the_committed_results_of_seeds_0_to_3():
+    """The README's ranges for the demo on seeds 0-3 are the ranges (min-max, in %) of the
+    committed protocol results the demo repeats (its per-seed numbers were measured equal)."""
+    import json
+    import re
+
+    root = EXAMPLES.parent
+    runs = root / "docs" / "results" / "phi_trained_250k" / "runs"
+    metrics = [
+        json.loads((runs / f"repmt_sac_seed{k}" / "metrics.json").read_text()) for k in range(4)
+    ]
+
+    def span(key: str) -> str:
+        values = sorted(round(100 * m[key]["success_rate"]) for m in metrics)
+        return f"{values[0]}%" if values[0] == values[-1] else f"{values[0]}-{values[-1]}%"
+
+    text = " ".join((root / "README.md").read_text().split())
+    said = re.search(
+        r"print source (\S+), in-distribution (\S+), OOD (\S+) zero-shot and (\S+) after", text
+    )
+    assert said is not None
+    assert said.groups() == tuple(span(k) for k in ("source", "id", "ood_before", "ood_after"))
