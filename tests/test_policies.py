@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3 import SAC
 
 from sb3_repmt.common.networks import EnsembleLinear
 from sb3_repmt.common.policies import MU_OUTPUT_INIT_SCALE
@@ -194,6 +195,12 @@ def test_an_observation_part_the_networks_cannot_take_gets_one_line_and_discrete
         for algorithm in (RepMTSAC, CTRLSAC):
             with pytest.raises(ValueError, match=rf"{algorithm.__name__}: .*part 'mode'"):
                 algorithm(env)
+            # what SB3's SAC raises for a nested Dict, so code written for SB3 catches it too
+            with pytest.raises(NotImplementedError, match=r"part 'mode'"):
+                algorithm(env)
+        if shown == "Dict":
+            with pytest.raises(NotImplementedError, match="Nested observation spaces"):
+                SAC("MultiInputPolicy", env)
     with_mode = spaces.Dict({**DICT.spaces, "mode": spaces.Discrete(3)})
     policy = RepMTPolicy(with_mode, ACTIONS, constant, net_arch=[16], feature_dim=8, **KEYS)
     obs, _ = batch()

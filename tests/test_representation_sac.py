@@ -1014,3 +1014,23 @@ def test_gradient_steps_zero_collects_without_training_as_in_sb3(algo):
     model.learn(60)
     assert model.replay_buffer.size() == 60 and model._n_updates == 0
     assert all(th.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_load_takes_the_policy_kwargs_given_to_the_constructor_as_sb3s_sac_does(algo, tmp_path):
+    """SB3's load(policy_kwargs=...) accepts the model's own: for SAC the dict given to its
+    constructor is that (SAC writes use_sde into it); here too, though the model resolved its
+    observation keys into a copy and the file holds them as lists."""
+    sac_kwargs = {"net_arch": [16]}
+    sac = SAC("MultiInputPolicy", PointMassTasks(), policy_kwargs=sac_kwargs, learning_starts=10)
+    sac.learn(20)
+    sac.save(tmp_path / "sac.zip")
+    SAC.load(tmp_path / "sac.zip", env=PointMassTasks(), policy_kwargs=sac_kwargs)
+    given = dict(small_policy_kwargs(algo))  # (the toy's keys as tuples, for RepMT-SAC)
+    model = make_model(algo, policy_kwargs=given)
+    model.learn(60)
+    model.save(tmp_path / "model.zip")
+    loaded = algo.load(tmp_path / "model.zip", env=PointMassTasks(), policy_kwargs=given)
+    assert loaded.policy.feature_dim == model.policy.feature_dim
+    with pytest.raises(ValueError, match="do not equal the stored policy kwargs"):
+        algo.load(tmp_path / "model.zip", policy_kwargs={**given, "feature_dim": 4})

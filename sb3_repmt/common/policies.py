@@ -155,11 +155,17 @@ class MuNetwork(nn.Module):
 ACCEPTED_PARTS = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)
 
 
+class UnsupportedObservationError(NotImplementedError, ValueError):
+    """An observation part the networks cannot take. A ``NotImplementedError``, which is what
+    SB3 raises for a nested Dict (so code written for SB3 catches it), and a ``ValueError``."""
+
+
 def check_observation_parts(owner: str, observation_space: spaces.Space) -> None:
     """Refuse, in one line, an observation (or a part of a Dict observation) that the networks
     cannot take: a nested Dict or Tuple, Text, Graph, Sequence and the like.
 
-    :raises ValueError: naming the part, its space and the accepted ones
+    :raises UnsupportedObservationError: (a ``NotImplementedError``, as SB3's for a nested Dict,
+        and a ``ValueError``) naming the part, its space and the accepted ones
     """
     parts = (
         dict(observation_space.spaces)
@@ -169,7 +175,7 @@ def check_observation_parts(owner: str, observation_space: spaces.Space) -> None
     for name, space in parts.items():
         if not isinstance(space, ACCEPTED_PARTS):
             label = name if name.startswith("(") else repr(name)
-            raise ValueError(
+            raise UnsupportedObservationError(
                 f"{owner}: the observation part {label} is {space}; accepted: "
                 f"{', '.join(c.__name__ for c in ACCEPTED_PARTS)} (a Box as it is, the others "
                 "one-hot encoded), or a Dict of them: flatten that part or drop it with a "

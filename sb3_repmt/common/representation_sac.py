@@ -327,10 +327,21 @@ class RepresentationSAC(SAC):
         loads with the keys 1.0.0 defaulted to, ``state_keys=("state", "reference")`` and
         ``task_keys=("task",)``; later versions write the resolved keys into every file.
 
+        ``policy_kwargs``, as SB3 allows, must be the model's; the dict given to its constructor
+        is accepted too (the observation keys the model resolved and wrote into its own copy, and
+        tuples against the file's lists, do not count as a difference).
+
         Loading unpickles the file's non-JSON attributes (SB3's format, cloudpickle), as SB3's
-        ``load`` does: only load files you trust.
+        ``load`` does: only load files you trust (``sb3_repmt.load_model`` loads without
+        unpickling anything).
         """
         cls._check_saved_algorithm(path)
+        if kwargs.get("policy_kwargs") is not None and _same_policy_kwargs(
+            kwargs["policy_kwargs"], _saved_policy_kwargs(path)
+        ):
+            # The constructor's policy_kwargs: the file holds them with the observation keys the
+            # model resolved (as lists, JSON's), which SB3's check would call different.
+            del kwargs["policy_kwargs"]
         kwargs.update(
             check_hyperparameters({k: v for k, v in kwargs.items() if k in CHECKED_HYPERPARAMETERS})
         )
@@ -679,3 +690,41 @@ def _algorithm_subclasses() -> list[type[RepresentationSAC]]:
             found.append(sub)
         pending.extend(sub.__subclasses__())
     return found
+
+
+# policy_kwargs entries a model writes into its own copy of the constructor's dict: the
+# resolved observation keys (RepresentationSAC) and SB3's use_sde.
+_RESOLVED_POLICY_KWARGS = ("state_keys", "task_keys", "use_sde")
+
+
+def _saved_policy_kwargs(path: Any) -> dict[str, Any] | None:
+    """A model file's ``policy_kwargs`` when the file holds them as plain JSON, else None."""
+    if not isinstance(path, str | os.PathLike):
+        return None
+    try:
+        saved = read_saved_data(model_path(path)).get("policy_kwargs")
+    except (FileNotFoundError, ValueError):
+        return None
+    if not isinstance(saved, dict) or ":serialized:" in saved:
+        return None
+    return saved
+
+
+def _same_policy_kwargs(given: Any, saved: dict[str, Any] | None) -> bool:
+    """Whether ``given`` (a constructor's policy_kwargs) are the ``saved`` ones, up to tuples
+    against lists and the entries the model resolved itself where ``given`` left them out."""
+    import json
+
+    if saved is None or not isinstance(given, dict):
+        return False
+    try:
+        mine = json.loads(json.dumps(given))
+    except (TypeError, ValueError):  # (a class among them: SB3 compares them itself)
+        return False
+    theirs = dict(saved)
+    theirs.pop("device", None)  # (SB3's load drops it)
+    for key in _RESOLVED_POLICY_KWARGS:
+        if mine.get(key) is None:
+            mine.pop(key, None)
+            theirs.pop(key, None)
+    return bool(mine == theirs)
