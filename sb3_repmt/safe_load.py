@@ -29,10 +29,8 @@ line) loads it with SB3's unpickling, for files you trust.
 from __future__ import annotations
 
 import base64
-import json
 import pickletools
 import re
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -238,12 +236,6 @@ def _policy_kwargs(path: Path, fields: dict[str, Any]) -> dict[str, Any]:
     return rebuilt
 
 
-def read_data(path: str | Path) -> dict[str, Any]:
-    """The ``data`` JSON of an SB3 model zip (nothing unpickled)."""
-    with zipfile.ZipFile(path) as archive:
-        return json.loads(archive.read("data"))  # type: ignore[no-any-return]
-
-
 def safe_custom_objects(path: str | Path, algorithm: type[Any], env: Any = None) -> dict[str, Any]:
     """SB3 ``custom_objects`` that replace every pickled attribute of the model file ``path``,
     so that ``algorithm.load(path, custom_objects=...)`` unpickles nothing (see the module).
@@ -253,8 +245,10 @@ def safe_custom_objects(path: str | Path, algorithm: type[Any], env: Any = None)
         its spaces must be the file's
     :raises UnsafeModelError: naming an attribute that cannot be rebuilt (one line)
     """
+    from sb3_repmt.common.utils import read_saved_data
+
     path = Path(path)
-    data = read_data(path)
+    data = read_saved_data(path)
     objects: dict[str, Any] = {}
     for name, item in data.items():
         if not (isinstance(item, dict) and ":serialized:" in item):
