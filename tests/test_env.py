@@ -125,6 +125,21 @@ def test_crash_terminates_and_reports(make):
     assert {"rms_error", "max_error", "task", "cost_position", "cost_velocity"} <= set(info)
 
 
+def test_without_a_crash_distance_the_episode_runs_on_far_from_the_reference(make):
+    """``crash_distance_m=None`` (the paper authors' env) has no position-error termination:
+    a falling vehicle flies on until it ends by time, several m from the reference."""
+    env = make(crash_distance_m=None, episode_s=2.0)
+    env.reset(seed=0)
+    while True:
+        _, reward, terminated, truncated, info = env.step(np.array([-1.0, 0, 0, 0], np.float32))
+        assert 0.0 <= reward <= 1.0  # exp(-cost) reaches 0.0 far from the reference
+        if terminated or truncated:
+            break
+    assert truncated and not terminated and not info["crashed"]
+    assert info["max_error"] > 5.0 and info["episode_steps"] == 100
+    assert info["is_success"] is False  # the RMS error is far above the threshold
+
+
 def test_upside_down_is_a_crash(make):
     env = make(action_mode="thrust_torque", speed_m_s=0.01, **QUIET)
     env.reset(seed=0)
@@ -214,8 +229,8 @@ def test_reset_rebuilds_nothing(make):
         ({"episode_s": 0.01}, r"episode_s=0.01 gives fewer than 1 control step.*>= .*0.02 s"),
         ({"episode_s": 1e9}, r"at most 1000000.*episode_s <= 20000 s"),
         # Values that used to pass validation and break later.
-        ({"crash_distance_m": -1.0}, "crash_distance_m must be a finite number > 0"),
-        ({"crash_distance_m": np.nan}, "crash_distance_m must be a finite number > 0"),
+        ({"crash_distance_m": -1.0}, "crash_distance_m must be None or a finite number > 0"),
+        ({"crash_distance_m": np.nan}, "crash_distance_m must be None or a finite number > 0"),
         ({"max_rate_rad_s": -28.0}, "max_rate_rad_s must be a finite number > 0"),
         ({"max_rate_rad_s": np.nan}, "max_rate_rad_s must be a finite number > 0"),
         ({"init_position_noise_m": -0.02}, "init_position_noise_m must be a finite number >= 0"),

@@ -7,6 +7,8 @@ from multitask_quad.trajectories import (
     MAX_ABS_COEFF,
     NUM_COEFFS,
     OOD_DEGREES,
+    SUITE_SEED,
+    TASK_SETS,
     evaluation_suite,
     one_hot,
     reference_trajectory,
@@ -119,3 +121,19 @@ def test_fit_legendre_recovers_a_task_from_its_waypoints():
     np.testing.assert_allclose(fitted, c, atol=1e-9)
     with pytest.raises(ValueError, match=r"\[0, L\]"):
         fit_legendre([0.0, 9.0, 1.0, 2.0, 3.0, 4.0], [0.0] * 6)
+
+
+def test_a_suite_seed_is_a_new_draw_of_the_mixes_that_keeps_the_one_hot_tasks():
+    for task_set in TASK_SETS:
+        np.testing.assert_array_equal(
+            evaluation_suite(task_set, SUITE_SEED), evaluation_suite(task_set)
+        )
+    np.testing.assert_array_equal(evaluation_suite("source", 7), evaluation_suite("source"))
+    new, old = evaluation_suite("ood", 7), evaluation_suite("ood")
+    np.testing.assert_array_equal(new[:4], old[:4])  # P3..P6
+    assert not np.allclose(new[4:], old[4:])
+    assert not np.allclose(evaluation_suite("id", 7), evaluation_suite("id"))
+    np.testing.assert_array_equal(evaluation_suite("id", 7), evaluation_suite("id", np.int64(7)))
+    for bad in (-1, 1.5, True, "7"):
+        with pytest.raises(ValueError, match="suite_seed must be"):
+            evaluation_suite("id", bad)

@@ -199,7 +199,9 @@ class QuadConfig:
     :param start_height_m: altitude z of the reference (and of the start) in m.
     :param window: number N of future reference waypoints in the observation.
     :param window_spacing_steps: control steps between two waypoints of the window.
-    :param crash_distance_m: position error that ends the episode as a crash.
+    :param crash_distance_m: position error that ends the episode as a crash; ``None``: no
+        position-error termination (the episode then ends only on the other crashes or at its
+        end, as in the paper authors' env, whose success is survival).
     :param max_rate_rad_s: body-rate norm that ends the episode as a crash.
     :param success_rms_m: RMS position error below which a full episode is a success.
     :param init_position_noise_m: half-width of the uniform start-position perturbation.
@@ -225,7 +227,7 @@ class QuadConfig:
     start_height_m: float = _num(1.0, POSITIVE)
     window: int = _num(10, Range(low=1, integer=True))
     window_spacing_steps: int = _num(5, Range(low=1, integer=True))
-    crash_distance_m: float = _num(1.0, POSITIVE)
+    crash_distance_m: float | None = _num(1.0, Range(low=0.0, low_open=True, optional=True))
     max_rate_rad_s: float = _num(28.0, POSITIVE)
     success_rms_m: float = _num(0.15, POSITIVE)
     init_position_noise_m: float = _num(0.02, NON_NEGATIVE)

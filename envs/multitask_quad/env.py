@@ -53,7 +53,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from multitask_quad.config import QuadConfig
+from multitask_quad.config import GRAVITY_M_S2, QuadConfig
 from multitask_quad.dynamics import QuadrotorSim
 from multitask_quad.observation import ObservationLayout
 from multitask_quad.trajectories import (
@@ -221,7 +221,7 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         cfg, scale = self.config, self.config.obs_scale
         worst = config_reference(np.full(NUM_COEFFS, MAX_ABS_COEFF), cfg, self._n_ref)
         with np.errstate(over="ignore", invalid="ignore"):
-            extent = float(np.max(np.abs(worst.position_m - self._origin))) + cfg.crash_distance_m
+            extent = float(np.max(np.abs(worst.position_m - self._origin))) + self._max_drift_m()
             speed = float(np.max(np.abs(worst.velocity_m_s)))
             bounds = {  # the largest observation value, by the obs_scale divisor it has
                 "position_m": extent / scale.position_m,
@@ -241,6 +241,14 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
                     f"{cfg.max_rate_rad_s!r}, or raise "
                     f"obs_scale.{divisor}={getattr(scale, divisor)!r}"
                 )
+
+    def _max_drift_m(self) -> float:
+        """How far the vehicle can be from the reference before the episode ends: the crash
+        distance, or without one, what full thrust plus gravity covers from rest in an episode."""
+        cfg = self.config
+        if cfg.crash_distance_m is not None:
+            return float(cfg.crash_distance_m)
+        return 0.5 * GRAVITY_M_S2 * (1.0 + cfg.quad.thrust_to_weight) * cfg.episode_s**2
 
     # ----------------------------------------------------------------- tasks
     @staticmethod
@@ -449,7 +457,8 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
     def _crash_reason(self, x: np.ndarray, rotation: np.ndarray, distance: float) -> str | None:
         if not np.all(np.isfinite(x)):
             return "non-finite state"
-        if distance > self.config.crash_distance_m:
+        limit = self.config.crash_distance_m
+        if limit is not None and distance > limit:
             return "position error"
         if rotation[2, 2] < 0.0:
             return "upside down"

@@ -12,7 +12,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from multitask_quad.env import MultiTaskQuadEnv
-from multitask_quad.trajectories import evaluation_suite
+from multitask_quad.trajectories import SUITE_SEED, evaluation_suite
 
 
 class Policy(Protocol):
@@ -34,6 +34,8 @@ class Episode:
     :param info: the ``info`` of the last step (``is_success``, ``rms_error``, ...).
     :param first_observation: the observation the episode started from (what a critic's
         value estimate of the episode is computed on).
+    :param dt_s: the control period in s (one step).
+    :param start_height_m: the env's start (and reference) altitude in m.
     """
 
     task: np.ndarray
@@ -42,6 +44,34 @@ class Episode:
     rewards: np.ndarray
     info: dict[str, Any] = field(default_factory=dict)
     first_observation: Any = None
+    dt_s: float = 0.02
+    start_height_m: float = 1.0
+
+    def record(self) -> dict[str, Any]:
+        """What the episode came to, in plain values (JSON-ready), from which any success
+        criterion can be scored again without the model:
+
+        ``coefficients`` (the task), ``success`` (the env's: no crash and RMS error below its
+        threshold), ``crashed``, ``crash_reason`` (None without a crash), ``crash_time_s`` (None
+        without a crash), ``rms_error_m``, ``max_error_m``, ``reward`` (the return), ``length``
+        (steps), ``altitude_low_m`` and ``altitude_high_m`` (the lowest and highest altitude
+        flown, start included, relative to the start altitude ``start_height_m``).
+        """
+        crashed = bool(self.info.get("crashed", False))
+        altitude = self.positions[:, 2] - self.start_height_m
+        return {
+            "coefficients": [float(c) for c in self.task],
+            "success": self.success,
+            "crashed": crashed,
+            "crash_reason": self.info.get("crash_reason") if crashed else None,
+            "crash_time_s": len(self.rewards) * self.dt_s if crashed else None,
+            "rms_error_m": float(self.info["rms_error"]),
+            "max_error_m": float(self.info["max_error"]),
+            "reward": self.episode_return,
+            "length": len(self.rewards),
+            "altitude_low_m": float(altitude.min()),
+            "altitude_high_m": float(altitude.max()),
+        }
 
     def discounted_return(self, gamma: float) -> float:
         """The Monte-Carlo discounted return from the first step, sum_t gamma^t r_t."""
@@ -89,6 +119,8 @@ def run_episode(
         rewards=np.asarray(rewards, dtype=np.float64),
         info=info,
         first_observation=first_observation,
+        dt_s=base.config.control_dt,
+        start_height_m=base.config.start_height_m,
     )
 
 
@@ -113,6 +145,8 @@ def evaluate_suite(
     episodes_per_task: int = 1,
     seed: int = 0,
     env: Any | None = None,
+    suite_seed: int = SUITE_SEED,
+    tasks: np.ndarray | None = None,
     **env_kwargs: Any,
 ) -> tuple[dict[str, float], list[Episode]]:
     """Evaluate ``policy`` on the fixed evaluation suite of ``task_set``.
@@ -123,9 +157,13 @@ def evaluate_suite(
     :param seed: seed of the first episode; episode k uses ``seed + k``.
     :param env: an existing MultiTaskQuad env to use (its config applies); else one is made
         from ``env_kwargs`` and closed afterwards.
+    :param suite_seed: the draw of the suite
+        (:func:`~multitask_quad.trajectories.evaluation_suite`).
+    :param tasks: tasks to fly in place of the suite's, shape (n_tasks, 7).
     :return: the summary of :func:`summarize` and the episodes.
     """
-    tasks = evaluation_suite(task_set)
+    if tasks is None:
+        tasks = evaluation_suite(task_set, suite_seed)
     own_env = env is None
     if env is None:
         env = MultiTaskQuadEnv(**env_kwargs)

@@ -112,15 +112,23 @@ def sample_task(task_set: str, rng: np.random.Generator) -> np.ndarray:
     return sample_ood_random_task(rng)
 
 
-def evaluation_suite(task_set: str) -> np.ndarray:
+def evaluation_suite(task_set: str, suite_seed: int = SUITE_SEED) -> np.ndarray:
     """The fixed evaluation tasks of a task set, shape (n_tasks, 7), the same on every call.
 
     ``"source"``: P_0, P_1, P_2. ``"id"``: 10 in-distribution combinations. ``"ood"``: P_3..P_6
     and 6 random degree-6 vectors. Drawn from a fixed seed, so every method and every training
     seed is evaluated on the same tasks.
+
+    :param suite_seed: the seed the ID combinations and the random OOD vectors are drawn from
+        (:data:`SUITE_SEED` by default; another seed is a new draw of the suites, the one-hot
+        tasks stay).
     """
     validate_task_set(task_set)
-    rng = np.random.default_rng(SUITE_SEED)
+    if isinstance(suite_seed, bool) or not isinstance(suite_seed, int | np.integer):
+        raise ValueError(f"suite_seed must be an integer, got {suite_seed!r}")
+    if suite_seed < 0:
+        raise ValueError(f"suite_seed must be >= 0, got {suite_seed}")
+    rng = np.random.default_rng(int(suite_seed))
     if task_set == "source":
         tasks = [one_hot(d) for d in SOURCE_DEGREES]
     elif task_set == "id":
