@@ -85,8 +85,14 @@ def test_evaluate_summarises_each_task_set_from_its_episodes(dict_model: SAC) ->
     assert list(metrics) == list(episodes) == ["source", "id"]
     for name, n_tasks in (("source", 3), ("id", 10)):
         m, eps = metrics[name], episodes[name]
-        assert set(m) == SUMMARY_KEYS
+        assert set(m) == SUMMARY_KEYS | {"records"}
         assert m["episodes"] == len(eps) == 2 * n_tasks
+        # One record per episode, in order, from which the success is scored again.
+        records = m["records"]
+        assert records["suite"] == name and len(records["tasks"]) == n_tasks
+        assert records["task_index"] == [i // 2 for i in range(2 * n_tasks)]
+        assert records["success"] == [e.success for e in eps]
+        assert records["reward"] == pytest.approx([e.episode_return for e in eps], rel=1e-5)
         tasks = np.repeat(evaluation_suite(name), 2, axis=0)
         np.testing.assert_array_equal(np.stack([e.task for e in eps]), tasks)
         assert all(len(e.rewards) <= 10 for e in eps)  # SHORT's 10 steps, or a crash before
@@ -143,6 +149,50 @@ def test_any_object_with_predict_is_evaluated_unwrapped() -> None:
     )
     assert policy.calls == sum(len(e.rewards) for e in episodes["source"])
     assert metrics["source"]["episodes"] == 3
+
+
+def test_the_paper_scoring_scores_survival_on_p3_to_p5_from_its_own_rollouts() -> None:
+    """Hovering: every episode of the benchmark's scoring ends as a crash 1 m behind the
+    reference; the paper's scoring flies P3-P5 to the end (no position-error termination) and
+    counts each as a success (it survived in the altitude band), from the records."""
+    hover = ConstantPolicy(np.zeros(4, np.float32))
+    kwargs = {"episode_s": 3.0}
+    ours = evaluate_quad_suites(hover, "ood", env_kwargs=kwargs)["ood"]
+    paper = evaluate_quad_suites(hover, "ood", env_kwargs=kwargs, scoring="paper")["ood"]
+    assert ours["success_rate"] == 0.0 and ours["crash_rate"] == 1.0 and ours["episodes"] == 10
+    assert paper["episodes"] == 3 and paper["task_success"] == [1.0, 1.0, 1.0]
+    assert paper["success_rate"] == 1.0 and paper["crash_rate"] == 0.0
+    assert paper["records"]["length"] == [150] * 3 and paper["records"]["success"] == [False] * 3
+    np.testing.assert_array_equal(paper["records"]["tasks"], np.eye(7)[3:6])
+    with pytest.raises(ValueError, match="unknown scoring 'ours'"):
+        evaluate_quad_suites(hover, "ood", scoring="ours")
+
+
+def test_tasks_flown_apart_merge_into_one_suite() -> None:
+    """Each task's metrics (one model per task) merge into the suite's: lists joined in
+    order, the summary over every episode."""
+    from sb3_repmt.harness.evaluation import evaluate_tasks, merge_suite_metrics
+
+    hover = ConstantPolicy(np.zeros(4, np.float32))
+    tasks = evaluation_suite("ood")[:3]
+    whole, _ = evaluate_tasks(hover, tasks, "ood", episodes_per_task=2, env_kwargs=SHORT)
+    # Task k flown alone from the seed its episodes had in the suite: the same episodes.
+    parts = [
+        evaluate_tasks(hover, tasks[[k]], "ood", episodes_per_task=2, seed=2 * k, env_kwargs=SHORT)[
+            0
+        ]
+        for k in range(3)
+    ]
+    merged = merge_suite_metrics(parts)
+    assert merged["records"] == whole["records"]
+    for key in ("task_success", "task_reward"):
+        assert merged[key] == whole[key]
+    for key in ("episodes", "success_rate", "crash_rate", "mean_reward", "std_reward"):
+        assert merged[key] == pytest.approx(whole[key], rel=1e-5), key  # from the records
+    assert merged["records"]["task_index"] == whole["records"]["task_index"] == [0, 0, 1, 1, 2, 2]
+    assert merged["records"]["tasks"] == whole["records"]["tasks"]
+    with pytest.raises(ValueError, match="at least one"):
+        merge_suite_metrics([])
 
 
 def test_per_task_scores_group_the_episodes_task_by_task() -> None:

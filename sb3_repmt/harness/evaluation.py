@@ -16,14 +16,16 @@ from typing import Any
 import numpy as np
 
 from multitask_quad.rollout import Episode, evaluate_suite
-from multitask_quad.trajectories import TASK_SETS, validate_task_set
+from multitask_quad.trajectories import SUITE_SEED, TASK_SETS, validate_task_set
 from sb3_repmt.common.utils import check_int
 
 __all__ = [
     "FlattenedObservationPolicy",
     "as_dict_observation_policy",
     "evaluate_quad_suites",
+    "evaluate_tasks",
     "flatten_observation",
+    "merge_suite_metrics",
     "per_task_scores",
     "value_estimates",
 ]
@@ -98,7 +100,9 @@ def evaluate_quad_suites(
     seed: int = 0,
     env_kwargs: dict[str, Any] | None = None,
     return_episodes: bool = False,
-) -> dict[str, dict[str, float]] | tuple[dict[str, dict[str, float]], dict[str, list[Episode]]]:
+    scoring: str = "tracking",
+    suite_seed: int = SUITE_SEED,
+) -> dict[str, dict[str, Any]] | tuple[dict[str, dict[str, Any]], dict[str, list[Episode]]]:
     """Evaluate a model (deterministic actions) on the fixed MultiTaskQuad suites of one or more
     task sets: every suite task of :func:`multitask_quad.trajectories.evaluation_suite`, flown in
     ``MultiTaskQuadEnv`` (the quadrotor benchmark's own suites; another env needs its own loop).
@@ -109,28 +113,108 @@ def evaluate_quad_suites(
     :param seed: seed of the first episode of each suite.
     :param env_kwargs: MultiTaskQuad keyword arguments (``action_mode`` must match training).
     :param return_episodes: also return the episodes (paths, rewards) per task set.
-    :return: per task set: ``mean_reward``, ``std_reward``, ``success_rate``,
-        ``mean_rms_error``, ``mean_max_error``, ``crash_rate``, ``episodes``, and per suite task
-        ``task_success`` and ``task_reward`` (lists in the suite's order).
+    :param scoring: ``"tracking"`` (the benchmark's) or ``"paper"`` (the paper authors':
+        survival, OOD suite P3-P5, flown without the position-error termination); see
+        :mod:`sb3_repmt.harness.scoring`.
+    :param suite_seed: the draw of the ID and OOD suites.
+    :return: per task set: ``mean_reward``, ``std_reward``, ``success_rate`` (by ``scoring``),
+        ``mean_rms_error``, ``mean_max_error``, ``crash_rate``, ``episodes``, per suite task
+        ``task_success`` and ``task_reward`` (lists in the suite's order), and ``records``: one
+        record per episode (:func:`sb3_repmt.harness.scoring.records_table`).
     """
+    from sb3_repmt.harness.scoring import get_scoring
+
     check_int("episodes_per_task", episodes_per_task, 1)
+    rule = get_scoring(scoring)
     names = [task_set] if isinstance(task_set, str) else list(task_set)
     if not names:
         raise ValueError(f"give at least one task set; accepted: {list(TASK_SETS)}")
     for name in names:
         validate_task_set(name)
-    metrics: dict[str, dict[str, float]] = {}
+    metrics: dict[str, dict[str, Any]] = {}
     episodes: dict[str, list[Episode]] = {}
-    kwargs = dict(env_kwargs or {})
+    for name in names:
+        metrics[name], episodes[name] = evaluate_tasks(
+            model,
+            rule.suite(name, suite_seed),
+            name,
+            scoring=scoring,
+            episodes_per_task=episodes_per_task,
+            seed=seed,
+            env_kwargs=env_kwargs,
+        )
+    return (metrics, episodes) if return_episodes else metrics
+
+
+def evaluate_tasks(
+    model: Any,
+    tasks: np.ndarray,
+    suite: str,
+    *,
+    scoring: str = "tracking",
+    episodes_per_task: int = 1,
+    seed: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
+) -> tuple[dict[str, Any], list[Episode]]:
+    """Evaluate a model on the given ``tasks`` (shape (n_tasks, 7)) as one suite named
+    ``suite``, scored by ``scoring``: the metrics of :func:`evaluate_quad_suites` for that suite,
+    and the episodes."""
+    from sb3_repmt.harness.scoring import get_scoring, records_table
+
+    rule = get_scoring(scoring)
+    kwargs = {**dict(env_kwargs or {}), **rule.env_kwargs}
     kwargs.pop("task_set", None)
     kwargs.pop("tasks", None)
-    policy = as_dict_observation_policy(model)
-    for name in names:
-        summary, episodes[name] = evaluate_suite(
-            policy, name, episodes_per_task=episodes_per_task, seed=seed, **kwargs
-        )
-        metrics[name] = {**summary, **per_task_scores(episodes[name], episodes_per_task)}
-    return (metrics, episodes) if return_episodes else metrics
+    summary, episodes = evaluate_suite(
+        as_dict_observation_policy(model),
+        suite,
+        episodes_per_task=episodes_per_task,
+        seed=seed,
+        tasks=np.asarray(tasks, dtype=np.float64),
+        **kwargs,
+    )
+    records = records_table(episodes, episodes_per_task, suite)
+    metrics = {**summary, **per_task_scores(episodes, episodes_per_task), "records": records}
+    if rule.name != "tracking":
+        success = rule.successes(records)
+        metrics["success_rate"] = float(np.mean(success))
+        metrics["task_success"] = [
+            float(np.mean(success[i : i + episodes_per_task]))
+            for i in range(0, len(success), episodes_per_task)
+        ]
+    return metrics, episodes
+
+
+def merge_suite_metrics(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One suite's metrics from the metrics of its tasks flown apart (:func:`evaluate_tasks`
+    results with the same episodes per task, e.g. one fine-tuned model per task): the per-task
+    lists and the records joined in order, the summary over all episodes (from the records;
+    ``success_rate`` the mean of the tasks' success)."""
+    if not parts:
+        raise ValueError("merge_suite_metrics needs at least one suite's metrics")
+    records: dict[str, Any] = {"suite": parts[0]["records"]["suite"], "tasks": [], "task_index": []}
+    for part in parts:
+        table = part["records"]
+        offset = len(records["tasks"])
+        records["tasks"] += table["tasks"]
+        records["task_index"] += [offset + i for i in table["task_index"]]
+        for key, values in table.items():
+            if isinstance(values, list) and key not in ("tasks", "task_index"):
+                records.setdefault(key, []).extend(values)
+    rewards = np.asarray(records["reward"])
+    task_success = [s for p in parts for s in p["task_success"]]
+    return {
+        "episodes": float(len(rewards)),
+        "mean_reward": float(rewards.mean()),
+        "std_reward": float(rewards.std()),
+        "success_rate": float(np.mean(task_success)),
+        "mean_rms_error": float(np.mean(records["rms_error_m"])),
+        "mean_max_error": float(np.mean(records["max_error_m"])),
+        "crash_rate": float(np.mean(records["crashed"])),
+        "task_success": task_success,
+        "task_reward": [r for p in parts for r in p["task_reward"]],
+        "records": records,
+    }
 
 
 def per_task_scores(episodes: Sequence[Episode], episodes_per_task: int) -> dict[str, Any]:
