@@ -165,7 +165,8 @@ def test_report_has_intervals_and_both_reference_controllers(smoke):
     assert len(controllers["planning"]["ood"]["task_success"]) == 10
     table = (smoke / "table.md").read_text()
     for label in ("cascaded controller (observation-limited)", "planning controller (full"):
-        assert table.count(f"| *{label}") == 4  # every table: Table 1, IQM, paper, per task
+        # Each scoring's Table 1, IQM and beside-the-paper tables, and the per-task table.
+        assert table.count(f"| *{label}") == 7
     assert "stratified bootstrap" in table
     assert "## OOD success per suite task" in table and "| P3 | P4 | P5 | P6 | mix 1 |" in table
 
@@ -251,8 +252,8 @@ def test_speed_table_gives_the_median_wall_time_of_each_stage():
     runs = [fake_run("sac", s, 1.0, pretrain_s=t) for s, t in enumerate((100.0, 300.0, 200.0))]
     runs.append(fake_run("tqc", 0, 0.5))  # never reached 90%, no timings recorded
     lines = speed_markdown(runs, ["sac", "tqc"]).splitlines()
-    assert lines[2] == "| SAC | 3/3 | 10 | 1 | 200 | 20 |"
-    assert lines[3] == "| TQC | 0/1 | - | - | - | - |"
+    assert lines[2] == "| SAC | 3/3 | 10 | 1 | 200 | 20 | - |"
+    assert lines[3] == "| TQC | 0/1 | - | - | - | - | - |"
 
 
 def test_per_task_table_shows_which_ood_tasks_fine_tuning_adds():
@@ -345,7 +346,7 @@ def test_the_controllers_rows_sit_only_in_tables_whose_columns_they_fill(tmp_pat
 
     runs = [fake_run(m, s, 0.5 + 0.1 * s) for m in ("repmt_sac", "sac") for s in range(2)]
     config = ProtocolConfig.smoke(str(tmp_path), methods=["repmt_sac", "sac"], seeds=[0, 1])
-    text = _table_text(runs, config, {}, FAKE_CONTROLLERS, [])
+    text = _table_text(runs, config, {"tracking": FAKE_CONTROLLERS}, [])
     tables = markdown_tables(text)
     for table in tables:
         assert all(len(row) == len(table[0]) for row in table), table[0]
@@ -364,7 +365,7 @@ def report_folder(tmp_path, monkeypatch):
     controllers and figures are stubbed (this host's are not what is tested)."""
     from sb3_repmt.harness import report, report_figures
 
-    monkeypatch.setattr(report, "controller_reference", lambda: FAKE_CONTROLLERS)
+    monkeypatch.setattr(report, "controller_reference", lambda **kwargs: FAKE_CONTROLLERS)
     for figure in ("learning_curves", "finetune_curves", "ood_trajectories", "task_family"):
         monkeypatch.setattr(report_figures, figure, lambda *args, **kwargs: None)
     monkeypatch.setattr(report_figures, "training_diagnostics", lambda *args: None)

@@ -51,7 +51,8 @@ def test_smoke_protocol_writes_every_report_file(smoke):
     for stage in ("pretrain", "finetune"):
         header = (folder / f"log_{stage}" / "progress.csv").read_text().splitlines()[0]
         assert "train/critic_loss" in header.split(","), stage
-    log = run["train_log_pretrain"]  # ... and read into results.json
+    log = load_run(folder)["train_log_pretrain"]  # ... read with the run (not in results.json)
+    assert "train_log_pretrain" not in run
     assert len(log["steps"]) == len(log["train/critic_loss"]) >= 1
     assert "train/phi_spread" in log and log["steps"] == sorted(log["steps"])
     table = (smoke / "table.md").read_text()

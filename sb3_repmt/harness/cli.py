@@ -263,6 +263,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             "workers": args.workers,
             "conf_dir": args.conf_dir,
             "checkpoint_every": args.checkpoint_every,
+            "suite_seed": args.suite_seed,
+            "extra_suite_seeds": args.extra_suite_seeds,
+            "per_task_finetune": args.per_task_finetune,
         }.items()
         if v is not None
     }
@@ -297,7 +300,7 @@ def cmd_report(args: argparse.Namespace) -> None:
     out = args.out or args.folders[0]
     output_folder(out, "--out")
     try:
-        results = merge_reports(args.folders, out)
+        results = merge_reports(args.folders, out, scoring=args.scoring)
     except ValueError as error:
         raise CLIError(str(error)) from None
     methods = sorted({r["method"] for r in results["runs"]})
@@ -365,6 +368,32 @@ def _reproduce_arguments() -> list[Argument]:
                 metavar="STEPS",
                 help="pretraining steps between two checkpoints, from which an interrupted run "
                 "resumes bit for bit (default 25000; 0: none)",
+            ),
+        ),
+        (
+            ("--suite-seed",),
+            dict(
+                type=non_negative_int,
+                metavar="SEED",
+                help="the draw of the ID and OOD evaluation suites (default 2024)",
+            ),
+        ),
+        (
+            ("--extra-suite-seeds",),
+            dict(
+                type=non_negative_int,
+                nargs="+",
+                metavar="SEED",
+                help="further draws of the suites, evaluated too and reported beside",
+            ),
+        ),
+        (
+            ("--per-task-finetune",),
+            dict(
+                action=argparse.BooleanOptionalAction,
+                default=None,
+                help="also fine-tune one copy per task of the paper's OOD suite P3-P5, as the "
+                "paper's authors did (default: on; --smoke: off)",
             ),
         ),
     ]
@@ -442,6 +471,16 @@ def harness_commands() -> list[Command]:
                     ),
                 ),
                 (("--out",), dict(help="where the merged report goes (default: the one DIR)")),
+                (
+                    ("--scoring",),
+                    dict(
+                        choices=["tracking", "paper"],
+                        default="tracking",
+                        help="the scoring of the first tables and the figures: tracking (no "
+                        "crash and RMS < 0.15 m, the default) or paper (survival, OOD P3-P5); "
+                        "the other is always printed beside",
+                    ),
+                ),
             ],
             handler=cmd_report,
         ),

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from multitask_quad.trajectories import SUITE_SEED
 from sb3_repmt import algorithms
 from sb3_repmt.common.utils import check_int, json_safe
 
@@ -52,6 +53,14 @@ class ProtocolConfig:
         (:mod:`sb3_repmt.harness.checkpoint`), from which an interrupted run resumes bit for bit;
         0: none (an interrupted pretraining starts again). Fine-tuning, 10% of the budget, has
         none.
+    :param suite_seed: the draw of the ID and OOD evaluation suites
+        (:func:`multitask_quad.trajectories.evaluation_suite`) every table is scored on.
+    :param extra_suite_seeds: further draws of the suites, each also evaluated (``tracking``
+        scoring) and reported beside, e.g. the suites of earlier results.
+    :param per_task_finetune: also fine-tune as the paper's authors did: one copy of the
+        pretrained model per task of the paper's OOD suite (P3, P4, P5), each for the whole
+        ``finetune_steps`` on its task alone, evaluated on its task; beside the fine-tuning on
+        the mixed OOD set, which is always run.
     """
 
     out: str
@@ -67,6 +76,36 @@ class ProtocolConfig:
     workers: int = 2
     conf_dir: str | None = None
     checkpoint_every: int = 25_000
+    suite_seed: int = SUITE_SEED
+    extra_suite_seeds: list[int] = field(default_factory=list)
+    per_task_finetune: bool = True
+
+    def evaluations(self) -> dict[str, tuple[str, int]]:
+        """The evaluations beside the main one (``tracking`` scoring on ``suite_seed``'s suites,
+        the top-level ``source``/``id``/``ood_*`` of a run's metrics), by the name its metrics
+        keep them under: ``"paper"`` (the paper's scoring) and ``"suite<seed>"`` for each of
+        ``extra_suite_seeds``; each maps to (scoring, suite seed)."""
+        plan = {"paper": ("paper", self.suite_seed)}
+        plan.update({f"suite{s}": ("tracking", s) for s in self.extra_suite_seeds})
+        return plan
+
+    def per_task_stages(self) -> list[str]:
+        """The stages of the per-task fine-tuning, ``finetune_P3`` ... (none when it is off)."""
+        from sb3_repmt.harness.scoring import SCORINGS
+
+        degrees = SCORINGS["paper"].ood_degrees or ()
+        return [f"finetune_P{d}" for d in degrees] if self.per_task_finetune else []
+
+    def stage_offsets(self) -> dict[str, int]:
+        """Per stage, the env steps of a run before it starts (the progress of a run is its
+        stage's offset plus its steps); ``"total"``: all of a run's env steps."""
+        offsets = {"pretrain": 0, "finetune": self.pretrain_steps}
+        steps = self.pretrain_steps + self.finetune_steps
+        for stage in self.per_task_stages():
+            offsets[stage] = steps
+            steps += self.finetune_steps
+        offsets["total"] = steps
+        return offsets
 
     def pretrain_warmup(self, pretrain_settings: dict[str, Any]) -> int:
         """The pretraining warm-up in env steps: ``pretrain_learning_starts``, else the
@@ -86,7 +125,8 @@ class ProtocolConfig:
 
     @classmethod
     def smoke(cls, out: str, **overrides: Any) -> ProtocolConfig:
-        """A budget that finishes in a couple of minutes (what the tests run)."""
+        """A budget that finishes in a couple of minutes (what the tests run; without the
+        per-task fine-tuning unless ``per_task_finetune=True`` is given)."""
         settings: dict[str, Any] = dict(
             seeds=1,
             pretrain_steps=800,
@@ -96,6 +136,7 @@ class ProtocolConfig:
             episodes_per_task=1,
             pretrain_learning_starts=200,
             finetune_learning_starts=100,
+            per_task_finetune=False,
         )
         settings.update(overrides)
         return cls(out=out, **settings)
@@ -146,6 +187,24 @@ class ProtocolConfig:
             if getattr(self, name) is not None:
                 check_int(name, getattr(self, name), 0)
         check_int("checkpoint_every", self.checkpoint_every, 0)
+        check_int("suite_seed", self.suite_seed, 0)
+        if isinstance(self.extra_suite_seeds, str | int) or not hasattr(
+            self.extra_suite_seeds, "__iter__"
+        ):
+            raise ValueError(f"extra_suite_seeds must be a list, got {self.extra_suite_seeds!r}")
+        for suite_seed in self.extra_suite_seeds:
+            check_int("every extra suite seed", suite_seed, 0)
+        if self.suite_seed in self.extra_suite_seeds or len(set(self.extra_suite_seeds)) != len(
+            self.extra_suite_seeds
+        ):
+            raise ValueError(
+                f"extra_suite_seeds {list(self.extra_suite_seeds)} must be distinct and differ "
+                f"from suite_seed {self.suite_seed}"
+            )
+        if not isinstance(self.per_task_finetune, bool):
+            raise ValueError(
+                f"per_task_finetune must be True or False, got {self.per_task_finetune!r}"
+            )
         self._check_budgets_make_updates()
 
     def _check_budgets_make_updates(self) -> None:

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from multitask_quad.trajectories import SUITE_SEED
 from sb3_repmt import algorithms
 from sb3_repmt.harness import protocol
 
@@ -50,7 +51,8 @@ def load_run(folder: Path) -> dict[str, Any] | None:
         run[f"curve_{stage}"] = read_curve(folder / f"curve_{stage}.jsonl")
         run[f"train_log_{stage}"] = read_train_log(folder / f"log_{stage}" / "progress.csv")
     # The fine-tuning curve starts where pretraining left the OOD suite.
-    run["curve_finetune"].insert(0, {"steps": 0, "wall_s": 0.0, **run["ood_before"]})
+    start = {k: v for k, v in run["ood_before"].items() if k != "records"}
+    run["curve_finetune"].insert(0, {"steps": 0, "wall_s": 0.0, **start})
     return run
 
 
@@ -164,20 +166,58 @@ TABLE_COLUMNS = (
     ("ood_before", "OOD (before)"),
     ("ood_after", "OOD (after)"),
 )
+#: The column of the per-task fine-tuning (one model per task of P3-P5, as the paper's authors
+#: fine-tuned), where a run has it.
+PER_TASK_COLUMN = ("ood_after_per_task", "OOD P3-P5 (after, per task)")
 # The suite each column's numbers come from (a reference controller is not fine-tuned: its OOD
-# numbers are the same before and after).
+# numbers are the same before and after; it has no per-task column).
 _SUITE_OF = {"source": "source", "id": "id", "ood_before": "ood", "ood_after": "ood"}
 
 
-def intervals(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> dict[str, Any]:
+def views(config: protocol.ProtocolConfig) -> dict[str, tuple[str, int]]:
+    """The report's views of the runs, by name: ``tracking`` (the main scoring on the
+    protocol's suites) and each of the protocol's further evaluations (``paper``,
+    ``suite<seed>``), as (scoring, suite seed)."""
+    return {"tracking": ("tracking", config.suite_seed), **config.evaluations()}
+
+
+def view_runs(runs: Sequence[dict[str, Any]], view: str) -> list[dict[str, Any]]:
+    """The runs as one view sees them: ``method``, ``seed`` and, per column of
+    :data:`TABLE_COLUMNS` (and :data:`PER_TASK_COLUMN`) the run has in that view, its suite
+    metrics; runs without the view (run before it existed) are left out."""
+    out = []
+    for run in runs:
+        if view == "tracking":
+            metrics = {k: run[k] for k, _ in TABLE_COLUMNS}
+        elif view in run.get("evaluations", {}):
+            metrics = dict(run["evaluations"][view])
+        else:
+            continue
+        per_task = run.get("per_task", {}).get(view)
+        if per_task is not None:
+            metrics[PER_TASK_COLUMN[0]] = per_task["ood_after"]
+        out.append({"method": run["method"], "seed": run["seed"], **metrics})
+    return out
+
+
+def view_columns(runs: Sequence[dict[str, Any]]) -> list[tuple[str, str]]:
+    """The columns some run of ``runs`` (:func:`view_runs`) has, in the tables' order."""
+    return [c for c in (*TABLE_COLUMNS, PER_TASK_COLUMN) if any(c[0] in r for r in runs)]
+
+
+def intervals(
+    runs: Sequence[dict[str, Any]],
+    methods: Sequence[str],
+    columns: Sequence[tuple[str, str]] = TABLE_COLUMNS,
+) -> dict[str, Any]:
     """Per method and column, the IQM of success (%) and reward over runs x suite tasks, with
     95% stratified-bootstrap intervals (:func:`iqm_interval`); runs evaluated before per-task
     scores were kept are left out."""
     out: dict[str, Any] = {}
     for method in methods:
         mine = [r for r in runs if r["method"] == method]
-        for key, _ in TABLE_COLUMNS:
-            rows = [r[key] for r in mine if "task_success" in r[key]]
+        for key, _ in columns:
+            rows = [r[key] for r in mine if key in r and "task_success" in r[key]]
             if not rows or len({len(row["task_success"]) for row in rows}) != 1:
                 continue
             out.setdefault(method, {})[key] = {
@@ -188,19 +228,21 @@ def intervals(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> dict[st
     return out
 
 
-def interval_markdown(estimates: dict[str, Any], methods: Sequence[str]) -> str:
+def interval_markdown(
+    estimates: dict[str, Any],
+    methods: Sequence[str],
+    columns: Sequence[tuple[str, str]] = TABLE_COLUMNS,
+) -> str:
     """The IQM table: success (%) IQM [95% CI] per column."""
-    header = "| Method | runs | " + " | ".join(f"{t} S (%)" for _, t in TABLE_COLUMNS) + " |"
-    lines = [header, "|" + "---|" * (2 + len(TABLE_COLUMNS))]
+    header = "| Method | runs | " + " | ".join(f"{t} S (%)" for _, t in columns) + " |"
+    lines = [header, "|" + "---|" * (2 + len(columns))]
     for method in methods:
         if method not in estimates:
             continue
         mine = estimates[method]
         runs = max(v["runs"] for v in mine.values())
         cells = [algorithms.label(method), str(runs)]
-        cells += [
-            format_interval(mine[k]["success"]) if k in mine else "-" for k, _ in TABLE_COLUMNS
-        ]
+        cells += [format_interval(mine[k]["success"]) if k in mine else "-" for k, _ in columns]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -215,33 +257,42 @@ REFERENCE_CONTROLLERS: tuple[tuple[str, str, str], ...] = (
 )
 
 
-@functools.lru_cache(maxsize=4)
-def _controller_metrics(class_name: str) -> dict[str, dict[str, Any]]:
+@functools.lru_cache(maxsize=16)
+def _controller_metrics(
+    class_name: str, scoring: str = "tracking", suite_seed: int | None = None
+) -> dict[str, dict[str, Any]]:
     import multitask_quad
     from multitask_quad.env import MultiTaskQuadEnv
-    from multitask_quad.rollout import evaluate_suite
-    from sb3_repmt.harness.evaluation import per_task_scores
+    from multitask_quad.trajectories import SUITE_SEED
+    from sb3_repmt.harness.evaluation import evaluate_quad_suites
 
     env = MultiTaskQuadEnv()
     try:
         controller = getattr(multitask_quad, class_name).for_env(env)
-        metrics = {}
-        for name in ("source", "id", "ood"):
-            summary, episodes = evaluate_suite(controller, name, env=env)
-            metrics[name] = {**summary, **per_task_scores(episodes, 1)}
-        return metrics
     finally:
         env.close()
+    metrics = evaluate_quad_suites(
+        controller,
+        ["source", "id", "ood"],
+        scoring=scoring,
+        suite_seed=SUITE_SEED if suite_seed is None else suite_seed,
+    )
+    for suite in metrics.values():
+        suite.pop("records")
+    return metrics
 
 
 def controller_reference(
     controllers: Sequence[tuple[str, str, str]] = REFERENCE_CONTROLLERS,
+    scoring: str = "tracking",
+    suite_seed: int | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Each reference controller on every suite (one episode per task, seed k for task k, the
-    env's defaults): by key, its ``label`` and its metrics per suite (``source``, ``id``,
+    env's defaults), scored by ``scoring`` on the suites of ``suite_seed`` (None: the
+    default draw): by key, its ``label`` and its metrics per suite (``source``, ``id``,
     ``ood``). Computed once per process (the episodes are deterministic)."""
     return {
-        key: {"label": label, **copy.deepcopy(_controller_metrics(class_name))}
+        key: {"label": label, **copy.deepcopy(_controller_metrics(class_name, scoring, suite_seed))}
         for key, label, class_name in controllers
     }
 
@@ -364,12 +415,20 @@ def paper_markdown(
     runs: Sequence[dict[str, Any]],
     methods: Sequence[str],
     controllers: dict[str, dict[str, Any]] | None = None,
+    paper_column: str = "ood_after",
 ) -> str:
     """Success (%) beside the paper's Table 1, column by column, and the ordering of the
     methods in each column, ours (methods the paper has; by mean success, equal success ordered
     by mean reward) and the paper's. Methods the paper did not run show ``-`` for the paper; a
     row per reference controller of ``controllers`` (as :func:`controller_reference` returns)
-    comes under the methods' rows, in the table's columns, before the ordering table."""
+    comes under the methods' rows, in the table's columns, before the ordering table.
+
+    :param paper_column: the column of ``runs`` set beside the paper's fine-tuned OOD column:
+        ``"ood_after"`` (our mixed fine-tuning) or ``"ood_after_per_task"`` (the paper's
+        procedure), where every run has it."""
+    if any(paper_column not in r for r in runs):
+        paper_column = "ood_after"
+    runs = [{**r, "ood_after": r[paper_column]} for r in runs]
     titles = " | ".join(f"{t} S ours | {t} S paper" for _, t in TABLE_COLUMNS)
     lines = [f"| Method | seeds | {titles} |", "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))]
     ours: dict[str, dict[str, tuple[float, float]]] = {}
@@ -410,26 +469,35 @@ def paper_markdown(
     return "\n".join(lines) + "\n"
 
 
-def table_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
-    """Table 1's layout: mean +- sample std over seeds of reward R and success S (%)."""
-    titles = " | ".join(f"{t} R | {t} S (%)" for _, t in TABLE_COLUMNS)
+def table_markdown(
+    runs: Sequence[dict[str, Any]],
+    methods: Sequence[str],
+    columns: Sequence[tuple[str, str]] = TABLE_COLUMNS,
+) -> str:
+    """Table 1's layout: mean +- sample std over seeds of reward R and success S (%) (``-``
+    for a column a method's runs lack)."""
+    titles = " | ".join(f"{t} R | {t} S (%)" for _, t in columns)
     header = f"| Method | seeds | {titles} |"
-    lines = [header, "|" + "---|" * (2 + 2 * len(TABLE_COLUMNS))]
+    lines = [header, "|" + "---|" * (2 + 2 * len(columns))]
     for method in methods:
         mine = [r for r in runs if r["method"] == method]
         if not mine:
             continue
         cells = [algorithms.label(method), str(len(mine))]
-        for key, _ in TABLE_COLUMNS:
-            r_mean, r_std = _mean_std([r[key]["mean_reward"] for r in mine])
-            s_mean, s_std = _mean_std([100 * r[key]["success_rate"] for r in mine])
+        for key, _ in columns:
+            have = [r[key] for r in mine if key in r]
+            if not have:
+                cells += ["-", "-"]
+                continue
+            r_mean, r_std = _mean_std([m["mean_reward"] for m in have])
+            s_mean, s_std = _mean_std([100 * m["success_rate"] for m in have])
             cells += [f"{r_mean:.1f} ± {r_std:.1f}", f"{s_mean:.1f} ± {s_std:.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 # ``metrics.json``'s ``timings`` keys, one per stage, as the speed table shows them.
-_STAGES = ("pretrain_s", "finetune_s")
+_STAGES = ("pretrain_s", "finetune_s", "per_task_finetune_s")
 
 
 def speed_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> str:
@@ -437,8 +505,9 @@ def speed_markdown(runs: Sequence[dict[str, Any]], methods: Sequence[str]) -> st
     stage (pretraining, fine-tuning), per method (medians over its runs)."""
     lines = [
         "| Method | runs reaching 90% | median env steps | median wall time (s) "
-        "| median pretraining wall time (s) | median fine-tuning wall time (s) |",
-        "|---|---|---|---|---|---|",
+        "| median pretraining wall time (s) | median fine-tuning wall time (s) "
+        "| median per-task fine-tuning wall time (s, all tasks) |",
+        "|---|---|---|---|---|---|---|",
     ]
 
     def median_of(values: Sequence[float | None]) -> str:
@@ -592,38 +661,84 @@ def _versions() -> dict[str, str]:
     }
 
 
+def _controller_cells(columns: Sequence[tuple[str, str]], with_reward: bool) -> Any:
+    """The cells of a reference controller's row in a table of ``columns`` (``-`` where it has
+    no number: the per-task fine-tuning)."""
+
+    def cells(c: dict[str, Any]) -> Any:
+        for key, _ in columns:
+            suite = c.get(_SUITE_OF.get(key, ""))
+            if suite is None:
+                yield "- | -" if with_reward else "-"
+            elif with_reward:
+                yield f"{suite['mean_reward']:.1f} | {100 * suite['success_rate']:.1f}"
+            else:
+                yield f"{100 * suite['success_rate']:.1f}"
+
+    return cells
+
+
+def _view_text(
+    runs: Sequence[dict[str, Any]],
+    config: protocol.ProtocolConfig,
+    view: str,
+    controllers: dict[str, dict[str, Any]],
+    first: bool,
+) -> str:
+    """The tables of one view (:func:`views`): Table 1's layout, the IQM table and, for a
+    scoring view, the table beside the paper's Table 1 (the first view's headings have no
+    prefix)."""
+    from sb3_repmt.harness.scoring import get_scoring
+
+    scoring, suite_seed = views(config)[view]
+    rule = get_scoring(scoring)
+    mine = view_runs(runs, view)
+    columns = view_columns(mine) or list(TABLE_COLUMNS)
+    prefix = "" if first else f"{view}: "
+    text = (
+        f"# View `{view}`: scoring `{scoring}` (success = {rule.requires}), suites of suite "
+        f"seed {suite_seed}\n\n"
+        f"## {prefix}Table 1 layout (mean ± sample std over seeds; R = episode reward, "
+        "S = success %)\n\n"
+        + table_markdown(mine, config.methods, columns)
+        + _controller_rows(controllers, _controller_cells(columns, True))
+        + f"\n## {prefix}Success (%), interquartile mean over seeds x suite tasks, [95% "
+        "stratified bootstrap interval]\n\n"
+        + interval_markdown(intervals(mine, config.methods, columns), config.methods, columns)
+        + _controller_rows(controllers, _controller_cells(columns, False))
+    )
+    if not view.startswith("suite"):
+        paper_column = PER_TASK_COLUMN[0] if scoring == "paper" else "ood_after"
+        if not mine or any(paper_column not in r for r in mine):
+            paper_column = "ood_after"
+        procedure = "per-task" if paper_column == PER_TASK_COLUMN[0] else "mixed"
+        text += (
+            f"\n## {prefix}Beside the paper's Table 1 (success %; ours: mean ± sample std over "
+            f"seeds; OOD (after): our {procedure} fine-tuning)\n\n"
+            + paper_markdown(mine, config.methods, controllers, paper_column)
+        )
+    return text + "\n"
+
+
 def _table_text(
     runs: Sequence[dict[str, Any]],
     config: protocol.ProtocolConfig,
-    estimates: dict[str, Any],
-    controllers: dict[str, dict[str, Any]],
+    controllers: dict[str, dict[str, dict[str, Any]]],
     unfinished: Sequence[str],
+    scoring: str = "tracking",
 ) -> str:
-    """The text of ``table.md``: every table of the report, a row per reference controller
-    under the methods' rows of each."""
-    references = _controller_rows(
-        controllers,
-        lambda c: (
-            f"{c[k]['mean_reward']:.1f} | {100 * c[k]['success_rate']:.1f}"
-            for k in ("source", "id", "ood", "ood")
-        ),
-    )
-    iqm_references = _controller_rows(
-        controllers,
-        lambda c: (f"{100 * c[_SUITE_OF[k]]['success_rate']:.1f}" for k, _ in TABLE_COLUMNS),
+    """The text of ``table.md``: every view's tables (``scoring``'s first, then the other
+    scoring, then the further suite draws), a row per reference controller under the methods'
+    rows of each; the OOD per-task table, the speed and budget tables."""
+    order = sorted(views(config), key=lambda v: (v != scoring, v.startswith("suite"), v))
+    order = [v for v in order if v == "tracking" or view_runs(runs, v)]
+    text = "".join(
+        _view_text(runs, config, view, controllers[view], i == 0) for i, view in enumerate(order)
     )
     return (
-        "## Table 1 layout (mean ± sample std over seeds; R = episode reward, S = success %)\n\n"
-        + table_markdown(runs, config.methods)
-        + references
-        + "\n## Success (%), interquartile mean over seeds x suite tasks, [95% stratified "
-        "bootstrap interval]\n\n"
-        + interval_markdown(estimates, config.methods)
-        + iqm_references
-        + "\n## Beside the paper's Table 1 (success %; ours: mean ± sample std over seeds)\n\n"
-        + paper_markdown(runs, config.methods, controllers)
-        + "\n## OOD success per suite task (%), mean over seeds, before → after fine-tuning\n\n"
-        + per_task_markdown(runs, config.methods, controllers)
+        text + "## OOD success per suite task (%), mean over seeds, before → after fine-tuning "
+        "(scoring `tracking`)\n\n"
+        + per_task_markdown(runs, config.methods, controllers["tracking"])
         + "\n## Time to 90% success on the source suite (pretraining curves), and wall time "
         "per stage\n\n"
         + speed_markdown(runs, config.methods)
@@ -639,6 +754,66 @@ def _table_text(
     )
 
 
+#: What ``results.json`` leaves out of each run: the training logs (SB3's ``progress.csv``
+#: columns), which stay in the run folders' ``log_<stage>/``.
+_NOT_IN_RESULTS = ("train_log_pretrain", "train_log_finetune")
+#: What ``results.json`` keeps of a learning-curve row (the per-task lists stay in the run
+#: folders' ``curve_<stage>.jsonl``, the episodes' records in ``records_<stage>.jsonl``).
+CURVE_KEYS = (
+    "steps",
+    "wall_s",
+    "success_rate",
+    "mean_reward",
+    "crash_rate",
+    "q_s0",
+    "mc_return_s0",
+)
+
+
+def compact_run(run: dict[str, Any], tasks: list[Any]) -> dict[str, Any]:
+    """A run as ``results.json`` keeps it (at most 1 MB for a five-method, five-seed report):
+    no training logs, curve rows of :data:`CURVE_KEYS`, and each records table's ``tasks``
+    (the suite's coefficients, the same in every run) moved to ``tasks`` of ``results.json``,
+    the table keeping its index there as ``tasks_ref`` (:func:`expand_records` undoes it)."""
+
+    def visit(value: Any) -> Any:
+        if isinstance(value, dict):
+            out = {k: visit(v) for k, v in value.items()}
+            if "task_index" in out and isinstance(out.get("tasks"), list):
+                table = out.pop("tasks")
+                if table not in tasks:
+                    tasks.append(table)
+                out["tasks_ref"] = tasks.index(table)
+            return out
+        if isinstance(value, list):
+            return [visit(v) for v in value]
+        return value
+
+    kept = {k: v for k, v in run.items() if k not in _NOT_IN_RESULTS}
+    for stage in ("curve_pretrain", "curve_finetune"):
+        if stage in kept:
+            kept[stage] = [{k: row[k] for k in CURVE_KEYS if k in row} for row in kept[stage]]
+    return visit(kept)
+
+
+def expand_records(results: dict[str, Any]) -> dict[str, Any]:
+    """``results.json``'s content with each records table's ``tasks`` back in place of its
+    ``tasks_ref`` (the form the run folders keep)."""
+    tasks = results.get("tasks", [])
+
+    def visit(value: Any) -> Any:
+        if isinstance(value, dict):
+            out = {k: visit(v) for k, v in value.items() if k != "tasks_ref"}
+            if "tasks_ref" in value:
+                out["tasks"] = tasks[value["tasks_ref"]]
+            return out
+        if isinstance(value, list):
+            return [visit(v) for v in value]
+        return value
+
+    return {**results, "runs": visit(results.get("runs", []))}
+
+
 def write_report(
     config: protocol.ProtocolConfig,
     wall_s: float | None = None,
@@ -647,6 +822,7 @@ def write_report(
     folders: dict[str, Path] | None = None,
     merged_from: Sequence[str] = (),
     provenance: dict[str, Any] | None = None,
+    scoring: str = "tracking",
 ) -> dict[str, Any]:
     """Write ``results.json``, ``table.md`` and the figures from the finished runs.
 
@@ -661,7 +837,13 @@ def write_report(
     :param provenance: entries of ``results.json`` that say where the runs come from, over the
         defaults (this host's ``versions``, ``merged_from``): what :func:`merge_reports` keeps of
         a report folder it rebuilds (:func:`report_provenance`).
+    :param scoring: the scoring whose tables come first (``"tracking"`` or ``"paper"``); the
+        other is always reported beside it. The figures draw the ``tracking`` evaluations (the
+        learning curves are evaluated that way).
     """
+    from sb3_repmt.harness.scoring import get_scoring
+
+    get_scoring(scoring)
     out = Path(config.out)
     runs = load_runs(config) if runs is None else list(runs)
     if folders is None:
@@ -670,8 +852,21 @@ def write_report(
             seeds = sorted(r["seed"] for r in runs if r["method"] == method)
             if seeds:
                 folders[method] = protocol.run_dir(config, method, seeds[0])
-    estimates = intervals(runs, config.methods)
-    controllers = controller_reference()
+    plan = views(config)
+    controllers = {
+        view: controller_reference(scoring=rule, suite_seed=suite_seed)
+        for view, (rule, suite_seed) in plan.items()
+    }
+    by_view = {}
+    for view, (rule, suite_seed) in plan.items():
+        mine = view_runs(runs, view)
+        by_view[view] = {
+            "scoring": rule,
+            "requires": get_scoring(rule).requires,
+            "suite_seed": suite_seed,
+            "intervals": intervals(mine, config.methods, view_columns(mine)),
+        }
+    estimates = by_view["tracking"]["intervals"]
     for run in runs:
         fill_settings(run, config.conf_dir)
     results = {
@@ -683,11 +878,14 @@ def write_report(
         **({"merged_from": list(merged_from)} if merged_from else {}),
         **(provenance or {}),
         "intervals": estimates,
-        "controllers": controllers,
-        "runs": runs,
+        "views": by_view,
+        "controllers": controllers["tracking"],
     }
+    tasks: list[Any] = []
+    results["runs"] = [compact_run(r, tasks) for r in runs]
+    results["tasks"] = tasks
     protocol.write_json(out / "results.json", results)
-    text = _table_text(runs, config, estimates, controllers, unfinished)
+    text = _table_text(runs, config, controllers, unfinished, scoring)
     protocol.atomic_write(out / "table.md", lambda tmp: tmp.write_text(text))
     from sb3_repmt.harness import report_figures
 
@@ -696,13 +894,13 @@ def write_report(
             runs,
             config.methods,
             out / "learning_curves.png",
-            _reference_metrics(controllers, "source"),
+            _reference_metrics(controllers["tracking"], "source"),
         )
         report_figures.finetune_curves(
             runs,
             config.methods,
             out / "finetune_curves.png",
-            _reference_metrics(controllers, "ood"),
+            _reference_metrics(controllers["tracking"], "ood"),
         )
         report_figures.ood_trajectories(folders, out / "ood_trajectories.png")
         report_figures.training_diagnostics(runs, config.methods, out / "training_log.png")
@@ -719,7 +917,16 @@ _BUDGET_FIELDS = (
     "episodes_per_task",
     "pretrain_learning_starts",
     "finetune_learning_starts",
+    "suite_seed",
+    "extra_suite_seeds",
+    "per_task_finetune",
 )
+# What a config.json written before a field existed ran with.
+_BUDGET_DEFAULTS = {"suite_seed": SUITE_SEED, "extra_suite_seeds": [], "per_task_finetune": False}
+
+
+def _budget(config: dict[str, Any], key: str) -> Any:
+    return config.get(key, _BUDGET_DEFAULTS.get(key))
 
 
 def folder_runs(folder: Path) -> dict[tuple[str, int], tuple[Path, dict[str, Any]]]:
@@ -749,6 +956,8 @@ def source_runs(
     if config is not None:
         return config, folder_runs(folder)
     results = protocol.read_json(folder / "results.json", required=("config", "runs"))
+    if results is not None:
+        results = expand_records(results)
     if results is None:
         raise ValueError(
             f"{folder} has no readable config.json (a protocol folder) or results.json with "
@@ -764,7 +973,9 @@ def source_runs(
     return results["config"], runs
 
 
-def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, Any]:
+def merge_reports(
+    sources: Sequence[str | Path], out: str | Path, scoring: str = "tracking"
+) -> dict[str, Any]:
     """One table and one set of figures from protocol folders run on different machines (or
     report folders that hold only a ``results.json``: :func:`source_runs`).
 
@@ -788,7 +999,7 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
         sources_runs.append(runs)
     first = configs[0]
     for folder, config in zip(folders[1:], configs[1:], strict=True):
-        differ = [k for k in _BUDGET_FIELDS if config.get(k) != first.get(k)]
+        differ = [k for k in _BUDGET_FIELDS if _budget(config, k) != _budget(first, k)]
         if differ:
             raise ValueError(
                 f"{folder} ran other settings than {folders[0]} ({differ}): its runs cannot "
@@ -825,7 +1036,7 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
         workers=1,
         # Every run has its settings by now; conf_dir is only recorded.
         conf_dir=first.get("conf_dir") if len({c.get("conf_dir") for c in configs}) == 1 else None,
-        **{k: first[k] for k in _BUDGET_FIELDS if k in first},
+        **{k: _budget(first, k) for k in _BUDGET_FIELDS if k in first or k in _BUDGET_DEFAULTS},
     )
     reports = {f: r for f in folders if (r := _report_folder_results(f)) is not None}
     provenance = report_provenance(folders, reports)
@@ -847,6 +1058,7 @@ def merge_reports(sources: Sequence[str | Path], out: str | Path) -> dict[str, A
         runs=[merged[k][1] for k in ordered],
         folders=figures,
         provenance=provenance,
+        scoring=scoring,
     )
 
 

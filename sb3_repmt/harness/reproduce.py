@@ -109,16 +109,18 @@ def _progress_line(
 
 
 def run_steps(config: ProtocolConfig, method: str, seed: int) -> int:
-    """The env steps a run has made, pretraining then fine-tuning: all of them once it finished,
-    else from its ``progress.json`` (0 before it starts)."""
+    """The env steps a run has made, stage after stage (pretraining, fine-tuning, the per-task
+    fine-tunings): all of them once it finished, else from its ``progress.json`` (0 before it
+    starts)."""
+    offsets = config.stage_offsets()
     if run_finished(config, method, seed):
-        return config.pretrain_steps + config.finetune_steps
+        return offsets["total"]
     progress = read_json(run_dir(config, method, seed) / "progress.json", ("stage", "steps"))
-    if progress is None:
+    if progress is None or progress["stage"] not in offsets:
         return 0
-    if progress["stage"] == "pretrain":
-        return min(int(progress["steps"]), config.pretrain_steps)
-    return config.pretrain_steps + min(int(progress["steps"]), config.finetune_steps)
+    stage = progress["stage"]
+    budget = config.pretrain_steps if stage == "pretrain" else config.finetune_steps
+    return offsets[stage] + min(int(progress["steps"]), budget)
 
 
 class RunsProgress:
@@ -137,7 +139,7 @@ class RunsProgress:
         file: Any = None,
     ) -> None:
         self.config, self.todo = config, list(todo)
-        self.per_run = config.pretrain_steps + config.finetune_steps
+        self.per_run = config.stage_offsets()["total"]
         self.bar: Any = None
         self.shown = 0.0
         if enabled and self.todo:

@@ -37,9 +37,11 @@ from sb3_repmt.harness.protocol import (
 __all__ = [
     "CHECKPOINT_NAME",
     "FINETUNE_SEED_OFFSET",
+    "PER_TASK_SEED_STRIDE",
     "REPLICATE_SEED_STRIDE",
     "curve_callback",
     "fine_tune_stage",
+    "per_task_tasks",
     "run_one",
 ]
 
@@ -48,6 +50,8 @@ __all__ = [
 FINETUNE_SEED_OFFSET = 2000
 # Seed shift of each further fine-tuning replicate of one pretrained model (fine_tune_stage).
 REPLICATE_SEED_STRIDE = 10_000
+# Seed shift of the per-task fine-tuning of task k (k + 1 strides; fine_tune_stage).
+PER_TASK_SEED_STRIDE = 100_000
 # A run's pretraining checkpoint (sb3_repmt.harness.checkpoint), removed when the stage ends.
 CHECKPOINT_NAME = "checkpoint"
 
@@ -60,9 +64,12 @@ def curve_callback(
     total: int,
     episodes_per_task: int,
     resume: dict[str, Any] | None = None,
+    tasks: np.ndarray | None = None,
 ) -> Any:
     """An SB3 callback that evaluates a suite every ``every`` steps into ``curve_<stage>.jsonl``
-    and keeps ``progress.json`` up to date.
+    (the episodes' records, :mod:`sb3_repmt.harness.scoring`, into ``records_<stage>.jsonl``)
+    and keeps ``progress.json`` up to date. ``tasks``: fly these tasks (as suite ``task_set``)
+    in place of the suite's.
 
     One callback serves a stage trained in several ``learn()`` calls (between checkpoints): it
     starts the curve at the first call only, and gives the model the stage's ``total`` as its
@@ -72,7 +79,15 @@ def curve_callback(
     """
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_repmt.harness.evaluation import evaluate_quad_suites, value_estimates
+    from sb3_repmt.harness.evaluation import evaluate_quad_suites, evaluate_tasks, value_estimates
+
+    def evaluate(model: Any) -> tuple[dict[str, Any], list[Any]]:
+        if tasks is not None:
+            return evaluate_tasks(model, tasks, task_set, episodes_per_task=episodes_per_task)
+        metrics, episodes = evaluate_quad_suites(
+            model, task_set, episodes_per_task=episodes_per_task, return_episodes=True
+        )
+        return metrics[task_set], episodes[task_set]
 
     class Curve(BaseCallback):
         started = False
@@ -83,16 +98,17 @@ def curve_callback(
                 return
             self.started = True
             self.curve = folder / f"curve_{stage}.jsonl"
+            self.records = folder / f"records_{stage}.jsonl"
             if resume is None:
                 self.start = time.time()
                 self.next_eval = every
                 self.curve.write_text("")
+                self.records.write_text("")
             else:
                 self.start = time.time() - resume["wall_s"]
                 self.next_eval = resume["next_eval"]
-                rows = self.curve.read_text().splitlines() if self.curve.is_file() else []
-                kept = [r for r in rows if r.strip() and json.loads(r)["steps"] <= resume["steps"]]
-                self.curve.write_text("".join(row + "\n" for row in kept))
+                for path in (self.curve, self.records):
+                    _keep_rows_until(path, resume["steps"])
             self._progress(self.num_timesteps)
 
         def state(self) -> dict[str, Any]:
@@ -111,22 +127,36 @@ def curve_callback(
             steps = self.num_timesteps
             if steps >= self.next_eval or steps >= total:
                 self.next_eval += every
-                metrics, episodes = evaluate_quad_suites(
-                    self.model, task_set, episodes_per_task=episodes_per_task, return_episodes=True
-                )
-                row = {"steps": steps, "wall_s": time.time() - self.start, **metrics[task_set]}
+                metrics, episodes = evaluate(self.model)
+                records = metrics.pop("records")
+                row = {"steps": steps, "wall_s": time.time() - self.start, **metrics}
                 if hasattr(self.model, "critic"):
-                    values = value_estimates(self.model, episodes[task_set])
+                    values = value_estimates(self.model, episodes)
                     row.update(values)
                     for key, value in values.items():
                         self.logger.record(f"eval/{key}", value)
                 with self.curve.open("a") as f:
                     f.write(json.dumps(row) + "\n")
+                with self.records.open("a") as f:
+                    f.write(json.dumps({"steps": steps, "records": records}) + "\n")
             if steps % 500 == 0 or steps >= total:
                 self._progress(steps)
             return True
 
     return Curve()
+
+
+def _keep_rows_until(path: Path, steps: int) -> None:
+    """Keep the rows of a ``.jsonl`` file (curve, records) up to ``steps`` (a resume)."""
+    rows = path.read_text().splitlines() if path.is_file() else []
+    kept = []
+    for row in rows:
+        try:
+            if json.loads(row)["steps"] <= steps:
+                kept.append(row)
+        except (ValueError, KeyError, TypeError):
+            continue  # a torn last line, from a run killed while writing it
+    path.write_text("".join(row + "\n" for row in kept))
 
 
 def _logger(folder: Path) -> Any:
@@ -143,6 +173,20 @@ def _logger(folder: Path) -> Any:
     return configure(str(folder), formats)
 
 
+def per_task_tasks() -> np.ndarray:
+    """The tasks of the per-task fine-tuning, in order: the paper's OOD suite (P3, P4, P5)."""
+    from sb3_repmt.harness.scoring import SCORINGS
+
+    return SCORINGS["paper"].suite("ood", 0)
+
+
+def per_task_stage(index: int) -> str:
+    """The stage name of the per-task fine-tuning of task ``index``: ``finetune_P3`` ..."""
+    from sb3_repmt.harness.scoring import SCORINGS
+
+    return f"finetune_P{(SCORINGS['paper'].ood_degrees or ())[index]}"
+
+
 def fine_tune_stage(
     config: ProtocolConfig,
     method: str,
@@ -151,6 +195,7 @@ def fine_tune_stage(
     folder: Path,
     replicate: int = 0,
     recipe: str | None = None,
+    per_task_index: int | None = None,
 ) -> float:
     """The protocol's fine-tuning of ``model`` on the OOD set; returns its wall time in s.
 
@@ -162,6 +207,10 @@ def fine_tune_stage(
 
     :param recipe: the fine-tuning recipe (None: the fine-tuning yaml's, else the model class's
         default), which is how the fine-tuning ablation varies this stage and nothing else
+    :param per_task_index: fine-tune on task ``k`` of :func:`per_task_tasks` alone (its envs
+        hold that one task, the yaml's other env settings kept), the stage ``finetune_P<d>``:
+        both seeds shifted by ``PER_TASK_SEED_STRIDE * (k + 1)``, logs in
+        ``folder/log_finetune_P<d>``, the curve (on that task) in ``curve_finetune_P<d>.jsonl``
     """
 
     from sb3_repmt.common.finetune import fine_tune
@@ -170,13 +219,24 @@ def fine_tune_stage(
     ft = model_settings(method, finetune=True, conf_dir=config.conf_dir)
     learning_starts = config.finetune_warmup(ft)
     shift = REPLICATE_SEED_STRIDE * check_int("replicate", replicate, 0)
+    env_kwargs, stage, tasks = dict(ft["env_kwargs"]), "finetune", None
+    if per_task_index is not None:
+        tasks = per_task_tasks()[[per_task_index]]
+        stage = per_task_stage(per_task_index)
+        shift += PER_TASK_SEED_STRIDE * (per_task_index + 1)
+        env_kwargs.pop("task_set", None)
+        env_kwargs["tasks"] = tasks.tolist()
     model.set_random_seed(FINETUNE_SEED_OFFSET + seed + shift)
-    ood_env = algorithms.get(method).make_env(
-        ENV_ID, ft["n_envs"], 1000 + seed + shift, ft["env_kwargs"]
-    )
-    model.set_logger(_logger(folder / "log_finetune"))
+    ood_env = algorithms.get(method).make_env(ENV_ID, ft["n_envs"], 1000 + seed + shift, env_kwargs)
+    model.set_logger(_logger(folder / f"log_{stage}"))
     callback = curve_callback(
-        folder, "finetune", "ood", config.finetune_eval_every, config.finetune_steps, 1
+        folder,
+        stage,
+        "ood",
+        config.finetune_eval_every,
+        config.finetune_steps,
+        1,
+        tasks=tasks,
     )
     start = time.time()
     fine_tune(
@@ -348,6 +408,77 @@ def _merge_log_rows(log_dir: Path) -> None:
         kept_file.unlink()
 
 
+def _evaluate(
+    config: ProtocolConfig, model: Any, task_sets: list[str]
+) -> tuple[dict[str, Any], dict[str, list[Any]]]:
+    """The protocol's evaluation of ``model`` on ``task_sets``: the main one (``tracking`` on
+    ``config.suite_seed``'s suites) by task set, and each of ``config.evaluations()`` under
+    ``"evaluations"`` (the further suite draws without ``source``, whose tasks they share);
+    with the main evaluation's episodes by task set."""
+    from sb3_repmt.harness.evaluation import evaluate_quad_suites
+
+    def suites(scoring: str, suite_seed: int, names: list[str]) -> Any:
+        return evaluate_quad_suites(
+            model,
+            names,
+            episodes_per_task=config.episodes_per_task,
+            scoring=scoring,
+            suite_seed=suite_seed,
+            return_episodes=True,
+        )
+
+    result, episodes = suites("tracking", config.suite_seed, task_sets)
+    result["evaluations"] = {}
+    for name, (scoring, suite_seed) in config.evaluations().items():
+        names = task_sets if scoring != "tracking" else [t for t in task_sets if t != "source"]
+        result["evaluations"][name] = suites(scoring, suite_seed, names)[0]
+    return result, episodes
+
+
+def _per_task_finetune(
+    config: ProtocolConfig, method: str, seed: int, folder: Path, notes: list[str]
+) -> dict[str, Any]:
+    """The per-task fine-tuning (:func:`fine_tune_stage` with ``per_task_index``): for each task
+    of :func:`per_task_tasks`, a copy of ``pretrained.zip`` fine-tuned on it alone, evaluated on
+    it by every scoring; each task's result in ``<stage>.json`` (written atomically, so a
+    rerun skips the tasks that finished). Returns, per scoring, the ``ood_after`` metrics over
+    the tasks (one suite task each), with the tasks and each one's wall time."""
+    from sb3_repmt.harness.evaluation import evaluate_tasks, merge_suite_metrics
+
+    algo_class = algorithms.get(method).algorithm_class()
+    tasks = per_task_tasks()
+    parts: list[dict[str, Any]] = []
+    for k in range(len(tasks)):
+        stage = per_task_stage(k)
+        done_file = folder / f"{stage}.json"
+        done = read_json(done_file, ("tracking", "paper", "finetune_s"))
+        if done is None:
+            if done_file.exists():
+                notes.append(f"{done_file.name} is unreadable; fine-tuning {stage} again")
+            model = algo_class.load(folder / "pretrained.zip", device="cpu")
+            wall_s = fine_tune_stage(config, method, seed, model, folder, per_task_index=k)
+            done = {"task": tasks[k].tolist(), "finetune_s": wall_s}
+            for scoring in ("tracking", "paper"):
+                done[scoring], _ = evaluate_tasks(
+                    model,
+                    tasks[[k]],
+                    "ood",
+                    scoring=scoring,
+                    episodes_per_task=config.episodes_per_task,
+                    seed=k * config.episodes_per_task,  # the start noise it has in the suite
+                )
+            write_json(done_file, done)
+        parts.append(done)
+    return {
+        "tasks": [p["task"] for p in parts],
+        "finetune_s": [p["finetune_s"] for p in parts],
+        **{
+            scoring: {"ood_after": merge_suite_metrics([p[scoring] for p in parts])}
+            for scoring in ("tracking", "paper")
+        },
+    }
+
+
 def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     """Pretrain, evaluate, fine-tune and evaluate one method and seed; resumes a started run.
 
@@ -356,7 +487,6 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     """
     import torch as th
 
-    from sb3_repmt.harness.evaluation import evaluate_quad_suites
     from sb3_repmt.zoo import model_settings, settings_record
 
     th.set_num_threads(1)
@@ -380,39 +510,48 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         # interrupted run gives what an uninterrupted one gives.
         model = algo_class.load(pretrained, device="cpu")
     shutil.rmtree(checkpoint, ignore_errors=True)  # the stage it belonged to is over
-    before = read_json(before_file, required=("source", "id", "ood"))
-    if before is None:
+    before = read_json(before_file, required=("source", "id", "ood", "evaluations"))
+    if before is None or set(before["evaluations"]) != set(config.evaluations()):
         if before_file.exists():
-            notes.append(f"{before_file.name} is unreadable; evaluating the pretrained model again")
-        before = evaluate_quad_suites(
-            model, ["source", "id", "ood"], episodes_per_task=config.episodes_per_task
-        )
-        write_json(before_file, {**before, "_timings": timings})
+            notes.append(
+                f"{before_file.name} is unreadable or lacks this protocol's evaluations; "
+                "evaluating the pretrained model again"
+            )
+        saved_timings = (read_json(before_file) or {}).get("_timings", {})
+        before, _ = _evaluate(config, model, ["source", "id", "ood"])
+        write_json(before_file, {**before, "_timings": {**saved_timings, **timings}})
     timings = {**before.pop("_timings", {}), **timings}
 
     timings["finetune_s"] = fine_tune_stage(config, method, seed, model, folder)
     _save_model(model, folder / "finetuned.zip")
-    after, episodes = evaluate_quad_suites(
-        model, "ood", episodes_per_task=config.episodes_per_task, return_episodes=True
-    )
+    after, by_set = _evaluate(config, model, ["ood"])
+    episodes = by_set["ood"]
     paths = {
-        **{f"positions_{i}": e.positions for i, e in enumerate(episodes["ood"])},
-        **{f"reference_{i}": e.reference for i, e in enumerate(episodes["ood"])},
-        "tasks": np.stack([e.task for e in episodes["ood"]]),
-        "success": np.array([e.success for e in episodes["ood"]]),
+        **{f"positions_{i}": e.positions for i, e in enumerate(episodes)},
+        **{f"reference_{i}": e.reference for i, e in enumerate(episodes)},
+        "tasks": np.stack([e.task for e in episodes]),
+        "success": np.array([e.success for e in episodes]),
     }
     atomic_write(folder / PATHS_FILE, lambda tmp: np.savez_compressed(tmp, **paths))
     recorded = read_json(settings_file, ("pretrain",))
     if recorded is None:  # pretrained before settings were recorded
         notes.append(f"{settings_file.name} is missing; recording the pretraining settings of now")
         recorded = {"pretrain": settings_record(model_settings(method, conf_dir=config.conf_dir))}
-    metrics = {
+    metrics: dict[str, Any] = {
         "method": method,
         "seed": seed,
         "source": before["source"],
         "id": before["id"],
         "ood_before": before["ood"],
         "ood_after": after["ood"],
+        "evaluations": {
+            name: {
+                **{k: v for k, v in suites.items() if k != "ood"},
+                "ood_before": suites["ood"],
+                "ood_after": after["evaluations"][name]["ood"],
+            }
+            for name, suites in before["evaluations"].items()
+        },
         "timings": timings,
         "settings": {
             "pretrain": recorded["pretrain"],
@@ -421,5 +560,8 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
             ),
         },
     }
+    if config.per_task_finetune:
+        metrics["per_task"] = _per_task_finetune(config, method, seed, folder, notes)
+        timings["per_task_finetune_s"] = float(sum(metrics["per_task"]["finetune_s"]))
     write_json(folder / "metrics.json", metrics)
     return {**metrics, "notes": notes}
