@@ -138,3 +138,79 @@ def test_vec_env_wrappers_state_is_resumed_too(tmp_path):
         assert th.equal(value, _parameters(resumed)[key]), key
     with pytest.raises(ValueError, match="had 1 wrappers, this one has 0"):
         load_checkpoint(SAC, tmp_path / "ckpt", _env("sac"))
+
+
+class _Payload:
+    """Unpickling it writes the marker file: what a crafted pickle does."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_the_state_files_are_json_and_arrays_and_load_without_unpickling(tmp_path):
+    import json
+
+    model = _model("sac")
+    model.learn(60)
+    save_checkpoint(model, tmp_path / "ckpt", extra={"steps": 60, "pair": (1, 2.5)})
+    folder = tmp_path / "ckpt"
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "meta.json",
+        "model.zip",
+        "replay.npz",
+        "state.json",
+        "state.npz",
+    ]
+    json.loads((folder / "state.json").read_text())  # plain JSON
+    with np.load(folder / "state.npz", allow_pickle=False) as arrays:  # no object arrays
+        assert all(arrays[name].dtype != object for name in arrays.files)
+    _, extra = load_checkpoint(SAC, folder, _env("sac"))
+    assert extra == {"steps": 60, "pair": (1, 2.5)}
+
+    # a state file naming another class (here one whose construction runs a command) is
+    # refused before anything is made of it
+    marker = tmp_path / "ran"
+    state = json.loads((folder / "state.json").read_text())
+    state["extra"] = {
+        "__kind__": "object",
+        "class": "subprocess.Popen",
+        "attributes": {"args": ["touch", str(marker)]},
+    }
+    (folder / "state.json").write_text(json.dumps(state))
+    with pytest.raises(ValueError, match=r"class 'subprocess\.Popen'; the state files hold"):
+        load_checkpoint(SAC, folder, _env("sac"))
+    assert not marker.exists()
+
+
+def test_a_state_of_a_type_the_files_do_not_hold_is_refused_when_saving(tmp_path):
+    model = _model("sac")
+    model.learn(40)
+    with pytest.raises(TypeError, match=r"cannot save extra\['curve'\]: a builtins.set"):
+        save_checkpoint(model, tmp_path / "ckpt", extra={"curve": {1, 2}})
+    assert not has_checkpoint(tmp_path / "ckpt")
+
+
+def test_a_pickled_checkpoint_of_version_1_is_refused_and_not_unpickled(tmp_path):
+    """Version 1 pickled the env states: such a checkpoint is refused, its pickle never read."""
+    import json
+    import pickle
+
+    model = _model("sac")
+    model.learn(40)
+    folder = tmp_path / "ckpt"
+    save_checkpoint(model, folder)
+    marker = tmp_path / "ran"
+    for name in ("state.json", "state.npz"):
+        (folder / name).unlink()
+    (folder / "state.pkl").write_bytes(pickle.dumps(_Payload(marker)))
+    meta = json.loads((folder / "meta.json").read_text())
+    (folder / "meta.json").write_text(json.dumps({**meta, "version": 1}))
+    assert has_checkpoint(folder)  # found, so that the refusal says why
+    with pytest.raises(ValueError, match="version 1, whose env states are a pickle"):
+        load_checkpoint(SAC, folder, _env("sac"))
+    assert not marker.exists()
+    pickle.loads((folder / "state.pkl").read_bytes())  # the payload works when unpickled
+    assert marker.exists()

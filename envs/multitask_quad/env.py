@@ -377,11 +377,12 @@ class MultiTaskQuadEnv(gym.Env[dict[str, np.ndarray], np.ndarray]):
         It holds the physics state (bit for bit), the task and its reference, the step counter
         and the running episode statistics, and the random generator, so that an env of the same
         arguments given this snapshot continues exactly as this one would: the same
-        observations, rewards and next tasks for the same actions. Picklable; what training
-        checkpoints (:mod:`sb3_repmt.harness.checkpoint`) save. The physics state holds the render
-        markers once a render placed them, so such a snapshot restores into an env that has not
-        rendered (``set_state`` places them) or that has, and one taken before any render only
-        into an env that has not rendered either.
+        observations, rewards and next tasks for the same actions. Plain values, arrays, bytes,
+        a numpy generator and a ``Reference``: what training checkpoints
+        (:mod:`sb3_repmt.harness.checkpoint`) save. The physics state holds the render markers
+        once a render placed them, so such a snapshot restores into an env that has not rendered
+        (``set_state`` places them) or that has, and one taken before any render only into an env
+        that has not rendered either.
         """
         return {
             "version": _STATE_VERSION,

@@ -11,15 +11,18 @@ here holds all of it:
 - ``model.zip``: :meth:`model.save` (networks, optimizers, entropy coefficient, step counters,
   the last observation);
 - ``replay.npz``: the filled part of the replay buffer (``ReplayBuffer`` or ``DictReplayBuffer``);
-- ``state.pkl``: every training env's state (each wrapper's attributes, and the base env's
-  ``get_state()`` snapshot, which :class:`~multitask_quad.env.MultiTaskQuadEnv` provides, or
-  that of the outermost wrapper with ``get_state()`` / ``set_state()``, which then covers the
-  layers inside it), the
-  ``DummyVecEnv``'s buffers and its VecEnv wrappers' attributes (``VecNormalize``'s running
-  statistics), the values the logger recorded since its last dump, the python / numpy / torch
-  random generators, and ``extra``, what the caller wants back (a callback's state). Wrapper
-  attributes that cannot be pickled (functions their constructors made) are not saved: the
-  rebuilt env has them.
+- ``state.json`` and ``state.npz``: every training env's state (each wrapper's attributes, and
+  the base env's ``get_state()`` snapshot, which :class:`~multitask_quad.env.MultiTaskQuadEnv`
+  provides, or that of the outermost wrapper with ``get_state()`` / ``set_state()``, which then
+  covers the layers inside it), the ``DummyVecEnv``'s buffers and its VecEnv wrappers'
+  attributes (``VecNormalize``'s running statistics), the values the logger recorded since its
+  last dump, the python / numpy / torch random generators, and ``extra``, what the caller wants
+  back (a callback's state). They are JSON and numpy arrays, not a pickle: loading them runs
+  nothing from the files. They hold plain values (None, numbers, strings, bytes, lists, tuples,
+  dicts, deques), numpy arrays and scalars, tensors, numpy ``Generator`` objects, and instances
+  of two listed classes (SB3's ``RunningMeanStd``, the quadrotor's ``Reference``). Wrapper
+  attributes of other types (functions their constructors made, spaces) are not saved: the
+  rebuilt env has them; anything else of another type is refused when saving.
 
 Resuming is :func:`load_checkpoint` then ``model.learn(remaining, reset_num_timesteps=False)``;
 the continuation is the uninterrupted run's, bit for bit, when the training is deterministic on
@@ -36,11 +39,12 @@ transition is stored and its gradient steps are done::
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
-import pickle
 import random
 import shutil
+from collections import OrderedDict, deque
 from pathlib import Path
 from typing import Any
 
@@ -57,8 +61,10 @@ __all__ = [
     "save_checkpoint",
 ]
 
-CHECKPOINT_VERSION = 1
-_FILES = ("model.zip", "replay.npz", "state.pkl", "meta.json")
+CHECKPOINT_VERSION = 2
+_FILES = ("model.zip", "replay.npz", "state.json", "state.npz", "meta.json")
+# Version 1 kept the state in a pickle: still recognised, to be refused with the reason.
+_FILES_V1 = ("model.zip", "replay.npz", "state.pkl", "meta.json")
 # DummyVecEnv's attributes that change while it runs (the rest is set at construction).
 _VEC_ENV_ATTRIBUTES = (
     "buf_obs",
@@ -71,6 +77,120 @@ _VEC_ENV_ATTRIBUTES = (
 )
 # Replay buffer arrays, one row per buffer position.
 _BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+# The state files: JSON for the structure, an .npz (read without pickles) for the arrays. A
+# tagged JSON object stands for what JSON has no type for; the classes it may name are these,
+# restored without running anything from the file: a listed class's instance gets the file's
+# attributes, a bit generator one of numpy's own by name.
+_KIND = "__kind__"
+_OBJECT_CLASSES = (
+    ("stable_baselines3.common.running_mean_std", "RunningMeanStd"),
+    ("multitask_quad.trajectories", "Reference"),
+)
+_BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")
+
+
+class _Unsaved(TypeError):
+    """A value of a type the state files do not hold."""
+
+
+def _encode(value: Any, arrays: dict[str, np.ndarray], where: str) -> Any:
+    """``value`` as JSON, its arrays (and bytes, numpy scalars, tensors) moved into ``arrays``.
+
+    :raises _Unsaved: for a type the state files do not hold, naming ``where`` it is.
+    """
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+
+    def array(data: np.ndarray, kind: str, **fields: Any) -> dict[str, Any]:
+        if data.dtype.hasobject:
+            raise _Unsaved(f"{where}: an array of Python objects")
+        key = f"a{len(arrays)}"
+        arrays[key] = data
+        return {_KIND: kind, "array": key, **fields}
+
+    if isinstance(value, np.ndarray):
+        return array(value, "ndarray")
+    if isinstance(value, np.generic):
+        return array(np.asarray(value), "scalar")
+    if isinstance(value, bytes):
+        return array(np.frombuffer(value, dtype=np.uint8), "bytes")
+    if isinstance(value, th.Tensor):
+        return array(value.detach().cpu().numpy(), "tensor")
+    if isinstance(value, np.random.Generator):
+        state = value.bit_generator.state
+        return {_KIND: "generator", "state": _encode(state, arrays, f"{where}.bit_generator")}
+    if type(value) in (list, tuple) or isinstance(value, deque):
+        items = [_encode(item, arrays, f"{where}[{i}]") for i, item in enumerate(value)]
+        if type(value) is list:
+            return items
+        if type(value) is tuple:
+            return {_KIND: "tuple", "items": items}
+        return {_KIND: "deque", "items": items, "maxlen": value.maxlen}
+    if type(value) in (dict, OrderedDict):
+        items = [
+            [_encode(k, arrays, f"{where} key"), _encode(v, arrays, f"{where}[{k!r}]")]
+            for k, v in value.items()
+        ]
+        if type(value) is dict and all(type(k) is str and k != _KIND for k in value):
+            return {k: v for (k, _), (_, v) in zip(value.items(), items, strict=True)}
+        return {_KIND: type(value).__name__, "items": items}
+    name = (type(value).__module__, type(value).__qualname__)
+    if name in _OBJECT_CLASSES:
+        return {
+            _KIND: "object",
+            "class": ".".join(name),
+            "attributes": _encode(dict(vars(value)), arrays, where),
+        }
+    raise _Unsaved(f"{where}: a {type(value).__module__}.{type(value).__qualname__}")
+
+
+def _decode(value: Any, arrays: Any) -> Any:
+    """What :func:`_encode` wrote, back (``arrays``: the opened .npz).
+
+    :raises ValueError: for a tagged object that :func:`_encode` does not write.
+    """
+    if isinstance(value, list):
+        return [_decode(item, arrays) for item in value]
+    if not isinstance(value, dict):
+        return value
+    kind = value.get(_KIND)
+    if kind is None:
+        return {k: _decode(v, arrays) for k, v in value.items()}
+    if kind in ("ndarray", "scalar", "bytes", "tensor"):
+        data = arrays[value["array"]]
+        if kind == "scalar":
+            return data[()]
+        if kind == "bytes":
+            return data.tobytes()
+        return th.from_numpy(data.copy()) if kind == "tensor" else data
+    if kind == "generator":
+        state = _decode(value["state"], arrays)
+        name = state.get("bit_generator") if isinstance(state, dict) else None
+        if name not in _BIT_GENERATORS:
+            raise ValueError(f"a bit generator {name!r}; the state files hold {_BIT_GENERATORS}")
+        generator = np.random.Generator(getattr(np.random, name)())
+        generator.bit_generator.state = state
+        return generator
+    if kind in ("tuple", "deque"):
+        items = [_decode(item, arrays) for item in value["items"]]
+        return tuple(items) if kind == "tuple" else deque(items, maxlen=value["maxlen"])
+    if kind in ("dict", "OrderedDict"):
+        pairs = [(_decode(k, arrays), _decode(v, arrays)) for k, v in value["items"]]
+        return dict(pairs) if kind == "dict" else OrderedDict(pairs)
+    if kind == "object":
+        module, _, name = str(value.get("class")).rpartition(".")
+        if (module, name) not in _OBJECT_CLASSES:
+            raise ValueError(
+                f"an object of class {value.get('class')!r}; the state files hold "
+                f"{['.'.join(c) for c in _OBJECT_CLASSES]}"
+            )
+        cls = getattr(importlib.import_module(module), name)
+        instance = object.__new__(cls)
+        instance.__dict__.update(_decode(value["attributes"], arrays))
+        return instance
+    raise ValueError(f"a value of kind {kind!r}, which the state files do not hold")
 
 
 def _vec_env_layers(env: Any) -> tuple[list[Any], DummyVecEnv]:
@@ -111,25 +231,33 @@ def _state_layer(layers: list[Any]) -> int:
     )
 
 
-def _env_state(env: Any) -> list[dict[str, Any]]:
+def _env_state(env: Any, arrays: dict[str, np.ndarray], where: str) -> list[Any]:
     layers = _layers(env)
     index = _state_layer(layers)
-    states = [_picklable(vars(layer)) for layer in layers[:index]]
-    return [*states, {"base": layers[index].get_state()}]
+    states = [
+        _wrapper_attributes(vars(layer), arrays, f"{where} {type(layer).__name__}")
+        for layer in layers[:index]
+    ]
+    base = _encode(layers[index].get_state(), arrays, f"{where} get_state()")
+    return [*states, {"base": base}]
 
 
-def _picklable(attributes: dict[str, Any]) -> dict[str, Any]:
-    """A wrapper's attributes but its inner env and what cannot be pickled: functions made in
-    its constructor (FlattenObservation's), which the rebuilt wrapper has already."""
+def _wrapper_attributes(
+    attributes: dict[str, Any], arrays: dict[str, np.ndarray], where: str
+) -> dict[str, Any]:
+    """A wrapper's attributes, encoded, but its inner env and what the state files do not hold:
+    functions made in its constructor (FlattenObservation's), its spaces, which the rebuilt
+    wrapper has already."""
     kept = {}
     for key, value in attributes.items():
         if key in ("env", "venv"):
             continue
+        before = set(arrays)
         try:
-            pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
-        except (pickle.PicklingError, AttributeError, TypeError):
-            continue
-        kept[key] = value
+            kept[key] = _encode(value, arrays, f"{where}.{key}")
+        except _Unsaved:
+            for name in set(arrays) - before:
+                del arrays[name]
     return kept
 
 
@@ -198,7 +326,7 @@ def _readable(path: Path) -> Path:
 
 
 def _complete(path: Path) -> bool:
-    return all((path / name).is_file() for name in _FILES)
+    return any(all((path / name).is_file() for name in files) for files in (_FILES, _FILES_V1))
 
 
 def _old(path: Path) -> Path:
@@ -211,29 +339,52 @@ def save_checkpoint(
     """Write a checkpoint of ``model`` (an off-policy SB3 algorithm) into the folder ``path``.
 
     The folder is replaced atomically: a kill at any moment leaves the previous checkpoint or
-    this one. ``extra`` (picklable) comes back from :func:`load_checkpoint`.
+    this one. ``extra`` (of the types the state files hold, see the module's docstring) comes back
+    from :func:`load_checkpoint`.
 
     :raises TypeError: for an env that is not a ``DummyVecEnv`` of envs with ``get_state()`` /
-        ``set_state()``, or a replay buffer other than SB3's plain ones.
+        ``set_state()``, a replay buffer other than SB3's plain ones, or a state (an env's
+        snapshot, ``extra``) of a type the state files do not hold.
     """
     path = Path(path)
     wrappers, vec_env = _vec_env_layers(model.get_env())
     buffer = _check_buffer(model.replay_buffer)
     filled = buffer.buffer_size if buffer.full else buffer.pos
-    state = {
-        "envs": [_env_state(env) for env in vec_env.envs],
-        "vec_env": {name: getattr(vec_env, name) for name in _VEC_ENV_ATTRIBUTES},
-        "vec_env_wrappers": [_picklable(vars(wrapper)) for wrapper in wrappers],
-        "buffer": {"pos": buffer.pos, "full": buffer.full},
-        "rng": {
-            "python": random.getstate(),
-            "numpy": np.random.get_state(),
-            "torch": th.get_rng_state(),
-            "cuda": th.cuda.get_rng_state_all() if th.cuda.is_initialized() else None,
-        },
-        "extra": extra or {},
-        "logger": _pending_logs(model),
-    }
+    state_arrays: dict[str, np.ndarray] = {}
+    try:
+        state = {
+            "envs": [
+                _env_state(env, state_arrays, f"env {i}") for i, env in enumerate(vec_env.envs)
+            ],
+            "vec_env": _encode(
+                {name: getattr(vec_env, name) for name in _VEC_ENV_ATTRIBUTES},
+                state_arrays,
+                "vec_env",
+            ),
+            "vec_env_wrappers": [
+                _wrapper_attributes(vars(wrapper), state_arrays, type(wrapper).__name__)
+                for wrapper in wrappers
+            ],
+            "buffer": {"pos": int(buffer.pos), "full": bool(buffer.full)},
+            "rng": _encode(
+                {
+                    "python": random.getstate(),
+                    "numpy": np.random.get_state(),
+                    "torch": th.get_rng_state(),
+                    "cuda": th.cuda.get_rng_state_all() if th.cuda.is_initialized() else None,
+                },
+                state_arrays,
+                "rng",
+            ),
+            "extra": _encode(extra or {}, state_arrays, "extra"),
+            "logger": _encode(_pending_logs(model), state_arrays, "logger"),
+        }
+    except _Unsaved as error:
+        raise TypeError(
+            f"a checkpoint cannot save {error}: it holds None, bool, int, float, str, bytes, "
+            "lists, tuples, dicts, deques, numpy arrays and scalars, tensors, numpy generators "
+            f"and {['.'.join(c) for c in _OBJECT_CLASSES]}"
+        ) from None
     partial = path.with_name(f".{path.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
@@ -242,8 +393,9 @@ def save_checkpoint(
         arrays = {name: array[:filled] for name, array in _buffer_arrays(buffer).items()}
         with open(partial / "replay.npz", "wb") as f:
             np.savez(f, **arrays)
-        with open(partial / "state.pkl", "wb") as f:
-            pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+        (partial / "state.json").write_text(json.dumps(state))
+        with open(partial / "state.npz", "wb") as f:
+            np.savez(f, **state_arrays)
         meta = {
             "version": CHECKPOINT_VERSION,
             "algorithm": type(model).__name__,
@@ -278,10 +430,17 @@ def load_checkpoint(
         without them.
 
     :raises FileNotFoundError: if ``path`` holds no complete checkpoint.
-    :raises ValueError: if the checkpoint does not fit ``algo_class`` or ``env``.
+    :raises ValueError: if the checkpoint does not fit ``algo_class`` or ``env``, is of version 1
+        (its state a pickle, not loaded), or its state files name a class they do not hold.
     """
     path = _readable(Path(path))
     meta = json.loads((path / "meta.json").read_text())
+    if meta.get("version") == 1:
+        raise ValueError(
+            f"{path} is a checkpoint of version 1, whose env states are a pickle (state.pkl), "
+            "which is not loaded (unpickling runs code from the file); this version reads "
+            f"version {CHECKPOINT_VERSION}: train anew"
+        )
     if meta.get("version") != CHECKPOINT_VERSION:
         raise ValueError(
             f"{path} is a checkpoint of version {meta.get('version')}; this version reads "
@@ -292,8 +451,8 @@ def load_checkpoint(
             f"{path} is a checkpoint of {meta.get('algorithm')}, not of {algo_class.__name__}"
         )
     _, vec_env = _vec_env_layers(env)
-    with open(path / "state.pkl", "rb") as f:
-        state = pickle.load(f)  # our own file, as SB3's load unpickles its own
+    with np.load(path / "state.npz", allow_pickle=False) as saved:
+        state = _decode(json.loads((path / "state.json").read_text()), saved)
     if len(state["envs"]) != len(vec_env.envs):
         raise ValueError(
             f"the checkpoint ran {len(state['envs'])} envs, the env given has {len(vec_env.envs)}"

@@ -165,7 +165,7 @@ class EpisodeReplay(gym.Wrapper):
         return self.env.step(action)
 
     def get_state(self) -> dict[str, Any]:
-        """The episode in progress: its reset and its actions (picklable)."""
+        """The episode in progress: its reset and its actions (plain values and arrays)."""
         return {"reset": copy.deepcopy(self._reset), "actions": [a.copy() for a in self._actions]}
 
     def set_state(self, state: dict[str, Any]) -> None:
