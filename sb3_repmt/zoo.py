@@ -5,6 +5,12 @@ script builds its parser. :func:`register_with_zoo` adds ``repmt_sac`` and ``ctr
 (and their Optuna samplers); :func:`train` then runs rl-zoo3's trainer with every flag passed
 through, and with ``-conf`` pointing at this package's yaml file for the algorithm unless the
 user gives one.
+
+rl-zoo3 opens some files in ways that run code from them: ``train -i`` loads the model with
+SB3's unpickling, and the ``replay_buffer.pkl`` and ``vecnormalize.pkl`` beside it by unpickling;
+``enjoy`` loads the model the same way, its ``vecnormalize.pkl`` too, and its saved
+``config.yml`` and ``args.yml`` with yaml's unsafe loader. Both are refused in one line unless
+``--trust-model`` (taken out before rl-zoo3 reads the arguments) says the files are trusted.
 """
 
 from __future__ import annotations
@@ -116,6 +122,24 @@ def _flag_value(argv: Sequence[str], *names: str) -> str | None:
     return None
 
 
+TRUST_FLAG = "--trust-model"
+
+
+def _trusted(args: list[str]) -> bool:
+    """Whether ``args`` holds :data:`TRUST_FLAG`; takes it out (rl-zoo3 has no such flag)."""
+    found = TRUST_FLAG in args
+    args[:] = [arg for arg in args if arg != TRUST_FLAG]
+    return found
+
+
+def _trained_agent_files(trained: str, env_id: str) -> list[str]:
+    """What rl-zoo3's ``train -i`` unpickles: the model, and beside it the replay buffer and the
+    VecNormalize statistics when there are."""
+    folder = Path(trained).parent
+    beside = [folder / "replay_buffer.pkl", folder / env_id / "vecnormalize.pkl"]
+    return [trained, *(str(path) for path in beside if path.is_file())]
+
+
 def zoo_argv(argv: Sequence[str]) -> list[str]:
     """rl-zoo3 train arguments: ``argv`` plus ``-conf`` for our yaml when the user gave none.
 
@@ -128,15 +152,27 @@ def zoo_argv(argv: Sequence[str]) -> list[str]:
     A budget (``-n`` or the yaml's ``n_timesteps``) at or below ``learning_starts`` makes no
     update at all: a warning says so.
 
-    :raises ValueError: if ``-i/--trained-agent`` holds a model of another algorithm, or the
-        yaml file asks for code to run.
+    ``-i/--trained-agent`` needs ``--trust-model`` (taken out of the arguments): rl-zoo3 loads
+    the model, and the ``replay_buffer.pkl`` and ``<env>/vecnormalize.pkl`` beside it, by
+    unpickling them.
+
+    :raises ValueError: if ``-i/--trained-agent`` is given without ``--trust-model`` or holds a
+        model of another algorithm, or the yaml file asks for code to run.
     """
     from sb3_repmt.algorithms import detect_algorithm
 
     args = list(argv)
+    trusted = _trusted(args)
     algo = _flag_value(args, "--algo") or "ppo"
     env_id = _flag_value(args, "--env") or "CartPole-v1"
     trained = _flag_value(args, "-i", "--trained-agent")
+    if trained and not trusted:
+        files = ", ".join(_trained_agent_files(trained, env_id))
+        raise ValueError(
+            f"--trained-agent: rl-zoo3 loads {files} by unpickling, which runs code from the "
+            f"files; pass {TRUST_FLAG} if you trust them (sb3-repmt finetune loads a model "
+            "without unpickling)"
+        )
     if trained:
         found = detect_algorithm(trained)
         if found != algo:
@@ -249,11 +285,26 @@ def _run_zoo_script(prog: str, argv: Sequence[str], run: Any) -> None:
 
 def enjoy(argv: Sequence[str]) -> None:
     """Run rl-zoo3's enjoy script (``python -m rl_zoo3.enjoy`` flags: ``--algo``, ``--env``,
-    ``-f``, ``--exp-id``, ``-n``, ``--no-render``, ...) with our algorithms registered."""
+    ``-f``, ``--exp-id``, ``-n``, ``--no-render``, ...) with our algorithms registered.
+
+    It needs ``--trust-model`` (taken out of the arguments; not for ``-h``): rl-zoo3's script
+    loads the model and its ``vecnormalize.pkl`` by unpickling, and its saved ``config.yml`` and
+    ``args.yml`` with yaml's unsafe loader, all of which run code from the files.
+
+    :raises ValueError: without ``--trust-model``.
+    """
+    args = list(argv)
+    if not _trusted(args) and not {"-h", "--help"} & set(args):
+        raise ValueError(
+            "enjoy: rl-zoo3 loads the model and its vecnormalize.pkl by unpickling and its "
+            "config.yml and args.yml with yaml's unsafe loader, which run code from the files; "
+            f"pass {TRUST_FLAG} if you trust the -f folder (sb3-repmt evaluate and render load a "
+            "model without unpickling)"
+        )
     register_with_zoo()
     from rl_zoo3.enjoy import enjoy as zoo_enjoy
 
-    _run_zoo_script("sb3-repmt enjoy", argv, zoo_enjoy)
+    _run_zoo_script("sb3-repmt enjoy", args, zoo_enjoy)
 
 
 def model_settings(

@@ -399,7 +399,8 @@ def test_sb3_contrib_baselines_through_every_command(algo, tmp_path):
 def test_enjoy_runs_our_algorithms_with_rl_zoo3s_script(trained, capsys):
     folder = trained["repmt_sac"].parents[2]  # the -f folder of the zoo run
     argv = ["enjoy", "--algo", "repmt_sac", "--env", "MultiTaskQuad-v0", "-f", str(folder)]
-    assert main([*argv, "--exp-id", "1", "-n", "60", "--no-render", "--deterministic"]) == 0
+    argv += ["--exp-id", "1", "-n", "60", "--no-render", "--deterministic", "--trust-model"]
+    assert main(argv) == 0
     assert "Loading" in capsys.readouterr().out
 
 
@@ -437,3 +438,72 @@ def test_push_to_hub_packages_the_model_card_and_upload(trained, monkeypatch, tm
     err = capsys.readouterr().err
     assert "push-to-hub failed: no network in this test" in err and "Traceback" not in err
     assert main(["push-to-hub", str(trained["sac"]), "--repo-id", "nope"]) == 2
+
+
+class _Payload:
+    """Unpickling it writes the marker file: what a crafted pickle does."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def _agent_with_crafted_replay_buffer(tmp_path):
+    """A real SAC model zip with a crafted replay_buffer.pkl beside it (where rl-zoo3's
+    ``train -i`` looks for one)."""
+    from stable_baselines3 import SAC
+
+    from sb3_repmt.cli import make_env
+
+    agent = tmp_path / "agent" / "MultiTaskQuad-v0.zip"
+    agent.parent.mkdir()
+    SAC("MultiInputPolicy", make_env({}), buffer_size=10, device="cpu").save(agent)
+    marker = tmp_path / "ran"
+    (agent.parent / "replay_buffer.pkl").write_bytes(pickle.dumps(_Payload(marker)))
+    return agent, marker
+
+
+def test_train_from_a_trained_agent_needs_trust_model_and_unpickles_nothing(tmp_path, capsys):
+    from sb3_repmt.zoo import zoo_argv
+
+    agent, marker = _agent_with_crafted_replay_buffer(tmp_path)
+    argv = ["train", "--algo", "sac", "--env", "MultiTaskQuad-v0", "-i", str(agent), "-n", "10"]
+    assert main([*argv, "-f", str(tmp_path / "logs")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "replay_buffer.pkl by unpickling" in err and "pass --trust-model" in err
+    assert not marker.exists() and not (tmp_path / "logs").exists()
+    # with the opt-in, the arguments go to rl-zoo3 as given, less the flag it has not
+    args = zoo_argv([*argv[1:], "--trust-model"])
+    assert "--trust-model" not in args and args[args.index("-i") + 1] == str(agent)
+    pickle.loads((agent.parent / "replay_buffer.pkl").read_bytes())  # the payload is live
+    assert marker.exists()
+
+
+def test_enjoy_needs_trust_model_and_reads_no_yaml_without_it(tmp_path, capsys):
+    import yaml
+
+    marker = tmp_path / "ran"
+    run = tmp_path / "logs" / "repmt_sac" / "MultiTaskQuad-v0_1"
+    (run / "MultiTaskQuad-v0").mkdir(parents=True)
+    payload = f"!!python/object/apply:os.system ['touch {marker}']\n"
+    for name in ("config.yml", "args.yml"):
+        (run / "MultiTaskQuad-v0" / name).write_text(payload)
+    argv = ["enjoy", "--algo", "repmt_sac", "--env", "MultiTaskQuad-v0", "-f"]
+    argv += [str(tmp_path / "logs"), "--exp-id", "1", "-n", "5", "--no-render"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "yaml's unsafe loader" in err and "pass --trust-model" in err
+    assert not marker.exists()
+    yaml.load(payload, Loader=yaml.UnsafeLoader)  # what rl-zoo3 would do: the payload is live
+    assert marker.exists()
+
+
+def test_enjoy_help_needs_no_trust_model(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["enjoy", "-h"])
+    assert stop.value.code == 0
+    assert "--exp-id" in capsys.readouterr().out
