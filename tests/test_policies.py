@@ -212,6 +212,42 @@ def test_an_observation_part_the_networks_cannot_take_gets_one_line_and_discrete
     assert th.equal(phi_input[:, :3], th.eye(3)[modes])
 
 
+def test_an_image_among_phis_inputs_is_refused_where_sac_scales_it_for_its_actor():
+    """SAC takes an image part and divides it by 255 for its networks; phi, mu and w would take
+    it flattened and unscaled, so an image among their keys is refused in one line, and one left
+    to the actor alone is scaled as SAC's."""
+    from stable_baselines3.common.torch_layers import NatureCNN
+    from toy_envs import PointMassTasks
+
+    from sb3_repmt import CTRLSAC, RepMTSAC
+
+    image = spaces.Box(0, 255, (3, 36, 36), np.uint8)
+    env = PointMassTasks()
+    env.observation_space = spaces.Dict({**env.observation_space.spaces, "camera": image})
+    sac = SAC("MultiInputPolicy", env, buffer_size=10, device="cpu")
+    assert sac.policy.normalize_images
+    assert isinstance(sac.policy.actor.features_extractor.extractors["camera"], NatureCNN)
+    for algorithm in (RepMTSAC, CTRLSAC):
+        pattern = r"Policy: the observation part 'camera' \(policy_kwargs\['state_keys'\]\) is an "
+        with pytest.raises(ValueError, match=pattern + r"image, .*scales by 1/255") as error:
+            algorithm(env, buffer_size=10, device="cpu")
+        assert "\n" not in str(error.value)
+    with pytest.raises(ValueError, match=r"'camera' \(policy_kwargs\['task_keys'\]\) is an image"):
+        RepMTPolicy(
+            env.observation_space, ACTIONS, constant, state_keys="state", task_keys="camera"
+        )
+
+    # left out of phi's keys, the image reaches the actor only, scaled as SAC's actor scales it
+    keys = dict(state_keys=("reference", "state"), task_keys=("task",))
+    model = RepMTSAC(env, buffer_size=10, device="cpu", policy_kwargs=keys)
+    actor = model.policy.actor
+    assert isinstance(actor.features_extractor.extractors["camera"], NatureCNN)
+    assert actor.normalize_images and sac.policy.actor.normalize_images  # both divide by 255
+    assert "camera" not in model.policy.critic.phi_input.keys
+    # normalize_images=False: no network scales the image, and phi may take it
+    CTRLSAC(env, buffer_size=10, device="cpu", policy_kwargs=dict(normalize_images=False))
+
+
 def test_the_default_task_key_is_task_and_without_it_the_error_names_the_env_s_keys():
     """task_keys=None is the key "task"; an observation without one gets one line that lists
     its keys and says what to pass."""

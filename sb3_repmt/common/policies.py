@@ -13,7 +13,7 @@ from typing import Any
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
-from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.preprocessing import get_action_dim, is_image_space
 from stable_baselines3.common.torch_layers import (
     BaseFeaturesExtractor,
     CombinedExtractor,
@@ -183,6 +183,40 @@ def check_observation_parts(owner: str, observation_space: spaces.Space) -> None
             )
 
 
+def check_no_image_inputs(
+    owner: str, observation_space: spaces.Space, inputs: dict[str, tuple[str, ...] | None]
+) -> None:
+    """Refuse, in one line, an image (SB3's ``is_image_space``: a uint8 Box of 0-255 with three
+    dimensions) among the observation parts that phi, mu or the heads w take: SB3 scales images
+    by 1/255 for the actor (``normalize_images=True``), while these networks take their inputs
+    flattened and unscaled.
+
+    :param inputs: the keys the networks take, by the option that names them (None: the whole
+        observation, every key of a Dict)
+    :raises UnsupportedObservationError: naming the part and what to do instead
+    """
+    for option, keys in inputs.items():
+        if keys is None:
+            named = (
+                dict(observation_space.spaces)
+                if isinstance(observation_space, spaces.Dict)
+                else {"(the whole observation)": observation_space}
+            )
+        else:
+            assert isinstance(observation_space, spaces.Dict)
+            named = {key: observation_space[key] for key in keys}
+        for name, space in named.items():
+            if is_image_space(space, check_channels=False):
+                label = name if name.startswith("(") else repr(name)
+                raise UnsupportedObservationError(
+                    f"{owner}: the observation part {label} (policy_kwargs['{option}']) is an "
+                    f"image, {space}, which SB3 scales by 1/255 for the actor but phi, mu and w "
+                    f"would take flattened and unscaled; leave it out of {option} (the actor "
+                    "still sees it), give them a flat Box instead (an encoder's features, in a "
+                    "wrapper), or pass normalize_images=False (no network scales it then)"
+                )
+
+
 class RepresentationSACPolicy(SACPolicy):
     """
     SAC policy whose critic is linear in learned features phi, plus the contrastive network mu.
@@ -253,6 +287,8 @@ class RepresentationSACPolicy(SACPolicy):
         )
         check_observation_parts(owner, observation_space)
         self.state_keys = self._check_observation_space(observation_space, state_keys)
+        if normalize_images:
+            check_no_image_inputs(owner, observation_space, self.network_input_keys())
         self.independent_phi = bool(independent_phi)
         self.phi_arch = list(get_actor_critic_arch(net_arch)[1])
         if features_extractor_class is None:
@@ -286,6 +322,11 @@ class RepresentationSACPolicy(SACPolicy):
         if state_keys is None:
             return None
         return (state_keys,) if isinstance(state_keys, str) else tuple(state_keys)
+
+    def network_input_keys(self) -> dict[str, tuple[str, ...] | None]:
+        """The observation keys that phi and mu (and RepMT-SAC's heads w) take, by the option
+        that names them (None: the whole observation)."""
+        return {"state_keys": self.state_keys}
 
     def observation_keys(self) -> dict[str, Any]:
         """The resolved observation-key options of the policy (``state_keys``; RepMT-SAC's also

@@ -170,6 +170,11 @@ class RepMTPolicy(RepresentationSACPolicy):
                 )
         return check_observation_keys(observation_space, state_keys, "state_keys", "RepMTPolicy")
 
+    def network_input_keys(self) -> dict[str, tuple[str, ...] | None]:
+        """The keys phi and mu take (``state_keys``) and those the heads w take
+        (``task_keys``)."""
+        return {**super().network_input_keys(), "task_keys": self.task_keys}
+
     def observation_keys(self) -> dict[str, Any]:
         """The resolved ``state_keys`` and ``task_keys`` (what the model saves in its
         ``policy_kwargs``)."""
