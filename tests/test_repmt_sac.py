@@ -422,3 +422,25 @@ def test_a_task_that_changes_within_an_episode_is_one_line_error():
         model.learn(20)
     # The same env with a fixed task learns.
     small_model(ChangingTask(PointMassTasks(), at=10_000), learning_starts=10).learn(20)
+
+
+def test_vec_frame_stack_which_sac_accepts_is_refused_at_construction_naming_the_task_key():
+    """VecFrameStack stacks the task key too, padded with zeros at each episode's start: SAC
+    trains on it, RepMT-SAC refuses it when built (and in set_env and load) rather than stopping
+    with the mid-episode error; gymnasium's FrameStackObservation inside the env trains."""
+    from gymnasium.wrappers import FrameStackObservation
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
+
+    def stacked():
+        return VecFrameStack(DummyVecEnv([PointMassTasks]), n_stack=3)
+
+    SAC("MultiInputPolicy", stacked(), learning_starts=10, buffer_size=100).learn(20)
+    message = r"RepMTSAC: the env is wrapped in VecFrameStack, .* the task key\(s\) 'task' too"
+    with pytest.raises(ValueError, match=message) as error:
+        RepMTSAC(stacked(), buffer_size=100, policy_kwargs=SMALL_REPMT)
+    assert "\n" not in str(error.value) and "FrameStackObservation" in str(error.value)
+    model = small_model(FrameStackObservation(PointMassTasks(), 3), learning_starts=10)
+    model.learn(40)  # the stack pads with the reset observation: the task stays fixed
+    with pytest.raises(ValueError, match=message):
+        model.set_env(stacked())

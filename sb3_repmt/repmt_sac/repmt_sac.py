@@ -5,6 +5,8 @@ from typing import Any, ClassVar
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.common.vec_env import VecFrameStack
 
 from sb3_repmt.common.representation_sac import RepresentationSAC
 from sb3_repmt.repmt_sac.policies import RepMTCritic, RepMTPolicy
@@ -113,6 +115,33 @@ class RepMTSAC(RepresentationSAC):
     policy: RepMTPolicy
     critic: RepMTCritic
     critic_target: RepMTCritic
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._refuse_stacked_task(self.env)
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """SB3's ``set_env``, after refusing a ``VecFrameStack`` env (see :meth:`_setup_model`)."""
+        self._refuse_stacked_task(env)
+        super().set_env(env, force_reset)
+
+    def _refuse_stacked_task(self, env: Any) -> None:
+        """Refuse, in one line, an env wrapped in SB3's ``VecFrameStack``: it stacks every key of
+        a Dict observation, the task keys too, and pads the stack with zeros at each episode's
+        start, so the task would change within the first steps of every episode."""
+        layer = env
+        while layer is not None:
+            if isinstance(layer, VecFrameStack):
+                keys = ", ".join(repr(key) for key in self.policy.task_keys)
+                raise ValueError(
+                    f"RepMTSAC: the env is wrapped in VecFrameStack, which stacks every "
+                    f"observation key, the task key(s) {keys} too, padded with zeros at each "
+                    "episode's start, so the task would change within every episode; stack "
+                    "inside the env instead, with gymnasium.wrappers.FrameStackObservation "
+                    "(its default padding repeats the reset observation, so the task stays "
+                    "fixed), or stack the state keys only in a wrapper of your own"
+                )
+            layer = getattr(layer, "venv", None)
 
     def _store_transition(
         self,
