@@ -5,7 +5,7 @@ the runner (:func:`run_commands`).
 
     sb3-repmt train --algo repmt_sac --env MultiTaskQuad-v0 -n 5000 -f logs --seed 1
     sb3-repmt finetune MODEL.zip --task-set ood -n 25000
-    sb3-repmt enjoy --algo repmt_sac --env MultiTaskQuad-v0 -f logs --exp-id 1 -n 1000
+    sb3-repmt enjoy --algo repmt_sac --env MultiTaskQuad-v0 -f logs --exp-id 1 -n 1000 --trust-model
 
 train and enjoy are rl-zoo3's scripts with this package's algorithms added (train with its yaml
 files as the default -conf); every rl-zoo3 flag passes through (sb3-repmt train -h).

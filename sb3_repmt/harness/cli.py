@@ -9,7 +9,7 @@
 train and enjoy are rl-zoo3's scripts with this package's algorithms added (train with its yaml
 files as the default -conf); every rl-zoo3 flag passes through (sb3-repmt train -h).
 
-    sb3-repmt enjoy --algo repmt_sac --env MultiTaskQuad-v0 -f logs --exp-id 1 -n 1000
+    sb3-repmt enjoy --algo repmt_sac --env MultiTaskQuad-v0 -f logs --exp-id 1 -n 1000 --trust-model
     sb3-repmt push-to-hub MODEL.zip --repo-id ME/repmt_sac-MultiTaskQuad-v0
 
 Model files are SB3 zips, which hold pickled Python objects: loading one runs code from it.
