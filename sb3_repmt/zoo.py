@@ -166,6 +166,10 @@ def zoo_argv(argv: Sequence[str]) -> list[str]:
     algo = _flag_value(args, "--algo") or "ppo"
     env_id = _flag_value(args, "--env") or "CartPole-v1"
     trained = _flag_value(args, "-i", "--trained-agent")
+    if trained:
+        found = detect_algorithm(trained)  # from the file's JSON data: nothing unpickled
+        if found != algo:
+            raise ValueError(f"--trained-agent {trained!r} holds a {found} model, not {algo}")
     if trained and not trusted:
         files = ", ".join(_trained_agent_files(trained, env_id))
         raise ValueError(
@@ -173,10 +177,6 @@ def zoo_argv(argv: Sequence[str]) -> list[str]:
             f"files; pass {TRUST_FLAG} if you trust them (sb3-repmt finetune loads a model "
             "without unpickling)"
         )
-    if trained:
-        found = detect_algorithm(trained)
-        if found != algo:
-            raise ValueError(f"--trained-agent {trained!r} holds a {found} model, not {algo}")
     conf = _flag_value(args, "-conf", "--conf-file")
     if conf is None and hyperparams_path(algo).is_file():
         entries = safe_load_yaml(hyperparams_path(algo).read_text(), str(hyperparams_path(algo)))

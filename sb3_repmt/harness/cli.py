@@ -399,6 +399,26 @@ def _reproduce_arguments() -> list[Argument]:
     ]
 
 
+def _report_arguments() -> list[Argument]:
+    return [
+        (
+            ("folders",),
+            dict(nargs="+", metavar="DIR", help="protocol (--out) folders or report folders"),
+        ),
+        (("--out",), dict(help="where the merged report goes (default: the one DIR)")),
+        (
+            ("--scoring",),
+            dict(
+                choices=["tracking", "paper"],
+                default="tracking",
+                help="the scoring of the first tables: tracking (no crash and RMS < 0.15 m, "
+                "the default) or paper (survival, OOD P3-P5); the other is always printed "
+                "beside, and the figures draw tracking",
+            ),
+        ),
+    ]
+
+
 def harness_commands() -> list[Command]:
     """The experiment harness's commands, in the program's order."""
     sets = list(TASK_SETS)
@@ -463,25 +483,7 @@ def harness_commands() -> list[Command]:
             "report",
             help="one table and set of figures from protocol folders (merges machines' runs)",
             description=_REPORT_DESCRIPTION,
-            arguments=[
-                (
-                    ("folders",),
-                    dict(
-                        nargs="+", metavar="DIR", help="protocol (--out) folders or report folders"
-                    ),
-                ),
-                (("--out",), dict(help="where the merged report goes (default: the one DIR)")),
-                (
-                    ("--scoring",),
-                    dict(
-                        choices=["tracking", "paper"],
-                        default="tracking",
-                        help="the scoring of the first tables and the figures: tracking (no "
-                        "crash and RMS < 0.15 m, the default) or paper (survival, OOD P3-P5); "
-                        "the other is always printed beside",
-                    ),
-                ),
-            ],
+            arguments=_report_arguments(),
             handler=cmd_report,
         ),
     ]

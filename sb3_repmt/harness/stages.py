@@ -479,6 +479,19 @@ def _per_task_finetune(
     }
 
 
+def _joined_evaluations(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """Per further evaluation, its suites before fine-tuning (``ood`` as ``ood_before``) and its
+    OOD suite after (``ood_after``), as the run's metrics keep them."""
+    return {
+        name: {
+            **{k: v for k, v in suites.items() if k != "ood"},
+            "ood_before": suites["ood"],
+            "ood_after": after[name]["ood"],
+        }
+        for name, suites in before.items()
+    }
+
+
 def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
     """Pretrain, evaluate, fine-tune and evaluate one method and seed; resumes a started run.
 
@@ -544,14 +557,7 @@ def run_one(config: ProtocolConfig, method: str, seed: int) -> dict[str, Any]:
         "id": before["id"],
         "ood_before": before["ood"],
         "ood_after": after["ood"],
-        "evaluations": {
-            name: {
-                **{k: v for k, v in suites.items() if k != "ood"},
-                "ood_before": suites["ood"],
-                "ood_after": after["evaluations"][name]["ood"],
-            }
-            for name, suites in before["evaluations"].items()
-        },
+        "evaluations": _joined_evaluations(before["evaluations"], after["evaluations"]),
         "timings": timings,
         "settings": {
             "pretrain": recorded["pretrain"],
