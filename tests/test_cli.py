@@ -300,6 +300,18 @@ def test_evaluate_json_into_a_new_folder(trained, tmp_path):
     assert json.loads(out.read_text())["metrics"]["source"]["episodes"] == 3  # the source basis
 
 
+def test_evaluate_by_the_papers_scoring(trained, tmp_path, capsys):
+    """``--scoring paper`` flies the paper's OOD suite P3-P5 and records every episode."""
+    out = tmp_path / "paper.json"
+    argv = ["evaluate", str(trained["sac"]), "--task-set", "ood", "--json", str(out)]
+    assert main([*argv, "--env-kwargs", "episode_s:0.5", "--scoring", "paper"]) == 0
+    result = json.loads(out.read_text())
+    assert result["scoring"] == "paper" and "(scoring paper)" in capsys.readouterr().out
+    ood = result["metrics"]["ood"]
+    assert ood["episodes"] == 3 and len(ood["records"]["altitude_low_m"]) == 3
+    assert ood["records"]["tasks"] == [[float(i == d) for i in range(7)] for d in (3, 4, 5)]
+
+
 def test_finetune_output_folder_and_name(trained, tmp_path, capsys):
     argv = ["finetune", str(trained["sac"]), "-n", "120", "--learning-starts", "100"]
     assert main([*argv, "--output", str(tmp_path)]) == 0

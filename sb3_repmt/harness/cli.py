@@ -97,9 +97,16 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         seed=args.seed,
         env_kwargs=env_kwargs,
         return_episodes=True,
+        scoring=args.scoring,
     )
-    _print_metrics(f"{algo} model {model_path}", metrics)
-    result = {"model": str(model_path), "algo": algo, "env_kwargs": env_kwargs, "metrics": metrics}
+    _print_metrics(f"{algo} model {model_path} (scoring {args.scoring})", metrics)
+    result = {
+        "model": str(model_path),
+        "algo": algo,
+        "env_kwargs": env_kwargs,
+        "scoring": args.scoring,
+        "metrics": metrics,
+    }
     output.write_text(json.dumps(json_safe(result), indent=2, allow_nan=False))
     print(f"metrics written to {output}")
     if args.plot:
@@ -434,6 +441,15 @@ def harness_commands() -> list[Command]:
                 ),
                 (("--json",), dict(help="where to write the metrics (default: MODEL_eval.json)")),
                 (("--plot",), dict(metavar="DIR", help="also save path-versus-reference plots")),
+                (
+                    ("--scoring",),
+                    dict(
+                        choices=["tracking", "paper"],
+                        default="tracking",
+                        help="tracking: no crash and RMS < 0.15 m (default); paper: survival in "
+                        "the altitude band, OOD suite P3-P5, no position-error termination",
+                    ),
+                ),
             ],
             cmd_evaluate,
         ),
