@@ -193,6 +193,11 @@ def test_tasks_flown_apart_merge_into_one_suite() -> None:
     assert merged["records"]["tasks"] == whole["records"]["tasks"]
     with pytest.raises(ValueError, match="at least one"):
         merge_suite_metrics([])
+    # ... and a suite's metrics restricted to some of its tasks are those of these tasks alone.
+    from sb3_repmt.harness.evaluation import suite_subset
+
+    assert suite_subset(whole, [1, 2])["records"] == merge_suite_metrics(parts[1:])["records"]
+    assert suite_subset(whole, [0, 1, 2])["task_success"] == whole["task_success"]
 
 
 def test_per_task_scores_group_the_episodes_task_by_task() -> None:

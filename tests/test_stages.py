@@ -100,6 +100,14 @@ def test_every_run_keeps_both_scorings_both_procedures_and_its_episodes(per_task
     for text in ("View `paper`", "View `suite2024`", "OOD P3-P5 (after, per task)", "per-task"):
         assert text in table, text
     assert table.startswith("# View `tracking`")
+    # The tracking view sets the per-task column beside the zero-shot numbers of P3-P5.
+    from sb3_repmt.harness.report import view_runs
+
+    (tracked,) = view_runs([metrics], "tracking")
+    before = tracked["ood_before_p3_p5"]
+    assert before["task_success"] == metrics["ood_before"]["task_success"][:3]
+    assert before["records"]["tasks"] == P3_P5 and before["episodes"] == 6
+    assert "OOD P3-P5 (before)" in table
     # The report can put the paper's scoring first; the other views stay beside.
     rebuilt = per_task.parent / "rebuilt_paper_first"
     assert main(["report", str(per_task), "--out", str(rebuilt), "--scoring", "paper"]) == 0

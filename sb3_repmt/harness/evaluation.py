@@ -27,6 +27,7 @@ __all__ = [
     "flatten_observation",
     "merge_suite_metrics",
     "per_task_scores",
+    "suite_subset",
     "value_estimates",
 ]
 
@@ -215,6 +216,31 @@ def merge_suite_metrics(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "task_reward": [r for p in parts for r in p["task_reward"]],
         "records": records,
     }
+
+
+def suite_subset(metrics: dict[str, Any], task_indices: Sequence[int]) -> dict[str, Any]:
+    """A suite's metrics (with ``records``) restricted to some of its tasks, in the given
+    order, as :func:`merge_suite_metrics` summarises them (e.g. P3-P5 of the OOD suite)."""
+    records = metrics["records"]
+    parts = []
+    for k in task_indices:
+        rows = [i for i, t in enumerate(records["task_index"]) if t == k]
+        table = {
+            key: [values[i] for i in rows]
+            for key, values in records.items()
+            if isinstance(values, list) and key not in ("tasks", "task_index")
+        }
+        table.update(
+            suite=records["suite"], tasks=[records["tasks"][k]], task_index=[0] * len(rows)
+        )
+        parts.append(
+            {
+                "records": table,
+                "task_success": [metrics["task_success"][k]],
+                "task_reward": [metrics["task_reward"][k]],
+            }
+        )
+    return merge_suite_metrics(parts)
 
 
 def per_task_scores(episodes: Sequence[Episode], episodes_per_task: int) -> dict[str, Any]:

@@ -167,8 +167,10 @@ TABLE_COLUMNS = (
     ("ood_after", "OOD (after)"),
 )
 #: The column of the per-task fine-tuning (one model per task of P3-P5, as the paper's authors
-#: fine-tuned), where a run has it.
+#: fine-tuned), where a run has it; and, beside it in the ``tracking`` view, the zero-shot
+#: numbers of the same tasks (P3-P5 are the OOD suite's first three tasks in every draw).
 PER_TASK_COLUMN = ("ood_after_per_task", "OOD P3-P5 (after, per task)")
+PER_TASK_BEFORE_COLUMN = ("ood_before_p3_p5", "OOD P3-P5 (before)")
 # The suite each column's numbers come from (a reference controller is not fine-tuned: its OOD
 # numbers are the same before and after; it has no per-task column).
 _SUITE_OF = {"source": "source", "id": "id", "ood_before": "ood", "ood_after": "ood"}
@@ -196,13 +198,18 @@ def view_runs(runs: Sequence[dict[str, Any]], view: str) -> list[dict[str, Any]]
         per_task = run.get("per_task", {}).get(view)
         if per_task is not None:
             metrics[PER_TASK_COLUMN[0]] = per_task["ood_after"]
+            if view == "tracking" and "records" in metrics["ood_before"]:
+                from sb3_repmt.harness.evaluation import suite_subset
+
+                metrics[PER_TASK_BEFORE_COLUMN[0]] = suite_subset(metrics["ood_before"], [0, 1, 2])
         out.append({"method": run["method"], "seed": run["seed"], **metrics})
     return out
 
 
 def view_columns(runs: Sequence[dict[str, Any]]) -> list[tuple[str, str]]:
     """The columns some run of ``runs`` (:func:`view_runs`) has, in the tables' order."""
-    return [c for c in (*TABLE_COLUMNS, PER_TASK_COLUMN) if any(c[0] in r for r in runs)]
+    every = (*TABLE_COLUMNS, PER_TASK_BEFORE_COLUMN, PER_TASK_COLUMN)
+    return [c for c in every if any(c[0] in r for r in runs)]
 
 
 def intervals(
