@@ -24,6 +24,7 @@ import numpy as np
 
 from sb3_repmt import algorithms
 from sb3_repmt.common.utils import check_int
+from sb3_repmt.harness.divergence import FiniteCheck, TrainingDiverged
 from sb3_repmt.harness.protocol import (
     ENV_ID,
     PATHS_FILE,
@@ -238,15 +239,26 @@ def fine_tune_stage(
         1,
         tasks=tasks,
     )
+    where = f"{method} seed {seed}, {stage}" + (f" (replicate {replicate})" if replicate else "")
+    check = FiniteCheck(where)
     start = time.time()
-    fine_tune(
-        model,
-        ood_env,
-        config.finetune_steps,
-        recipe=recipe or ft["recipe"],
-        learning_starts=learning_starts,
-        callback=callback,
-    )
+    try:
+        with check.guard():
+            fine_tune(
+                model,
+                ood_env,
+                config.finetune_steps,
+                recipe=recipe or ft["recipe"],
+                learning_starts=learning_starts,
+                callback=[callback, check],
+            )
+    except TrainingDiverged as error:
+        raise TrainingDiverged(
+            f"{error}; nothing of this fine-tuning was saved ({folder / 'pretrained.zip'} and its "
+            "evaluation are kept): lower its learning rate (--conf-dir) and rerun, which "
+            "fine-tunes from the pretrained model again",
+            error.step,
+        ) from error
     return time.time() - start
 
 
@@ -353,17 +365,39 @@ def _pretrain(
     )
     total, every = config.pretrain_steps, config.checkpoint_every
     start = time.time() - (0.0 if resume is None else resume["curve"]["wall_s"])
+    check = FiniteCheck(f"{method} seed {seed}, pretrain")
     while model.num_timesteps < total:
         stop = total if not every else min(total, (model.num_timesteps // every + 1) * every)
-        model.learn(
-            stop - model.num_timesteps,
-            callback=curve,
-            reset_num_timesteps=model.num_timesteps == 0,
-        )
-        if model.num_timesteps < total:
+        try:
+            with check.guard():
+                model.learn(
+                    stop - model.num_timesteps,
+                    callback=[curve, check],
+                    reset_num_timesteps=model.num_timesteps == 0,
+                )
+        except TrainingDiverged as error:
+            kept = _kept_checkpoint(checkpoint)
+            raise TrainingDiverged(f"{error}; {kept}", error.step) from error
+        if model.num_timesteps < total:  # the check at the end of learn() passed: finite
             save_checkpoint(model, checkpoint, extra={"curve": curve.state()})
     _merge_log_rows(log_dir)
     return model, time.time() - start
+
+
+def _kept_checkpoint(checkpoint: Path) -> str:
+    """What a pretraining that diverged keeps, and what to do, for its error message."""
+    from sb3_repmt.harness.checkpoint import checkpoint_steps, has_checkpoint
+
+    advice = (
+        "lower the learning rate (--conf-dir) and rerun: the pretraining then starts anew, "
+        "as it does for any change of its settings"
+    )
+    if has_checkpoint(checkpoint):
+        return (
+            f"its last good checkpoint ({checkpoint_steps(checkpoint)} steps, finite) is kept in "
+            f"{checkpoint} (a rerun with the same settings resumes from it); {advice}"
+        )
+    return f"it had no checkpoint yet; {advice}"
 
 
 KEPT_LOG = "progress.before_resume.csv"
