@@ -345,6 +345,8 @@ def save_checkpoint(
     :raises TypeError: for an env that is not a ``DummyVecEnv`` of envs with ``get_state()`` /
         ``set_state()``, a replay buffer other than SB3's plain ones, or a state (an env's
         snapshot, ``extra``) of a type the state files do not hold.
+    :raises OSError: when a file cannot be written (a full disk): the message names the
+        checkpoint's folder; the previous checkpoint is kept and nothing half-written is left.
     """
     path = Path(path)
     wrappers, vec_env = _vec_env_layers(model.get_env())
@@ -387,8 +389,8 @@ def save_checkpoint(
         ) from None
     partial = path.with_name(f".{path.name}.partial")
     shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
     try:
+        partial.mkdir(parents=True)
         model.save(partial / "model.zip")
         arrays = {name: array[:filled] for name, array in _buffer_arrays(buffer).items()}
         with open(partial / "replay.npz", "wb") as f:
@@ -409,6 +411,10 @@ def save_checkpoint(
             os.replace(path, old)
         os.replace(partial, path)
         shutil.rmtree(old, ignore_errors=True)
+    except OSError as error:  # a full disk: one line naming the folder, the last one kept
+        from sb3_repmt.harness.protocol import write_failed
+
+        raise write_failed(path, error, kept="the previous checkpoint") from error
     finally:
         shutil.rmtree(partial, ignore_errors=True)
 

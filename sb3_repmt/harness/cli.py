@@ -284,7 +284,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     except ProtocolInterrupted as interrupt:
         print(f"sb3-repmt: {interrupt}", file=sys.stderr)
         return 128 + interrupt.signal_number
-    except RuntimeError as error:
+    except (RuntimeError, OSError) as error:  # failed runs; a full disk (naming the path)
         print(f"sb3-repmt: {error}", file=sys.stderr)
         return 1
     print(f"results in {args.out}/ (table.md, results.json, *.png)")

@@ -254,14 +254,40 @@ def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
 
     A crash or a kill at any point leaves either the old file or the new one, never half of one.
     ``tmp`` keeps ``path``'s suffix (SB3's ``save`` and numpy's ``savez`` add theirs otherwise).
+
+    :raises OSError: (:class:`WriteFailed`) when the write fails (a full disk): one line naming
+        ``path``; the partial file is removed and the old ``path`` kept.
     """
     tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
     try:
         write(tmp)
         os.replace(tmp, path)
+    except OSError as error:
+        raise write_failed(path, error) from error
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def write_failed(path: Path, error: OSError, kept: str = "the file it replaces") -> OSError:
+    """The error of a failed atomic write of ``path`` (a full disk, a quota, an I/O error): an
+    ``OSError`` with ``error``'s errno, in one line naming the path and saying that nothing was
+    half-written (``kept``: what is still there) and what to do."""
+    if isinstance(error, WriteFailed):
+        return error
+    reason = error.strerror or str(error)
+    return WriteFailed(
+        error.errno,
+        f"could not write {path} ({reason}); nothing half-written is left, {kept} (if any) is "
+        "kept: free some space (or fix the folder) and rerun the same command to resume",
+    )
+
+
+class WriteFailed(OSError):
+    """An atomic write failed; its message names the path (see :func:`write_failed`)."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
 
 
 def write_json(path: Path, data: Any) -> None:
