@@ -35,6 +35,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import signal
 import tarfile
 import tempfile
 import time
@@ -56,6 +57,7 @@ from sb3_repmt.harness.stages import fine_tune_stage, run_one
 from sb3_repmt.harness.workers import (
     ProtocolInterrupted,
     check_main_guard,
+    exit_with_parent,
     signals_raise_interrupt,
     worker_init,
 )
@@ -298,38 +300,103 @@ def _run_in_pool(
     log: Callable[[str], Any],
     tick: Callable[[], Any] = lambda: None,
 ) -> None:
-    """Run ``todo`` in ``config.workers`` spawned processes (a fresh one per run); ``tick`` is
-    called between polls (the progress bar's update)."""
+    """Run ``todo`` in at most ``config.workers`` spawned processes at a time, a fresh one per
+    run (in ``todo``'s order); ``tick`` is called between polls (the progress bar's update).
+
+    Each run has a process of its own, not a slot in a shared pool: a worker that dies (the
+    out-of-memory killer's SIGKILL, a segfault) fails its run alone, with the signal or the
+    exit status as its reason, and the other runs go on.
+    """
     context = multiprocessing.get_context("spawn")  # clean torch state in every worker
-    pool = context.Pool(config.workers, initializer=worker_init, maxtasksperchild=1)
+    waiting, running = list(todo), {}
+    last_line = time.time()
     try:
-        pending = {run: pool.apply_async(run_one, (config, *run)) for run in todo}
-        last_line = time.time()
-        while pending:
+        while waiting or running:
+            while waiting and len(running) < config.workers:
+                run = waiting.pop(0)
+                running[run] = _Worker(context, config, *run)
             time.sleep(0.2)
             tick()
-            for run in [r for r, result in pending.items() if result.ready()]:
-                result = pending.pop(run)
+            for run in [r for r, worker in running.items() if worker.ended()]:
                 done_count += 1
-                try:
-                    _log_done(run, result.get(), log)
-                except Exception as error:  # one failed run must not lose the others
-                    failures[run] = repr(error)
-                    log(f"FAILED {run[0]} seed {run[1]}: {error!r}")
-            if pending and time.time() - last_line >= 30:
+                outcome, value = running.pop(run).outcome()
+                if outcome == "done":
+                    _log_done(run, value, log)
+                else:  # one failed run must not lose the others
+                    failures[run] = value
+                    log(f"FAILED {run[0]} seed {run[1]}: {value}")
+            if running and time.time() - last_line >= 30:
                 last_line = time.time()
-                running = [
-                    r
-                    for r in todo
-                    if r in pending and (run_dir(config, *r) / "progress.json").is_file()
-                ][: config.workers]
-                log(_progress_line(config, running, done_count, total))
-        pool.close()
+                log(_progress_line(config, list(running), done_count, total))
     except BaseException:
-        pool.terminate()  # SIGTERM to every worker: nothing half-written is trusted later
+        for worker in running.values():  # SIGTERM: nothing half-written is trusted later
+            worker.process.terminate()
         raise
     finally:
-        pool.join()
+        for worker in running.values():
+            worker.process.join()
+
+
+def _worker_main(connection: Any, config: ProtocolConfig, method: str, seed: int) -> None:
+    """A worker process: one run, its outcome sent back as ``("done", metrics)`` or
+    ``("failed", reason)``. It ignores Ctrl-C (the runner stops it) and ends itself when the
+    runner dies (a SIGKILL, which nothing can catch), so that no orphan writes on."""
+    import traceback
+
+    from sb3_repmt.harness.divergence import TrainingDiverged
+
+    worker_init()
+    exit_with_parent()
+    try:
+        message: tuple[str, Any] = ("done", run_one(config, method, seed))
+    except Exception as error:
+        if not isinstance(error, TrainingDiverged | OSError):  # those say all in one line
+            traceback.print_exc()
+        message = ("failed", f"{type(error).__name__}: {error}")
+    connection.send(message)
+    connection.close()
+
+
+class _Worker:
+    """The process of one run and the end of the pipe its outcome comes back on."""
+
+    def __init__(self, context: Any, config: ProtocolConfig, method: str, seed: int) -> None:
+        self.receive, send = context.Pipe(duplex=False)
+        self.process = context.Process(
+            target=_worker_main,
+            args=(send, config, method, seed),
+            name=f"sb3-repmt {method} seed {seed}",
+            daemon=True,  # stopped by multiprocessing if the runner exits without cleaning up
+        )
+        self.process.start()
+        send.close()  # the child holds its own copy: EOF here once the child has gone
+        self.message: tuple[str, Any] | None = None
+
+    def ended(self) -> bool:
+        """Whether the outcome came back or the process is gone (read as soon as it comes:
+        a large outcome would block the child's send otherwise)."""
+        if self.message is None and self.receive.poll():
+            try:
+                self.message = self.receive.recv()
+            except EOFError:  # the child died without a word
+                self.message = ("failed", None)
+        return self.message is not None or self.process.exitcode is not None
+
+    def outcome(self) -> tuple[str, Any]:
+        """``("done", metrics)``, or ``("failed", reason)`` where the reason names what the
+        run raised, or the signal or exit status its process ended with."""
+        if self.message is None and self.receive.poll():  # sent just before it exited
+            self.ended()
+        self.process.join()
+        self.receive.close()
+        if self.message is not None and self.message[1] is not None:
+            return self.message
+        code, pid = self.process.exitcode, self.process.pid
+        if code is not None and code < 0:
+            name = signal.Signals(-code).name
+            why = ", as the out-of-memory killer does" if -code == signal.SIGKILL else ""
+            return "failed", f"its worker (pid {pid}) was killed by signal {-code} ({name}{why})"
+        return "failed", f"its worker (pid {pid}) exited with status {code}, unfinished"
 
 
 def _log_done(run: tuple[str, int], metrics: dict[str, Any], log: Callable[[str], Any]) -> None:

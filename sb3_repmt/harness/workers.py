@@ -9,15 +9,23 @@ refused before it hangs (:func:`check_main_guard`).
 from __future__ import annotations
 
 import ast
+import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ProtocolInterrupted", "check_main_guard", "signals_raise_interrupt", "worker_init"]
+__all__ = [
+    "ProtocolInterrupted",
+    "check_main_guard",
+    "exit_with_parent",
+    "signals_raise_interrupt",
+    "worker_init",
+]
 
 
 class ProtocolInterrupted(Exception):
@@ -33,6 +41,30 @@ def worker_init() -> None:
     group: only the main process handles it (and then terminates the workers), so a worker never
     dies half-way through a write on its own."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def exit_with_parent(poll_s: float = 1.0) -> threading.Thread:
+    """End this process (status 1) within ``poll_s`` seconds of its parent's death.
+
+    A SIGKILL of the runner alone (``kill -9 <pid>``, a job scheduler that signals only the
+    process it started) cannot be caught, so the runner cannot stop its workers then: each
+    worker watches its parent instead (a daemon thread polling ``os.getppid()``, which changes
+    when the parent dies and the worker is re-parented), so that no orphan goes on writing into
+    a folder that a rerun works in. Every file the resume reads is written atomically, so ending
+    at any point is safe.
+
+    :return: the watching thread (already started).
+    """
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    thread = threading.Thread(target=watch, name="exit-with-parent", daemon=True)
+    thread.start()
+    return thread
 
 
 @contextmanager
