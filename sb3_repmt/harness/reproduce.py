@@ -24,6 +24,13 @@ What the runner guarantees:
 - **Termination.** SIGTERM or Ctrl-C stops every worker, keeps what finished, lists the
   unfinished runs in ``results.json`` and ``table.md``, and raises :class:`ProtocolInterrupted`
   (the command exits with status 130 or 143).
+- **Faults stay with their run.** Each run has a worker process of its own: a worker that dies
+  (the out-of-memory killer's SIGKILL) fails its run alone, with the signal as its reason, and
+  a worker whose runner died ends itself. A training that becomes NaN or infinite is stopped
+  (:mod:`sb3_repmt.harness.divergence`) and a write that fails (a full disk) names its path;
+  either fails its run, keeping its last checkpoint and every finished file. A failed run is
+  listed with its reason under the report's unfinished runs, and a rerun retries it. The
+  faults the tests inject are listed in the docs' reliability page.
 
     sb3-repmt reproduce --out results --num-seeds 3 --pretrain-steps 150000 --finetune-steps 15000
 """
@@ -457,6 +464,16 @@ def _ray_run_one(
         return metrics, _pack(folder)
 
 
+def _ray_failure(error: Exception) -> str:
+    """Why a Ray task of a run failed, in one line: what the run raised, or (its worker process
+    died: a SIGKILL, the out-of-memory killer) Ray's error."""
+    cause = getattr(error, "cause", None)  # a RayTaskError wraps what the run raised
+    if isinstance(cause, BaseException):
+        return f"{type(cause).__name__}: {(str(cause).splitlines() or [''])[0]}"
+    first = (str(error).strip().splitlines() or [""])[0]
+    return f"{type(error).__name__}: {first} (its Ray worker process died)"
+
+
 def _run_on_ray(
     config: ProtocolConfig,
     todo: Sequence[tuple[str, int]],
@@ -475,7 +492,9 @@ def _run_on_ray(
             kwargs["num_cpus"] = config.workers
             kwargs["_system_config"] = {"worker_niceness": 0}
         ray.init(**kwargs, log_to_driver=False, configure_logging=False)
-    task = ray.remote(num_cpus=1, max_calls=1)(_ray_run_one)
+    # No retries: a run whose worker died fails alone with the reason, as on the local backend
+    # (Ray would start it again from its folder as it was sent, which a rerun does as well).
+    task = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(_ray_run_one)
     pending = {task.remote(config, m, s, _pack(run_dir(config, m, s))): (m, s) for m, s in todo}
     cpus = ray.cluster_resources().get("CPU", 0)
     log(f"running {len(pending)} runs as Ray tasks on a cluster of {cpus:.0f} CPUs")
@@ -488,8 +507,8 @@ def _run_on_ray(
                 try:
                     metrics, archive = ray.get(ref)
                 except Exception as error:  # one failed run must not lose the others
-                    failures[run] = repr(error)
-                    log(f"FAILED {run[0]} seed {run[1]}: {error!r}")
+                    failures[run] = _ray_failure(error)
+                    log(f"FAILED {run[0]} seed {run[1]}: {failures[run]}")
                     continue
                 _unpack(archive, run_dir(config, *run))
                 _log_done(run, metrics, log)
