@@ -358,8 +358,9 @@ def _worker_main(connection: Any, config: ProtocolConfig, method: str, seed: int
         message: tuple[str, Any] = ("done", run_one(config, method, seed))
     except Exception as error:
         if not isinstance(error, TrainingDiverged | OSError):  # those say all in one line
-            traceback.print_exc()
-        message = ("failed", f"{type(error).__name__}: {error}")
+            traceback.print_exc()  # to the runner's stderr; the reason is its first line
+        first = (str(error).strip().splitlines() or [""])[0]
+        message = ("failed", f"{type(error).__name__}: {first}")
     connection.send(message)
     connection.close()
 
