@@ -340,6 +340,21 @@ def test_a_failed_atomic_write_names_the_path_and_keeps_the_old_file(tmp_path, m
     assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
 
 
+def test_a_run_that_failed_on_a_full_disk_names_its_folder(tmp_path):
+    from sb3_repmt.harness.reproduce import failure_reason
+
+    folder = tmp_path / "runs" / "sac_seed0"
+    unnamed = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # an append to a curve, a log
+    assert failure_reason(unnamed, folder) == (
+        f"OSError: [Errno 28] No space left on device (writing in {folder}): free some space "
+        "and rerun the same command to resume"
+    )
+    named = WriteFailed(errno.ENOSPC, f"could not write {folder / 'metrics.json'} (...)")
+    assert failure_reason(named, folder) == f"WriteFailed: {named}"  # says it already
+    torch_like = ValueError("Expected parameter loc\ntensor([[nan]])")
+    assert failure_reason(torch_like, folder) == "ValueError: Expected parameter loc"
+
+
 @pytest.mark.slow
 def test_a_full_disk_at_a_checkpoint_keeps_the_previous_one_and_a_rerun_resumes(
     smoke, tmp_path, monkeypatch

@@ -37,6 +37,7 @@ What the runner guarantees:
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import multiprocessing
@@ -79,6 +80,7 @@ __all__ = [
     "ProtocolInterrupted",
     "RunsProgress",
     "check_main_guard",
+    "failure_reason",
     "fine_tune_stage",
     "run_dir",
     "run_finished",
@@ -344,6 +346,18 @@ def _run_in_pool(
             worker.process.join()
 
 
+def failure_reason(error: BaseException, folder: Path) -> str:
+    """Why a run failed, in one line: the type and the first line of what it raised. A full
+    disk met by a write that names no path (an append to a curve, SB3's CSV log) gets the run's
+    ``folder`` and what to do; the atomic writes name their path already."""
+    first = (str(error).strip().splitlines() or [""])[0]
+    reason = f"{type(error).__name__}: {first}"
+    full = isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT)
+    if full and not getattr(error, "filename", None) and str(folder) not in first:
+        reason += f" (writing in {folder}): free some space and rerun the same command to resume"
+    return reason
+
+
 def _worker_main(connection: Any, config: ProtocolConfig, method: str, seed: int) -> None:
     """A worker process: one run, its outcome sent back as ``("done", metrics)`` or
     ``("failed", reason)``. It ignores Ctrl-C (the runner stops it) and ends itself when the
@@ -359,8 +373,7 @@ def _worker_main(connection: Any, config: ProtocolConfig, method: str, seed: int
     except Exception as error:
         if not isinstance(error, TrainingDiverged | OSError):  # those say all in one line
             traceback.print_exc()  # to the runner's stderr; the reason is its first line
-        first = (str(error).strip().splitlines() or [""])[0]
-        message = ("failed", f"{type(error).__name__}: {first}")
+        message = ("failed", failure_reason(error, run_dir(config, method, seed)))
     connection.send(message)
     connection.close()
 
