@@ -122,7 +122,8 @@ class FiniteCheck(BaseCallback):
             bad = None if model is None else non_finite(model)
             if bad is None:
                 raise
-            first = (str(error).splitlines() or [""])[0][:120]
+            first = (str(error).splitlines() or [""])[0]
+            first = first if len(first) <= 80 else first[:77].rstrip() + "..."
             cause = f" (training raised {type(error).__name__}: {first})"
             raise self._diverged(bad, cause) from error
 
