@@ -92,6 +92,38 @@ def test_missing_value_and_type_change_differ(check):
     assert summary["differ"] == 2
 
 
+def test_what_only_the_new_commit_has_is_added_not_different(check):
+    """A new commit may add values (episode records, another evaluation); the old numbers are
+    what must stay: they are compared, the added ones counted apart. What the new commit lost
+    still differs."""
+    new = results()
+    new["runs"][0]["ood_after"]["records"] = {"success": [True, False]}
+    new["runs"][0]["evaluations"] = {"paper": {"source": suite(1.0)}}
+    new["views"] = {"tracking": {"scoring": "tracking"}}
+    summary = check.summary(check.compare_results(results(), new))
+    assert summary["same"] and summary["differ"] == 0 and summary["added"] == 2 + 6 + 1
+    del new["runs"][0]["ood_after"]["mean_reward"]
+    assert check.summary(check.compare_results(results(), new))["differ"] == 1
+
+
+def test_runs_are_read_from_the_run_folders(check, tmp_path):
+    """A folder's runs come from its run folders (metrics, whole curves, training logs), not
+    from results.json, which keeps less of them."""
+    import json
+
+    folder = tmp_path / "protocol"
+    run = folder / "runs" / "sac_seed0"
+    run.mkdir(parents=True)
+    metrics = {
+        k: v for k, v in results()["runs"][0].items() if not k.startswith(("curve", "train"))
+    }
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    (run / "curve_pretrain.jsonl").write_text(json.dumps({"steps": 400, **suite(3.0)}) + "\n")
+    (folder / "results.json").write_text(json.dumps({**results(), "runs": []}))
+    (loaded,) = check.folder_results(folder)["runs"]
+    assert loaded["source"] == suite(10.5) and loaded["curve_pretrain"][0]["steps"] == 400
+
+
 def test_tensors_compared_exactly(check):
     groups = check.Groups()
     group = groups.get_group("sac", 0, "finetuned.zip")

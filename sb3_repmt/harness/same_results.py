@@ -102,6 +102,7 @@ class Group:
     stage: str
     compared: int = 0
     differ: int = 0
+    added: int = 0  # values only the new commit has (what it added), not counted as different
     max_abs_diff: float | None = None  # over numeric differences; None: there are none
     differences: list[dict[str, Any]] = field(default_factory=list)
 
@@ -184,9 +185,14 @@ def compare_arrays(group: Group, path: str, old: Any, new: Any) -> None:
 
 
 def compare_leaves(group: Group, old: dict[str, Any], new: dict[str, Any]) -> None:
-    """Every path of either side (a path only one side has is one differing value)."""
+    """Every path of either side: a path only the old side has is one differing value (the new
+    commit lost it); one only the new side has is counted as added (e.g. episode records, a
+    new evaluation), not as a difference, since it changes none of the old numbers."""
     for path in list(dict.fromkeys([*old, *new])):
         a, b = old.get(path, MISSING), new.get(path, MISSING)
+        if a is MISSING:
+            group.added += 1
+            continue
         if isinstance(a, torch.Tensor | np.ndarray) and isinstance(b, torch.Tensor | np.ndarray):
             compare_arrays(group, path, a, b)
         else:
@@ -205,7 +211,10 @@ class Groups(dict[tuple[str, int | None, str], Group]):
 
     def compare(self, method: str, seed: int | None, stage: str, old: Any, new: Any) -> None:
         """Compare two nested values (ignored keys left out) in one group."""
-        leaves = [flatten(side, stage, IGNORED_KEYS) for side in (old, new)]
+        leaves = [
+            {} if side is MISSING and old is MISSING else flatten(side, stage, IGNORED_KEYS)
+            for side in (old, new)
+        ]
         compare_leaves(self.get_group(method, seed, stage), *leaves)
 
 
@@ -323,6 +332,7 @@ def summary(groups: Groups) -> dict[str, Any]:
         "same": all(g.differ == 0 for g in groups.values()),
         "compared": sum(g.compared for g in groups.values()),
         "differ": sum(g.differ for g in groups.values()),
+        "added": sum(g.added for g in groups.values()),
         "ignored_keys": sorted(IGNORED_KEYS),
         "rows": rows,
         "groups": [
@@ -471,9 +481,22 @@ def run_both(root: Path, args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     return sides
 
 
+def folder_results(folder: Path) -> dict[str, Any]:
+    """A protocol folder's ``results.json``, its runs read from the run folders instead
+    (``metrics.json``, the whole curves and SB3's training logs), as every commit writes them:
+    ``results.json`` itself keeps less of each run since the episode records came."""
+    from sb3_repmt.harness.report import folder_runs
+
+    results = json.loads((folder / "results.json").read_text())
+    runs = folder_runs(folder)
+    results["runs"] = [runs[key][1] for key in sorted(runs)]
+    return results
+
+
 def compare_folders(old: Path, new: Path) -> Groups:
-    """Compare two protocol folders: results.json, then the saved files."""
-    groups = compare_results(*(json.loads((f / "results.json").read_text()) for f in (old, new)))
+    """Compare two protocol folders: their results (:func:`folder_results`), then the saved
+    files."""
+    groups = compare_results(folder_results(old), folder_results(new))
     compare_saved_files(groups, old, new)
     return groups
 
@@ -499,7 +522,10 @@ def main(argv: list[str] | None = None, repository: Path | None = None) -> int:
     comparison = {**sides, **summary(groups), "total_s": time.time() - start}
     Path(args.out, "comparison.json").write_text(json.dumps(comparison, indent=2) + "\n")
     print(format_table(comparison["rows"]))
-    print(f"{comparison['compared']} values compared, {comparison['differ']} differ")
+    print(
+        f"{comparison['compared']} values compared, {comparison['differ']} differ; "
+        f"{comparison['added']} only in the new commit (added, not compared)"
+    )
     print(f"comparison in {Path(args.out, 'comparison.json')}; took {time.time() - start:.0f} s")
     print("SAME" if comparison["same"] else "DIFFERENT")
     return 0 if comparison["same"] else 1
