@@ -18,10 +18,13 @@ protocol commits took only a number of seeds, and there ``--seeds 1`` runs seed 
 runs alone). A folder of that name left by an earlier call is removed first, so that the
 protocol does not resume from it.
 
-Then every value of the two ``results.json`` is compared exactly: per run (method, seed) its
-suites (``source``, ``id``, ``ood_before``, ``ood_after``), learning curves, training logs and
-recorded settings, and the report's ``intervals``, ``controller``, ``hyperparameters`` and
-``config``; wall-clock timings, the versions (platform, package versions) and the keys that name
+Then every value is compared exactly: per run (method, seed), read from its run folder
+(``metrics.json``, the curves, SB3's training logs), its suites (``source``, ``id``,
+``ood_before``, ``ood_after``), learning curves, training logs and recorded settings, and of
+``results.json`` the report's ``intervals``, ``controller``, ``hyperparameters`` and
+``config``. A value only the new commit has (what it added: episode records, another scoring's
+evaluation, the per-task fine-tuning) is counted as added, not compared; one only the old
+commit has differs; wall-clock timings, the versions (platform, package versions) and the keys that name
 a folder (``out``, ``conf_dir``, ``merged_from``) are left out (:data:`IGNORED_KEYS`). So are the
 tensors of every ``.pth`` in each run's ``pretrained.zip`` and ``finetuned.zip`` (the policy's
 parameters in ``policy.pth``, the optimizers' states, ``pytorch_variables.pth``; compared with
