@@ -24,11 +24,12 @@ Then every value is compared exactly: per run (method, seed), read from its run 
 ``results.json`` the report's ``intervals``, ``controller``, ``hyperparameters`` and
 ``config``. A value only the new commit has (what it added: episode records, another scoring's
 evaluation, the per-task fine-tuning) is counted as added, not compared; one only the old
-commit has differs; wall-clock timings, the versions (platform, package versions) and the keys that name
-a folder (``out``, ``conf_dir``, ``merged_from``) are left out (:data:`IGNORED_KEYS`). So are the
-tensors of every ``.pth`` in each run's ``pretrained.zip`` and ``finetuned.zip`` (the policy's
-parameters in ``policy.pth``, the optimizers' states, ``pytorch_variables.pth``; compared with
-``torch.equal``) and the arrays of ``ood_after_paths.npz`` (the evaluation trajectories).
+commit has differs. Wall-clock timings, the versions (platform, package versions) and the keys
+that name a folder (``out``, ``conf_dir``, ``merged_from``) are left out
+(:data:`IGNORED_KEYS`). The tensors of every ``.pth`` in each run's ``pretrained.zip`` and
+``finetuned.zip`` (the policy's parameters in ``policy.pth``, the optimizers' states,
+``pytorch_variables.pth``; with ``torch.equal``) and the arrays of ``ood_after_paths.npz`` (the
+evaluation trajectories) are compared too.
 
 Prints one row per method and stage (values compared, values that differ, the largest absolute
 difference), then ``SAME`` (exit status 0) or ``DIFFERENT`` (1); writes the comparison, with the
