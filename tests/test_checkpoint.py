@@ -4,6 +4,7 @@ in fresh objects continues bit for bit as the uninterrupted run, for every algor
 import numpy as np
 import pytest
 import torch as th
+from payloads import Payload
 from stable_baselines3 import SAC
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import SubprocVecEnv
@@ -140,16 +141,6 @@ def test_vec_env_wrappers_state_is_resumed_too(tmp_path):
         load_checkpoint(SAC, tmp_path / "ckpt", _env("sac"))
 
 
-class _Payload:
-    """Unpickling it writes the marker file: what a crafted pickle does."""
-
-    def __init__(self, marker):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
-
-
 def test_the_state_files_are_json_and_arrays_and_load_without_unpickling(tmp_path):
     import json
 
@@ -205,7 +196,7 @@ def test_a_pickled_checkpoint_of_version_1_is_refused_and_not_unpickled(tmp_path
     marker = tmp_path / "ran"
     for name in ("state.json", "state.npz"):
         (folder / name).unlink()
-    (folder / "state.pkl").write_bytes(pickle.dumps(_Payload(marker)))
+    (folder / "state.pkl").write_bytes(pickle.dumps(Payload(marker)))
     meta = json.loads((folder / "meta.json").read_text())
     (folder / "meta.json").write_text(json.dumps({**meta, "version": 1}))
     assert has_checkpoint(folder)  # found, so that the refusal says why

@@ -1,13 +1,13 @@
 """The sb3-repmt command: zoo training, fine-tuning, evaluation, rendering, bad input."""
 
 import json
-import os
 import pickle
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from payloads import Payload
 
 from sb3_repmt.algorithms import detect_algorithm, load_model
 from sb3_repmt.harness.cli import main
@@ -346,16 +346,6 @@ def test_gif_frames_last_as_long_as_the_simulated_time(trained, tmp_path):
         assert image.info["duration"] == pytest.approx(1000 * 5 / 50, abs=1)  # 50 Hz control
 
 
-class _Payload:
-    """Unpickled, runs a shell command (what a hostile file would hold)."""
-
-    def __init__(self, marker):
-        self.marker = marker
-
-    def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
-
-
 def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
     from sb3_repmt.cli import NormalizedPolicy
 
@@ -376,7 +366,7 @@ def test_vecnormalize_statistics_beside_a_model_are_applied(tmp_path, capsys):
     # a crafted statistics file runs nothing without --trust-model
     marker = tmp_path / "ran"
     payload = model.parent / "MultiTaskQuad-v0" / "vecnormalize.pkl"
-    payload.write_bytes(pickle.dumps(_Payload(marker)))
+    payload.write_bytes(pickle.dumps(Payload(marker)))
     assert main(argv) == 2 and not marker.exists()
 
     class Recorder:
@@ -452,16 +442,6 @@ def test_push_to_hub_packages_the_model_card_and_upload(trained, monkeypatch, tm
     assert main(["push-to-hub", str(trained["sac"]), "--repo-id", "nope"]) == 2
 
 
-class _Payload:
-    """Unpickling it writes the marker file: what a crafted pickle does."""
-
-    def __init__(self, marker):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
-
-
 def _agent_with_crafted_replay_buffer(tmp_path):
     """A real SAC model zip with a crafted replay_buffer.pkl beside it (where rl-zoo3's
     ``train -i`` looks for one)."""
@@ -473,7 +453,7 @@ def _agent_with_crafted_replay_buffer(tmp_path):
     agent.parent.mkdir()
     SAC("MultiInputPolicy", make_env({}), buffer_size=10, device="cpu").save(agent)
     marker = tmp_path / "ran"
-    (agent.parent / "replay_buffer.pkl").write_bytes(pickle.dumps(_Payload(marker)))
+    (agent.parent / "replay_buffer.pkl").write_bytes(pickle.dumps(Payload(marker)))
     return agent, marker
 
 

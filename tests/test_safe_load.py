@@ -5,7 +5,6 @@ runs nothing."""
 import base64
 import contextlib
 import json
-import os
 import pickle
 import zipfile
 from pathlib import Path
@@ -14,6 +13,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium.wrappers import FlattenObservation
+from payloads import Payload
 from sb3_contrib import TQC, CrossQ
 from stable_baselines3 import SAC
 from toy_envs import SMALL, PointMassTasks, small_policy_kwargs
@@ -130,16 +130,6 @@ def test_the_files_of_this_package_load_safely(file):
     _, trusted = load_model(DATA / file, trusted=True, device="cpu")
     _, safe = load_model(DATA / file, device="cpu")
     _same_model(trusted, safe)
-
-
-class Payload:
-    """Unpickled, runs a shell command (what a hostile model file would hold)."""
-
-    def __init__(self, marker: Path):
-        self.marker = marker
-
-    def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
 
 
 def _craft(source: Path, target: Path, attribute: str, marker: Path) -> Path:
