@@ -406,6 +406,20 @@ def _reproduce_arguments() -> list[Argument]:
     ]
 
 
+#: ``--scoring`` of ``evaluate`` and ``report`` (:mod:`sb3_repmt.harness.scoring`; the report
+#: prints the other scoring beside the chosen one, its figures draw ``tracking``).
+SCORING_ARGUMENT: Argument = (
+    ("--scoring",),
+    dict(
+        choices=["tracking", "paper"],
+        default="tracking",
+        help="tracking: no crash and RMS < 0.15 m (default); paper: survival in the altitude "
+        "band, OOD suite P3-P5, no position-error termination (report: the scoring of the first "
+        "tables, the other printed beside)",
+    ),
+)
+
+
 def _report_arguments() -> list[Argument]:
     return [
         (
@@ -413,16 +427,7 @@ def _report_arguments() -> list[Argument]:
             dict(nargs="+", metavar="DIR", help="protocol (--out) folders or report folders"),
         ),
         (("--out",), dict(help="where the merged report goes (default: the one DIR)")),
-        (
-            ("--scoring",),
-            dict(
-                choices=["tracking", "paper"],
-                default="tracking",
-                help="the scoring of the first tables: tracking (no crash and RMS < 0.15 m, "
-                "the default) or paper (survival, OOD P3-P5); the other is always printed "
-                "beside, and the figures draw tracking",
-            ),
-        ),
+        SCORING_ARGUMENT,
     ]
 
 
@@ -441,15 +446,7 @@ def harness_commands() -> list[Command]:
                 ),
                 (("--json",), dict(help="where to write the metrics (default: MODEL_eval.json)")),
                 (("--plot",), dict(metavar="DIR", help="also save path-versus-reference plots")),
-                (
-                    ("--scoring",),
-                    dict(
-                        choices=["tracking", "paper"],
-                        default="tracking",
-                        help="tracking: no crash and RMS < 0.15 m (default); paper: survival in "
-                        "the altitude band, OOD suite P3-P5, no position-error termination",
-                    ),
-                ),
+                SCORING_ARGUMENT,
             ],
             cmd_evaluate,
         ),

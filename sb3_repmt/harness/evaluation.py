@@ -176,7 +176,7 @@ def evaluate_tasks(
     )
     records = records_table(episodes, episodes_per_task, suite)
     metrics = {**summary, **per_task_scores(episodes, episodes_per_task), "records": records}
-    if rule.name != "tracking":
+    if rule.altitude_band_m is not None:  # not the env's own success: scored from the records
         success = rule.successes(records)
         metrics["success_rate"] = float(np.mean(success))
         metrics["task_success"] = [

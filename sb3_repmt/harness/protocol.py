@@ -90,11 +90,9 @@ class ProtocolConfig:
         return plan
 
     def per_task_stages(self) -> list[str]:
-        """The stages of the per-task fine-tuning, ``finetune_P3`` ... (none when it is off)."""
-        from sb3_repmt.harness.scoring import SCORINGS
-
-        degrees = SCORINGS["paper"].ood_degrees or ()
-        return [f"finetune_P{d}" for d in degrees] if self.per_task_finetune else []
+        """The stages of the per-task fine-tuning (:func:`per_task_stage_names`; none when it is
+        off)."""
+        return per_task_stage_names() if self.per_task_finetune else []
 
     def stage_offsets(self) -> dict[str, int]:
         """Per stage, the env steps of a run before it starts (the progress of a run is its
@@ -241,6 +239,14 @@ class ProtocolConfig:
                 model_recipe(algorithms.get(method).algorithm_class(), recipe)
             except ValueError as error:
                 raise ValueError(f"{method}'s {error}") from None
+
+
+def per_task_stage_names() -> list[str]:
+    """The stage of each task of the per-task fine-tuning, in order: ``finetune_P3``,
+    ``finetune_P4``, ``finetune_P5`` (the paper's OOD suite)."""
+    from sb3_repmt.harness.scoring import SCORINGS
+
+    return [f"finetune_P{d}" for d in SCORINGS["paper"].ood_degrees or ()]
 
 
 def run_dir(config: ProtocolConfig | str | Path, method: str, seed: int) -> Path:

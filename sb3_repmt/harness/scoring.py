@@ -46,12 +46,15 @@ class Scoring:
     :param requires: what a success requires, in words (shown beside every table).
     :param env_kwargs: the env settings of its rollouts, over the env's defaults.
     :param ood_degrees: the OOD suite as one-hot Legendre degrees; None: the full OOD suite.
+    :param altitude_band_m: success is survival in this altitude band around the start (low,
+        high, in m) without a crash; None: the env's own success (``is_success``).
     """
 
     name: str
     requires: str
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
     ood_degrees: tuple[int, ...] | None = None
+    altitude_band_m: tuple[float, float] | None = None
 
     def suite(self, task_set: str, suite_seed: int) -> np.ndarray:
         """The tasks this scoring flies for ``task_set``, shape (n_tasks, 7)."""
@@ -63,9 +66,9 @@ class Scoring:
 
     def successes(self, records: Mapping[str, Sequence[Any]]) -> list[bool]:
         """Per episode of a :func:`records_table`, whether it is a success by this scoring."""
-        if self.name == "tracking":
+        if self.altitude_band_m is None:
             return [bool(s) for s in records["success"]]
-        low, high = PAPER_ALTITUDE_BAND_M
+        low, high = self.altitude_band_m
         return [
             not crashed and lo >= low and hi <= high
             for crashed, lo, hi in zip(
@@ -88,6 +91,7 @@ SCORINGS: dict[str, Scoring] = {
         "position-error termination off; OOD suite P3-P5",
         env_kwargs={"crash_distance_m": None},
         ood_degrees=(3, 4, 5),
+        altitude_band_m=PAPER_ALTITUDE_BAND_M,
     ),
 }
 

@@ -30,6 +30,7 @@ from sb3_repmt.harness.protocol import (
     PATHS_FILE,
     ProtocolConfig,
     atomic_write,
+    per_task_stage_names,
     read_json,
     run_dir,
     write_json,
@@ -181,13 +182,6 @@ def per_task_tasks() -> np.ndarray:
     return SCORINGS["paper"].suite("ood", 0)
 
 
-def per_task_stage(index: int) -> str:
-    """The stage name of the per-task fine-tuning of task ``index``: ``finetune_P3`` ..."""
-    from sb3_repmt.harness.scoring import SCORINGS
-
-    return f"finetune_P{(SCORINGS['paper'].ood_degrees or ())[index]}"
-
-
 def fine_tune_stage(
     config: ProtocolConfig,
     method: str,
@@ -223,7 +217,7 @@ def fine_tune_stage(
     env_kwargs, stage, tasks = dict(ft["env_kwargs"]), "finetune", None
     if per_task_index is not None:
         tasks = per_task_tasks()[[per_task_index]]
-        stage = per_task_stage(per_task_index)
+        stage = per_task_stage_names()[per_task_index]
         shift += PER_TASK_SEED_STRIDE * (per_task_index + 1)
         env_kwargs.pop("task_set", None)
         env_kwargs["tasks"] = tasks.tolist()
@@ -483,7 +477,7 @@ def _per_task_finetune(
     tasks = per_task_tasks()
     parts: list[dict[str, Any]] = []
     for k in range(len(tasks)):
-        stage = per_task_stage(k)
+        stage = per_task_stage_names()[k]
         done_file = folder / f"{stage}.json"
         done = read_json(done_file, ("tracking", "paper", "finetune_s"))
         if done is None:
