@@ -168,6 +168,11 @@ def test_report_has_intervals_and_both_reference_controllers(smoke):
         # Each scoring's Table 1, IQM and beside-the-paper tables, and the per-task table.
         assert table.count(f"| *{label}") == 7
     assert "stratified bootstrap" in table
+    # one seed per method: no interval, so no lead can be stated (in both scorings)
+    for view in ("tracking", "paper"):
+        cells = results["views"][view]["verdicts"]["cells"]
+        assert {cell["verdict"] for cell in cells.values()} == {"n/a"}
+    assert table.count("Leads by interval non-overlap") == 2
     assert "## OOD success per suite task" in table and "| P3 | P4 | P5 | P6 | mix 1 |" in table
 
 
@@ -237,15 +242,16 @@ def test_paper_table_sits_beside_ours_with_the_ordering_of_both():
     ]
     text = paper_markdown(runs, ["repmt_sac", "sac", "tqc", "ctrl_sac"])
     rows = {line.split(" | ")[0][2:]: line for line in text.splitlines() if line.startswith("| ")}
-    # ours: mean +- sample std over seeds; the paper's success beside it
+    # ours: mean +- sample std over seeds; the paper's success and its std beside it
     assert all(line.count("|") == 11 for line in text.splitlines()[:5])  # 10 columns
-    assert "60.0 ± 14.1 | 100.0" in rows["RepMT-SAC"]
-    assert "100.0 ± 0.0 | 60.0" in rows["SAC"] and "100.0 ± 0.0 | 26.7" in rows["SAC"]
+    assert "60.0 ± 14.1 | 100.0 ± 0.0" in rows["RepMT-SAC"]
+    assert "100.0 ± 0.0 | 60.0 ± 54.8" in rows["SAC"]
+    assert "100.0 ± 0.0 | 26.7 ± 27.9" in rows["SAC"]
     assert rows["TQC"].count("| -") == 4  # the paper did not run TQC
     assert "CTRL-SAC" not in rows  # no runs: no row
     # the ordering compares the methods both tables have: SAC first here, RepMT-SAC in the paper
     assert "| Source | SAC > RepMT-SAC | RepMT-SAC > SAC |" in text
-    assert PAPER_TABLE1["repmt_sac"]["ood_after"][2] == 100.0
+    assert PAPER_TABLE1["repmt_sac"]["ood_before"].success_std == 50.6
 
 
 def test_speed_table_gives_the_median_wall_time_of_each_stage():

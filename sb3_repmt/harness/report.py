@@ -19,13 +19,13 @@ import sys
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from multitask_quad.trajectories import SUITE_SEED
 from sb3_repmt import algorithms
-from sb3_repmt.harness import protocol
+from sb3_repmt.harness import protocol, verdicts
 
 
 def read_curve(path: Path) -> list[dict[str, Any]]:
@@ -378,29 +378,48 @@ def first_reaching(curve: Sequence[dict[str, Any]], success: float = 0.9) -> dic
     return None
 
 
+class PaperCell(NamedTuple):
+    """One cell of the paper's Table 1: mean and sample std over 5 seeds of the episode reward
+    and of the success rate (%)."""
+
+    reward: float
+    reward_std: float
+    success: float
+    success_std: float
+
+
 # The paper's Table 1 (mean +- std over 5 seeds; its rewards are on its own simulator's scale,
-# so only success rates and the ordering of the methods compare): per method and column,
-# (reward mean, reward std, success %).
-PAPER_TABLE1: dict[str, dict[str, tuple[float, float, float]]] = {
+# so only success rates and the ordering of the methods compare), per method and column.
+PAPER_TABLE1: dict[str, dict[str, PaperCell]] = {
     "ctrl_sac": {
-        "source": (377.9, 35.4, 0.0),
-        "id": (432.1, 128.4, 0.0),
-        "ood_before": (300.8, 114.2, 0.0),
-        "ood_after": (481.1, 183.6, 0.0),
+        "source": PaperCell(377.9, 35.4, 0.0, 0.0),
+        "id": PaperCell(432.1, 128.4, 0.0, 0.0),
+        "ood_before": PaperCell(300.8, 114.2, 0.0, 0.0),
+        "ood_after": PaperCell(481.1, 183.6, 0.0, 0.0),
     },
     "sac": {
-        "source": (857.1, 277.9, 60.0),
-        "id": (876.1, 294.4, 60.0),
-        "ood_before": (524.4, 180.4, 26.7),
-        "ood_after": (775.6, 155.6, 40.0),
+        "source": PaperCell(857.1, 277.9, 60.0, 54.8),
+        "id": PaperCell(876.1, 294.4, 60.0, 54.8),
+        "ood_before": PaperCell(524.4, 180.4, 26.7, 27.9),
+        "ood_after": PaperCell(775.6, 155.6, 40.0, 54.8),
     },
     "repmt_sac": {
-        "source": (1094.2, 17.9, 100.0),
-        "id": (1100.7, 16.1, 100.0),
-        "ood_before": (577.8, 388.1, 53.3),
-        "ood_after": (1034.8, 23.3, 100.0),
+        "source": PaperCell(1094.2, 17.9, 100.0, 0.0),
+        "id": PaperCell(1100.7, 16.1, 100.0, 0.0),
+        "ood_before": PaperCell(577.8, 388.1, 53.3, 50.6),
+        "ood_after": PaperCell(1034.8, 23.3, 100.0, 0.0),
     },
 }
+
+
+def paper_cell(method: str, column: str) -> str:
+    """The paper's success (%) of ``method`` in ``column`` as ``"mean ± std"``, or ``-`` for a
+    method the paper did not run."""
+    paper = PAPER_TABLE1.get(method)
+    if paper is None:
+        return "-"
+    cell = paper[column]
+    return f"{cell.success:.1f} ± {cell.success_std:.1f}"
 
 
 def ordering(
@@ -443,13 +462,12 @@ def paper_markdown(
         mine = [r for r in runs if r["method"] == method]
         if not mine:
             continue
-        paper = PAPER_TABLE1.get(method)
         cells = [algorithms.label(method), str(len(mine))]
         for key, _ in TABLE_COLUMNS:
             s_mean, s_std = _mean_std([100 * r[key]["success_rate"] for r in mine])
             r_mean = float(np.mean([r[key]["mean_reward"] for r in mine]))
             ours.setdefault(method, {})[key] = (s_mean, r_mean)
-            cells += [f"{s_mean:.1f} ± {s_std:.1f}", f"{paper[key][2]:.1f}" if paper else "-"]
+            cells += [f"{s_mean:.1f} ± {s_std:.1f}", paper_cell(method, key)]
         lines.append("| " + " | ".join(cells) + " |")
     lines += _controller_rows(
         controllers or {},
@@ -468,8 +486,8 @@ def paper_markdown(
         for key, title in TABLE_COLUMNS:
             success = {m: ours[m][key][0] for m in common}
             reward = {m: ours[m][key][1] for m in common}
-            paper = {m: PAPER_TABLE1[m][key][2] for m in common}
-            paper_reward = {m: PAPER_TABLE1[m][key][0] for m in common}
+            paper = {m: PAPER_TABLE1[m][key].success for m in common}
+            paper_reward = {m: PAPER_TABLE1[m][key].reward for m in common}
             lines.append(
                 f"| {title} | {ordering(success, reward)} | {ordering(paper, paper_reward)} |"
             )
@@ -693,14 +711,15 @@ def _view_text(
     first: bool,
 ) -> str:
     """The tables of one view (:func:`views`): Table 1's layout, the IQM table and, for a
-    scoring view, the table beside the paper's Table 1 (the first view's headings have no
-    prefix)."""
+    scoring view, RepMT-SAC's leads by interval non-overlap (:mod:`verdicts`) and the table
+    beside the paper's Table 1 (the first view's headings have no prefix)."""
     from sb3_repmt.harness.scoring import get_scoring
 
     scoring, suite_seed = views(config)[view]
     rule = get_scoring(scoring)
     mine = view_runs(runs, view)
     columns = view_columns(mine) or list(TABLE_COLUMNS)
+    estimates = intervals(mine, config.methods, columns)
     prefix = "" if first else f"{view}: "
     text = (
         f"# View `{view}`: scoring `{scoring}` (success = {rule.requires}), suites of suite "
@@ -711,17 +730,25 @@ def _view_text(
         + _controller_rows(controllers, _controller_cells(columns, True))
         + f"\n## {prefix}Success (%), interquartile mean over seeds x suite tasks, [95% "
         "stratified bootstrap interval]\n\n"
-        + interval_markdown(intervals(mine, config.methods, columns), config.methods, columns)
+        + interval_markdown(estimates, config.methods, columns)
         + _controller_rows(controllers, _controller_cells(columns, False))
     )
+    if not view.startswith("suite") and verdicts.FOCUS in config.methods:
+        text += (
+            f"\n## {prefix}Leads by interval non-overlap (A leads B when A's interval lies "
+            "entirely above B's)\n\n"
+            + verdicts.verdicts_markdown(
+                verdicts.view_verdicts(estimates, scoring, config.methods), config.methods
+            )
+        )
     if not view.startswith("suite"):
         paper_column = PER_TASK_COLUMN[0] if scoring == "paper" else "ood_after"
         if not mine or any(paper_column not in r for r in mine):
             paper_column = "ood_after"
         procedure = "per-task" if paper_column == PER_TASK_COLUMN[0] else "mixed"
         text += (
-            f"\n## {prefix}Beside the paper's Table 1 (success %; ours: mean ± sample std over "
-            f"seeds; OOD (after): our {procedure} fine-tuning)\n\n"
+            f"\n## {prefix}Beside the paper's Table 1 (success %, mean ± sample std over "
+            f"seeds, ours and the paper's; OOD (after): our {procedure} fine-tuning)\n\n"
             + paper_markdown(mine, config.methods, controllers, paper_column)
         )
     return text + "\n"
@@ -873,6 +900,10 @@ def write_report(
             "suite_seed": suite_seed,
             "intervals": intervals(mine, config.methods, view_columns(mine)),
         }
+        if not view.startswith("suite") and verdicts.FOCUS in config.methods:
+            by_view[view]["verdicts"] = verdicts.view_verdicts(
+                by_view[view]["intervals"], rule, config.methods
+            )
     estimates = by_view["tracking"]["intervals"]
     for run in runs:
         fill_settings(run, config.conf_dir)
