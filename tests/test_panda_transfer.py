@@ -1,6 +1,7 @@
 """sb3_repmt.harness.panda_tasks and sb3_repmt.harness.panda_transfer (the benchmark): the goal
-regions, the fixed suites, fixed-goal resets, the wrapper on PandaReachDense-v3, the decision rule,
-and a tiny benchmark end to end (shared pretraining, skip and resume, the report)."""
+regions, the fixed suites, fixed-goal resets, the wrapper on PandaReachDense-v3, the push task's
+goals and cube starts, the decision rule, and a tiny benchmark end to end (shared pretraining,
+skip and resume, the report; the push task)."""
 
 from __future__ import annotations
 
@@ -266,10 +267,12 @@ def test_the_example_runs(tmp_path):
     assert "argv[0]" not in result.stdout  # pybullet's lines are silenced
 
 
-def test_episode_replay_puts_a_fresh_env_where_the_recorded_one_was():
+@pytest.mark.parametrize("task", ["reach", "push"])
+def test_episode_replay_puts_a_fresh_env_where_the_recorded_one_was(task):
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, size=(260, 3)).astype(np.float32)
-    recorded, fresh = panda_tasks.make_env("source"), panda_tasks.make_env("source")
+    recorded = panda_tasks.make_env("source", task=task)
+    fresh = panda_tasks.make_env("source", task=task)
 
     def run(env, steps):
         rows = []
@@ -289,14 +292,45 @@ def test_episode_replay_puts_a_fresh_env_where_the_recorded_one_was():
         state = inner.get_state()
         outer = {k: v for k, v in vars(recorded).items() if k != "env"}
         expected = run(recorded, actions[cut:])
-        fresh.reset(seed=99)  # another episode under way: replaced whole
-        run(fresh, actions[:31])
+        if task == "reach":  # another episode under way: replaced whole
+            fresh.reset(seed=99)
+            run(fresh, actions[:31])
+        else:  # the whole history is replayed, on an env made anew (as a checkpoint's is)
+            assert inner.history == "all" and len(state["resets"]) > (cut > 50)
+            fresh.close()
+            fresh = panda_tasks.make_env("source", task=task)
         fresh.env.set_state(state)
         fresh.__dict__.update(outer)  # (a checkpoint restores the outer wrappers' attributes)
         got = run(fresh, actions[cut:])
         assert len(got) == len(expected)
         for (s1, t1, r1), (s2, t2, r2) in zip(got, expected, strict=True):
             assert np.array_equal(s1, s2) and np.array_equal(t1, t2) and r1 == r2
+    recorded.close()
+    fresh.close()
+
+
+def test_a_push_env_replayed_from_its_last_episode_alone_moves_the_cube_elsewhere():
+    """Why the push task replays every episode: pybullet's contact solver carries state from
+    one episode into the next, so the last episode alone, replayed in a fresh world, does not
+    put the cube where it was (if this starts to hold, ``history="episode"`` would do)."""
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(260, 3)).astype(np.float32)
+    recorded = panda_tasks.make_env("source", task="push")
+    recorded.reset(seed=3)
+    for action in actions[:137]:
+        _, _, terminated, truncated, _ = recorded.step(action)
+        if terminated or truncated:
+            recorded.reset()
+    state = recorded.env.get_state()
+    length = state["lengths"][-1]
+    last = {"reset": state["resets"][-1], "actions": list(state["actions"][-length:])}
+    fresh = panda_tasks.make_env("source", task="push")
+    fresh.env.history = "episode"
+    fresh.env.set_state(last)
+    cube = lambda env: np.array(env.unwrapped.sim.get_base_position("object"))  # noqa: E731
+    assert np.abs(cube(fresh) - cube(recorded)).max() > 1e-5
+    with pytest.raises(ValueError, match="history must be 'episode' or 'all', got 'some'"):
+        panda_tasks.EpisodeReplay(recorded.env.env, "some")
     recorded.close()
     fresh.close()
 
@@ -356,7 +390,7 @@ def test_the_best_baseline_and_the_extension_rule():
     assert panda_transfer.decisions(summary) == {}  # sac and tqc are required
 
 
-def _pretrain_smoke(out, monkeypatch, every):
+def _pretrain_smoke(out, monkeypatch, every, method="repmt_sac_goal", task="reach"):
     monkeypatch.setattr(panda_transfer, "CHECKPOINT_EVERY", every)
     budgets = panda_transfer.Budgets(
         pretrain_steps=300,
@@ -367,7 +401,7 @@ def _pretrain_smoke(out, monkeypatch, every):
         finetune_eval_every=100,
         suite_size=2,
     )
-    return panda_transfer.ensure_pretrained(out, "repmt_sac_goal", 0, budgets), budgets
+    return panda_transfer.ensure_pretrained(out, method, 0, budgets, task), budgets
 
 
 def _without_wall_times(record):
@@ -402,3 +436,136 @@ def test_pretraining_in_checkpointed_steps_is_one_learn_call_and_resumes_after_a
     resumed, _ = _pretrain_smoke(out, monkeypatch, 120)
     assert _without_wall_times(resumed) == _without_wall_times(one)
     assert (folder / "log_pretrain_resumed_at_120" / "progress.csv").is_file()
+
+
+@pytest.mark.slow
+def test_a_push_pretraining_resumed_after_a_kill_ends_with_the_uninterrupted_model(
+    tmp_path, monkeypatch
+):
+    # killed after a checkpoint at 220 steps, four episodes and 20 steps in: the resumed env
+    # replays all of them (the cube's contacts carry over) and the model trains on as the
+    # uninterrupted one did, to the same parameters. The evaluations of those same parameters
+    # may differ between the two processes in the return (by 1e-4 relative, seen here), not in
+    # success: pybullet's contact dynamics in the evaluation's fresh world depend on the state
+    # of the process in a way not pinned down (the reach task's evaluations do not).
+    import torch as th
+    from stable_baselines3 import SAC
+
+    one, budgets = _pretrain_smoke(tmp_path / "one", monkeypatch, 10**9, "sac", "push")
+    out = tmp_path / "killed"
+    code = (
+        "import sys; from sb3_repmt.harness import panda_transfer as p; "
+        "import os, signal; save = p._save_pretraining_checkpoint\n"
+        "def once(*a, **k):\n    save(*a, **k); os.kill(os.getpid(), signal.SIGKILL)\n"
+        "p._save_pretraining_checkpoint = once; p.CHECKPOINT_EVERY = 220\n"
+        f"p.ensure_pretrained(sys.argv[1], 'sac', 0, p.Budgets(**{budgets.__dict__!r}), 'push')"
+    )
+    killed = subprocess.run([sys.executable, "-c", code, str(out)], check=False)
+    assert killed.returncode == -9
+    resumed, _ = _pretrain_smoke(out, monkeypatch, 220, "sac", "push")
+    assert resumed["task"] == "push"
+    folder = panda_transfer.run_dir(out, "sac", 0)
+    assert (folder / "log_pretrain_resumed_at_220" / "progress.csv").is_file()
+    models = [
+        SAC.load(panda_transfer.run_dir(o, "sac", 0) / "pretrained.zip", device="cpu")
+        for o in (tmp_path / "one", out)
+    ]
+    for a, b in zip(*(m.policy.state_dict().values() for m in models), strict=True):
+        assert th.equal(a, b)
+    for key in ("source", "ood_before"):
+        assert resumed[key]["goal_success"] == one[key]["goal_success"]
+        np.testing.assert_allclose(resumed[key]["goal_return"], one[key]["goal_return"], rtol=1e-3)
+
+
+# --- the push task ------------------------------------------------------------------------
+
+
+def test_the_push_regions_split_the_table_along_y_and_each_suite_goal_has_a_cube_start():
+    low, high = panda_tasks.region_box("source", "push")
+    np.testing.assert_array_equal(low, [-0.15, -0.15, 0.02])
+    np.testing.assert_array_equal(high, [0.15, -0.05, 0.02])
+    np.testing.assert_array_equal(panda_tasks.region_box("ood", "push")[0], [-0.15, 0.05, 0.02])
+    for region in ("source", "ood"):
+        goals = panda_tasks.suite_goals(region, task="push")
+        objects = panda_tasks.suite_objects(region, task="push")
+        assert goals.shape == objects.shape == (10, 3)
+        low, high = panda_tasks.region_box(region, "push")
+        assert np.all(goals >= low) and np.all(goals <= high)
+        assert np.all(goals[:, 2] == 0.02) and np.all(objects[:, 2] == 0.02)  # on the table
+        assert np.all(np.abs(objects[:, :2]) <= 0.15)  # panda-gym's own range
+        np.testing.assert_array_equal(objects, panda_tasks.suite_objects(region, task="push"))
+        np.testing.assert_array_equal(panda_tasks.suite_objects(region, 3, "push"), objects[:3])
+    # the push suites are their own draws, not the reach goals moved to the table
+    reach = panda_tasks.suite_goals("source")
+    assert not np.allclose(panda_tasks.suite_goals("source", task="push")[:, :2], reach[:, :2])
+    assert panda_tasks.suite_objects("source") is None  # reach has no object
+    with pytest.raises(
+        ValueError, match=r"unknown panda task 'slide'; accepted: \['reach', 'push'\]"
+    ):
+        panda_tasks.suite_goals("source", task="slide")
+
+
+def test_push_resets_draw_the_goal_then_the_cube_from_the_seeded_generator():
+    env = panda_tasks.make_env("ood", task="push")
+    base = env.unwrapped
+    assert env.observation_space["state"].shape == (21,)  # arm 6, cube 12, achieved goal 3
+    assert env.observation_space["task"].shape == (3,)
+    starts, goals = [], []
+    for i in range(20):
+        observation, _ = env.reset(seed=11 if i == 0 else None)
+        goals.append(observation["task"])
+        starts.append(observation["state"][-3:])  # the achieved goal: the cube's position
+        np.testing.assert_allclose(base.sim.get_base_position("object"), starts[-1], atol=1e-6)
+    goals, starts = np.array(goals), np.array(starts)
+    low, high = panda_tasks.region_box("ood", "push")
+    assert np.all(goals >= low - 1e-6) and np.all(goals <= high + 1e-6)
+    assert np.all(np.abs(starts[:, :2]) <= 0.15 + 1e-6) and np.ptp(starts[:, 1]) > 0.1
+    assert np.any(starts[:, 1] < 0.05)  # the cube also starts outside the goal region
+    again = [env.reset(seed=11)[0]] + [env.reset()[0] for _ in range(19)]
+    np.testing.assert_array_equal(np.array([o["task"] for o in again]), goals)
+    np.testing.assert_array_equal(np.array([o["state"][-3:] for o in again]), starts)
+    # panda-gym's own samplers keep to the region (its goal sampler adds the cube's height)
+    assert np.all(base.task._sample_goal()[:2] >= low[:2]) and base.task._sample_goal()[2] == 0.02
+
+    # a suite's reset places both; the reward is minus the cube's distance to the goal
+    goal = panda_tasks.suite_goals("ood", task="push")[0]
+    cube = panda_tasks.suite_objects("ood", task="push")[0]
+    observation, info = env.reset(options={"goal": goal, "object": cube})
+    np.testing.assert_allclose(observation["state"][-3:], cube, atol=1e-6)
+    np.testing.assert_allclose(base.sim.get_base_position("target"), goal, atol=1e-6)
+    assert bool(info["is_success"]) == (np.linalg.norm(goal - cube) < 0.05)
+    _, reward, _, _, _ = env.step(np.zeros(3, np.float32))
+    assert reward == pytest.approx(-np.linalg.norm(base.task.get_achieved_goal() - goal), 1e-5)
+    with pytest.raises(ValueError, match="needs an object position of 3 finite numbers"):
+        env.reset(options={"goal": goal, "object": [0.0, np.nan, 0.02]})
+    env.close()
+    reach = panda_tasks.make_env("source")
+    with pytest.raises(ValueError, match=r"this task has no object \(reach\)"):
+        reach.reset(options={"object": cube})
+    reach.close()
+
+
+def test_a_goal_region_refuses_an_env_of_the_other_task():
+    import gymnasium as gym
+
+    with panda_tasks.quiet_stdout():
+        import panda_gym  # noqa: F401
+
+        push = gym.make("PandaPushDense-v3")
+    with pytest.raises(ValueError, match=r"GoalRegion\(task='reach'\) needs a panda-gym "):
+        panda_tasks.GoalRegion(push, "source")
+    push.close()
+
+
+@pytest.mark.slow
+def test_the_benchmark_runs_the_push_task_and_keeps_a_folder_to_one_task(tmp_path):
+    out = tmp_path / "push"
+    panda_transfer.main(["--out", str(out), "--task", "push", "--methods", "sac", *SMOKE])
+    result = json.loads((out / "runs" / "sac_seed0" / "result.json").read_text())
+    assert result["task"] == "push" and result["settings"]["env"] == "PandaPushDense-v3"
+    objects = result["settings"]["suite_objects"]["ood"]
+    assert objects == panda_transfer.panda_tasks.suite_objects("ood", 2, "push").tolist()
+    assert len(result["ood_after"]["goal_success"]) == 2
+    assert (out / "table.md").read_text().startswith("# PandaPushDense-v3: transfer")
+    with pytest.raises(SystemExit, match=r"is a run of the push task, not reach: give --task push"):
+        panda_transfer.main(["--out", str(out), "--methods", "sac", *SMOKE])

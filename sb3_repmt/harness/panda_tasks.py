@@ -1,12 +1,20 @@
-"""panda-gym's ``PandaReachDense-v3`` as a multi-task env: goal regions and fixed goal suites.
+"""panda-gym's ``PandaReachDense-v3`` and ``PandaPushDense-v3`` as multi-task envs: goal
+regions and fixed goal suites.
 
-A task is the goal position (the desired goal): every task has the same dynamics (the arm) and
-its own reward (minus the distance of the end effector to the goal). The task sets are regions
-of goals inside panda-gym's default goal box ``x, y in [-0.15, 0.15]``, ``z in [0, 0.3]``:
+A task is the goal position (the desired goal): every task has the same dynamics (the arm, and
+for Push the cube on the table) and its own reward (minus the distance of the end effector, for
+Push of the cube, to the goal). The task sets are regions of goals inside panda-gym's default
+goal box, split along y (:data:`TASKS`):
 
-- ``source``: ``y in [-0.15, -0.05]`` (x and z as the default box), where models pretrain;
-- ``ood``: ``y in [0.05, 0.15]``, where they are evaluated zero-shot and fine-tuned;
-- ``default``: the whole box (panda-gym's own goals).
+- reach: the box ``x, y in [-0.15, 0.15]``, ``z in [0, 0.3]``; ``source``: ``y in [-0.15,
+  -0.05]`` (x and z as the default box), where models pretrain; ``ood``: ``y in [0.05, 0.15]``,
+  where they are evaluated zero-shot and fine-tuned; ``default``: the whole box (panda-gym's own
+  goals);
+- push: the same split of the table's box ``x, y in [-0.15, 0.15]`` at the cube's resting
+  height (``z = 0.02``); the cube starts where panda-gym samples it (uniform over ``x, y in
+  [-0.15, 0.15]`` on the table, the same in every region), drawn from the env's seeded
+  generator after the goal; so a start within the 5 cm success distance of the goal is
+  possible (an episode that begins solved), as in panda-gym.
 
 :func:`make_env` builds the env (``GoalRegion``, ``EpisodeReplay`` for checkpoints, then
 ``GoalConditionedToMultiTask``: the observation is ``{"state": observation + achieved goal (9),
@@ -27,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import ctypes
+import dataclasses
 import os
 import sys
 from collections.abc import Iterator, Sequence
@@ -36,40 +45,117 @@ import gymnasium as gym
 import numpy as np
 
 ENV_ID = "PandaReachDense-v3"
-#: The goal regions: name -> (low, high) corners of the box of goal positions, in metres.
+#: The goal regions of the reach task: name -> (low, high) corners of the box of goal
+#: positions, in metres.
 REGIONS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
     "default": ((-0.15, -0.15, 0.0), (0.15, 0.15, 0.3)),
     "source": ((-0.15, -0.15, 0.0), (0.15, -0.05, 0.3)),
     "ood": ((-0.15, 0.05, 0.0), (0.15, 0.15, 0.3)),
 }
+#: The cube's resting height on the table in the push task (its half size), metres.
+PUSH_HEIGHT = 0.02
+#: The goal regions of the push task: the reach task's split along y, on the table.
+PUSH_REGIONS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "default": ((-0.15, -0.15, PUSH_HEIGHT), (0.15, 0.15, PUSH_HEIGHT)),
+    "source": ((-0.15, -0.15, PUSH_HEIGHT), (0.15, -0.05, PUSH_HEIGHT)),
+    "ood": ((-0.15, 0.05, PUSH_HEIGHT), (0.15, 0.15, PUSH_HEIGHT)),
+}
+#: Where the push task's cube starts: panda-gym's own range (``obj_xy_range`` 0.3), every region.
+PUSH_OBJECT_BOX: tuple[tuple[float, float, float], tuple[float, float, float]] = (
+    (-0.15, -0.15, PUSH_HEIGHT),
+    (0.15, 0.15, PUSH_HEIGHT),
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class PandaTask:
+    """One panda-gym task as a multi-task benchmark."""
+
+    #: the gymnasium id of the dense-reward env
+    env_id: str
+    #: region name -> (low, high) corners of its box of goals (metres)
+    regions: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]]
+    #: the (low, high) corners of the box the object starts in; None: the task has no object
+    object_box: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    #: the first stream of its suites' generators (see :func:`suite_goals`)
+    suite_stream: int = 0
+
+
+#: The tasks, by name.
+TASKS: dict[str, PandaTask] = {
+    "reach": PandaTask(ENV_ID, REGIONS),
+    "push": PandaTask("PandaPushDense-v3", PUSH_REGIONS, PUSH_OBJECT_BOX, suite_stream=10),
+}
 #: The seed of the fixed evaluation suites (the same for every method and seed).
 SUITE_SEED = 2024
 #: Goals per evaluation suite.
 SUITE_SIZE = 10
-# The stream of each region's suite: default_rng([SUITE_SEED, index]).
+# The stream of each region's suite: default_rng([SUITE_SEED, task's suite_stream + index]),
+# and of the push task's object starts: its suite_stream + 10 + index.
 _SUITE_STREAM = {"default": 0, "source": 1, "ood": 2}
 
 
-def region_box(region: str) -> tuple[np.ndarray, np.ndarray]:
-    """The ``(low, high)`` corners of a goal region, as float64 arrays.
+def get_task(task: str) -> PandaTask:
+    """The :class:`PandaTask` named ``task``.
 
-    :raises ValueError: for an unknown region (the message lists the accepted ones).
+    :raises ValueError: for an unknown name (the message lists the accepted ones).
     """
-    if region not in REGIONS:
-        raise ValueError(f"unknown goal region {region!r}; accepted: {list(REGIONS)}")
-    low, high = REGIONS[region]
+    if task not in TASKS:
+        raise ValueError(f"unknown panda task {task!r}; accepted: {list(TASKS)}")
+    return TASKS[task]
+
+
+def region_box(region: str, task: str = "reach") -> tuple[np.ndarray, np.ndarray]:
+    """The ``(low, high)`` corners of a goal region of ``task``, as float64 arrays.
+
+    :raises ValueError: for an unknown region or task (the message lists the accepted ones).
+    """
+    regions = get_task(task).regions
+    if region not in regions:
+        raise ValueError(f"unknown goal region {region!r}; accepted: {list(regions)}")
+    low, high = regions[region]
     return np.array(low, dtype=np.float64), np.array(high, dtype=np.float64)
 
 
-def suite_goals(region: str, size: int = SUITE_SIZE) -> np.ndarray:
-    """The fixed evaluation goals of ``region``: ``size`` goals drawn uniformly from its box with
-    ``numpy.random.default_rng([SUITE_SEED, <region's index>])``, shape ``(size, 3)``. The first
-    ``n`` goals of a suite are the suite of size ``n``."""
-    low, high = region_box(region)
+def _check_size(size: Any) -> int:
     if isinstance(size, bool) or not isinstance(size, int | np.integer) or size < 1:
         raise ValueError(f"suite size must be an integer >= 1, got {size!r}")
-    rng = np.random.default_rng([SUITE_SEED, _SUITE_STREAM[region]])
-    return rng.uniform(low, high, size=(int(size), 3))
+    return int(size)
+
+
+def suite_goals(region: str, size: int = SUITE_SIZE, task: str = "reach") -> np.ndarray:
+    """The fixed evaluation goals of ``region``: ``size`` goals drawn uniformly from its box with
+    ``numpy.random.default_rng([SUITE_SEED, <task's suite_stream + region's index>])``, shape
+    ``(size, 3)``. The first ``n`` goals of a suite are the suite of size ``n``."""
+    low, high = region_box(region, task)
+    size = _check_size(size)
+    rng = np.random.default_rng([SUITE_SEED, get_task(task).suite_stream + _SUITE_STREAM[region]])
+    return rng.uniform(low, high, size=(size, 3))
+
+
+def suite_objects(region: str, size: int = SUITE_SIZE, task: str = "reach") -> np.ndarray | None:
+    """The object starts of ``region``'s suite (one per goal of :func:`suite_goals`), drawn
+    uniformly from the task's object box with their own generator
+    (``default_rng([SUITE_SEED, <suite_stream + 10 + region's index>])``), shape ``(size, 3)``;
+    None for a task without an object (reach)."""
+    region_box(region, task)
+    size = _check_size(size)
+    spec = get_task(task)
+    if spec.object_box is None:
+        return None
+    rng = np.random.default_rng([SUITE_SEED, spec.suite_stream + 10 + _SUITE_STREAM[region]])
+    low, high = (np.array(corner, dtype=np.float64) for corner in spec.object_box)
+    return rng.uniform(low, high, size=(size, 3))
+
+
+def _position(value: Any, what: str, key: str) -> np.ndarray:
+    position = np.asarray(value, dtype=np.float64)
+    if position.shape != (3,) or not np.all(np.isfinite(position)):
+        raise ValueError(
+            f"reset(options={{'{key}': ...}}) needs {what} of 3 finite numbers "
+            f"(x, y, z in metres), got {value!r}"
+        )
+    return position
 
 
 class GoalRegion(gym.Wrapper):
@@ -81,45 +167,62 @@ class GoalRegion(gym.Wrapper):
     (``env.unwrapped.np_random``: a seed given to the first reset makes the whole sequence of
     goals repeat), moves the target marker there and returns the observation of that goal.
     ``reset(options={"goal": g})`` puts the goal at ``g`` instead (any finite 3-vector: the
-    evaluation suites use it).
+    evaluation suites use it). For a task with an object (push), the object's start is drawn
+    next from the same generator, from the task's object box, and ``options={"object": o}``
+    places it at ``o`` instead.
 
-    :param env: a panda-gym ``PandaReach*-v3`` env (``gym.make`` of it)
-    :param region: a name of :data:`REGIONS`
-    :raises ValueError: for an unknown region, or an env without a reach task
+    :param env: a panda-gym ``PandaReach*-v3`` or ``PandaPush*-v3`` env (``gym.make`` of it)
+    :param region: a region name of the task (:data:`TASKS`)
+    :param task: ``"reach"`` or ``"push"``, the task of ``env``
+    :raises ValueError: for an unknown region or task, or an env without that panda-gym task
     """
 
-    def __init__(self, env: gym.Env[Any, Any], region: str = "default"):
+    def __init__(self, env: gym.Env[Any, Any], region: str = "default", task: str = "reach"):
         super().__init__(env)
         self.region = region
-        self.low, self.high = region_box(region)
-        task = getattr(env.unwrapped, "task", None)
-        if task is None or not hasattr(task, "goal_range_low"):
+        self.low, self.high = region_box(region, task)
+        spec = get_task(task)
+        base_task = getattr(env.unwrapped, "task", None)
+        has_object = hasattr(base_task, "obj_range_low")
+        if not hasattr(base_task, "goal_range_low") or has_object != (spec.object_box is not None):
             raise ValueError(
-                f"GoalRegion needs a panda-gym reach env (env.unwrapped.task.goal_range_low), "
-                f"got {env.unwrapped}"
+                f"GoalRegion(task={task!r}) needs a panda-gym {spec.env_id} env "
+                f"(env.unwrapped.task.goal_range_low), got {env.unwrapped}"
             )
-        task.goal_range_low = self.low.copy()
-        task.goal_range_high = self.high.copy()
+        self.object_box = (
+            None
+            if spec.object_box is None
+            else tuple(np.array(corner, dtype=np.float64) for corner in spec.object_box)
+        )
+        # panda-gym's own samplers add the cube's height to their ranges
+        offset = np.zeros(3) if self.object_box is None else np.array([0.0, 0.0, PUSH_HEIGHT])
+        base_task.goal_range_low = self.low - offset
+        base_task.goal_range_high = self.high - offset
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         options = dict(options or {})
         fixed = options.pop("goal", None)
+        fixed_object = options.pop("object", None)
+        if fixed_object is not None and self.object_box is None:
+            raise ValueError("reset(options={'object': ...}): this task has no object (reach)")
         _, info = self.env.reset(seed=seed, options=options or None)
         base = self.env.unwrapped
         if fixed is None:
             goal = base.np_random.uniform(self.low, self.high)
         else:
-            goal = np.asarray(fixed, dtype=np.float64)
-            if goal.shape != (3,) or not np.all(np.isfinite(goal)):
-                raise ValueError(
-                    f"reset(options={{'goal': ...}}) needs a goal position of 3 finite numbers "
-                    f"(x, y, z in metres), got {fixed!r}"
-                )
+            goal = _position(fixed, "a goal position", "goal")
         base.task.goal = goal.copy()
+        upright = np.array([0.0, 0.0, 0.0, 1.0])
         with base.sim.no_rendering():
-            base.sim.set_base_pose("target", goal, np.array([0.0, 0.0, 0.0, 1.0]))
+            base.sim.set_base_pose("target", goal, upright)
+            if self.object_box is not None:
+                if fixed_object is None:
+                    start = base.np_random.uniform(*self.object_box)
+                else:
+                    start = _position(fixed_object, "an object position", "object")
+                base.sim.set_base_pose("object", start, upright)
         # As RobotTaskEnv.reset builds them, for the new goal (the arm's reset does not
         # depend on the goal).
         observation = base._get_obs()
@@ -132,52 +235,87 @@ class GoalRegion(gym.Wrapper):
 
 class EpisodeReplay(gym.Wrapper):
     """
-    Keeps what it takes to rebuild the episode in progress: the env's generator state before
-    the episode's reset, the reset's arguments and the actions since. ``get_state()`` returns
-    them and ``set_state()`` replays them on a fresh env of the same make, which puts every
-    layer inside this one (the arm, the goal, the time limit, the generator) where it was, bit
-    for bit. A training checkpoint (``sb3_repmt.harness.checkpoint``) uses it to resume a run
-    mid-episode: pybullet's own ``restoreState`` does not restore panda-gym's observation bit
-    for bit (the link frames it reads are those of the last simulation step).
+    Keeps what it takes to rebuild the env where it is: the env's generator state before each
+    reset, the reset's arguments and the actions since. ``get_state()`` returns them and
+    ``set_state()`` replays them on a fresh env of the same make, which puts every layer inside
+    this one (the arm, the goal, the time limit, the generator) where it was, bit for bit. A
+    training checkpoint (``sb3_repmt.harness.checkpoint``) uses it to resume a run mid-episode:
+    pybullet's own ``restoreState`` does not restore panda-gym's observation bit for bit (the
+    link frames it reads are those of the last simulation step).
+
+    With ``history="episode"`` (reach) it keeps the episode in progress only: the arm alone
+    moves the same after a reset whatever came before. With ``history="all"`` (push) it keeps
+    every episode since the env was made and replays them all (about a minute per 50,000
+    steps): pybullet's contact solver carries state from one episode into the next (a cube
+    pushed after other episodes moves millimetres apart from one pushed in a fresh world), so
+    only the whole history puts a fresh env where the recorded one was.
 
     :param env: the env to record (:class:`GoalRegion` of a panda-gym env in :func:`make_env`)
+    :param history: ``"episode"`` or ``"all"``
+    :raises ValueError: for another ``history``
     """
 
-    def __init__(self, env: gym.Env[Any, Any]):
+    def __init__(self, env: gym.Env[Any, Any], history: str = "episode"):
         super().__init__(env)
-        self._reset: dict[str, Any] | None = None
-        self._actions: list[np.ndarray] = []
+        if history not in ("episode", "all"):
+            raise ValueError(f"history must be 'episode' or 'all', got {history!r}")
+        self.history = history
+        # per episode: (its reset's arguments and generator state, its actions)
+        self._episodes: list[tuple[dict[str, Any], list[np.ndarray]]] = []
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         generator = self.env.unwrapped.np_random  # (made now if it was not yet)
-        self._reset = {
+        recorded = {
             "seed": seed,
             "options": copy.deepcopy(options),
             "generator": copy.deepcopy(generator.bit_generator.state),
         }
-        self._actions = []
+        if self.history == "episode":
+            self._episodes = []
+        self._episodes.append((recorded, []))
         return self.env.reset(seed=seed, options=options)
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
-        self._actions.append(np.array(action, copy=True))
+        if self._episodes:
+            self._episodes[-1][1].append(np.array(action, copy=True))
         return self.env.step(action)
 
     def get_state(self) -> dict[str, Any]:
-        """The episode in progress: its reset and its actions (plain values and arrays)."""
-        return {"reset": copy.deepcopy(self._reset), "actions": [a.copy() for a in self._actions]}
+        """The recorded episodes (plain values and arrays): for ``history="episode"`` the one in
+        progress (``reset``, ``actions``), else every one (``resets``, the ``actions`` of all
+        of them in one array and each one's ``lengths``)."""
+        if self.history == "episode":
+            if not self._episodes:
+                return {"reset": None, "actions": []}
+            recorded, actions = self._episodes[-1]
+            return {"reset": copy.deepcopy(recorded), "actions": [a.copy() for a in actions]}
+        every = [a for _, actions in self._episodes for a in actions]
+        space = self.env.action_space
+        return {
+            "resets": [copy.deepcopy(recorded) for recorded, _ in self._episodes],
+            "actions": np.stack(every) if every else np.zeros((0, *space.shape), space.dtype),
+            "lengths": [len(actions) for _, actions in self._episodes],
+        }
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Replay the episode of :meth:`get_state` (an env made as the recorded one was)."""
-        recorded = state["reset"]
-        if recorded is None:  # nothing was reset yet
-            self._reset, self._actions = None, []
-            return
-        self.env.unwrapped.np_random.bit_generator.state = copy.deepcopy(recorded["generator"])
-        self.reset(seed=recorded["seed"], options=copy.deepcopy(recorded["options"]))
-        for action in state["actions"]:
-            self.step(action)
+        """Replay the episodes of :meth:`get_state` (on an env made as the recorded one was and,
+        for ``history="all"``, never reset or stepped since)."""
+        if self.history == "episode":
+            episodes = [] if state["reset"] is None else [(state["reset"], state["actions"])]
+        else:
+            ends = np.cumsum([0, *state["lengths"]])
+            episodes = [
+                (recorded, state["actions"][ends[k] : ends[k + 1]])
+                for k, recorded in enumerate(state["resets"])
+            ]
+        self._episodes = []
+        for recorded, actions in episodes:
+            self.env.unwrapped.np_random.bit_generator.state = copy.deepcopy(recorded["generator"])
+            self.reset(seed=recorded["seed"], options=copy.deepcopy(recorded["options"]))
+            for action in actions:
+                self.step(action)
 
 
 def _flush_c_stdout() -> None:
@@ -208,39 +346,59 @@ def quiet_stdout() -> Iterator[None]:
         os.close(saved)
 
 
-def make_env(region: str = "default", multitask: bool = True) -> gym.Env[Any, Any]:
+def make_env(
+    region: str = "default", multitask: bool = True, task: str = "reach"
+) -> gym.Env[Any, Any]:
     """``PandaReachDense-v3`` (end-effector control, 3-D action, 50-step episodes, reward minus
-    the distance to the goal; an episode also ends at success, distance < 5 cm) with goals in
-    ``region``, wrapped with ``GoalConditionedToMultiTask`` unless ``multitask=False``.
+    the distance to the goal; an episode also ends at success, distance < 5 cm) or, for
+    ``task="push"``, ``PandaPushDense-v3`` (the same arm with its gripper closed, a 4 cm cube to
+    push on the table; reward minus the cube's distance to the goal, success at 5 cm), with goals
+    in ``region``, wrapped with ``GoalConditionedToMultiTask`` unless ``multitask=False``.
 
-    :param region: a name of :data:`REGIONS`
-    :param multitask: the RepMT-SAC layout (``state``: 9, ``task``: 3) or panda-gym's own
+    :param region: a region name of the task (:data:`TASKS`)
+    :param multitask: the RepMT-SAC layout (``state``: observation and achieved goal, 9 entries
+        for reach and 21 for push; ``task``: the desired goal, 3) or panda-gym's own
+    :param task: ``"reach"`` or ``"push"``
     """
     from sb3_repmt.wrappers import GoalConditionedToMultiTask
 
-    region_box(region)  # the region is checked before pybullet starts
+    region_box(region, task)  # the region is checked before pybullet starts
     with quiet_stdout():
         import panda_gym  # noqa: F401  (registers the envs; pybullet prints its build time)
 
-        env: gym.Env[Any, Any] = EpisodeReplay(GoalRegion(gym.make(ENV_ID), region))
+        made = gym.make(get_task(task).env_id)
+        history = "episode" if get_task(task).object_box is None else "all"
+        env: gym.Env[Any, Any] = EpisodeReplay(GoalRegion(made, region, task), history)
     return GoalConditionedToMultiTask(env) if multitask else env
 
 
-def evaluate_suite(model: Any, env: gym.Env[Any, Any], goals: Sequence[Any]) -> dict[str, Any]:
+def evaluate_suite(
+    model: Any,
+    env: gym.Env[Any, Any],
+    goals: Sequence[Any],
+    objects: Sequence[Any] | None = None,
+) -> dict[str, Any]:
     """One episode per goal with deterministic actions; success is ``info["is_success"]`` at the
     episode's last step.
 
     :param model: anything with SB3's ``predict(observation, deterministic=True)``
     :param env: an env of :func:`make_env` (its region does not matter: the goals are placed)
     :param goals: goal positions, shape ``(n, 3)``
+    :param objects: for a task with an object, its start in each episode, shape ``(n, 3)``
+        (:func:`suite_objects`)
     :return: ``success_rate``, ``mean_return``, ``mean_final_distance`` and per goal (in the
         order of ``goals``) ``goal_success`` (0/1), ``goal_return``, ``goal_final_distance``
         (metres) and ``goal_steps``
     """
     base = env.unwrapped
     success, returns, distances, steps = [], [], [], []
-    for goal in goals:
-        observation, info = env.reset(options={"goal": np.asarray(goal)})
+    if objects is not None and len(objects) != len(goals):
+        raise ValueError(f"{len(objects)} object starts for {len(goals)} goals: give one per goal")
+    for k, goal in enumerate(goals):
+        options = {"goal": np.asarray(goal)}
+        if objects is not None:
+            options["object"] = np.asarray(objects[k])
+        observation, info = env.reset(options=options)
         total, done, n = 0.0, False, 0
         while not done:
             action, _ = model.predict(observation, deterministic=True)

@@ -82,6 +82,14 @@ steps, removed when the pretraining ends: added on 2026-12-24, the same updates 
 Then ``DIR/results.json``, ``DIR/table.md`` and ``DIR/curves.png``; ``--report-only``
 rebuilds these from the run folders.
 
+The harder task (added on 2026-12-24 for ``docs/results/panda_push``, which has its own
+pre-registered rule): ``--task push`` runs the same methods, budgets, evaluation and rule on
+``PandaPushDense-v3`` (the arm pushes a cube on the table; reward minus the cube's distance to
+the goal), the task being the cube's goal, split along y as above at the cube's resting height
+(``panda_tasks.PUSH_REGIONS``); the cube starts where panda-gym samples it (uniform over x, y
+in [-0.15, 0.15] m), drawn from the env's seeded generator, and each suite goal has its own
+fixed start (``panda_tasks.suite_objects``). A folder holds runs of one task.
+
 ``--learning-starts``, ``--finetune-learning-starts``, ``--pretrain-eval-every``,
 ``--finetune-eval-every`` and ``--suite-size`` exist for smoke tests of the code; the
 benchmark's values are their defaults.
@@ -253,11 +261,11 @@ def model_settings(method: str, budgets: Budgets, wrapper: Any) -> dict[str, Any
     }
 
 
-def _vec_env(region: str, seed: int) -> Any:
+def _vec_env(region: str, seed: int, task: str = "reach") -> Any:
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    env = DummyVecEnv([lambda: Monitor(panda_tasks.make_env(region))])
+    env = DummyVecEnv([lambda: Monitor(panda_tasks.make_env(region, task=task))])
     env.seed(seed)
     return env
 
@@ -271,15 +279,15 @@ def _csv_logger(folder: Path) -> Any:
 class _Evaluator:
     """Evaluates a model on fixed suites (one env for all of them)."""
 
-    def __init__(self, budgets: Budgets):
-        self.env = panda_tasks.make_env("default")
-        self.suites = {
-            "source": panda_tasks.suite_goals("source", budgets.suite_size),
-            "ood": panda_tasks.suite_goals("ood", budgets.suite_size),
-        }
+    def __init__(self, budgets: Budgets, task: str = "reach"):
+        self.env = panda_tasks.make_env("default", task=task)
+        size = budgets.suite_size
+        regions = ("source", "ood")
+        self.suites = {r: panda_tasks.suite_goals(r, size, task) for r in regions}
+        self.objects = {r: panda_tasks.suite_objects(r, size, task) for r in regions}
 
     def __call__(self, model: Any, suite: str) -> dict[str, Any]:
-        return panda_tasks.evaluate_suite(model, self.env, self.suites[suite])
+        return panda_tasks.evaluate_suite(model, self.env, self.suites[suite], self.objects[suite])
 
 
 def _curve_callback(
@@ -331,7 +339,15 @@ def _read_json(path: Path, keys: Sequence[str]) -> dict[str, Any] | None:
     return read_json(path, required=keys)
 
 
-def _check_budgets(record: dict[str, Any], budgets: Budgets, path: Path) -> None:
+def _check_budgets(
+    record: dict[str, Any], budgets: Budgets, path: Path, task: str = "reach"
+) -> None:
+    made = record.get("task", "reach")  # (runs from before the push task are reach runs)
+    if made != task:
+        raise ValueError(
+            f"{path} is a run of the {made} task, not {task}: give --task {made} to resume "
+            "or report it, or another --out"
+        )
     if record["budgets"] != dataclasses.asdict(budgets):
         raise ValueError(
             f"{path} was made with the budgets {record['budgets']}, not today's "
@@ -339,7 +355,9 @@ def _check_budgets(record: dict[str, Any], budgets: Budgets, path: Path) -> None
         )
 
 
-def ensure_pretrained(out: str | Path, method: str, seed: int, budgets: Budgets) -> dict[str, Any]:
+def ensure_pretrained(
+    out: str | Path, method: str, seed: int, budgets: Budgets, task: str = "reach"
+) -> dict[str, Any]:
     """The pretraining of ``method`` (a key of :data:`METHODS` that pretrains: ``repmt_sac``,
     ``sac`` or ``tqc``) and ``seed``: read from its run folder's ``pretrain.json`` and
     ``pretrained.zip`` when they are there, else done now (under a file lock, so that two
@@ -347,7 +365,8 @@ def ensure_pretrained(out: str | Path, method: str, seed: int, budgets: Budgets)
 
     :return: the ``pretrain.json`` record (curve, source and zero-shot OOD evaluations of the
         saved model, wall times, settings)
-    :raises ValueError: when the folder's pretraining was made with other budgets
+    :raises ValueError: when the folder's pretraining was made with other budgets or on
+        another task
     """
     import torch as th
     from filelock import FileLock
@@ -360,15 +379,15 @@ def ensure_pretrained(out: str | Path, method: str, seed: int, budgets: Budgets)
     with FileLock(str(folder / ".pretrain.lock")):
         record = _read_json(record_file, PRETRAIN_KEYS)
         if record is not None and zip_file.is_file():
-            _check_budgets(record, budgets, record_file)
+            _check_budgets(record, budgets, record_file, task)
             return record
         th.set_num_threads(1)
         algo = algorithm_class(method)
-        evaluator = _Evaluator(budgets)
+        evaluator = _Evaluator(budgets, task)
         start = time.time()
-        env = _vec_env("source", seed)
+        env = _vec_env("source", seed, task)
         settings = model_settings(method, budgets, env.envs[0].env)  # (inside the Monitor)
-        model, resume = _resume_pretraining(folder, method, seed, budgets, settings)
+        model, resume = _resume_pretraining(folder, method, seed, budgets, settings, task)
         if model is None:
             # (a copy: the models write their resolved keys and options into policy_kwargs)
             model = algo(env=env, seed=seed, device="cpu", **copy.deepcopy(settings))
@@ -394,7 +413,7 @@ def ensure_pretrained(out: str | Path, method: str, seed: int, budgets: Budgets)
                 reset_num_timesteps=model.num_timesteps == 0,
             )
             if model.num_timesteps < total:
-                _save_pretraining_checkpoint(folder, model, curve.state(), budgets, settings)
+                _save_pretraining_checkpoint(folder, model, curve.state(), budgets, settings, task)
         pretrain_s = time.time() - start
         atomic_write(zip_file, lambda tmp: model.save(tmp, exclude=["replay_buffer"]))
         start = time.time()
@@ -402,6 +421,7 @@ def ensure_pretrained(out: str | Path, method: str, seed: int, budgets: Budgets)
         record = {
             "method": method,
             "seed": seed,
+            "task": task,
             "budgets": dataclasses.asdict(budgets),
             "source": evaluator(saved, "source"),
             "ood_before": evaluator(saved, "ood"),
@@ -417,24 +437,37 @@ def ensure_pretrained(out: str | Path, method: str, seed: int, budgets: Budgets)
 CHECKPOINT_DIR = "checkpoint"
 
 
-def _checkpoint_key(budgets: Budgets, settings: dict[str, Any]) -> str:
+def _checkpoint_key(budgets: Budgets, settings: dict[str, Any], task: str = "reach") -> str:
     """What a pretraining checkpoint must have been made with to be resumed (as JSON)."""
     import json
 
-    return json.dumps({"budgets": dataclasses.asdict(budgets), "settings": settings}, default=str)
+    made = {"budgets": dataclasses.asdict(budgets), "settings": settings}
+    if task != "reach":  # (the key of a reach checkpoint is the one it had before push)
+        made["task"] = task
+    return json.dumps(made, default=str)
 
 
 def _save_pretraining_checkpoint(
-    folder: Path, model: Any, curve_state: dict[str, Any], budgets: Budgets, settings: Any
+    folder: Path,
+    model: Any,
+    curve_state: dict[str, Any],
+    budgets: Budgets,
+    settings: Any,
+    task: str = "reach",
 ) -> None:
     from sb3_repmt.harness.checkpoint import save_checkpoint
 
-    extra = {"curve": curve_state, "key": _checkpoint_key(budgets, settings)}
+    extra = {"curve": curve_state, "key": _checkpoint_key(budgets, settings, task)}
     save_checkpoint(model, folder / CHECKPOINT_DIR, extra=extra)
 
 
 def _resume_pretraining(
-    folder: Path, method: str, seed: int, budgets: Budgets, settings: dict[str, Any]
+    folder: Path,
+    method: str,
+    seed: int,
+    budgets: Budgets,
+    settings: dict[str, Any],
+    task: str = "reach",
 ) -> tuple[Any, dict[str, Any] | None]:
     """The model of the run's pretraining checkpoint (on a new env, with its replay buffer,
     episodes in progress and random generators) and the checkpoint's extras, or ``(None, None)``
@@ -449,7 +482,10 @@ def _resume_pretraining(
     log = folder / f"log_pretrain_resumed_at_{steps}"
     try:
         model, extra = load_checkpoint(
-            algorithm_class(method), checkpoint, _vec_env("source", seed), logger=_csv_logger(log)
+            algorithm_class(method),
+            checkpoint,
+            _vec_env("source", seed, task),
+            logger=_csv_logger(log),
         )
     except Exception as error:
         print(
@@ -458,16 +494,19 @@ def _resume_pretraining(
             flush=True,
         )
         return None, None
-    if extra.get("key") != _checkpoint_key(budgets, settings):
+    if extra.get("key") != _checkpoint_key(budgets, settings, task):
         print(f"{folder}: the checkpoint's settings are not today's; pretraining from the start")
         return None, None
     print(f"{folder}: pretraining resumed at its checkpoint ({steps} steps)", flush=True)
     return model, extra
 
 
-def run_one(out: str, method: str, seed: int, budgets: Budgets) -> dict[str, Any]:
+def run_one(
+    out: str, method: str, seed: int, budgets: Budgets, task: str = "reach"
+) -> dict[str, Any]:
     """Pretrain (or reuse the pretraining), evaluate, fine-tune and evaluate one method and
-    seed; writes and returns ``result.json`` (read back when it is there already)."""
+    seed of ``task`` (``"reach"`` or ``"push"``); writes and returns ``result.json`` (read back
+    when it is there already)."""
     import torch as th
 
     from sb3_repmt import fine_tune
@@ -478,22 +517,22 @@ def run_one(out: str, method: str, seed: int, budgets: Budgets) -> dict[str, Any
     result_file = folder / "result.json"
     done = _read_json(result_file, RESULT_KEYS)
     if done is not None:
-        _check_budgets(done, budgets, result_file)
+        _check_budgets(done, budgets, result_file, task)
         return done
     folder.mkdir(parents=True, exist_ok=True)
     pretrain_method = METHODS[method].pretraining
-    pretrained = ensure_pretrained(out, pretrain_method, seed, budgets)
+    pretrained = ensure_pretrained(out, pretrain_method, seed, budgets, task)
     algo = algorithm_class(method)
     model = algo.load(run_dir(out, pretrain_method, seed) / "pretrained.zip", device="cpu")
     model.set_random_seed(FINETUNE_SEED_OFFSET + seed)
     model.set_logger(_csv_logger(folder / "log_finetune"))
-    evaluator = _Evaluator(budgets)
+    evaluator = _Evaluator(budgets, task)
     curve = _curve_callback(evaluator, ("ood",), budgets.finetune_eval_every)
     recipe = METHODS[method].recipe
     start = time.time()
     fine_tune(
         model,
-        _vec_env("ood", OOD_ENV_SEED_OFFSET + seed),
+        _vec_env("ood", OOD_ENV_SEED_OFFSET + seed, task),
         budgets.finetune_steps,
         recipe=recipe,
         learning_starts=budgets.finetune_learning_starts,
@@ -502,9 +541,11 @@ def run_one(out: str, method: str, seed: int, budgets: Budgets) -> dict[str, Any
     finetune_s = time.time() - start
     start = time.time()
     after = evaluator(model, "ood")
+    spec = panda_tasks.get_task(task)
     result = {
         "method": method,
         "seed": seed,
+        "task": task,
         "budgets": dataclasses.asdict(budgets),
         "source": pretrained["source"],
         "ood_before": pretrained["ood_before"],
@@ -530,10 +571,18 @@ def run_one(out: str, method: str, seed: int, budgets: Budgets) -> dict[str, Any
                 "finetune": FINETUNE_SEED_OFFSET + seed,
                 "finetune_env": OOD_ENV_SEED_OFFSET + seed,
             },
-            "env": panda_tasks.ENV_ID,
-            "regions": {k: panda_tasks.REGIONS[k] for k in ("source", "ood")},
+            "env": spec.env_id,
+            "regions": {k: spec.regions[k] for k in ("source", "ood")},
             "suite_seed": panda_tasks.SUITE_SEED,
             "suites": {k: v.tolist() for k, v in evaluator.suites.items()},
+            **(
+                {}
+                if spec.object_box is None
+                else {
+                    "object_box": spec.object_box,
+                    "suite_objects": {k: v.tolist() for k, v in evaluator.objects.items()},
+                }
+            ),
         },
         "versions": versions(),
     }
@@ -570,14 +619,30 @@ def versions() -> dict[str, str]:
 
 
 def load_results(out: str | Path) -> list[dict[str, Any]]:
-    """Every finished run of ``out/runs``, in the order of :data:`METHODS`, then by seed."""
+    """Every finished run of ``out/runs``, in the order of :data:`METHODS`, then by seed.
+
+    :raises ValueError: when the folder holds runs of two tasks
+    """
     runs = []
     for path in sorted(Path(out, "runs").glob("*/result.json")):
         result = _read_json(path, RESULT_KEYS)
         if result is not None and result["method"] in METHODS:
             runs.append(result)
+    tasks = sorted({task_of(r) for r in runs})
+    if len(tasks) > 1:
+        raise ValueError(f"{out} holds runs of the tasks {tasks}: one task per folder")
     order = list(METHODS)
     return sorted(runs, key=lambda r: (order.index(r["method"]), r["seed"]))
+
+
+def task_of(record: dict[str, Any]) -> str:
+    """The task a run record was made on (``"reach"`` for records from before the push task)."""
+    return str(record.get("task", "reach"))
+
+
+def _title(runs: Sequence[dict[str, Any]]) -> str:
+    """The env id of the runs (reach when there are none)."""
+    return panda_tasks.get_task(task_of(runs[0]) if runs else "reach").env_id
 
 
 def _mean_std(values: Sequence[float]) -> dict[str, float]:
@@ -700,7 +765,7 @@ def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[
 
     titles = [t for _, t in COLUMNS]
     lines = [
-        "# PandaReachDense-v3: transfer to new goal regions",
+        f"# {_title(runs)}: transfer to new goal regions",
         "",
         "Success (%) over the fixed suites: mean ± std over seeds, and IQM over seeds x goals "
         "[95% stratified-bootstrap interval].",
@@ -803,7 +868,7 @@ def plot_curves(runs: Sequence[dict[str, Any]], path: Path) -> None:
             if row == 1:
                 ax.set_xlabel(xlabel)
     axes[0, 1].legend()  # (the fine-tuning panel has every method)
-    fig.suptitle("PandaReachDense-v3: mean over seeds, band min to max")
+    fig.suptitle(f"{_title(runs)}: mean over seeds, band min to max")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -839,9 +904,15 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     budgets)."""
     defaults = Budgets()
     parser = argparse.ArgumentParser(
-        description="PandaReachDense-v3 transfer benchmark (see the module's docstring)"
+        description="panda-gym transfer benchmark (see the module's docstring)"
     )
     parser.add_argument("--out", required=True, help="the benchmark folder")
+    parser.add_argument(
+        "--task",
+        choices=list(panda_tasks.TASKS),
+        default="reach",
+        help="PandaReachDense-v3 (reach, the default) or PandaPushDense-v3 (push)",
+    )
     parser.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(METHODS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--pretrain-steps", type=int, default=defaults.pretrain_steps)
@@ -879,12 +950,17 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 
 def todo_runs(
-    out: str | Path, methods: Sequence[str], seeds: Sequence[int], budgets: Budgets
+    out: str | Path,
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    budgets: Budgets,
+    task: str = "reach",
 ) -> list[tuple[str, int]]:
     """The (method, seed) without a ``result.json``, the methods that reuse another's
     pretraining last (their pretraining is then most likely done when a worker takes them).
 
     :raises ValueError: when a finished run or a pretraining of the folder has other budgets
+        or another task
     """
     todo = []
     for method in methods:
@@ -895,13 +971,19 @@ def todo_runs(
             ):
                 record = _read_json(path, keys)
                 if record is not None:
-                    _check_budgets(record, budgets, path)
+                    _check_budgets(record, budgets, path, task)
             if _read_json(run_dir(out, method, seed) / "result.json", RESULT_KEYS) is None:
                 todo.append((method, seed))
     return sorted(todo, key=lambda run: METHODS[run[0]].pretraining != run[0])
 
 
-def run_all(out: str, todo: Sequence[tuple[str, int]], budgets: Budgets, workers: int) -> None:
+def run_all(
+    out: str,
+    todo: Sequence[tuple[str, int]],
+    budgets: Budgets,
+    workers: int,
+    task: str = "reach",
+) -> None:
     """Run every (method, seed) of ``todo`` in ``workers`` spawned processes (a fresh one per
     run); a failed run is reported and the others go on.
 
@@ -920,7 +1002,7 @@ def run_all(out: str, todo: Sequence[tuple[str, int]], budgets: Budgets, workers
     failed = []
     try:
         with signals_raise_interrupt():
-            pending = {run: pool.apply_async(run_one, (out, *run, budgets)) for run in todo}
+            pending = {run: pool.apply_async(run_one, (out, *run, budgets, task)) for run in todo}
             while pending:
                 ready = [run for run, result in pending.items() if result.ready()]
                 if not ready:
@@ -965,13 +1047,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     if not args.report_only:
         try:
-            todo = todo_runs(out, args.methods, args.seeds, args.budgets)
+            todo = todo_runs(out, args.methods, args.seeds, args.budgets, args.task)
         except ValueError as error:
             raise SystemExit(f"panda_transfer.py: error: {error}") from None
         done = len(args.methods) * len(args.seeds) - len(todo)
         print(f"{done} run(s) done, {len(todo)} to run with {args.workers} worker(s)", flush=True)
-        run_all(str(out), todo, args.budgets, args.workers)
-    write_report(out)
+        run_all(str(out), todo, args.budgets, args.workers, args.task)
+    try:
+        write_report(out)
+    except ValueError as error:
+        raise SystemExit(f"panda_transfer.py: error: {error}") from None
     print((out / "table.md").read_text(), flush=True)
 
 
