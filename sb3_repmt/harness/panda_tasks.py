@@ -205,24 +205,20 @@ class GoalRegion(gym.Wrapper):
         options = dict(options or {})
         fixed = options.pop("goal", None)
         fixed_object = options.pop("object", None)
-        if fixed_object is not None and self.object_box is None:
+        if fixed is not None:
+            fixed = _position(fixed, "a goal position", "goal")
+        if self.object_box is not None:
+            if fixed_object is not None:
+                fixed_object = _position(fixed_object, "an object position", "object")
+            return self._reset_with_object(seed, options, fixed, fixed_object)
+        if fixed_object is not None:
             raise ValueError("reset(options={'object': ...}): this task has no object (reach)")
         _, info = self.env.reset(seed=seed, options=options or None)
         base = self.env.unwrapped
-        if fixed is None:
-            goal = base.np_random.uniform(self.low, self.high)
-        else:
-            goal = _position(fixed, "a goal position", "goal")
+        goal = base.np_random.uniform(self.low, self.high) if fixed is None else fixed
         base.task.goal = goal.copy()
-        upright = np.array([0.0, 0.0, 0.0, 1.0])
         with base.sim.no_rendering():
-            base.sim.set_base_pose("target", goal, upright)
-            if self.object_box is not None:
-                if fixed_object is None:
-                    start = base.np_random.uniform(*self.object_box)
-                else:
-                    start = _position(fixed_object, "an object position", "object")
-                base.sim.set_base_pose("object", start, upright)
+            base.sim.set_base_pose("target", goal, np.array([0.0, 0.0, 0.0, 1.0]))
         # As RobotTaskEnv.reset builds them, for the new goal (the arm's reset does not
         # depend on the goal).
         observation = base._get_obs()
@@ -231,6 +227,34 @@ class GoalRegion(gym.Wrapper):
             "is_success": base.task.is_success(observation["achieved_goal"], base.task.get_goal()),
         }
         return observation, info
+
+    def _reset_with_object(
+        self,
+        seed: int | None,
+        options: dict[str, Any],
+        goal: np.ndarray | None,
+        start: np.ndarray | None,
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """A reset of a task with an object: panda-gym's own reset places the goal and the
+        object, its samplers replaced meanwhile by draws from the env's seeded generator (goal
+        first, then object) or by the positions given. (Placing them after panda-gym's reset,
+        as for reach, would first put the cube where panda-gym's unseeded generator drew it:
+        this way nothing of that generator reaches the simulation.)"""
+        base = self.env.unwrapped
+        task = base.task
+
+        def sample_goal() -> np.ndarray:
+            return base.np_random.uniform(self.low, self.high) if goal is None else goal.copy()
+
+        def sample_object() -> np.ndarray:
+            box = self.object_box
+            return base.np_random.uniform(*box) if start is None else start.copy()
+
+        task._sample_goal, task._sample_object = sample_goal, sample_object
+        try:
+            return self.env.reset(seed=seed, options=options or None)
+        finally:
+            del task._sample_goal, task._sample_object
 
 
 class EpisodeReplay(gym.Wrapper):
