@@ -269,10 +269,10 @@ class EpisodeReplay(gym.Wrapper):
 
     With ``history="episode"`` (reach) it keeps the episode in progress only: the arm alone
     moves the same after a reset whatever came before. With ``history="all"`` (push) it keeps
-    every episode since the env was made and replays them all (about a minute per 50,000
-    steps): pybullet's contact solver carries state from one episode into the next (a cube
-    pushed after other episodes moves millimetres apart from one pushed in a fresh world), so
-    only the whole history puts a fresh env where the recorded one was.
+    every episode since the env was made and replays them all (27 s per 10,000 steps on a
+    loaded 2-core machine): pybullet's contact solver carries state from one episode into the
+    next (a cube pushed after other episodes moves millimetres apart from one pushed in a fresh
+    world), so only the whole history puts a fresh env where the recorded one was.
 
     :param env: the env to record (:class:`GoalRegion` of a panda-gym env in :func:`make_env`)
     :param history: ``"episode"`` or ``"all"``
