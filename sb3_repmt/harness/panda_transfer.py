@@ -541,7 +541,6 @@ def run_one(
     finetune_s = time.time() - start
     start = time.time()
     after = evaluator(model, "ood")
-    spec = panda_tasks.get_task(task)
     result = {
         "method": method,
         "seed": seed,
@@ -571,23 +570,28 @@ def run_one(
                 "finetune": FINETUNE_SEED_OFFSET + seed,
                 "finetune_env": OOD_ENV_SEED_OFFSET + seed,
             },
-            "env": spec.env_id,
-            "regions": {k: spec.regions[k] for k in ("source", "ood")},
-            "suite_seed": panda_tasks.SUITE_SEED,
-            "suites": {k: v.tolist() for k, v in evaluator.suites.items()},
-            **(
-                {}
-                if spec.object_box is None
-                else {
-                    "object_box": spec.object_box,
-                    "suite_objects": {k: v.tolist() for k, v in evaluator.objects.items()},
-                }
-            ),
+            **_task_settings(task, evaluator),
         },
         "versions": versions(),
     }
     write_json(result_file, result)
     return result
+
+
+def _task_settings(task: str, evaluator: _Evaluator) -> dict[str, Any]:
+    """What a run's settings record of its task: the env, the regions, the suites (and the
+    object's box and starts, for a task with an object)."""
+    spec = panda_tasks.get_task(task)
+    out: dict[str, Any] = {
+        "env": spec.env_id,
+        "regions": {k: spec.regions[k] for k in ("source", "ood")},
+        "suite_seed": panda_tasks.SUITE_SEED,
+        "suites": {k: v.tolist() for k, v in evaluator.suites.items()},
+    }
+    if spec.object_box is not None:
+        out["object_box"] = spec.object_box
+        out["suite_objects"] = {k: v.tolist() for k, v in evaluator.objects.items()}
+    return out
 
 
 def versions() -> dict[str, str]:
