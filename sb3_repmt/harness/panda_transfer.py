@@ -988,36 +988,38 @@ def run_all(
     workers: int,
     task: str = "reach",
 ) -> None:
-    """Run every (method, seed) of ``todo`` in ``workers`` spawned processes (a fresh one per
-    run); a failed run is reported and the others go on.
+    """Run every (method, seed) of ``todo`` in at most ``workers`` spawned processes at a time,
+    one per run (``workers.RunProcess``: a worker killed by a signal fails its run alone); a
+    failed run is reported and the others go on.
 
     :raises SystemExit: 128 + the signal number on SIGTERM / SIGINT (finished runs kept), 1 when
         a run failed
     """
-    from sb3_repmt.harness.workers import (
-        ProtocolInterrupted,
-        signals_raise_interrupt,
-        worker_init,
-    )
+    from sb3_repmt.harness.workers import ProtocolInterrupted, RunProcess, signals_raise_interrupt
 
     if not todo:
         return
-    pool = get_context("spawn").Pool(workers, initializer=worker_init, maxtasksperchild=1)
+    context = get_context("spawn")
+    waiting, running = list(todo), {}
     failed = []
     try:
         with signals_raise_interrupt():
-            pending = {run: pool.apply_async(run_one, (out, *run, budgets, task)) for run in todo}
-            while pending:
-                ready = [run for run, result in pending.items() if result.ready()]
-                if not ready:
-                    time.sleep(0.2)
-                    continue
-                for run in ready:
-                    try:
-                        r = pending.pop(run).get()
-                    except Exception as error:  # one failed run must not lose the others
+            while waiting or running:
+                while waiting and len(running) < workers:
+                    method, seed = run = waiting.pop(0)
+                    running[run] = RunProcess(
+                        context,
+                        run_one,
+                        (out, method, seed, budgets, task),
+                        name=f"panda {method} seed {seed}",
+                        folder=run_dir(out, method, seed),
+                    )
+                time.sleep(0.2)
+                for run in [r for r, process in running.items() if process.ended()]:
+                    outcome, r = running.pop(run).outcome()
+                    if outcome != "done":  # one failed run must not lose the others
                         failed.append(run)
-                        print(f"FAILED {run[0]} seed {run[1]}: {error!r}", flush=True)
+                        print(f"FAILED {run[0]} seed {run[1]}: {r}", flush=True)
                         continue
                     print(
                         f"done {r['method']} seed {r['seed']}: source success "
@@ -1028,17 +1030,13 @@ def run_all(
                         f"{r['wall_s']['finetune']:.0f} s)",
                         flush=True,
                     )
-        pool.close()
     except ProtocolInterrupted as interrupt:
-        pool.terminate()
-        pool.join()
         print(f"interrupted by {interrupt}: rerun the same command to resume", file=sys.stderr)
         raise SystemExit(128 + interrupt.signal_number) from None
-    except BaseException:
-        pool.terminate()
-        raise
     finally:
-        pool.join()
+        for process in running.values():  # stopped: nothing half-written is trusted later
+            process.process.terminate()
+            process.process.join()
     if failed:
         write_report(out)
         raise SystemExit(f"{len(failed)} run(s) failed: {failed}; rerun to retry them")

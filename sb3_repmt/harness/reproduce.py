@@ -37,13 +37,11 @@ What the runner guarantees:
 
 from __future__ import annotations
 
-import errno
 import io
 import json
 import multiprocessing
 import os
 import shutil
-import signal
 import tarfile
 import tempfile
 import time
@@ -64,10 +62,10 @@ from sb3_repmt.harness.protocol import (
 from sb3_repmt.harness.stages import fine_tune_stage, run_one
 from sb3_repmt.harness.workers import (
     ProtocolInterrupted,
+    RunProcess,
     check_main_guard,
-    exit_with_parent,
+    failure_reason,
     signals_raise_interrupt,
-    worker_init,
 )
 
 BACKENDS = ("local", "ray")
@@ -323,7 +321,14 @@ def _run_in_pool(
         while waiting or running:
             while waiting and len(running) < config.workers:
                 run = waiting.pop(0)
-                running[run] = _Worker(context, config, *run)
+                method, seed = run
+                running[run] = RunProcess(
+                    context,
+                    run_one,
+                    (config, method, seed),
+                    name=f"sb3-repmt {method} seed {seed}",
+                    folder=run_dir(config, method, seed),
+                )
             time.sleep(0.2)
             tick()
             for run in [r for r, worker in running.items() if worker.ended()]:
@@ -344,80 +349,6 @@ def _run_in_pool(
     finally:
         for worker in running.values():
             worker.process.join()
-
-
-def failure_reason(error: BaseException, folder: Path) -> str:
-    """Why a run failed, in one line: the type and the first line of what it raised. A full
-    disk met by a write that names no path (an append to a curve, SB3's CSV log) gets the run's
-    ``folder`` and what to do; the atomic writes name their path already."""
-    first = (str(error).strip().splitlines() or [""])[0]
-    reason = f"{type(error).__name__}: {first}"
-    full = isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT)
-    if full and not getattr(error, "filename", None) and str(folder) not in first:
-        reason += f" (writing in {folder}): free some space and rerun the same command to resume"
-    return reason
-
-
-def _worker_main(connection: Any, config: ProtocolConfig, method: str, seed: int) -> None:
-    """A worker process: one run, its outcome sent back as ``("done", metrics)`` or
-    ``("failed", reason)``. It ignores Ctrl-C (the runner stops it) and ends itself when the
-    runner dies (a SIGKILL, which nothing can catch), so that no orphan writes on."""
-    import traceback
-
-    from sb3_repmt.harness.divergence import TrainingDiverged
-
-    worker_init()
-    exit_with_parent()
-    try:
-        message: tuple[str, Any] = ("done", run_one(config, method, seed))
-    except Exception as error:
-        if not isinstance(error, TrainingDiverged | OSError):  # those say all in one line
-            traceback.print_exc()  # to the runner's stderr; the reason is its first line
-        message = ("failed", failure_reason(error, run_dir(config, method, seed)))
-    connection.send(message)
-    connection.close()
-
-
-class _Worker:
-    """The process of one run and the end of the pipe its outcome comes back on."""
-
-    def __init__(self, context: Any, config: ProtocolConfig, method: str, seed: int) -> None:
-        self.receive, send = context.Pipe(duplex=False)
-        self.process = context.Process(
-            target=_worker_main,
-            args=(send, config, method, seed),
-            name=f"sb3-repmt {method} seed {seed}",
-            daemon=True,  # stopped by multiprocessing if the runner exits without cleaning up
-        )
-        self.process.start()
-        send.close()  # the child holds its own copy: EOF here once the child has gone
-        self.message: tuple[str, Any] | None = None
-
-    def ended(self) -> bool:
-        """Whether the outcome came back or the process is gone (read as soon as it comes:
-        a large outcome would block the child's send otherwise)."""
-        if self.message is None and self.receive.poll():
-            try:
-                self.message = self.receive.recv()
-            except EOFError:  # the child died without a word
-                self.message = ("failed", None)
-        return self.message is not None or self.process.exitcode is not None
-
-    def outcome(self) -> tuple[str, Any]:
-        """``("done", metrics)``, or ``("failed", reason)`` where the reason names what the
-        run raised, or the signal or exit status its process ended with."""
-        if self.message is None and self.receive.poll():  # sent just before it exited
-            self.ended()
-        self.process.join()
-        self.receive.close()
-        if self.message is not None and self.message[1] is not None:
-            return self.message
-        code, pid = self.process.exitcode, self.process.pid
-        if code is not None and code < 0:
-            name = signal.Signals(-code).name
-            why = ", as the out-of-memory killer does" if -code == signal.SIGKILL else ""
-            return "failed", f"its worker (pid {pid}) was killed by signal {-code} ({name}{why})"
-        return "failed", f"its worker (pid {pid}) exited with status {code}, unfinished"
 
 
 def _log_done(run: tuple[str, int], metrics: dict[str, Any], log: Callable[[str], Any]) -> None:

@@ -1,6 +1,7 @@
 """Worker processes and stop signals, shared by the protocol runner
 (:mod:`sb3_repmt.harness.reproduce`) and the benchmarks that run workers of their own (the
-fine-tuning ablation, the panda benchmark): a worker ignores Ctrl-C (:func:`worker_init`), the
+fine-tuning ablation, the panda benchmark): each run in a process of its own
+(:class:`RunProcess`), a worker ignores Ctrl-C (:func:`worker_init`), the
 main process turns SIGTERM and SIGINT into :class:`ProtocolInterrupted`
 (:func:`signals_raise_interrupt`), and a script that starts spawned workers from its top level is
 refused before it hangs (:func:`check_main_guard`).
@@ -9,20 +10,23 @@ refused before it hangs (:func:`check_main_guard`).
 from __future__ import annotations
 
 import ast
+import errno
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 __all__ = [
     "ProtocolInterrupted",
+    "RunProcess",
     "check_main_guard",
     "exit_with_parent",
+    "failure_reason",
     "signals_raise_interrupt",
     "worker_init",
 ]
@@ -83,6 +87,99 @@ def signals_raise_interrupt() -> Iterator[None]:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def failure_reason(error: BaseException, folder: Path) -> str:
+    """Why a run failed, in one line: the type and the first line of what it raised. A full
+    disk met by a write that names no path (an append to a curve, SB3's CSV log) gets the run's
+    ``folder`` and what to do; the atomic writes name their path already."""
+    first = (str(error).strip().splitlines() or [""])[0]
+    reason = f"{type(error).__name__}: {first}"
+    full = isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT)
+    if full and not getattr(error, "filename", None) and str(folder) not in first:
+        reason += f" (writing in {folder}): free some space and rerun the same command to resume"
+    return reason
+
+
+def _child_main(
+    connection: Any, function: Callable[..., Any], args: tuple[Any, ...], folder: Path
+) -> None:
+    """A worker process: ``function(*args)`` (one run), its outcome sent back as ``("done",
+    result)`` or ``("failed", reason)``. It ignores Ctrl-C (the runner stops it) and ends itself
+    when the runner dies (a SIGKILL, which nothing can catch), so that no orphan writes on."""
+    import traceback
+
+    from sb3_repmt.harness.divergence import TrainingDiverged
+
+    worker_init()
+    exit_with_parent()
+    try:
+        message: tuple[str, Any] = ("done", function(*args))
+    except Exception as error:
+        if not isinstance(error, TrainingDiverged | OSError):  # those say all in one line
+            traceback.print_exc()  # to the runner's stderr; the reason is its first line
+        message = ("failed", failure_reason(error, folder))
+    connection.send(message)
+    connection.close()
+
+
+class RunProcess:
+    """One run in a spawned process of its own, and the end of the pipe its outcome comes back
+    on. A process per run, not a slot in a shared pool: a worker that dies (the out-of-memory
+    killer's SIGKILL, a segfault) fails its run alone, with the signal or the exit status as its
+    reason (a ``multiprocessing.Pool`` waits forever for a result its dead worker never sends).
+
+    :param context: a multiprocessing context (``get_context("spawn")``)
+    :param function: the run, a module-level function (it is pickled to the child)
+    :param args: its arguments
+    :param name: the process's name
+    :param folder: the run's folder, named by a failure reason that names no path
+    """
+
+    def __init__(
+        self,
+        context: Any,
+        function: Callable[..., Any],
+        args: tuple[Any, ...],
+        name: str,
+        folder: Path,
+    ) -> None:
+        self.receive, send = context.Pipe(duplex=False)
+        self.process = context.Process(
+            target=_child_main,
+            args=(send, function, args, folder),
+            name=name,
+            daemon=True,  # stopped by multiprocessing if the runner exits without cleaning up
+        )
+        self.process.start()
+        send.close()  # the child holds its own copy: EOF here once the child has gone
+        self.message: tuple[str, Any] | None = None
+
+    def ended(self) -> bool:
+        """Whether the outcome came back or the process is gone (read as soon as it comes:
+        a large outcome would block the child's send otherwise)."""
+        if self.message is None and self.receive.poll():
+            try:
+                self.message = self.receive.recv()
+            except EOFError:  # the child died without a word
+                self.message = ("failed", None)
+        return self.message is not None or self.process.exitcode is not None
+
+    def outcome(self) -> tuple[str, Any]:
+        """``("done", result)``, or ``("failed", reason)`` where the reason names what the
+        run raised, or the signal or exit status its process ended with."""
+        if self.message is None and self.receive.poll():  # sent just before it exited
+            self.ended()
+        self.process.join()
+        self.receive.close()
+        if self.message is not None and self.message[1] is not None:
+            return self.message
+        code, pid = self.process.exitcode, self.process.pid
+        if code is not None and code < 0:
+            name = signal.Signals(-code).name
+            why = ", as the out-of-memory killer does" if -code == signal.SIGKILL else ""
+            return "failed", f"its worker (pid {pid}) was killed by signal {-code} ({name}{why})"
+        return "failed", f"its worker (pid {pid}) exited with status {code}, unfinished"
 
 
 def _guarded_lines(tree: ast.Module) -> set[int]:
