@@ -404,6 +404,21 @@ def _pretrain_smoke(out, monkeypatch, every, method="repmt_sac_goal", task="reac
     return panda_transfer.ensure_pretrained(out, method, 0, budgets, task), budgets
 
 
+def _pretrain_killed_at_first_checkpoint(out, budgets, every, method, task):
+    """Pretrain ``method`` into ``out`` in a subprocess that SIGKILLs itself (the whole process)
+    right after its first checkpoint, at ``every`` steps."""
+    code = (
+        "import sys; from sb3_repmt.harness import panda_transfer as p; "
+        "import os, signal; save = p._save_pretraining_checkpoint\n"
+        "def once(*a, **k):\n    save(*a, **k); os.kill(os.getpid(), signal.SIGKILL)\n"
+        f"p._save_pretraining_checkpoint = once; p.CHECKPOINT_EVERY = {every}\n"
+        f"p.ensure_pretrained(sys.argv[1], {method!r}, 0, p.Budgets(**{budgets.__dict__!r}), "
+        f"{task!r})"
+    )
+    killed = subprocess.run([sys.executable, "-c", code, str(out)], check=False)
+    assert killed.returncode == -9
+
+
 def _without_wall_times(record):
     curve = [{k: v for k, v in row.items() if k != "wall_s"} for row in record["curve_pretrain"]]
     return {**{k: v for k, v in record.items() if k != "wall_s"}, "curve_pretrain": curve}
@@ -421,15 +436,7 @@ def test_pretraining_in_checkpointed_steps_is_one_learn_call_and_resumes_after_a
 
     # killed (SIGKILL, the whole process) after its first checkpoint, then rerun
     out = tmp_path / "killed"
-    code = (
-        "import sys; from sb3_repmt.harness import panda_transfer as p; "
-        "import os, signal; save = p._save_pretraining_checkpoint\n"
-        "def once(*a, **k):\n    save(*a, **k); os.kill(os.getpid(), signal.SIGKILL)\n"
-        "p._save_pretraining_checkpoint = once; p.CHECKPOINT_EVERY = 120\n"
-        f"p.ensure_pretrained(sys.argv[1], 'repmt_sac_goal', 0, p.Budgets(**{budgets.__dict__!r}))"
-    )
-    killed = subprocess.run([sys.executable, "-c", code, str(out)], check=False)
-    assert killed.returncode == -9
+    _pretrain_killed_at_first_checkpoint(out, budgets, 120, "repmt_sac_goal", "reach")
     folder = panda_transfer.run_dir(out, "repmt_sac_goal", 0)
     assert (folder / "checkpoint" / "meta.json").is_file()
     assert not (folder / "pretrain.json").exists()
@@ -453,15 +460,7 @@ def test_a_push_pretraining_resumed_after_a_kill_ends_with_the_uninterrupted_mod
 
     one, budgets = _pretrain_smoke(tmp_path / "one", monkeypatch, 10**9, "sac", "push")
     out = tmp_path / "killed"
-    code = (
-        "import sys; from sb3_repmt.harness import panda_transfer as p; "
-        "import os, signal; save = p._save_pretraining_checkpoint\n"
-        "def once(*a, **k):\n    save(*a, **k); os.kill(os.getpid(), signal.SIGKILL)\n"
-        "p._save_pretraining_checkpoint = once; p.CHECKPOINT_EVERY = 220\n"
-        f"p.ensure_pretrained(sys.argv[1], 'sac', 0, p.Budgets(**{budgets.__dict__!r}), 'push')"
-    )
-    killed = subprocess.run([sys.executable, "-c", code, str(out)], check=False)
-    assert killed.returncode == -9
+    _pretrain_killed_at_first_checkpoint(out, budgets, 220, "sac", "push")
     resumed, _ = _pretrain_smoke(out, monkeypatch, 220, "sac", "push")
     assert resumed["task"] == "push"
     folder = panda_transfer.run_dir(out, "sac", 0)
