@@ -446,15 +446,11 @@ def test_pretraining_in_checkpointed_steps_is_one_learn_call_and_resumes_after_a
 
 
 @pytest.mark.slow
-def test_a_push_pretraining_resumed_after_a_kill_ends_with_the_uninterrupted_model(
-    tmp_path, monkeypatch
-):
+def test_a_push_pretraining_resumed_after_a_kill_is_the_uninterrupted_one(tmp_path, monkeypatch):
     # killed after a checkpoint at 220 steps, four episodes and 20 steps in: the resumed env
-    # replays all of them (the cube's contacts carry over) and the model trains on as the
-    # uninterrupted one did, to the same parameters. The evaluations of those same parameters
-    # may differ between the two processes in the return (by 1e-4 relative, seen here), not in
-    # success: pybullet's contact dynamics in the evaluation's fresh world depend on the state
-    # of the process in a way not pinned down (the reach task's evaluations do not).
+    # replays all of them (the cube's contacts carry over from one episode into the next), the
+    # evaluations run on a fresh env per suite (for the same reason), and the run ends as the
+    # uninterrupted one did: every evaluation, and the model, parameter for parameter
     import torch as th
     from stable_baselines3 import SAC
 
@@ -463,6 +459,7 @@ def test_a_push_pretraining_resumed_after_a_kill_ends_with_the_uninterrupted_mod
     _pretrain_killed_at_first_checkpoint(out, budgets, 220, "sac", "push")
     resumed, _ = _pretrain_smoke(out, monkeypatch, 220, "sac", "push")
     assert resumed["task"] == "push"
+    assert _without_wall_times(resumed) == _without_wall_times(one)
     folder = panda_transfer.run_dir(out, "sac", 0)
     assert (folder / "log_pretrain_resumed_at_220" / "progress.csv").is_file()
     models = [
@@ -471,9 +468,6 @@ def test_a_push_pretraining_resumed_after_a_kill_ends_with_the_uninterrupted_mod
     ]
     for a, b in zip(*(m.policy.state_dict().values() for m in models), strict=True):
         assert th.equal(a, b)
-    for key in ("source", "ood_before"):
-        assert resumed[key]["goal_success"] == one[key]["goal_success"]
-        np.testing.assert_allclose(resumed[key]["goal_return"], one[key]["goal_return"], rtol=1e-3)
 
 
 # --- the push task ------------------------------------------------------------------------

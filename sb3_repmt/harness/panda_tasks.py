@@ -2,8 +2,8 @@
 regions and fixed goal suites.
 
 A task is the goal position (the desired goal): every task has the same dynamics (the arm, and
-for Push the cube on the table) and its own reward (minus the distance of the end effector, for
-Push of the cube, to the goal). The task sets are regions of goals inside panda-gym's default
+for push the cube on the table) and its own reward (minus the distance to the goal of the end
+effector, for push of the cube). The task sets are regions of goals inside panda-gym's default
 goal box, split along y (:data:`TASKS`):
 
 - reach: the box ``x, y in [-0.15, 0.15]``, ``z in [0, 0.3]``; ``source``: ``y in [-0.15,
@@ -17,15 +17,16 @@ goal box, split along y (:data:`TASKS`):
   possible (an episode that begins solved), as in panda-gym.
 
 :func:`make_env` builds the env (``GoalRegion``, ``EpisodeReplay`` for checkpoints, then
-``GoalConditionedToMultiTask``: the observation is ``{"state": observation + achieved goal (9),
-"task": desired goal (3)}``),
-:func:`suite_goals` the fixed evaluation goals, :func:`evaluate_suite` runs one deterministic
-episode per goal. The benchmark (:mod:`sb3_repmt.harness.panda_transfer`, run as
+``GoalConditionedToMultiTask``: the observation is ``{"state": observation + achieved goal (9
+for reach, 21 for push), "task": desired goal (3)}``), :func:`suite_goals` the fixed evaluation
+goals (and :func:`suite_objects` push's cube starts), :func:`evaluate_suite` runs one
+deterministic episode per goal. The benchmark (:mod:`sb3_repmt.harness.panda_transfer`, run as
 ``benchmarks/panda_transfer.py``) and ``examples/panda_reach.py`` import this module.
 
 panda-gym quirks handled here: its ``reset`` reseeds the task's goal sampler from the OS at
 every reset without a seed (goals would not repeat between two runs of one seed), so
-:class:`GoalRegion` draws the goals itself from the env's own seeded generator; and pybullet
+:class:`GoalRegion` draws the goals (and push's cube starts) itself from the env's own seeded
+generator; and pybullet
 prints ``argv[0]=...`` lines to the process's stdout (from C) whenever an env connects, which
 :func:`make_env` silences.
 """

@@ -277,17 +277,27 @@ def _csv_logger(folder: Path) -> Any:
 
 
 class _Evaluator:
-    """Evaluates a model on fixed suites (one env for all of them)."""
+    """Evaluates a model on fixed suites: reach on one env for all of them; push on a fresh env
+    for each suite (pybullet's contact solver carries state from one episode into the next, so
+    on one env for all, an evaluation would depend on the evaluations before it, and a resumed
+    run would not evaluate as the uninterrupted one)."""
 
     def __init__(self, budgets: Budgets, task: str = "reach"):
-        self.env = panda_tasks.make_env("default", task=task)
+        self.task = task
+        self.fresh = panda_tasks.get_task(task).object_box is not None
+        self.env = None if self.fresh else panda_tasks.make_env("default", task=task)
         size = budgets.suite_size
         regions = ("source", "ood")
         self.suites = {r: panda_tasks.suite_goals(r, size, task) for r in regions}
         self.objects = {r: panda_tasks.suite_objects(r, size, task) for r in regions}
 
     def __call__(self, model: Any, suite: str) -> dict[str, Any]:
-        return panda_tasks.evaluate_suite(model, self.env, self.suites[suite], self.objects[suite])
+        env = panda_tasks.make_env("default", task=self.task) if self.fresh else self.env
+        try:
+            return panda_tasks.evaluate_suite(model, env, self.suites[suite], self.objects[suite])
+        finally:
+            if self.fresh:
+                env.close()
 
 
 def _curve_callback(
