@@ -160,15 +160,11 @@ def _labels(methods: Sequence[str]) -> str:
     return ", ".join(algorithms.label(m) for m in methods) or "-"
 
 
-def _interval(interval: Mapping[str, Any] | None) -> str:
-    if interval is None:
-        return "-"
-    return f"{interval['iqm']:.1f} [{interval['low']:.1f}, {interval['high']:.1f}]"
-
-
 def verdicts_markdown(verdicts: Mapping[str, Any], methods: Sequence[str]) -> str:
     """One scoring's verdicts (:func:`view_verdicts`) as markdown: the cells' table, whether
     fine-tuning adds per method and procedure, and where the lead comes from."""
+    from sb3_repmt.harness.report import format_interval  # (report imports this module)
+
     focus = verdicts["focus"]
     label = algorithms.label(focus)
     titles = dict(CELLS[verdicts["scoring"]])
@@ -177,8 +173,9 @@ def verdicts_markdown(verdicts: Mapping[str, Any], methods: Sequence[str]) -> st
         "|---|---|---|---|---|---|",
     ]
     for column, cell in verdicts["cells"].items():
+        interval = format_interval(cell["focus"]) if cell["focus"] else "-"
         lines.append(
-            f"| {titles[column]} | {_interval(cell['focus'])} | {cell['verdict']} | "
+            f"| {titles[column]} | {interval} | {cell['verdict']} | "
             f"{_labels(cell['over'])} | {_labels(cell['overlaps'])} | {_labels(cell['behind'])} |"
         )
     if verdicts["adds"]:
