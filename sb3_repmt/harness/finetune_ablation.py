@@ -276,7 +276,7 @@ def _iqm_cell(group: list[dict[str, Any]]) -> str:
     when a run lacks per-task results."""
     import numpy as np
 
-    from sb3_repmt.harness.report import format_interval, iqm_interval
+    from sb3_repmt.harness.intervals import format_interval, iqm_interval
 
     tasks = [g.get("task_success") for g in group]
     if any(t is None for t in tasks) or len({len(t) for t in tasks}) != 1:

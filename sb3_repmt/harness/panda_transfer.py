@@ -667,9 +667,9 @@ def _mean_std(values: Sequence[float]) -> dict[str, float]:
 def summarize(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Per method and column (``source``, ``ood_before``, ``ood_after``): the number of runs, mean
     and std over seeds of the success rate (%) and mean return, and the IQM over seeds x suite goals
-    with its 95% stratified-bootstrap interval (``sb3_repmt.harness.report.iqm_interval``) of
+    with its 95% stratified-bootstrap interval (``sb3_repmt.harness.intervals.iqm_interval``) of
     success (%) and return; plus the mean final distance (m)."""
-    from sb3_repmt.harness.report import iqm_interval
+    from sb3_repmt.harness.intervals import iqm_interval
 
     summary: dict[str, Any] = {}
     for method in METHODS:
@@ -775,7 +775,7 @@ def extensions(summary: dict[str, Any]) -> dict[str, str]:
 
 def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[Any]) -> str:
     """``table.md``: success and return per method and column, the decisions, wall times."""
-    from sb3_repmt.harness.report import format_interval
+    from sb3_repmt.harness.intervals import format_interval
 
     titles = [t for _, t in COLUMNS]
     lines = [

@@ -27,6 +27,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from sb3_repmt import algorithms
+from sb3_repmt.harness.intervals import format_interval
 
 #: The method whose leads the verdicts state.
 FOCUS = "repmt_sac"
@@ -163,8 +164,6 @@ def _labels(methods: Sequence[str]) -> str:
 def verdicts_markdown(verdicts: Mapping[str, Any], methods: Sequence[str]) -> str:
     """One scoring's verdicts (:func:`view_verdicts`) as markdown: the cells' table, whether
     fine-tuning adds per method and procedure, and where the lead comes from."""
-    from sb3_repmt.harness.report import format_interval  # (report imports this module)
-
     focus = verdicts["focus"]
     label = algorithms.label(focus)
     titles = dict(CELLS[verdicts["scoring"]])
