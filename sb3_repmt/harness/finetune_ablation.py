@@ -49,8 +49,6 @@ import dataclasses
 import json
 import statistics
 import sys
-import time
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -439,60 +437,58 @@ def todo_runs(args: argparse.Namespace, done: set[tuple[Any, ...]]) -> list[tupl
 def run_all(
     arguments: list[tuple[Any, ...]], workers: int, results_file: Path, rows: list[dict[str, Any]]
 ) -> None:
-    """Run :func:`run_variant` on every tuple of ``arguments`` in ``workers`` processes, each
-    row appended to ``rows`` and ``results_file`` as soon as its run ends.
+    """Run :func:`run_variant` on every tuple of ``arguments`` in ``workers`` processes, a fresh
+    one per run (:func:`workers.run_jobs`), each row appended to ``rows`` and ``results_file``
+    as soon as its run ends; a failed run is reported and the others go on.
 
-    :raises SystemExit: 128 + the signal number, on SIGTERM or SIGINT (the finished rows kept).
+    :raises SystemExit: 128 + the signal number, on SIGTERM or SIGINT (the finished rows kept);
+        1 when a run failed (rerun to retry it)
     """
     from sb3_repmt.harness.workers import (
+        Job,
         ProtocolInterrupted,
+        run_jobs,
         signals_raise_interrupt,
-        worker_init,
     )
 
     if not arguments:
         return
-    # As the protocol runner: a fresh spawned process per run, and on SIGTERM / SIGINT every
-    # worker is terminated with the main process (none is left writing into a run folder).
-    pool = get_context("spawn").Pool(workers, initializer=worker_init, maxtasksperchild=1)
-    finished = 0
+    jobs = []
+    for a in arguments:
+        out, method, seed, variant = a[1:5]
+        folder = Path(out) / "runs" / f"{method}_seed{seed}_{variant}"
+        jobs.append(Job(a, run_variant, a, f"ablation {method} seed {seed} {variant}", folder))
+    failed: list[str] = []
+
+    def on_end(job: Job, outcome: str, row: Any) -> None:
+        method, seed, variant = job.key[2:5]
+        if outcome != "done":  # one failed run must not lose the others
+            failed.append(f"{method} seed {seed} {variant}")
+            print(f"FAILED {method} seed {seed} {variant}: {row}", flush=True)
+            return
+        rows.append(row)
+        with results_file.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        after = row["ood_after"]
+        print(
+            f"{row['method']} seed {row['seed']} {row['variant']} "
+            f"replicate {row['replicate']}: OOD reward "
+            f"{after['mean_reward']:.1f}, success {after['success_rate']:.0%}",
+            flush=True,
+        )
+
     try:
         with signals_raise_interrupt():
-            # Every run is queued at once, so that the workers run them side by side.
-            pending = [pool.apply_async(run_variant, a) for a in arguments]
-            while pending:
-                ready = next((r for r in pending if r.ready()), None)
-                if ready is None:
-                    time.sleep(0.2)
-                    continue
-                pending.remove(ready)
-                row = ready.get()
-                rows.append(row)
-                with results_file.open("a") as f:
-                    f.write(json.dumps(row) + "\n")
-                after = row["ood_after"]
-                print(
-                    f"{row['method']} seed {row['seed']} {row['variant']} "
-                    f"replicate {row['replicate']}: OOD reward "
-                    f"{after['mean_reward']:.1f}, success {after['success_rate']:.0%}",
-                    flush=True,
-                )
-                finished += 1
-        pool.close()
+            run_jobs(jobs, workers, on_end)
     except ProtocolInterrupted as interrupt:
-        pool.terminate()
-        pool.join()
         print(
-            f"interrupted by {interrupt}: {finished} of {len(arguments)} runs finished "
-            f"and kept in {results_file}; rerun the same command to resume",
+            f"interrupted by {interrupt}: {len(rows)} runs finished and kept in {results_file}; "
+            "rerun the same command to resume",
             file=sys.stderr,
         )
         raise SystemExit(128 + interrupt.signal_number) from None
-    except BaseException:
-        pool.terminate()
-        raise
-    finally:
-        pool.join()
+    if failed:
+        raise SystemExit(f"{len(failed)} run(s) failed: {', '.join(failed)}; rerun to retry them")
 
 
 def main(argv: list[str] | None = None) -> None:

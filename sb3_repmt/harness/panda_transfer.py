@@ -106,7 +106,6 @@ import shutil
 import sys
 import time
 from collections.abc import Sequence
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -999,54 +998,48 @@ def run_all(
     task: str = "reach",
 ) -> None:
     """Run every (method, seed) of ``todo`` in at most ``workers`` spawned processes at a time,
-    one per run (``workers.RunProcess``: a worker killed by a signal fails its run alone); a
+    one per run (``workers.run_jobs``: a worker killed by a signal fails its run alone); a
     failed run is reported and the others go on.
 
     :raises SystemExit: 128 + the signal number on SIGTERM / SIGINT (finished runs kept), 1 when
         a run failed
     """
-    from sb3_repmt.harness.workers import ProtocolInterrupted, RunProcess, signals_raise_interrupt
+    from sb3_repmt.harness.workers import (
+        Job,
+        ProtocolInterrupted,
+        run_jobs,
+        signals_raise_interrupt,
+    )
 
     if not todo:
         return
-    context = get_context("spawn")
-    waiting, running = list(todo), {}
+    jobs = [
+        Job((m, s), run_one, (out, m, s, budgets, task), f"panda {m} seed {s}", run_dir(out, m, s))
+        for m, s in todo
+    ]
     failed = []
+
+    def on_end(job: Job, outcome: str, r: Any) -> None:
+        if outcome != "done":  # one failed run must not lose the others
+            failed.append(job.key)
+            print(f"FAILED {job.key[0]} seed {job.key[1]}: {r}", flush=True)
+            return
+        print(
+            f"done {r['method']} seed {r['seed']}: source success "
+            f"{r['source']['success_rate']:.0%}, OOD before "
+            f"{r['ood_before']['success_rate']:.0%}, after "
+            f"{r['ood_after']['success_rate']:.0%} "
+            f"(pretraining {r['wall_s']['pretrain']:.0f} s, fine-tuning "
+            f"{r['wall_s']['finetune']:.0f} s)",
+            flush=True,
+        )
+
     try:
         with signals_raise_interrupt():
-            while waiting or running:
-                while waiting and len(running) < workers:
-                    method, seed = run = waiting.pop(0)
-                    running[run] = RunProcess(
-                        context,
-                        run_one,
-                        (out, method, seed, budgets, task),
-                        name=f"panda {method} seed {seed}",
-                        folder=run_dir(out, method, seed),
-                    )
-                time.sleep(0.2)
-                for run in [r for r, process in running.items() if process.ended()]:
-                    outcome, r = running.pop(run).outcome()
-                    if outcome != "done":  # one failed run must not lose the others
-                        failed.append(run)
-                        print(f"FAILED {run[0]} seed {run[1]}: {r}", flush=True)
-                        continue
-                    print(
-                        f"done {r['method']} seed {r['seed']}: source success "
-                        f"{r['source']['success_rate']:.0%}, OOD before "
-                        f"{r['ood_before']['success_rate']:.0%}, after "
-                        f"{r['ood_after']['success_rate']:.0%} "
-                        f"(pretraining {r['wall_s']['pretrain']:.0f} s, fine-tuning "
-                        f"{r['wall_s']['finetune']:.0f} s)",
-                        flush=True,
-                    )
+            run_jobs(jobs, workers, on_end)
     except ProtocolInterrupted as interrupt:
         print(f"interrupted by {interrupt}: rerun the same command to resume", file=sys.stderr)
         raise SystemExit(128 + interrupt.signal_number) from None
-    finally:
-        for process in running.values():  # stopped: nothing half-written is trusted later
-            process.process.terminate()
-            process.process.join()
     if failed:
         write_report(out)
         raise SystemExit(f"{len(failed)} run(s) failed: {failed}; rerun to retry them")

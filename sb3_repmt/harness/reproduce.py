@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import io
 import json
-import multiprocessing
 import os
 import shutil
 import tarfile
@@ -61,10 +60,11 @@ from sb3_repmt.harness.protocol import (
 )
 from sb3_repmt.harness.stages import fine_tune_stage, run_one
 from sb3_repmt.harness.workers import (
+    Job,
     ProtocolInterrupted,
-    RunProcess,
     check_main_guard,
     failure_reason,
+    run_jobs,
     signals_raise_interrupt,
 )
 
@@ -308,47 +308,36 @@ def _run_in_pool(
     tick: Callable[[], Any] = lambda: None,
 ) -> None:
     """Run ``todo`` in at most ``config.workers`` spawned processes at a time, a fresh one per
-    run (in ``todo``'s order); ``tick`` is called between polls (the progress bar's update).
+    run (in ``todo``'s order; :func:`workers.run_jobs`); ``tick`` is called between polls (the
+    progress bar's update).
 
     Each run has a process of its own, not a slot in a shared pool: a worker that dies (the
     out-of-memory killer's SIGKILL, a segfault) fails its run alone, with the signal or the
     exit status as its reason, and the other runs go on.
     """
-    context = multiprocessing.get_context("spawn")  # clean torch state in every worker
-    waiting, running = list(todo), {}
-    last_line = time.time()
-    try:
-        while waiting or running:
-            while waiting and len(running) < config.workers:
-                run = waiting.pop(0)
-                method, seed = run
-                running[run] = RunProcess(
-                    context,
-                    run_one,
-                    (config, method, seed),
-                    name=f"sb3-repmt {method} seed {seed}",
-                    folder=run_dir(config, method, seed),
-                )
-            time.sleep(0.2)
-            tick()
-            for run in [r for r, worker in running.items() if worker.ended()]:
-                done_count += 1
-                outcome, value = running.pop(run).outcome()
-                if outcome == "done":
-                    _log_done(run, value, log)
-                else:  # one failed run must not lose the others
-                    failures[run] = value
-                    log(f"FAILED {run[0]} seed {run[1]}: {value}")
-            if running and time.time() - last_line >= 30:
-                last_line = time.time()
-                log(_progress_line(config, list(running), done_count, total))
-    except BaseException:
-        for worker in running.values():  # SIGTERM: nothing half-written is trusted later
-            worker.process.terminate()
-        raise
-    finally:
-        for worker in running.values():
-            worker.process.join()
+    jobs = [
+        Job((m, s), run_one, (config, m, s), f"sb3-repmt {m} seed {s}", run_dir(config, m, s))
+        for m, s in todo
+    ]
+    ended, last_line = done_count, time.time()
+
+    def on_end(job: Job, outcome: str, value: Any) -> None:
+        nonlocal ended
+        ended += 1
+        if outcome == "done":
+            _log_done(job.key, value, log)
+        else:  # one failed run must not lose the others
+            failures[job.key] = value
+            log(f"FAILED {job.key[0]} seed {job.key[1]}: {value}")
+
+    def poll(running: list[Job]) -> None:
+        nonlocal last_line
+        tick()
+        if running and time.time() - last_line >= 30:
+            last_line = time.time()
+            log(_progress_line(config, [j.key for j in running], ended, total))
+
+    run_jobs(jobs, config.workers, on_end, poll)
 
 
 def _log_done(run: tuple[str, int], metrics: dict[str, Any], log: Callable[[str], Any]) -> None:

@@ -1,10 +1,10 @@
 """Worker processes and stop signals, shared by the protocol runner
 (:mod:`sb3_repmt.harness.reproduce`) and the benchmarks that run workers of their own (the
 fine-tuning ablation, the panda benchmark): each run in a process of its own
-(:class:`RunProcess`), a worker ignores Ctrl-C (:func:`worker_init`), the
-main process turns SIGTERM and SIGINT into :class:`ProtocolInterrupted`
-(:func:`signals_raise_interrupt`), and a script that starts spawned workers from its top level is
-refused before it hangs (:func:`check_main_guard`).
+(:class:`RunProcess`), at most so many at a time (:func:`run_jobs`), a worker ignores Ctrl-C
+(:func:`worker_init`), the main process turns SIGTERM and SIGINT into
+:class:`ProtocolInterrupted` (:func:`signals_raise_interrupt`), and a script that starts spawned
+workers from its top level is refused before it hangs (:func:`check_main_guard`).
 """
 
 from __future__ import annotations
@@ -16,17 +16,19 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 __all__ = [
+    "Job",
     "ProtocolInterrupted",
     "RunProcess",
     "check_main_guard",
     "exit_with_parent",
     "failure_reason",
+    "run_jobs",
     "signals_raise_interrupt",
     "worker_init",
 ]
@@ -180,6 +182,57 @@ class RunProcess:
             why = ", as the out-of-memory killer does" if -code == signal.SIGKILL else ""
             return "failed", f"its worker (pid {pid}) was killed by signal {-code} ({name}{why})"
         return "failed", f"its worker (pid {pid}) exited with status {code}, unfinished"
+
+
+class Job(NamedTuple):
+    """One run for :func:`run_jobs`: ``function(*args)`` in a process named ``name``; ``key``
+    names it to the caller, ``folder`` is the run's folder (named by a failure reason)."""
+
+    key: Any
+    function: Callable[..., Any]
+    args: tuple[Any, ...]
+    name: str
+    folder: Path
+
+
+def run_jobs(
+    jobs: Sequence[Job],
+    workers: int,
+    on_end: Callable[[Job, str, Any], Any],
+    tick: Callable[[list[Job]], Any] = lambda running: None,
+    poll_s: float = 0.2,
+) -> None:
+    """Run ``jobs`` in at most ``workers`` spawned processes at a time, a fresh
+    :class:`RunProcess` per job, in their order.
+
+    ``on_end(job, outcome, value)`` is called in this process as each job ends: ``"done"`` with
+    its result or ``"failed"`` with the reason (a failed job does not stop the others);
+    ``tick(running)`` between polls. Whatever stops the loop (an exception in ``on_end``,
+    :class:`ProtocolInterrupted` from :func:`signals_raise_interrupt`) first terminates every
+    process still running, so none goes on writing into a run folder that a rerun resumes.
+    """
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")  # a clean torch state in every worker
+    waiting = list(jobs)
+    running: list[tuple[Job, RunProcess]] = []  # (a job's arguments need not be hashable)
+    try:
+        while waiting or running:
+            while waiting and len(running) < workers:
+                job = waiting.pop(0)
+                process = RunProcess(context, job.function, job.args, job.name, job.folder)
+                running.append((job, process))
+            time.sleep(poll_s)
+            tick([job for job, _ in running])
+            ended = [(j, p) for j, p in running if p.ended()]
+            running = [(j, p) for j, p in running if all(p is not q for _, q in ended)]
+            for job, process in ended:
+                on_end(job, *process.outcome())
+    finally:
+        for _, process in running:  # stopped: nothing half-written is trusted later
+            process.process.terminate()
+        for _, process in running:
+            process.process.join()
 
 
 def _guarded_lines(tree: ast.Module) -> set[int]:
