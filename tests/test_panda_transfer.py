@@ -390,6 +390,75 @@ def test_the_best_baseline_and_the_extension_rule():
     assert panda_transfer.decisions(summary) == {}  # sac and tqc are required
 
 
+def _arm(after, before, runs=5):
+    def e(iqm, low, high):
+        return {"iqm": iqm, "low": low, "high": high}
+
+    return {
+        "runs": runs,
+        "ood_after": {"success": e(*after)},
+        "ood_before": {"success": e(*before)},
+    }
+
+
+def test_goal_aware_phi_helps_only_when_it_helps_at_both_settings():
+    summary = {
+        "repmt_sac": _arm((40, 30, 50), (10, 0, 20)),
+        "repmt_sac_goal": _arm((90, 80, 100), (10, 0, 20)),  # helps at the page's settings
+        "repmt_sac_tuned": _arm((40, 30, 50), (10, 0, 20)),
+        "repmt_sac_goal_tuned": _arm((50, 45, 60), (30, 25, 35)),  # overlaps at the tuned ones
+        "repmt_sac_trained": _arm((40, 30, 50), (10, 0, 20)),
+        "repmt_sac_goal_trained": _arm((20, 10, 25), (10, 0, 20)),  # reported, not decided on
+    }
+    keys = panda_transfer.keys_verdicts(summary)
+    assert keys["pairs"]["page"]["frozen_awac"] == {
+        "arms": ["repmt_sac_goal", "repmt_sac"],
+        "ood_after": "helps",
+        "ood_before": "even",
+    }
+    assert keys["pairs"]["page"]["trained_awac"]["ood_after"] == "hurts"
+    assert keys["pairs"]["tuned"]["frozen_awac"]["ood_before"] == "helps"
+    assert "trained_awac" not in keys["pairs"]["tuned"]  # its arms have not run
+    assert keys["goal_aware_helps"] is False  # even at the tuned settings
+    summary["repmt_sac_goal_tuned"] = _arm((70, 60, 80), (30, 25, 35))
+    assert panda_transfer.keys_verdicts(summary)["goal_aware_helps"] is True
+    del summary["repmt_sac_tuned"]
+    assert panda_transfer.keys_verdicts(summary)["goal_aware_helps"] is None  # not decided yet
+    summary["repmt_sac_tuned"] = _arm((40, None, None), (10, None, None), runs=1)
+    assert panda_transfer.keys_verdicts(summary)["goal_aware_helps"] is None  # no interval
+
+
+def test_the_arms_are_ranked_by_the_push_pages_order():
+    summary = {
+        "sac": _arm((90, 80, 100), (50, 40, 60)),
+        "tqc": _arm((90, 80, 100), (50, 40, 60)),
+        "repmt_sac": _arm((95, 85, 100), (10, 0, 20)),  # even after, hurts zero-shot
+        "repmt_sac_trained": _arm((85, 75, 95), (55, 45, 65)),  # even, even
+        "repmt_sac_goal": _arm((95, 85, 100), (10, 0, 20)),  # ties repmt_sac: table order
+        "repmt_sac_goal_trained": _arm((99, 85, 100), (10, 0, 20)),  # higher IQM than both
+        "repmt_sac_tuned": _arm((20, 10, 30), (10, 0, 20)),  # hurts after
+        "repmt_sac_goal_tuned": _arm((50, 45, 60), (10, None, None), runs=1),  # undecided: out
+    }
+    decided = panda_transfer.decisions(summary)
+    assert panda_transfer.ranked_arms(summary, decided) == [
+        "repmt_sac_trained",
+        "repmt_sac_goal_trained",
+        "repmt_sac",
+        "repmt_sac_goal",
+        "repmt_sac_tuned",
+    ]
+
+
+def test_the_factorial_rules_are_the_reach_tasks_only():
+    summary = {
+        "sac": _arm((90, 80, 100), (50, 40, 60)),
+        "repmt_sac_goal": _arm((1, 0, 2), (1, 0, 2)),
+    }
+    assert panda_transfer.is_factorial(summary, [{"method": "sac"}])  # records before push: reach
+    assert not panda_transfer.is_factorial(summary, [{"method": "sac", "task": "push"}])
+    assert not panda_transfer.is_factorial({"sac": summary["sac"]}, [{"method": "sac"}])
+
+
 def _pretrain_smoke(out, monkeypatch, every, method="repmt_sac_goal", task="reach"):
     monkeypatch.setattr(panda_transfer, "CHECKPOINT_EVERY", every)
     budgets = panda_transfer.Budgets(

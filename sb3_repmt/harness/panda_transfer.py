@@ -732,11 +732,14 @@ def decisions(summary: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def is_factorial(summary: dict[str, Any]) -> bool:
-    """Whether a folder holds arms of the factorial (``docs/results/panda_factorial``), whose
-    rule adds seeds where an arm is close to the best baseline (:func:`extensions`); the
-    2026-12-23 benchmark's four methods alone have no such rule."""
-    return any(method in summary for method in list(METHODS)[4:])
+def is_factorial(summary: dict[str, Any], runs: Sequence[dict[str, Any]] = ()) -> bool:
+    """Whether a folder holds arms of the factorial (``docs/results/panda_factorial``, on the
+    reach task), whose rule adds seeds where an arm is close to the best baseline
+    (:func:`extensions`) and compares the keys (:func:`keys_verdicts`); the 2026-12-23
+    benchmark's four methods alone, and the push task (``docs/results/panda_push``: no
+    extension seeds), have no such rule."""
+    reach = all(task_of(r) == "reach" for r in runs)
+    return reach and any(method in summary for method in list(METHODS)[4:])
 
 
 def best_baseline(summary: dict[str, Any]) -> str | None:
@@ -770,6 +773,99 @@ def extensions(summary: dict[str, Any]) -> dict[str, str]:
         if verdict_against(mine, summary[best]["ood_after"]["success"]) == "even":
             out[method] = best
     return out
+
+
+#: The factorial's rule 3: goal-aware phi against goal-blind phi, at each of the two settings
+#: (goal-aware arm, goal-blind arm); decided on the shipped recipe (``frozen_awac``) after
+#: fine-tuning, the ``trained_awac`` pairs and the zero-shot numbers reported beside.
+KEY_PAIRS: dict[str, tuple[str, str]] = {
+    "page": ("repmt_sac_goal", "repmt_sac"),
+    "tuned": ("repmt_sac_goal_tuned", "repmt_sac_tuned"),
+}
+
+
+def keys_verdicts(summary: dict[str, Any]) -> dict[str, Any]:
+    """The factorial's rule 3 (``docs/results/panda_factorial``): per setting and recipe, the
+    verdict of goal-aware phi against goal-blind phi (:func:`verdict_against`) on OOD success
+    after fine-tuning and zero-shot; ``goal_aware_helps`` is True when, at both settings, the
+    goal-aware arm with the shipped recipe helps after fine-tuning (what the wrapper's default
+    keys follow), None while an arm of it has not run.
+
+    :return: ``{"pairs": {setting: {recipe: {"arms": [goal, blind], "ood_after": verdict,
+        "ood_before": verdict}}}, "goal_aware_helps": bool | None}``
+    """
+    pairs: dict[str, Any] = {}
+    for setting, (goal, blind) in KEY_PAIRS.items():
+        for recipe, suffix in (("frozen_awac", ""), ("trained_awac", "_trained")):
+            arms = [goal + suffix, blind + suffix]
+            if not all(a in summary for a in arms):
+                continue
+            pairs.setdefault(setting, {})[recipe] = {
+                "arms": arms,
+                **{
+                    key: verdict_against(
+                        summary[arms[0]][key]["success"], summary[arms[1]][key]["success"]
+                    )
+                    for key in ("ood_after", "ood_before")
+                },
+            }
+    decided = [pairs.get(setting, {}).get("frozen_awac") for setting in KEY_PAIRS]
+    helps = None
+    if all(d is not None and d["ood_after"] != "undecided" for d in decided):
+        helps = all(d["ood_after"] == "helps" for d in decided)
+    return {"pairs": pairs, "goal_aware_helps": helps}
+
+
+OVERALL_ORDER = ("helps", "mixed", "even", "hurts")
+
+
+def ranked_arms(summary: dict[str, Any], decided: dict[str, Any]) -> list[str]:
+    """The RepMT-SAC arms, best first, by the ranking the push task's page registered
+    (``docs/results/panda_push``): the overall verdict after fine-tuning (helps, mixed, even,
+    hurts), then the overall zero-shot verdict in the same order, then the OOD success IQM after
+    fine-tuning, then the zero-shot IQM (higher first), then the order of :data:`METHODS`.
+    Arms without a decided verdict are left out."""
+    order = list(METHODS)
+
+    def rank(method: str) -> tuple[Any, ...]:
+        verdicts = decided[method]
+        return (
+            OVERALL_ORDER.index(verdicts["ood_after"]["overall"]),
+            OVERALL_ORDER.index(verdicts["ood_before"]["overall"]),
+            -summary[method]["ood_after"]["success"]["iqm"],
+            -summary[method]["ood_before"]["success"]["iqm"],
+            order.index(method),
+        )
+
+    judged = [
+        m
+        for m in decided
+        if all(decided[m][k]["overall"] in OVERALL_ORDER for k in ("ood_after", "ood_before"))
+    ]
+    return sorted(judged, key=rank)
+
+
+def _factorial_lines(summary: dict[str, Any], decided: dict[str, Any]) -> list[str]:
+    """The factorial's rules 3 and the ranking, for ``table.md``."""
+    keys = keys_verdicts(summary)
+    lines = ["", "## Goal-aware against goal-blind phi (the factorial's rule 3)", ""]
+    for setting, by_recipe in keys["pairs"].items():
+        for recipe, d in by_recipe.items():
+            lines.append(
+                f"- {setting} settings, {recipe}: {d['arms'][0]} against {d['arms'][1]}: "
+                f"**{d['ood_after']}** after fine-tuning, {d['ood_before']} zero-shot"
+                + ("" if recipe == "frozen_awac" else " (reported, not decided on)")
+            )
+    helps = keys["goal_aware_helps"]
+    lines += [
+        "",
+        "Goal-aware phi helps at both settings (shipped recipe, after fine-tuning): "
+        + {True: "**yes**", False: "**no**", None: "not decided yet"}[helps],
+        "",
+        "RepMT-SAC arms ranked by the push task's registered order: "
+        + (", ".join(ranked_arms(summary, decided)) or "-"),
+    ]
+    return lines
 
 
 def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[Any]) -> str:
@@ -817,7 +913,8 @@ def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[
     lines += ["", "## Decision (pre-registered rule, OOD success IQM against SAC and TQC)", ""]
     if not decided:
         lines.append("Not decided: it needs repmt_sac (or repmt_sac_trained), sac and tqc runs.")
-    extend = extensions(summary) if decided and is_factorial(summary) else {}
+    factorial = bool(decided) and is_factorial(summary, runs)
+    extend = extensions(summary) if factorial else {}
     if extend:
         lines += ["", "Overlapping the best baseline after fine-tuning (5 more seeds by the rule):"]
         lines += [f"- {method} with {best}" for method, best in extend.items()]
@@ -826,6 +923,8 @@ def table_text(summary: dict[str, Any], decided: dict[str, Any], runs: Sequence[
             d = by_key[key]
             against = ", ".join(f"{v} against {b}" for b, v in d["against"].items())
             lines.append(f"- {method}, OOD {title}: **{d['overall']}** ({against})")
+    if factorial:
+        lines += _factorial_lines(summary, decided)
     lines += ["", "## Wall time per run (median over seeds, s)", ""]
     lines += ["| Method | pretraining | fine-tuning |", "|---|---|---|"]
     for method in summary:
@@ -899,8 +998,11 @@ def write_report(out: str | Path) -> dict[str, Any]:
     summary = summarize(runs)
     decided = decisions(summary)
     results = {"summary": summary, "decisions": decided, "runs": runs}
-    if decided and is_factorial(summary) and extensions(summary):
-        results["extensions"] = extensions(summary)
+    if decided and is_factorial(summary, runs):
+        if extensions(summary):
+            results["extensions"] = extensions(summary)
+        results["keys"] = keys_verdicts(summary)
+        results["ranking"] = ranked_arms(summary, decided)
     write_json(out / "results.json", results)
     text = table_text(summary, decided, runs)
     atomic_write(out / "table.md", lambda tmp: tmp.write_text(text))
