@@ -951,7 +951,7 @@ def plot_curves(runs: Sequence[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex="col")
+    fig, axes = plt.subplots(2, 2, figsize=(13.5, 7), sharex="col")
     panels = (
         ("curve_pretrain", "source", "pretraining steps (source region)"),
         ("curve_finetune", "ood", "fine-tuning steps (OOD region)"),
@@ -971,17 +971,21 @@ def plot_curves(runs: Sequence[dict[str, Any]], path: Path) -> None:
                     continue
                 steps = _curve_points(curves[0], suite, metric)[0]
                 values = scale * np.array([_curve_points(c, suite, metric)[1] for c in curves])
-                color = f"C{index}"  # one colour per method in every panel
-                ax.plot(steps, values.mean(axis=0), marker="o", color=color, label=method)
+                # One colour per method in every panel (20 of them: more than the methods), the
+                # baselines dashed.
+                color = plt.get_cmap("tab20")(index % 20)
+                style = "-" if METHODS[method].algorithm == "RepMTSAC" else "--"
+                ax.plot(steps, values.mean(axis=0), style, marker="o", color=color, label=method)
                 low, high = values.min(axis=0), values.max(axis=0)
                 ax.fill_between(steps, low, high, color=color, alpha=0.15)
             ax.set_ylabel(f"{'OOD' if suite == 'ood' else 'source'} {ylabel}")
             ax.grid(alpha=0.3)
             if row == 1:
                 ax.set_xlabel(xlabel)
-    axes[0, 1].legend()  # (the fine-tuning panel has every method)
+    handles, labels = axes[0, 1].get_legend_handles_labels()  # (it has every method)
+    fig.legend(handles, labels, loc="center right")
     fig.suptitle(f"{_title(runs)}: mean over seeds, band min to max")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.8, 1))  # the legend's column on the right
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
