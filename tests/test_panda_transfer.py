@@ -358,24 +358,25 @@ def test_the_factorial_arms_settings_and_keys():
     wrapper.close()
 
 
-def test_the_best_baseline_and_the_extension_rule():
+def _arm(after, before, runs=5):
     def e(iqm, low, high):
         return {"iqm": iqm, "low": low, "high": high}
 
-    def arm(after, before, runs=5):
-        return {
-            "runs": runs,
-            "ood_after": {"success": e(*after)},
-            "ood_before": {"success": e(*before)},
-        }
+    return {
+        "runs": runs,
+        "ood_after": {"success": e(*after)},
+        "ood_before": {"success": e(*before)},
+    }
 
+
+def test_the_best_baseline_and_the_extension_rule():
     summary = {
-        "sac": arm((90, 80, 100), (50, 40, 60)),
-        "sac_tuned": arm((90, 80, 100), (70, 60, 80)),  # tie after: the zero-shot IQM decides
-        "tqc": arm((60, 50, 65), (90, 80, 100)),
-        "repmt_sac": arm((85, 70, 95), (10, 0, 20)),  # overlaps the best: 5 more seeds
-        "repmt_sac_goal": arm((40, 30, 50), (10, 0, 20)),  # below, no overlap
-        "repmt_sac_tuned": arm((85, 70, 95), (10, 0, 20), runs=10),  # extended already
+        "sac": _arm((90, 80, 100), (50, 40, 60)),
+        "sac_tuned": _arm((90, 80, 100), (70, 60, 80)),  # tie after: the zero-shot IQM decides
+        "tqc": _arm((60, 50, 65), (90, 80, 100)),
+        "repmt_sac": _arm((85, 70, 95), (10, 0, 20)),  # overlaps the best: 5 more seeds
+        "repmt_sac_goal": _arm((40, 30, 50), (10, 0, 20)),  # below, no overlap
+        "repmt_sac_tuned": _arm((85, 70, 95), (10, 0, 20), runs=10),  # extended already
     }
     assert panda_transfer.best_baseline(summary) == "sac_tuned"
     assert panda_transfer.extensions(summary) == {"repmt_sac": "sac_tuned"}
@@ -388,17 +389,6 @@ def test_the_best_baseline_and_the_extension_rule():
     assert decided["repmt_sac_goal"]["ood_after"]["overall"] == "even"  # hurts 2, even 1
     del summary["tqc"]
     assert panda_transfer.decisions(summary) == {}  # sac and tqc are required
-
-
-def _arm(after, before, runs=5):
-    def e(iqm, low, high):
-        return {"iqm": iqm, "low": low, "high": high}
-
-    return {
-        "runs": runs,
-        "ood_after": {"success": e(*after)},
-        "ood_before": {"success": e(*before)},
-    }
 
 
 def test_goal_aware_phi_helps_only_when_it_helps_at_both_settings():

@@ -224,9 +224,10 @@ def run_jobs(
                 running.append((job, process))
             time.sleep(poll_s)
             tick([job for job, _ in running])
-            ended = [(j, p) for j, p in running if p.ended()]
-            running = [(j, p) for j, p in running if all(p is not q for _, q in ended)]
-            for job, process in ended:
+            for job, process in [(j, p) for j, p in running if p.ended()]:
+                # Out of ``running`` one at a time: if ``on_end`` raises, the runs that ended
+                # beside it are still there, joined below.
+                running = [(j, p) for j, p in running if p is not process]
                 on_end(job, *process.outcome())
     finally:
         for _, process in running:  # stopped: nothing half-written is trusted later
