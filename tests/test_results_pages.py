@@ -50,7 +50,7 @@ def results_pages() -> list[Path]:
 # from them. A guide that needs an example folder writes it as a placeholder,
 # `docs/results/<name>/`, which is skipped.
 TEXT_SUFFIXES = (".md", ".py", ".yml", ".yaml", ".cfg", ".toml", ".txt")
-RESULTS_PATH = re.compile(r"docs/results/[\w./*\-]*")
+RESULTS_PATH = re.compile(r"docs/results/(?:[\w./*\-]|\[[\w\-]+\])*")  # [0-4]: a glob class
 
 
 def named_results_paths() -> dict[str, set[str]]:
