@@ -79,18 +79,26 @@ def test_readme_test_command_is_what_ci_runs() -> None:
     assert commands and commands[0] in ci.splitlines()
 
 
-def test_readme_bold_marks_only_the_best_of_each_column() -> None:
-    # The result table's rows are the lines with "ours / paper" cells.
-    table = [
-        line for line in README.read_text().splitlines() if line.startswith("| ") and " / " in line
-    ]
-    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in table]
-    rows = [row for row in rows if not row[0].startswith("*")]  # reference rows
-    assert len(rows) == 5
-    for column in range(1, len(rows[0])):
-        means = [float(row[column].strip("*").split()[0]) for row in rows]
-        bold = [row[column].startswith("**") for row in rows]
-        assert bold == [mean == max(means) for mean in means], (column, means, bold)
+def test_readme_result_tables_have_the_five_methods_and_bold_marks_only_a_best() -> None:
+    # The result tables (one per scoring) are the runs of lines with "ours / paper" cells.
+    tables: list[list[str]] = [[]]
+    for line in section(README.read_text(), "Result").splitlines():
+        if line.startswith("| ") and " / " in line:
+            tables[-1].append(line)
+        elif tables[-1]:
+            tables.append([])
+    tables = [table for table in tables if table]
+    assert len(tables) == 2, f"expected a table per scoring, found {len(tables)}"
+    for table in tables:
+        rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in table]
+        rows = [row for row in rows if not row[0].startswith("*")]  # reference rows
+        names = [row[0].split(" (")[0] for row in rows]
+        assert names == ["RepMT-SAC", "CTRL-SAC", "SAC", "TQC", "CrossQ"], names
+        for column in range(1, len(rows[0])):
+            means = [float(row[column].strip("*").split()[0]) for row in rows]
+            bold = [row[column].startswith("**") for row in rows]
+            # Bold is optional (the headline marks no lead), but never on a lower mean.
+            assert all(mean == max(means) for mean, b in zip(means, bold) if b), (column, means)
 
 
 # What a user of the package cannot follow: how the work was organised, and files they do not
