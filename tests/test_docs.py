@@ -98,7 +98,7 @@ def test_readme_result_tables_have_the_five_methods_and_bold_marks_only_a_best()
             means = [float(row[column].strip("*").split()[0]) for row in rows]
             bold = [row[column].startswith("**") for row in rows]
             # Bold is optional (the headline marks no lead), but never on a lower mean.
-            assert all(mean == max(means) for mean, b in zip(means, bold) if b), (column, means)
+            assert all(mean == max(means) for mean, b in zip(means, bold, strict=True) if b), column
 
 
 # What a user of the package cannot follow: how the work was organised, and files they do not
