@@ -267,7 +267,12 @@ def test_on_ray_a_killed_worker_fails_its_run_alone_and_a_rerun_finishes_it(smok
     os.kill(progress("repmt_sac")["pid"], signal.SIGKILL)
     out_text, err = process.communicate(timeout=600)
     assert process.returncode == 1, err
-    failed = [line for line in out_text.splitlines() if line.startswith("FAILED repmt_sac")]
+    # (Ray's raylet may print its own warning on the same line, with no newline before ours.)
+    failed = [
+        line[line.index("FAILED repmt_sac") :]
+        for line in out_text.splitlines()
+        if "FAILED repmt_sac" in line
+    ]
     assert len(failed) == 1 and failed[0].endswith("(its Ray worker process died)"), out_text
     same_metrics(load_run(run_dir(out, "sac", 0)), load_run(run_dir(smoke, "sac", 0)))
     results = json.loads((out / "results.json").read_text())
