@@ -309,6 +309,11 @@ def _curve_callback(
     """A callback that evaluates the model on ``suites`` every ``every`` steps into
     ``callback.curve`` (rows ``{"steps", "wall_s", <suite>: metrics}``).
 
+    SB3 calls a callback in the rollout, before the gradient update of that step, so the row at
+    ``steps`` N evaluates the policy of N - 1 steps' updates, and the last row is not the saved
+    model (which has one more update); on the push task that one update can change a suite's
+    success by up to 20 points.
+
     One callback serves a stage trained in several ``learn()`` calls (between checkpoints):
     ``total`` is the stage's horizon, given to the model at each call as one call would have
     it; ``resume`` is what its ``state()`` returned at a checkpoint (the rows up to there, and
