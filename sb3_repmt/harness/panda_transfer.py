@@ -310,8 +310,8 @@ def _curve_callback(
     ``callback.curve`` (rows ``{"steps", "wall_s", <suite>: metrics}``).
 
     SB3 calls a callback in the rollout, before the gradient update of that step, so the row at
-    ``steps`` N evaluates the policy of N - 1 steps' updates, and the last row is not the saved
-    model (which has one more update); on the push task that one update can change a suite's
+    ``steps`` N evaluates the policy before step N's update, and the last row is not the saved
+    model (which has that update too); on the push task that one update can change a suite's
     success by up to 20 points.
 
     One callback serves a stage trained in several ``learn()`` calls (between checkpoints):
